@@ -1,0 +1,299 @@
+//! The one place that opens iceoryx2 services. Every process opens a topic through the same function
+//! here, so the QoS (buffer sizes, overflow, history) of a service is defined once: iceoryx2 treats
+//! the QoS given at open time as minimum requirements and refuses mismatches.
+//!
+//! All files of a run live under the iceoryx2 prefix `opr_<run>_`, so two runs on one host never meet,
+//! and [`remove_run_files`] can delete what a run left behind.
+
+use crate::control::Control;
+use crate::sample::SampleRequest;
+use crate::stats::{StatsReply, StatsRequest};
+use crate::status::ProcessStatus;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::{client::Client, server::Server};
+use iceoryx2::prelude::*;
+use std::time::Duration;
+
+pub type Ipc = ipc::Service;
+pub type BytesPublisher = Publisher<Ipc, [u8], ()>;
+pub type BytesSubscriber = Subscriber<Ipc, [u8], ()>;
+pub type SampleClient = Client<Ipc, SampleRequest, (), [u8], ()>;
+pub type SampleServer = Server<Ipc, SampleRequest, (), [u8], ()>;
+pub type StatsClient = Client<Ipc, StatsRequest, (), StatsReply, ()>;
+pub type StatsServer = Server<Ipc, StatsRequest, (), StatsReply, ()>;
+
+/// The most processes of one run that can hold a port on one service (actors, restarts, tools).
+const MAX_PORTS: usize = 256;
+
+#[derive(Debug, thiserror::Error)]
+pub enum BusError {
+    #[error("run id {0:?} is not usable as a shared-memory prefix (use letters, digits, '-', '_')")]
+    BadRunId(String),
+    #[error("iceoryx2 {what}: {detail}")]
+    Iceoryx { what: &'static str, detail: String },
+}
+
+fn ice<E: core::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> BusError {
+    move |e| BusError::Iceoryx { what, detail: format!("{e:?}") }
+}
+
+/// Topics and their service names.
+pub mod topic {
+    pub const TRAJ: &str = "opr/traj";
+    pub const EPISODES: &str = "opr/episodes";
+    pub const PARAMS: &str = "opr/params";
+    pub const CONTROL: &str = "opr/control";
+    pub const STATUS: &str = "opr/status";
+    pub const SAMPLE: &str = "opr/sample";
+    pub const STATS: &str = "opr/stats";
+    /// Events: who is woken.
+    pub const WAKE_LEARNER: &str = "opr/wake/learner";
+    pub const WAKE_REPLAY: &str = "opr/wake/replay";
+    pub const WAKE_ACTORS: &str = "opr/wake/actors";
+    /// Benchmarks' own topics (same QoS as `traj`).
+    pub const BENCH: &str = "opr/bench/traj";
+    pub const BENCH_ACK: &str = "opr/bench/ack";
+}
+
+/// The iceoryx2 prefix of a run: every file of the run starts with it.
+pub fn run_prefix(run_id: &str) -> String {
+    format!("opr_{run_id}_")
+}
+
+/// One process's connection to a run's shared memory.
+pub struct Bus {
+    node: Node<Ipc>,
+    config: Config,
+}
+
+impl Bus {
+    /// Creates this process's node in the run's namespace. Signal handling stays with the process
+    /// (iceoryx2's own is disabled) so every binary handles Ctrl-C and SIGTERM the same way.
+    pub fn open(run_id: &str, node_name: &str) -> Result<Self, BusError> {
+        if run_id.is_empty() || !run_id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_') || run_id.len() > 64 {
+            return Err(BusError::BadRunId(run_id.to_string()));
+        }
+        let mut config = Config::default();
+        config.global.prefix = FileName::new(run_prefix(run_id).as_bytes()).map_err(|_| BusError::BadRunId(run_id.to_string()))?;
+        let name = NodeName::new(node_name).map_err(ice("node name"))?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&config)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Ipc>()
+            .map_err(ice("node create"))?;
+        Ok(Self { node, config })
+    }
+
+    pub fn node(&self) -> &Node<Ipc> {
+        &self.node
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
+    fn name(s: &str) -> Result<ServiceName, BusError> {
+        ServiceName::new(s).map_err(ice("service name"))
+    }
+
+    /// A lossless byte topic (trajectories, episodes, benchmarks): a full subscriber buffer makes the
+    /// publisher wait rather than drop.
+    fn lossless_bytes(&self, topic: &str, buffer: usize) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], ()>, BusError> {
+        self.node
+            .service_builder(&Self::name(topic)?)
+            .publish_subscribe::<[u8]>()
+            .payload_alignment(Alignment::new(8).expect("8 is a power of two"))
+            .enable_safe_overflow(false)
+            .subscriber_max_buffer_size(buffer)
+            .subscriber_max_borrowed_samples(4)
+            .history_size(0)
+            .max_publishers(MAX_PORTS)
+            .max_subscribers(8)
+            .max_nodes(MAX_PORTS)
+            .open_or_create()
+            .map_err(ice("open byte topic"))
+    }
+
+    /// History-1 byte topic (parameters): a late subscriber gets the latest; old ones are overwritten.
+    fn latest_bytes(&self, topic: &str) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], ()>, BusError> {
+        self.node
+            .service_builder(&Self::name(topic)?)
+            .publish_subscribe::<[u8]>()
+            .payload_alignment(Alignment::new(8).expect("8 is a power of two"))
+            .enable_safe_overflow(true)
+            .subscriber_max_buffer_size(1)
+            .history_size(1)
+            .max_publishers(4)
+            .max_subscribers(MAX_PORTS)
+            .max_nodes(MAX_PORTS)
+            .open_or_create()
+            .map_err(ice("open latest topic"))
+    }
+
+    fn bytes_publisher(
+        factory: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], ()>,
+        initial_len: usize,
+    ) -> Result<BytesPublisher, BusError> {
+        factory
+            .publisher_builder()
+            .initial_max_slice_len(initial_len.max(64))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .max_loaned_samples(2)
+            .create()
+            .map_err(ice("create publisher"))
+    }
+
+    pub fn traj_publisher(&self, initial_len: usize) -> Result<BytesPublisher, BusError> {
+        Self::bytes_publisher(self.lossless_bytes(topic::TRAJ, 16)?, initial_len)
+    }
+    pub fn traj_subscriber(&self) -> Result<BytesSubscriber, BusError> {
+        self.lossless_bytes(topic::TRAJ, 16)?.subscriber_builder().buffer_size(16).create().map_err(ice("create subscriber"))
+    }
+    pub fn episode_publisher(&self, initial_len: usize) -> Result<BytesPublisher, BusError> {
+        Self::bytes_publisher(self.lossless_bytes(topic::EPISODES, 64)?, initial_len)
+    }
+    pub fn episode_subscriber(&self) -> Result<BytesSubscriber, BusError> {
+        self.lossless_bytes(topic::EPISODES, 64)?.subscriber_builder().buffer_size(64).create().map_err(ice("create subscriber"))
+    }
+    pub fn bench_publisher(&self, topic: &str, initial_len: usize) -> Result<BytesPublisher, BusError> {
+        Self::bytes_publisher(self.lossless_bytes(topic, 16)?, initial_len)
+    }
+    pub fn bench_subscriber(&self, topic: &str) -> Result<BytesSubscriber, BusError> {
+        self.lossless_bytes(topic, 16)?.subscriber_builder().buffer_size(16).create().map_err(ice("create subscriber"))
+    }
+    pub fn params_publisher(&self, initial_len: usize) -> Result<BytesPublisher, BusError> {
+        Self::bytes_publisher(self.latest_bytes(topic::PARAMS)?, initial_len)
+    }
+    pub fn params_subscriber(&self) -> Result<BytesSubscriber, BusError> {
+        self.latest_bytes(topic::PARAMS)?.subscriber_builder().buffer_size(1).history_request(1).create().map_err(ice("create subscriber"))
+    }
+
+    fn latest_typed<T: core::fmt::Debug + ZeroCopySend + 'static>(
+        &self,
+        topic: &str,
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, T, ()>, BusError> {
+        self.node
+            .service_builder(&Self::name(topic)?)
+            .publish_subscribe::<T>()
+            .enable_safe_overflow(true)
+            .subscriber_max_buffer_size(1)
+            .history_size(1)
+            .max_publishers(MAX_PORTS)
+            .max_subscribers(MAX_PORTS)
+            .max_nodes(MAX_PORTS)
+            .open_or_create()
+            .map_err(ice("open typed topic"))
+    }
+
+    pub fn control_publisher(&self) -> Result<Publisher<Ipc, Control, ()>, BusError> {
+        self.latest_typed::<Control>(topic::CONTROL)?.publisher_builder().create().map_err(ice("create publisher"))
+    }
+    pub fn control_subscriber(&self) -> Result<Subscriber<Ipc, Control, ()>, BusError> {
+        self.latest_typed::<Control>(topic::CONTROL)?.subscriber_builder().buffer_size(1).history_request(1).create().map_err(ice("create subscriber"))
+    }
+    pub fn status_publisher(&self) -> Result<Publisher<Ipc, ProcessStatus, ()>, BusError> {
+        self.latest_typed::<ProcessStatus>(topic::STATUS)?.publisher_builder().create().map_err(ice("create publisher"))
+    }
+    pub fn status_subscriber(&self) -> Result<Subscriber<Ipc, ProcessStatus, ()>, BusError> {
+        self.latest_typed::<ProcessStatus>(topic::STATUS)?.subscriber_builder().buffer_size(1).history_request(1).create().map_err(ice("create subscriber"))
+    }
+
+    fn sample_service(&self) -> Result<iceoryx2::service::port_factory::request_response::PortFactory<Ipc, SampleRequest, (), [u8], ()>, BusError> {
+        self.node
+            .service_builder(&Self::name(topic::SAMPLE)?)
+            .request_response::<SampleRequest, [u8]>()
+            .response_payload_alignment(Alignment::new(8).expect("8 is a power of two"))
+            .enable_safe_overflow_for_requests(false)
+            .enable_safe_overflow_for_responses(false)
+            .max_active_requests_per_client(4)
+            .max_response_buffer_size(4)
+            .max_servers(2)
+            .max_clients(64)
+            .max_nodes(MAX_PORTS)
+            .open_or_create()
+            .map_err(ice("open sample service"))
+    }
+
+    pub fn sample_client(&self) -> Result<SampleClient, BusError> {
+        self.sample_service()?.client_builder().create().map_err(ice("create sample client"))
+    }
+    pub fn sample_server(&self) -> Result<SampleServer, BusError> {
+        self.sample_service()?
+            .server_builder()
+            .initial_max_slice_len(64 * 1024)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(ice("create sample server"))
+    }
+
+    fn stats_service(&self) -> Result<iceoryx2::service::port_factory::request_response::PortFactory<Ipc, StatsRequest, (), StatsReply, ()>, BusError> {
+        self.node
+            .service_builder(&Self::name(topic::STATS)?)
+            .request_response::<StatsRequest, StatsReply>()
+            .max_active_requests_per_client(2)
+            .max_servers(2)
+            .max_clients(64)
+            .max_nodes(MAX_PORTS)
+            .open_or_create()
+            .map_err(ice("open stats service"))
+    }
+    pub fn stats_client(&self) -> Result<StatsClient, BusError> {
+        self.stats_service()?.client_builder().create().map_err(ice("create stats client"))
+    }
+    pub fn stats_server(&self) -> Result<StatsServer, BusError> {
+        self.stats_service()?.server_builder().create().map_err(ice("create stats server"))
+    }
+
+    fn event(&self, topic: &str) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, BusError> {
+        self.node
+            .service_builder(&Self::name(topic)?)
+            .event()
+            .max_notifiers(MAX_PORTS)
+            .max_listeners(MAX_PORTS)
+            .max_nodes(MAX_PORTS)
+            .open_or_create()
+            .map_err(ice("open event"))
+    }
+    pub fn notifier(&self, topic: &str) -> Result<Notifier<Ipc>, BusError> {
+        self.event(topic)?.notifier_builder().create().map_err(ice("create notifier"))
+    }
+    pub fn listener(&self, topic: &str) -> Result<Listener<Ipc>, BusError> {
+        self.event(topic)?.listener_builder().create().map_err(ice("create listener"))
+    }
+
+    /// Removes resources of dead nodes of this run (a killed process's ports and segments).
+    pub fn cleanup_dead_nodes(&self) -> usize {
+        let state = self.node.try_cleanup_dead_nodes();
+        state.cleanups as usize
+    }
+}
+
+/// Waits on a listener for up to `timeout`, taking every pending event. Returns whether any arrived.
+pub fn wait_for(listener: &Listener<Ipc>, timeout: Duration) -> bool {
+    listener.timed_wait(|_| {}, timeout).is_ok_and(|n| n > 0)
+}
+
+/// Deletes every file a run left in shared memory and in iceoryx2's directory. Call only when no
+/// process of the run is alive. Returns how many files were removed.
+pub fn remove_run_files(run_id: &str) -> usize {
+    let prefix = run_prefix(run_id);
+    let mut removed = 0;
+    let mut stack = vec![std::path::PathBuf::from("/dev/shm"), std::path::PathBuf::from("/tmp/iceoryx2")];
+    while let Some(dir) = stack.pop() {
+        let Ok(entries) = std::fs::read_dir(&dir) else { continue };
+        for e in entries.flatten() {
+            let path = e.path();
+            if path.is_dir() {
+                stack.push(path);
+            } else if e.file_name().to_string_lossy().starts_with(&prefix) && std::fs::remove_file(&path).is_ok() {
+                removed += 1;
+            }
+        }
+    }
+    removed
+}

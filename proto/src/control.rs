@@ -1,0 +1,59 @@
+//! Control (learner → actors): which phase, which target, stop. Typed, fixed size, history 1.
+
+use crate::header::check_magic_version;
+use crate::reject::{Reject, RejectReason};
+use crate::{LAYOUT_VERSION, MAGIC, MAX_TARGETS};
+use iceoryx2::prelude::ZeroCopySend;
+
+#[repr(u32)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Phase {
+    /// Sample from π and publish chunks to the learner and episodes to the replay server.
+    Train = 0,
+    /// Run the trained policy on the target and send its episodes to the replay server only.
+    Collect = 1,
+    /// Greedy episodes for evaluation (no chunks, no episodes stored).
+    Evaluate = 2,
+    /// Finish the current rollout and exit.
+    Stop = 3,
+}
+
+impl Phase {
+    pub fn from_u32(v: u32) -> Option<Self> {
+        Some(match v {
+            0 => Self::Train,
+            1 => Self::Collect,
+            2 => Self::Evaluate,
+            3 => Self::Stop,
+            _ => return None,
+        })
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ZeroCopySend)]
+#[type_name("opr::Control")]
+pub struct Control {
+    pub magic: u32,
+    pub version: u16,
+    pub _pad: u16,
+    pub phase: u32,
+    pub target_id: u32,
+    /// Incremented on every change, so a receiver can tell a new command from a repeat.
+    pub seq: u64,
+}
+
+impl Control {
+    pub fn new(phase: Phase, target_id: u32, seq: u64) -> Self {
+        Self { magic: MAGIC, version: LAYOUT_VERSION, _pad: 0, phase: phase as u32, target_id, seq }
+    }
+
+    pub fn validate(&self, num_targets: usize) -> Result<Phase, Reject> {
+        check_magic_version(self.magic, self.version)?;
+        let phase = Phase::from_u32(self.phase).ok_or_else(|| Reject::new(RejectReason::BadField, format!("phase {}", self.phase)))?;
+        if self.target_id as usize >= num_targets.min(MAX_TARGETS) {
+            return Err(Reject::new(RejectReason::TargetOutOfRange, format!("target {} of {num_targets}", self.target_id)));
+        }
+        Ok(phase)
+    }
+}

@@ -1,0 +1,93 @@
+//! Replay sampling (learner → replay, request-response).
+//!
+//! Request: a typed [`SampleRequest`]. Reply: bytes `MsgHeader | SampleReplyHeader | episode…`, each
+//! episode a complete [`crate::traj`] message (its own header and length, 8-aligned), so the learner
+//! validates each as it would one from an actor.
+
+use crate::header::{check_magic_version, MsgHeader, MsgKind};
+use crate::reject::{Reject, RejectReason};
+use crate::traj::{Expect, TrajView};
+use crate::{LAYOUT_VERSION, MAGIC};
+use bytemuck::{Pod, Zeroable};
+use iceoryx2::prelude::ZeroCopySend;
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ZeroCopySend)]
+#[type_name("opr::SampleRequest")]
+pub struct SampleRequest {
+    pub magic: u32,
+    pub version: u16,
+    pub _pad: u16,
+    /// Bit i set: episodes of target i may be returned.
+    pub target_mask: u64,
+    /// How many episodes (drawn uniformly with replacement over the stored episodes of those targets).
+    pub count: u32,
+    /// Stop adding episodes once the reply would exceed this many bytes (0: no limit).
+    pub max_bytes: u32,
+    pub seed: u64,
+}
+
+impl SampleRequest {
+    pub const MAX_COUNT: u32 = 4096;
+
+    pub fn new(target_mask: u64, count: u32, seed: u64) -> Self {
+        Self { magic: MAGIC, version: LAYOUT_VERSION, _pad: 0, target_mask, count, max_bytes: 0, seed }
+    }
+
+    pub fn validate(&self) -> Result<(), Reject> {
+        check_magic_version(self.magic, self.version)?;
+        if self.count == 0 || self.count > Self::MAX_COUNT {
+            return Err(Reject::new(RejectReason::BadField, format!("count {} (1..={})", self.count, Self::MAX_COUNT)));
+        }
+        if self.target_mask == 0 || self.target_mask >> crate::MAX_TARGETS != 0 {
+            return Err(Reject::new(RejectReason::TargetOutOfRange, format!("target mask {:#x}", self.target_mask)));
+        }
+        Ok(())
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Pod, Zeroable, PartialEq, Eq)]
+pub struct SampleReplyHeader {
+    pub count: u32,
+    /// 0 ok; 1 the request was rejected (count 0); 2 no episodes stored for those targets.
+    pub status: u32,
+}
+
+pub const REPLY_START: usize = MsgHeader::SIZE + core::mem::size_of::<SampleReplyHeader>();
+pub const STATUS_OK: u32 = 0;
+pub const STATUS_REJECTED: u32 = 1;
+pub const STATUS_EMPTY: u32 = 2;
+
+pub fn write_reply_header(buf: &mut [u8], count: u32, status: u32) {
+    let h = MsgHeader::new(MsgKind::SampleReply, buf.len());
+    buf[..MsgHeader::SIZE].copy_from_slice(bytemuck::bytes_of(&h));
+    buf[MsgHeader::SIZE..REPLY_START].copy_from_slice(bytemuck::bytes_of(&SampleReplyHeader { count, status }));
+}
+
+/// Splits a reply into validated episodes. O(reply length).
+pub fn parse_reply<'a>(bytes: &'a [u8], expect: &Expect) -> Result<(SampleReplyHeader, Vec<TrajView<'a>>), Reject> {
+    MsgHeader::check(bytes, MsgKind::SampleReply)?;
+    if bytes.len() < REPLY_START {
+        return Err(Reject::new(RejectReason::Truncated, "shorter than the reply header"));
+    }
+    let h: SampleReplyHeader = bytemuck::pod_read_unaligned(&bytes[MsgHeader::SIZE..REPLY_START]);
+    let mut at = REPLY_START;
+    let mut out = Vec::with_capacity(h.count as usize);
+    for _ in 0..h.count {
+        if bytes.len() < at + MsgHeader::SIZE {
+            return Err(Reject::new(RejectReason::Truncated, "reply ends inside an episode header"));
+        }
+        let eh: MsgHeader = bytemuck::pod_read_unaligned(&bytes[at..at + MsgHeader::SIZE]);
+        let end = at + eh.total_len as usize;
+        if end > bytes.len() || eh.total_len == 0 {
+            return Err(Reject::new(RejectReason::BadLength, "episode runs past the reply"));
+        }
+        out.push(TrajView::parse(&bytes[at..end], expect)?);
+        at = end;
+    }
+    if at != bytes.len() {
+        return Err(Reject::new(RejectReason::BadLength, "bytes after the last episode"));
+    }
+    Ok((h, out))
+}

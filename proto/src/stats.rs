@@ -1,0 +1,103 @@
+//! Replay statistics (`opr stats` → replay, request-response). Fixed-size, typed.
+
+use crate::header::check_magic_version;
+use crate::reject::{Reject, RejectCounts};
+use crate::{LAYOUT_VERSION, MAGIC, MAX_TARGETS};
+use iceoryx2::prelude::ZeroCopySend;
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ZeroCopySend)]
+#[type_name("opr::StatsRequest")]
+pub struct StatsRequest {
+    pub magic: u32,
+    pub version: u16,
+    pub _pad: u16,
+}
+
+impl StatsRequest {
+    pub fn new() -> Self {
+        Self { magic: MAGIC, version: LAYOUT_VERSION, _pad: 0 }
+    }
+    pub fn validate(&self) -> Result<(), Reject> {
+        check_magic_version(self.magic, self.version)
+    }
+}
+
+impl Default for StatsRequest {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
+#[type_name("opr::TargetStats")]
+pub struct TargetStats {
+    /// 1 once an episode of this target arrived (it then holds a quota).
+    pub seen: u32,
+    pub _pad: u32,
+    pub stored: u64,
+    pub quota: u64,
+    pub bytes: u64,
+    pub mean_return: f64,
+    pub mean_length: f64,
+    /// Share of stored episodes that succeeded.
+    pub success_share: f64,
+    pub evictions: u64,
+    /// Episodes offered (stored or refused by retention).
+    pub offered: u64,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
+#[type_name("opr::StatsReply")]
+pub struct StatsReply {
+    pub magic: u32,
+    pub version: u16,
+    /// 0 optimal, 1 reservoir, 2 fifo.
+    pub retention: u16,
+    pub num_targets: u32,
+    pub _pad: u32,
+    pub capacity: u64,
+    pub stored_total: u64,
+    pub bytes_total: u64,
+    pub inserts_total: u64,
+    pub samples_total: u64,
+    pub sampled_steps_total: u64,
+    pub insert_rate: f64,
+    pub sample_rate: f64,
+    pub uptime_s: f64,
+    pub targets: [TargetStats; MAX_TARGETS],
+    pub rejected: [u64; crate::RejectReason::COUNT],
+}
+
+impl StatsReply {
+    pub fn empty() -> Self {
+        Self {
+            magic: MAGIC,
+            version: LAYOUT_VERSION,
+            retention: 0,
+            num_targets: 0,
+            _pad: 0,
+            capacity: 0,
+            stored_total: 0,
+            bytes_total: 0,
+            inserts_total: 0,
+            samples_total: 0,
+            sampled_steps_total: 0,
+            insert_rate: 0.0,
+            sample_rate: 0.0,
+            uptime_s: 0.0,
+            targets: [TargetStats::default(); MAX_TARGETS],
+            rejected: [0; crate::RejectReason::COUNT],
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), Reject> {
+        check_magic_version(self.magic, self.version)
+    }
+
+    pub fn rejects(&self) -> RejectCounts {
+        RejectCounts(self.rejected)
+    }
+}

@@ -1,0 +1,91 @@
+//! Process status (every process → supervisor and `opr stats`), once a second, history 1 per process.
+
+use crate::header::check_magic_version;
+use crate::reject::{Reject, RejectReason};
+use crate::{LAYOUT_VERSION, MAGIC};
+use iceoryx2::prelude::ZeroCopySend;
+
+#[repr(u32)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Role {
+    Replay = 0,
+    Learner = 1,
+    Actor = 2,
+}
+
+impl Role {
+    pub fn from_u32(v: u32) -> Option<Self> {
+        Some(match v {
+            0 => Self::Replay,
+            1 => Self::Learner,
+            2 => Self::Actor,
+            _ => return None,
+        })
+    }
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Replay => "replay",
+            Self::Learner => "learner",
+            Self::Actor => "actor",
+        }
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
+#[type_name("opr::ProcessStatus")]
+pub struct ProcessStatus {
+    pub magic: u32,
+    pub version: u16,
+    pub _pad: u16,
+    pub role: u32,
+    /// Actor process index; 0 for the others.
+    pub index: u32,
+    pub pid: u32,
+    /// 1 when the process finished its work (the learner: the run's stop condition was met).
+    pub finished: u32,
+    pub env_steps: u64,
+    pub updates: u64,
+    pub episodes: u64,
+    pub policy_version: u64,
+    pub frames_per_s: f64,
+    pub mean_return: f64,
+    pub mean_length: f64,
+    pub policy_lag: f64,
+    pub rss_bytes: u64,
+    pub current_target: u32,
+    pub _pad2: u32,
+    /// Messages this process refused, per [`RejectReason`].
+    pub rejected: [u64; RejectReason::COUNT],
+}
+
+impl ProcessStatus {
+    pub fn new(role: Role, index: u32) -> Self {
+        Self {
+            magic: MAGIC,
+            version: LAYOUT_VERSION,
+            _pad: 0,
+            role: role as u32,
+            index,
+            pid: std::process::id(),
+            finished: 0,
+            env_steps: 0,
+            updates: 0,
+            episodes: 0,
+            policy_version: 0,
+            frames_per_s: 0.0,
+            mean_return: 0.0,
+            mean_length: 0.0,
+            policy_lag: 0.0,
+            rss_bytes: 0,
+            current_target: 0,
+            _pad2: 0,
+            rejected: [0; RejectReason::COUNT],
+        }
+    }
+
+    pub fn validate(&self) -> Result<Role, Reject> {
+        check_magic_version(self.magic, self.version)?;
+        Role::from_u32(self.role).ok_or_else(|| Reject::new(RejectReason::BadField, format!("role {}", self.role)))
+    }
+}

@@ -1,0 +1,487 @@
+//! Trajectories: rollout chunks (actors → learner) and finished episodes (actors → replay) share one
+//! layout, A agents × T steps, structure-of-arrays, every section 8-aligned:
+//!
+//! ```text
+//! MsgHeader | TrajHeader | agent_ids u32[A] | episode_ids u32[T·A] | obs dtype[(T+1)·A·obs_len]
+//!           | actions u8[T·A] | rewards f32[T·A] | flags u8[T·A] | mu f32[T·A·N] | q f32[T·A·N]
+//! ```
+//!
+//! Step-major: step t of agent a is index `t·A + a`. `obs` holds T+1 observations per agent: the last
+//! is the observation after step T−1 (the bootstrap state of a chunk; the final state of an episode).
+//! `mu` is the behaviour policy μ(·|s_t) the actor sampled from, `q` its Q(s_t,·). Target and policy
+//! version are per message: actors pick both up only at rollout boundaries, so they are constant
+//! within a chunk. An episode carries the version of its last step (μ per step is what off-policy needs).
+
+use crate::header::{MsgHeader, MsgKind};
+use crate::reject::{Reject, RejectReason};
+use crate::{align8, MAX_ACTIONS, MAX_TARGETS};
+use bytemuck::{Pod, Zeroable};
+
+/// Step flag bits.
+pub const FLAG_DONE: u8 = 1;
+pub const FLAG_TRUNCATED: u8 = 2;
+
+/// How observations are stored on the wire: u8 where the sensor is quantised.
+#[repr(u8)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ObsDtype {
+    U8 = 1,
+    F32 = 4,
+}
+
+impl ObsDtype {
+    pub fn size(self) -> usize {
+        self as usize
+    }
+    fn from_u8(v: u8) -> Option<Self> {
+        match v {
+            1 => Some(Self::U8),
+            4 => Some(Self::F32),
+            _ => None,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TrajKind {
+    Chunk,
+    Episode,
+}
+
+impl TrajKind {
+    fn msg_kind(self) -> MsgKind {
+        match self {
+            Self::Chunk => MsgKind::Chunk,
+            Self::Episode => MsgKind::Episode,
+        }
+    }
+}
+
+/// The dimensions that fix a trajectory's layout.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TrajShape {
+    pub agents: usize,
+    pub steps: usize,
+    pub obs_len: usize,
+    pub obs_dtype: ObsDtype,
+    pub num_actions: usize,
+}
+
+/// Per-message fields after the [`MsgHeader`].
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Pod, Zeroable, PartialEq)]
+pub struct TrajHeader {
+    pub agents: u16,
+    pub steps: u16,
+    pub obs_len: u32,
+    pub obs_dtype: u8,
+    pub num_actions: u8,
+    /// Episode: 1 if it reached the world's success condition.
+    pub success: u8,
+    pub _pad: u8,
+    pub target_id: u32,
+    pub actor_id: u32,
+    pub _pad2: u32,
+    pub policy_version: u64,
+    /// Episode: undiscounted return. Chunk: 0.
+    pub episode_return: f32,
+    /// Episode: world-specific path length (metres; steps for cartpole). Chunk: 0.
+    pub path_length: f32,
+}
+
+/// Byte offsets of each section, computed once per shape.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TrajLayout {
+    pub agent_ids: usize,
+    pub episode_ids: usize,
+    pub obs: usize,
+    pub actions: usize,
+    pub rewards: usize,
+    pub flags: usize,
+    pub mu: usize,
+    pub q: usize,
+    pub total: usize,
+}
+
+impl TrajShape {
+    pub const HEADER_END: usize = MsgHeader::SIZE + core::mem::size_of::<TrajHeader>();
+
+    /// Bytes of each section in layout order: agent_ids, episode_ids, obs, actions, rewards, flags, mu, q.
+    pub fn section_sizes(&self) -> [usize; 8] {
+        let (a, t, n) = (self.agents, self.steps, self.num_actions);
+        [4 * a, 4 * t * a, (t + 1) * a * self.obs_len * self.obs_dtype.size(), t * a, 4 * t * a, t * a, 4 * t * a * n, 4 * t * a * n]
+    }
+
+    /// O(1).
+    pub fn layout(&self) -> TrajLayout {
+        let mut at = align8(Self::HEADER_END);
+        let mut starts = [0usize; 8];
+        for (start, size) in starts.iter_mut().zip(self.section_sizes()) {
+            *start = at;
+            at = align8(at + size);
+        }
+        let [agent_ids, episode_ids, obs, actions, rewards, flags, mu, q] = starts;
+        TrajLayout { agent_ids, episode_ids, obs, actions, rewards, flags, mu, q, total: at }
+    }
+
+    pub fn total_len(&self) -> usize {
+        self.layout().total
+    }
+
+    /// The trajectory shape whose total length is closest to (and not above) `bytes`, for benchmarks
+    /// that ask for a message size: one agent, 20 steps, 2 actions, u8 observations.
+    pub fn for_message_size(bytes: usize) -> Self {
+        let base = Self { agents: 1, steps: 20, obs_len: 0, obs_dtype: ObsDtype::U8, num_actions: 2 };
+        let fixed = base.total_len();
+        let obs_len = bytes.saturating_sub(fixed + 8) / 21;
+        Self { obs_len, ..base }
+    }
+}
+
+/// What a receiver expects of a trajectory. `None` accepts any value.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Expect {
+    pub obs_len: Option<usize>,
+    pub num_actions: Option<usize>,
+    pub num_targets: Option<usize>,
+    /// Check observation floats for NaN/inf (always on for f32 observations unless a benchmark opts out).
+    pub skip_obs_scan: bool,
+}
+
+impl Expect {
+    pub fn any() -> Self {
+        Self::default()
+    }
+}
+
+/// Writes a trajectory in place into a caller's buffer (for actors: a loaned shared-memory sample).
+/// Every byte of the layout is written: the header and padding by `new`, the sections by the setters.
+pub struct TrajWriter<'a> {
+    buf: &'a mut [u8],
+    shape: TrajShape,
+    layout: TrajLayout,
+}
+
+fn put<T: Pod>(buf: &mut [u8], offset: usize, values: &[T]) {
+    let bytes: &[u8] = bytemuck::cast_slice(values);
+    buf[offset..offset + bytes.len()].copy_from_slice(bytes);
+}
+
+impl<'a> TrajWriter<'a> {
+    /// Fails with `BadLength` if `buf` is not exactly the shape's total length.
+    pub fn new(buf: &'a mut [u8], kind: TrajKind, shape: TrajShape) -> Result<Self, Reject> {
+        let layout = shape.layout();
+        if buf.len() != layout.total {
+            return Err(Reject::new(RejectReason::BadLength, format!("buffer {} bytes, layout {}", buf.len(), layout.total)));
+        }
+        if shape.agents > u16::MAX as usize || shape.steps > u16::MAX as usize || shape.num_actions > MAX_ACTIONS {
+            return Err(Reject::new(RejectReason::BadShape, format!("{shape:?} exceeds the layout's limits")));
+        }
+        // Zero only the header and the alignment gaps; the sections are overwritten by the setters.
+        buf[..layout.agent_ids].fill(0);
+        let l = layout;
+        let starts = [l.agent_ids, l.episode_ids, l.obs, l.actions, l.rewards, l.flags, l.mu, l.q, l.total];
+        for (i, size) in shape.section_sizes().into_iter().enumerate() {
+            buf[starts[i] + size..starts[i + 1]].fill(0);
+        }
+        put(buf, 0, &[MsgHeader::new(kind.msg_kind(), layout.total)]);
+        let h = TrajHeader {
+            agents: shape.agents as u16,
+            steps: shape.steps as u16,
+            obs_len: shape.obs_len as u32,
+            obs_dtype: shape.obs_dtype as u8,
+            num_actions: shape.num_actions as u8,
+            success: 0,
+            _pad: 0,
+            target_id: 0,
+            actor_id: 0,
+            _pad2: 0,
+            policy_version: 0,
+            episode_return: 0.0,
+            path_length: 0.0,
+        };
+        put(buf, MsgHeader::SIZE, &[h]);
+        Ok(Self { buf, shape, layout })
+    }
+
+    pub fn shape(&self) -> TrajShape {
+        self.shape
+    }
+
+    fn header_mut(&mut self) -> &mut TrajHeader {
+        bytemuck::from_bytes_mut(&mut self.buf[MsgHeader::SIZE..TrajShape::HEADER_END])
+    }
+
+    pub fn set_meta(&mut self, target_id: u32, actor_id: u32, policy_version: u64) {
+        let h = self.header_mut();
+        h.target_id = target_id;
+        h.actor_id = actor_id;
+        h.policy_version = policy_version;
+    }
+
+    pub fn set_episode_summary(&mut self, episode_return: f32, path_length: f32, success: bool) {
+        let h = self.header_mut();
+        h.episode_return = episode_return;
+        h.path_length = path_length;
+        h.success = success as u8;
+    }
+
+    pub fn set_agent_ids(&mut self, ids: &[u32]) {
+        put(self.buf, self.layout.agent_ids, &ids[..self.shape.agents]);
+    }
+
+    /// Observation bytes of one agent at step t (t = steps is the bootstrap observation).
+    pub fn obs_bytes_mut(&mut self, t: usize, agent: usize) -> &mut [u8] {
+        let row = self.shape.obs_len * self.shape.obs_dtype.size();
+        let at = self.layout.obs + (t * self.shape.agents + agent) * row;
+        &mut self.buf[at..at + row]
+    }
+
+    /// Writes step `t` of `agent`. `obs` is in the wire dtype's element type (f32 or u8) as bytes-castable.
+    #[allow(clippy::too_many_arguments)]
+    pub fn set_step<O: Pod>(&mut self, t: usize, agent: usize, episode_id: u32, obs: &[O], action: u8, reward: f32, flags: u8, mu: &[f32], q: &[f32]) {
+        let (a, n) = (self.shape.agents, self.shape.num_actions);
+        let i = t * a + agent;
+        self.obs_bytes_mut(t, agent).copy_from_slice(bytemuck::cast_slice(obs));
+        put(self.buf, self.layout.episode_ids + 4 * i, &[episode_id]);
+        self.buf[self.layout.actions + i] = action;
+        put(self.buf, self.layout.rewards + 4 * i, &[reward]);
+        self.buf[self.layout.flags + i] = flags;
+        put(self.buf, self.layout.mu + 4 * i * n, &mu[..n]);
+        put(self.buf, self.layout.q + 4 * i * n, &q[..n]);
+    }
+
+    pub fn set_bootstrap_obs<O: Pod>(&mut self, agent: usize, obs: &[O]) {
+        let t = self.shape.steps;
+        self.obs_bytes_mut(t, agent).copy_from_slice(bytemuck::cast_slice(obs));
+    }
+
+    /// Copies whole sections at once (the fast path for episodes assembled from an actor's buffers).
+    pub fn set_sections(&mut self, episode_ids: &[u32], obs: &[u8], actions: &[u8], rewards: &[f32], flags: &[u8], mu: &[f32], q: &[f32]) {
+        let l = self.layout;
+        put(self.buf, l.episode_ids, episode_ids);
+        put(self.buf, l.obs, obs);
+        put(self.buf, l.actions, actions);
+        put(self.buf, l.rewards, rewards);
+        put(self.buf, l.flags, flags);
+        put(self.buf, l.mu, mu);
+        put(self.buf, l.q, q);
+    }
+}
+
+/// A validated, borrowed trajectory. Sections are read in place (no copy).
+#[derive(Clone, Copy, Debug)]
+pub struct TrajView<'a> {
+    bytes: &'a [u8],
+    pub kind: TrajKind,
+    pub header: TrajHeader,
+    pub shape: TrajShape,
+    layout: TrajLayout,
+}
+
+fn section<T: Pod>(bytes: &[u8], offset: usize, count: usize) -> &[T] {
+    bytemuck::cast_slice(&bytes[offset..offset + count * core::mem::size_of::<T>()])
+}
+
+fn all_finite(xs: &[f32]) -> bool {
+    // Sum of (x - x) is 0 for finite x and NaN otherwise; vectorises, unlike an early-exit loop.
+    xs.chunks(256).all(|c| c.iter().fold(0.0f32, |acc, &x| acc + (x - x)) == 0.0)
+}
+
+impl<'a> TrajView<'a> {
+    /// Validates everything a learner or the replay store relies on. O(message length).
+    pub fn parse(bytes: &'a [u8], expect: &Expect) -> Result<Self, Reject> {
+        let kind = if bytes.len() >= MsgHeader::SIZE && bytemuck::pod_read_unaligned::<MsgHeader>(&bytes[..MsgHeader::SIZE]).kind == MsgKind::Episode as u16 {
+            TrajKind::Episode
+        } else {
+            TrajKind::Chunk
+        };
+        MsgHeader::check(bytes, kind.msg_kind())?;
+        if bytes.as_ptr() as usize % 8 != 0 {
+            return Err(Reject::new(RejectReason::BadLength, "message start is not 8-byte aligned"));
+        }
+        if bytes.len() < TrajShape::HEADER_END {
+            return Err(Reject::new(RejectReason::Truncated, "shorter than the trajectory header"));
+        }
+        let header: TrajHeader = *bytemuck::from_bytes(&bytes[MsgHeader::SIZE..TrajShape::HEADER_END]);
+        let obs_dtype = ObsDtype::from_u8(header.obs_dtype)
+            .ok_or_else(|| Reject::new(RejectReason::BadShape, format!("observation dtype {}", header.obs_dtype)))?;
+        let shape = TrajShape {
+            agents: header.agents as usize,
+            steps: header.steps as usize,
+            obs_len: header.obs_len as usize,
+            obs_dtype,
+            num_actions: header.num_actions as usize,
+        };
+        if shape.agents == 0 || shape.steps == 0 || shape.num_actions == 0 || shape.num_actions > MAX_ACTIONS {
+            return Err(Reject::new(RejectReason::BadShape, format!("{} agents, {} steps, {} actions", shape.agents, shape.steps, shape.num_actions)));
+        }
+        if kind == TrajKind::Episode && shape.agents != 1 {
+            return Err(Reject::new(RejectReason::BadShape, format!("an episode has 1 agent, not {}", shape.agents)));
+        }
+        if expect.obs_len.is_some_and(|n| n != shape.obs_len) || expect.num_actions.is_some_and(|n| n != shape.num_actions) {
+            return Err(Reject::new(
+                RejectReason::BadShape,
+                format!("obs_len {} / {} actions, expected {:?} / {:?}", shape.obs_len, shape.num_actions, expect.obs_len, expect.num_actions),
+            ));
+        }
+        let layout = shape.layout();
+        if layout.total != bytes.len() {
+            return Err(Reject::new(RejectReason::BadLength, format!("layout needs {} bytes, message has {}", layout.total, bytes.len())));
+        }
+        let num_targets = expect.num_targets.unwrap_or(MAX_TARGETS);
+        if header.target_id as usize >= num_targets {
+            return Err(Reject::new(RejectReason::TargetOutOfRange, format!("target {} of {}", header.target_id, num_targets)));
+        }
+        let view = Self { bytes, kind, header, shape, layout };
+        view.check_values(expect)?;
+        Ok(view)
+    }
+
+    fn check_values(&self, expect: &Expect) -> Result<(), Reject> {
+        let n = self.shape.num_actions as u8;
+        if let Some(i) = self.actions().iter().position(|&a| a >= n) {
+            return Err(Reject::new(RejectReason::ActionOutOfRange, format!("action {} at step {} of {} actions", self.actions()[i], i, n)));
+        }
+        if self.flags().iter().any(|&f| f & !(FLAG_DONE | FLAG_TRUNCATED) != 0) {
+            return Err(Reject::new(RejectReason::BadField, "unknown step flag bits"));
+        }
+        let scan_obs = self.shape.obs_dtype == ObsDtype::F32 && !expect.skip_obs_scan;
+        let finite = all_finite(self.rewards())
+            && all_finite(self.mu())
+            && all_finite(self.q())
+            && self.header.episode_return.is_finite()
+            && self.header.path_length.is_finite()
+            && (!scan_obs || all_finite(self.obs_f32()));
+        if !finite {
+            return Err(Reject::new(RejectReason::NonFinite, "NaN or inf in rewards, mu, q or observations"));
+        }
+        let n = self.shape.num_actions;
+        for (i, row) in self.mu().chunks_exact(n).enumerate() {
+            let sum: f32 = row.iter().sum();
+            if row.iter().any(|&p| !(0.0..=1.0).contains(&p)) || (sum - 1.0).abs() > 1e-3 {
+                return Err(Reject::new(RejectReason::BadPolicy, format!("mu at row {i} is not a distribution (sum {sum})")));
+            }
+        }
+        Ok(())
+    }
+
+    pub fn bytes(&self) -> &'a [u8] {
+        self.bytes
+    }
+    pub fn agent_ids(&self) -> &'a [u32] {
+        section(self.bytes, self.layout.agent_ids, self.shape.agents)
+    }
+    pub fn episode_ids(&self) -> &'a [u32] {
+        section(self.bytes, self.layout.episode_ids, self.shape.steps * self.shape.agents)
+    }
+    /// All T+1 observation rows as raw bytes.
+    pub fn obs_bytes(&self) -> &'a [u8] {
+        let n = (self.shape.steps + 1) * self.shape.agents * self.shape.obs_len * self.shape.obs_dtype.size();
+        &self.bytes[self.layout.obs..self.layout.obs + n]
+    }
+    /// Observations as f32 (empty for u8 observations).
+    pub fn obs_f32(&self) -> &'a [f32] {
+        match self.shape.obs_dtype {
+            ObsDtype::F32 => bytemuck::cast_slice(self.obs_bytes()),
+            ObsDtype::U8 => &[],
+        }
+    }
+    pub fn actions(&self) -> &'a [u8] {
+        section(self.bytes, self.layout.actions, self.shape.steps * self.shape.agents)
+    }
+    pub fn rewards(&self) -> &'a [f32] {
+        section(self.bytes, self.layout.rewards, self.shape.steps * self.shape.agents)
+    }
+    pub fn flags(&self) -> &'a [u8] {
+        section(self.bytes, self.layout.flags, self.shape.steps * self.shape.agents)
+    }
+    pub fn mu(&self) -> &'a [f32] {
+        section(self.bytes, self.layout.mu, self.shape.steps * self.shape.agents * self.shape.num_actions)
+    }
+    pub fn q(&self) -> &'a [f32] {
+        section(self.bytes, self.layout.q, self.shape.steps * self.shape.agents * self.shape.num_actions)
+    }
+    pub fn success(&self) -> bool {
+        self.header.success != 0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::AlignedBuf;
+
+    fn shape() -> TrajShape {
+        TrajShape { agents: 3, steps: 5, obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2 }
+    }
+
+    fn filled() -> AlignedBuf {
+        let s = shape();
+        let mut buf = AlignedBuf::zeroed(s.total_len());
+        let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Chunk, s).unwrap();
+        w.set_meta(1, 7, 42);
+        w.set_agent_ids(&[10, 11, 12]);
+        for t in 0..5 {
+            for a in 0..3 {
+                let o = [t as f32, a as f32, 0.0, 1.0];
+                w.set_step(t, a, 100 + a as u32, &o, (t % 2) as u8, 1.0, if t == 4 { FLAG_DONE } else { 0 }, &[0.25, 0.75], &[1.0, 2.0]);
+            }
+        }
+        for a in 0..3 {
+            w.set_bootstrap_obs(a, &[9.0f32; 4]);
+        }
+        buf
+    }
+
+    #[test]
+    fn roundtrip_reads_what_was_written() {
+        let buf = filled();
+        let v = TrajView::parse(buf.as_bytes(), &Expect { num_targets: Some(2), ..Expect::any() }).unwrap();
+        assert_eq!(v.header.policy_version, 42);
+        assert_eq!(v.agent_ids(), &[10, 11, 12]);
+        assert_eq!(v.actions()[3..6], [1, 1, 1]);
+        assert_eq!(v.obs_f32()[(2 * 3 + 1) * 4], 2.0);
+        assert_eq!(v.obs_f32()[(5 * 3) * 4], 9.0);
+        assert_eq!(v.flags()[4 * 3], FLAG_DONE);
+        assert_eq!(v.mu().len(), 30);
+    }
+
+    fn reason_after(edit: impl FnOnce(&mut [u8])) -> RejectReason {
+        let mut buf = filled();
+        edit(buf.as_mut_bytes());
+        TrajView::parse(buf.as_bytes(), &Expect { num_targets: Some(2), ..Expect::any() }).unwrap_err().reason
+    }
+
+    #[test]
+    fn every_corruption_is_rejected_with_its_reason() {
+        let l = shape().layout();
+        assert_eq!(reason_after(|b| b[0] ^= 1), RejectReason::BadMagic);
+        assert_eq!(reason_after(|b| b[4] = 9), RejectReason::BadVersion);
+        assert_eq!(reason_after(|b| b[6] = 99), RejectReason::BadKind);
+        assert_eq!(reason_after(|b| b[8] = 3), RejectReason::BadLength);
+        assert_eq!(reason_after(|b| b[l.actions] = 2), RejectReason::ActionOutOfRange);
+        assert_eq!(reason_after(|b| b[l.rewards..l.rewards + 4].copy_from_slice(&f32::NAN.to_ne_bytes())), RejectReason::NonFinite);
+        assert_eq!(reason_after(|b| b[l.obs..l.obs + 4].copy_from_slice(&f32::INFINITY.to_ne_bytes())), RejectReason::NonFinite);
+        assert_eq!(reason_after(|b| b[l.mu..l.mu + 4].copy_from_slice(&0.9f32.to_ne_bytes())), RejectReason::BadPolicy);
+        // target_id lives at MsgHeader::SIZE + 12
+        assert_eq!(reason_after(|b| b[MsgHeader::SIZE + 12] = 5), RejectReason::TargetOutOfRange);
+        assert_eq!(reason_after(|b| b[MsgHeader::SIZE] = 0), RejectReason::BadShape);
+    }
+
+    #[test]
+    fn truncated_and_extended_buffers_are_rejected() {
+        let buf = filled();
+        let short = AlignedBuf::from_bytes(&buf.as_bytes()[..buf.len() - 8]);
+        assert_eq!(TrajView::parse(short.as_bytes(), &Expect::any()).unwrap_err().reason, RejectReason::BadLength);
+        assert_eq!(TrajView::parse(&buf.as_bytes()[..10], &Expect::any()).unwrap_err().reason, RejectReason::Truncated);
+    }
+
+    #[test]
+    fn shape_for_message_size_fits() {
+        for size in [4096usize, 65536, 1 << 20] {
+            let s = TrajShape::for_message_size(size);
+            assert!(s.total_len() <= size && s.total_len() + 64 > size, "{size}: {}", s.total_len());
+        }
+    }
+}
