@@ -1,1 +1,276 @@
-fn main(){}
+//! `opr` — launch, run and inspect OPR training services.
+
+mod bench;
+mod config;
+mod launcher;
+mod stats;
+
+use anyhow::{Context, Result};
+use clap::{Args, Parser, Subcommand};
+use config::RunConfig;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+#[derive(Parser)]
+#[command(
+    name = "opr",
+    version,
+    about = "Distributed actor-learner training for navigation agents",
+    long_about = "OPR runs many actor processes that step simulators and ship trajectories over shared memory \
+to a learner and a replay server.\n\nQuick start:\n  opr up                      train CartPole with 32 agents (deploy/cartpole.toml)\n  \
+opr stats --watch 1         watch the live replay server\n\nEvery process also runs alone from the same config: \
+opr replay|learner|actor CONFIG --run-id ID."
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Args, Clone)]
+struct ConfigArgs {
+    /// Run config (TOML). Default: deploy/cartpole.toml when present, else built-in defaults.
+    config: Option<PathBuf>,
+    /// Override a config key, e.g. --set learner.max_env_steps=200000 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
+    /// Run id (namespaces shared memory; names the run folder).
+    #[arg(long)]
+    run_id: Option<String>,
+    /// Seed of the run.
+    #[arg(long)]
+    seed: Option<u64>,
+}
+
+impl ConfigArgs {
+    fn load(&self, extra: &[String]) -> Result<RunConfig> {
+        let default = PathBuf::from("deploy/cartpole.toml");
+        let file = self.config.clone().or_else(|| default.exists().then_some(default));
+        let mut overrides = self.set.clone();
+        overrides.extend_from_slice(extra);
+        if let Some(id) = &self.run_id {
+            overrides.push(format!("run.id=\"{id}\""));
+        }
+        if let Some(s) = self.seed {
+            overrides.push(format!("run.seed={s}"));
+        }
+        RunConfig::load(file.as_deref(), &overrides)
+    }
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Start replay, learner and actors; show progress; stop when the run is done (or on Ctrl-C).
+    Up {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        /// Agents in all (A3C: 32).
+        #[arg(long)]
+        agents: Option<usize>,
+        /// Actor processes to pack the agents into (default: one per core).
+        #[arg(long)]
+        actor_procs: Option<usize>,
+        /// Run folder (default runs/<run-id>/).
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+        /// No progress line.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Run the replay server alone.
+    Replay {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+    },
+    /// Run the learner alone.
+    Learner {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+    },
+    /// Run one actor process alone.
+    Actor {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        /// Which actor process of the run this is (its agents follow from run.agents and run.actor_procs).
+        #[arg(long, default_value_t = 0)]
+        index: usize,
+    },
+    /// Print the live replay server's stats (tables per target, totals, rates, rejections).
+    Stats {
+        /// Run id (default: the newest run under runs/).
+        #[arg(long)]
+        run_id: Option<String>,
+        /// Folder of run folders, to find the newest run.
+        #[arg(long, default_value = "runs")]
+        runs_dir: PathBuf,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+        /// Refresh every SECONDS until Ctrl-C.
+        #[arg(long, value_name = "SECONDS")]
+        watch: Option<f64>,
+        /// How long to wait for the server's answer.
+        #[arg(long, default_value_t = 3.0)]
+        timeout_s: f64,
+    },
+    /// Benchmarks: transport, learner, e2e, replay.
+    Bench(bench::BenchArgs),
+    #[command(hide = true)]
+    BenchPeer(bench::PeerArgs),
+}
+
+fn install_stop() -> Arc<AtomicBool> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    // SIGINT and SIGTERM (ctrlc's `termination` feature): finish the current step, then exit cleanly.
+    let _ = ctrlc::set_handler(move || s.store(true, Ordering::Relaxed));
+    stop
+}
+
+fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("OPR_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    use std::io::IsTerminal;
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(std::io::stderr().is_terminal()).try_init();
+}
+
+fn need_run_id(cfg: &RunConfig) -> Result<()> {
+    if cfg.run.id.is_empty() {
+        anyhow::bail!("this process joins a run: give its id with --run-id ID (or run.id in the config)");
+    }
+    Ok(())
+}
+
+fn run() -> Result<ExitCode> {
+    let cli = Cli::parse();
+    init_logging();
+    match cli.cmd {
+        Cmd::Up { cfg, agents, actor_procs, run_dir, quiet } => {
+            let mut extra = Vec::new();
+            if let Some(a) = agents {
+                extra.push(format!("run.agents={a}"));
+            }
+            if let Some(p) = actor_procs {
+                extra.push(format!("run.actor_procs={p}"));
+            }
+            if let Some(dir) = &run_dir {
+                let name = dir.file_name().context("--run-dir needs a folder name")?.to_string_lossy().to_string();
+                let parent = dir.parent().map(|p| p.to_path_buf()).unwrap_or_default();
+                extra.push(format!("run.runs_dir={:?}", parent.display().to_string()));
+                if cfg.run_id.is_none() {
+                    extra.push(format!("run.id={:?}", sanitize(&name)));
+                }
+            }
+            let mut config = cfg.load(&extra)?;
+            if config.run.id.is_empty() {
+                config.run.id = format!("{}-{}", config.run.world, timestamp());
+            }
+            let stop = install_stop();
+            let summary = launcher::up(&config, &stop, !quiet)?;
+            println!("{}", serde_json::to_string_pretty(&summary)?);
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Replay { cfg } => {
+            let config = cfg.load(&[])?;
+            need_run_id(&config)?;
+            let stop = install_stop();
+            let spec = opr_actor::world::make_world(&config.run.world).map_err(anyhow::Error::msg)?.spec();
+            let plan = opr_replay::server::ReplayPlan { run_id: config.run.id.clone(), seed: config.run.seed, num_targets: spec.num_targets, config: config.replay.clone() };
+            tracing::info!("replay server for run {} ({} retention, capacity {})", plan.run_id, plan.config.retention.name(), plan.config.capacity);
+            opr_replay::server::run(&plan, &stop)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Learner { cfg } => {
+            let config = cfg.load(&[])?;
+            need_run_id(&config)?;
+            let stop = install_stop();
+            let run_dir = config.run_dir();
+            std::fs::create_dir_all(&run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
+            let plan = opr_learner::worker::LearnerPlan { run_id: config.run.id.clone(), run_dir, seed: config.run.seed, net: config.net(), config: config.learner.clone() };
+            tracing::info!("learner for run {}: {:?}", plan.run_id, plan.net);
+            let summary = opr_learner::worker::run(&plan, &stop)?;
+            tracing::info!("learner done: {}", summary.stop_reason);
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Actor { cfg, index } => {
+            let config = cfg.load(&[])?;
+            need_run_id(&config)?;
+            let procs = config.actor_procs();
+            if index >= procs {
+                anyhow::bail!("--index {index}: the run has {procs} actor processes (0..{procs})");
+            }
+            let stop = install_stop();
+            let plan = opr_actor::worker::ActorPlan {
+                run_id: config.run.id.clone(),
+                seed: config.run.seed,
+                world: config.run.world.clone(),
+                index: index as u32,
+                agent_ids: config.agents_of(index),
+                net: config.net(),
+                config: config.actor.clone(),
+            };
+            tracing::info!("actor {index} of run {}: agents {:?}", plan.run_id, plan.agent_ids);
+            opr_actor::worker::run(&plan, &stop)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Stats { run_id, runs_dir, json, watch, timeout_s } => {
+            let run_id = match run_id {
+                Some(id) => id,
+                None => stats::newest_run(&runs_dir)?,
+            };
+            let stop = install_stop();
+            loop {
+                let v = stats::query(&run_id, Duration::from_secs_f64(timeout_s))?;
+                if json {
+                    println!("{}", serde_json::to_string(&v)?);
+                } else {
+                    if watch.is_some() {
+                        print!("\x1b[2J\x1b[H");
+                    }
+                    print!("{}", stats::render(&v));
+                }
+                match watch {
+                    Some(s) if !stop.load(Ordering::Relaxed) => std::thread::sleep(Duration::from_secs_f64(s.max(0.1))),
+                    _ => break,
+                }
+                if stop.load(Ordering::Relaxed) {
+                    break;
+                }
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Bench(args) => bench::run(args),
+        Cmd::BenchPeer(args) => bench::peer(args),
+    }
+}
+
+fn sanitize(s: &str) -> String {
+    s.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect()
+}
+
+fn timestamp() -> String {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    // UTC yyyymmdd-hhmmss without a date crate: days since the epoch → civil date (Howard Hinnant's algorithm).
+    let (days, rem) = ((secs / 86400) as i64, secs % 86400);
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + (m <= 2) as i64;
+    format!("{y:04}{m:02}{d:02}-{:02}{:02}{:02}-{}", rem / 3600, rem / 60 % 60, rem % 60, std::process::id() % 10000)
+}
+
+fn main() -> ExitCode {
+    match run() {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("opr: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

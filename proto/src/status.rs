@@ -89,3 +89,12 @@ impl ProcessStatus {
         Role::from_u32(self.role).ok_or_else(|| Reject::new(RejectReason::BadField, format!("role {}", self.role)))
     }
 }
+
+/// This process's resident set size, from /proc/self/statm (0 where unavailable).
+pub fn rss_bytes() -> u64 {
+    std::fs::read_to_string("/proc/self/statm")
+        .ok()
+        .and_then(|s| s.split_whitespace().nth(1).and_then(|p| p.parse::<u64>().ok()))
+        .map(|pages| pages * 4096)
+        .unwrap_or(0)
+}

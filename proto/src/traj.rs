@@ -20,6 +20,8 @@ use bytemuck::{Pod, Zeroable};
 /// Step flag bits.
 pub const FLAG_DONE: u8 = 1;
 pub const FLAG_TRUNCATED: u8 = 2;
+/// Set with DONE or TRUNCATED on the last step of an episode that met the world's success condition.
+pub const FLAG_SUCCESS: u8 = 4;
 
 /// How observations are stored on the wire: u8 where the sensor is quantised.
 #[repr(u8)]
@@ -343,7 +345,7 @@ impl<'a> TrajView<'a> {
         if let Some(i) = self.actions().iter().position(|&a| a >= n) {
             return Err(Reject::new(RejectReason::ActionOutOfRange, format!("action {} at step {} of {} actions", self.actions()[i], i, n)));
         }
-        if self.flags().iter().any(|&f| f & !(FLAG_DONE | FLAG_TRUNCATED) != 0) {
+        if self.flags().iter().any(|&f| f & !(FLAG_DONE | FLAG_TRUNCATED | FLAG_SUCCESS) != 0) {
             return Err(Reject::new(RejectReason::BadField, "unknown step flag bits"));
         }
         let scan_obs = self.shape.obs_dtype == ObsDtype::F32 && !expect.skip_obs_scan;

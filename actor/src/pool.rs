@@ -1,0 +1,250 @@
+//! A pool of A agents stepped in lockstep: one batched forward pass per step for all of them.
+//!
+//! A rollout is written straight into a caller's buffer (for the actor process: a loaned
+//! shared-memory sample) through a [`TrajWriter`]; finished episodes are kept per agent and handed
+//! out as [`FinishedEpisode`]s for the replay server.
+
+use crate::world::{decode_obs, mix_seed, World, WorldSpec};
+use candle_core::Result;
+use opr_learner::net::Model;
+use opr_proto::traj::{TrajKind, TrajShape, TrajWriter, FLAG_DONE, FLAG_SUCCESS, FLAG_TRUNCATED};
+use rand::{rngs::StdRng, Rng, SeedableRng};
+
+/// A finished episode, structure-of-arrays like its wire layout (1 agent × len steps).
+#[derive(Clone, Debug, Default)]
+pub struct FinishedEpisode {
+    pub agent_id: u32,
+    pub episode_id: u32,
+    pub target_id: u32,
+    pub policy_version: u64,
+    /// len+1 observations (the last is the state after the final step).
+    pub obs: Vec<u8>,
+    pub actions: Vec<u8>,
+    pub rewards: Vec<f32>,
+    pub flags: Vec<u8>,
+    pub mu: Vec<f32>,
+    pub q: Vec<f32>,
+    pub episode_return: f32,
+    pub path_length: f32,
+    pub success: bool,
+}
+
+impl FinishedEpisode {
+    pub fn len(&self) -> usize {
+        self.actions.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.actions.is_empty()
+    }
+
+    pub fn shape(&self, spec: &WorldSpec) -> TrajShape {
+        TrajShape { agents: 1, steps: self.len(), obs_len: spec.obs_len, obs_dtype: spec.obs_dtype, num_actions: spec.num_actions }
+    }
+
+    /// Writes the episode message into `buf` (exactly `shape().total_len()` bytes).
+    pub fn write(&self, spec: &WorldSpec, actor_id: u32, buf: &mut [u8]) -> std::result::Result<(), opr_proto::Reject> {
+        let mut w = TrajWriter::new(buf, TrajKind::Episode, self.shape(spec))?;
+        w.set_meta(self.target_id, actor_id, self.policy_version);
+        w.set_episode_summary(self.episode_return, self.path_length, self.success);
+        w.set_agent_ids(&[self.agent_id]);
+        let ids = vec![self.episode_id; self.len()];
+        w.set_sections(&ids, &self.obs, &self.actions, &self.rewards, &self.flags, &self.mu, &self.q);
+        Ok(())
+    }
+
+    fn clear(&mut self) {
+        self.obs.clear();
+        self.actions.clear();
+        self.rewards.clear();
+        self.flags.clear();
+        self.mu.clear();
+        self.q.clear();
+        self.episode_return = 0.0;
+    }
+}
+
+/// Batched inference: π(·|s) and Q(s,·) for all agents at once.
+pub struct Policy {
+    pub model: Model,
+    pub version: u64,
+}
+
+impl Policy {
+    /// Returns (π, Q), each [A × N] row-major.
+    pub fn act(&self, obs: &[f32], targets: &[u32]) -> Result<(Vec<f32>, Vec<f32>)> {
+        let heads = self.model.net.forward(&self.model.input(obs, targets)?)?;
+        Ok((heads.pi.flatten_all()?.to_vec1()?, heads.q.flatten_all()?.to_vec1()?))
+    }
+}
+
+pub struct AgentPool {
+    worlds: Vec<Box<dyn World>>,
+    spec: WorldSpec,
+    agent_ids: Vec<u32>,
+    episode_ids: Vec<u32>,
+    target: u32,
+    seed: u64,
+    rng: StdRng,
+    obs_wire: Vec<u8>,
+    obs_f32: Vec<f32>,
+    current: Vec<FinishedEpisode>,
+    finished: Vec<FinishedEpisode>,
+    spare: Vec<FinishedEpisode>,
+    /// Keep per-agent episode buffers for the replay server.
+    pub record_episodes: bool,
+    pub env_steps: u64,
+}
+
+impl AgentPool {
+    /// `agent_ids` are the run-wide ids of this pool's agents; `seed` is the run seed.
+    pub fn new(worlds: Vec<Box<dyn World>>, agent_ids: Vec<u32>, seed: u64, target: u32) -> Self {
+        let spec = worlds[0].spec();
+        let n = worlds.len();
+        let mut pool = Self {
+            worlds,
+            spec,
+            episode_ids: vec![0; n],
+            target,
+            seed,
+            rng: StdRng::seed_from_u64(mix_seed(seed, 0xac7 ^ agent_ids[0] as u64)),
+            obs_wire: vec![0; n * spec.obs_bytes()],
+            obs_f32: vec![0.0; n * spec.obs_len],
+            current: (0..n).map(|_| FinishedEpisode::default()).collect(),
+            finished: Vec::new(),
+            spare: Vec::new(),
+            record_episodes: true,
+            env_steps: 0,
+            agent_ids,
+        };
+        for a in 0..n {
+            pool.reset_agent(a);
+        }
+        pool
+    }
+
+    pub fn spec(&self) -> WorldSpec {
+        self.spec
+    }
+    pub fn agents(&self) -> usize {
+        self.worlds.len()
+    }
+    pub fn agent_ids(&self) -> &[u32] {
+        &self.agent_ids
+    }
+
+    /// Switches target: every agent starts a new episode on it (the unfinished ones are dropped).
+    pub fn set_target(&mut self, target: u32) {
+        if target != self.target {
+            self.target = target;
+            for a in 0..self.agents() {
+                self.current[a].clear();
+                self.reset_agent(a);
+            }
+        }
+    }
+
+    fn reset_agent(&mut self, a: usize) {
+        self.episode_ids[a] = self.episode_ids[a].wrapping_add(1);
+        let seed = mix_seed(mix_seed(self.seed, self.agent_ids[a] as u64), self.episode_ids[a] as u64);
+        self.worlds[a].reset(seed, self.target);
+        let b = self.spec.obs_bytes();
+        self.worlds[a].observe(&mut self.obs_wire[a * b..(a + 1) * b]);
+        self.current[a].agent_id = self.agent_ids[a];
+        self.current[a].episode_id = self.episode_ids[a];
+        self.current[a].target_id = self.target;
+    }
+
+    fn decode_all(&mut self) {
+        let (b, o) = (self.spec.obs_bytes(), self.spec.obs_len);
+        for a in 0..self.agents() {
+            decode_obs(self.spec.obs_dtype, &self.obs_wire[a * b..(a + 1) * b], &mut self.obs_f32[a * o..(a + 1) * o]);
+        }
+    }
+
+    /// The chunk shape of a rollout of `steps`.
+    pub fn chunk_shape(&self, steps: usize) -> TrajShape {
+        TrajShape { agents: self.agents(), steps, obs_len: self.spec.obs_len, obs_dtype: self.spec.obs_dtype, num_actions: self.spec.num_actions }
+    }
+
+    /// Runs `writer.shape().steps` lockstep steps, writing each into `writer`. Finished episodes
+    /// collect in [`AgentPool::take_finished`].
+    pub fn rollout(&mut self, policy: &Policy, writer: &mut TrajWriter, actor_id: u32) -> Result<()> {
+        let (n_act, ob) = (self.spec.num_actions, self.spec.obs_bytes());
+        let steps = writer.shape().steps;
+        writer.set_meta(self.target, actor_id, policy.version);
+        writer.set_agent_ids(&self.agent_ids);
+        let targets = vec![self.target; self.agents()];
+        for t in 0..steps {
+            self.decode_all();
+            let (pi, q) = policy.act(&self.obs_f32, &targets)?;
+            for a in 0..self.agents() {
+                let probs = &pi[a * n_act..(a + 1) * n_act];
+                let action = sample(&mut self.rng, probs);
+                let obs = &self.obs_wire[a * ob..(a + 1) * ob];
+                let out = self.worlds[a].step(action);
+                let mut flags = if out.terminal { FLAG_DONE } else if out.truncated { FLAG_TRUNCATED } else { 0 };
+                if out.ended() && self.worlds[a].episode_info().success {
+                    flags |= FLAG_SUCCESS;
+                }
+                let qa = &q[a * n_act..(a + 1) * n_act];
+                writer.set_step(t, a, self.episode_ids[a], obs, action, out.reward, flags, probs, qa);
+                if self.record_episodes {
+                    let ep = &mut self.current[a];
+                    ep.obs.extend_from_slice(obs);
+                    ep.actions.push(action);
+                    ep.rewards.push(out.reward);
+                    ep.flags.push(flags);
+                    ep.mu.extend_from_slice(probs);
+                    ep.q.extend_from_slice(qa);
+                }
+                self.current[a].episode_return += out.reward;
+                self.worlds[a].observe(&mut self.obs_wire[a * ob..(a + 1) * ob]);
+                if out.ended() {
+                    self.finish_episode(a, policy.version);
+                }
+            }
+            self.env_steps += self.agents() as u64;
+        }
+        for a in 0..self.agents() {
+            writer.set_bootstrap_obs(a, &self.obs_wire[a * ob..(a + 1) * ob]);
+        }
+        Ok(())
+    }
+
+    fn finish_episode(&mut self, a: usize, version: u64) {
+        let ob = self.spec.obs_bytes();
+        let info = self.worlds[a].episode_info();
+        let mut done = std::mem::replace(&mut self.current[a], self.spare.pop().unwrap_or_default());
+        self.current[a].clear();
+        done.obs.extend_from_slice(&self.obs_wire[a * ob..(a + 1) * ob]);
+        done.policy_version = version;
+        done.path_length = info.path_length;
+        done.success = info.success;
+        self.finished.push(done);
+        self.reset_agent(a);
+    }
+
+    /// Episodes finished since the last call.
+    pub fn take_finished(&mut self) -> Vec<FinishedEpisode> {
+        std::mem::take(&mut self.finished)
+    }
+
+    /// Gives an episode's buffers back for reuse (no allocation per episode in steady state).
+    pub fn recycle(&mut self, mut ep: FinishedEpisode) {
+        ep.clear();
+        self.spare.push(ep);
+    }
+}
+
+/// Draws an action from a categorical distribution.
+pub fn sample(rng: &mut StdRng, probs: &[f32]) -> u8 {
+    let u: f32 = rng.random();
+    let mut acc = 0.0;
+    for (i, &p) in probs.iter().enumerate() {
+        acc += p;
+        if u < acc {
+            return i as u8;
+        }
+    }
+    (probs.len() - 1) as u8
+}

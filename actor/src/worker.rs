@@ -1,0 +1,199 @@
+//! The actor process: parameters and control at rollout boundaries → one rollout written in place
+//! into a loaned chunk → send → finished episodes to the replay server → status.
+
+use crate::pool::{AgentPool, Policy};
+use crate::world::make_world;
+use opr_learner::net::{Model, NetConfig};
+use opr_proto::bus::{topic, wait_for, Bus, BytesPublisher, BytesSubscriber};
+use opr_proto::control::Phase;
+use opr_proto::params::ParamsView;
+use opr_proto::status::{rss_bytes, ProcessStatus, Role};
+use opr_proto::traj::{TrajKind, TrajWriter};
+use opr_proto::RejectCounts;
+use serde::{Deserialize, Serialize};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// The `[actor]` section of a run config.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorConfig {
+    /// Steps per rollout chunk (A3C's t_max).
+    pub t_max: usize,
+    /// Rollouts an actor may collect with one parameter version before it waits for a newer one:
+    /// bounds the policy lag (1 = synchronous A2C, 2 = one rollout in flight while the learner updates).
+    pub rollouts_per_version: usize,
+    /// After waiting this long for newer parameters, collect anyway (a learner that is busy or
+    /// waiting for a dead actor's chunks must not stall the others).
+    pub max_wait_ms: u64,
+    /// Send finished episodes to the replay server.
+    pub send_episodes: bool,
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        Self { t_max: 20, rollouts_per_version: 2, max_wait_ms: 1000, send_episodes: true }
+    }
+}
+
+/// Everything one actor process needs, resolved by the launcher.
+#[derive(Clone, Debug)]
+pub struct ActorPlan {
+    pub run_id: String,
+    pub seed: u64,
+    pub world: String,
+    /// Index of this actor process (0..procs).
+    pub index: u32,
+    /// Run-wide ids of the agents this process steps.
+    pub agent_ids: Vec<u32>,
+    pub net: NetConfig,
+    pub config: ActorConfig,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ActorError {
+    #[error(transparent)]
+    Bus(#[from] opr_proto::bus::BusError),
+    #[error("network: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error("{0}")]
+    Config(String),
+    #[error("iceoryx2 {0}")]
+    Send(String),
+}
+
+/// Loans `len` bytes from `publisher`, lets `fill` write all of them, and sends.
+pub fn send_in_place<E>(publisher: &BytesPublisher, len: usize, fill: impl FnOnce(&mut [u8]) -> Result<(), E>) -> Result<Result<(), E>, ActorError> {
+    let mut sample = publisher.loan_slice_uninit(len).map_err(|e| ActorError::Send(format!("loan: {e:?}")))?;
+    // SAFETY: u8 has no invalid values; `fill` writes every byte of the layout (TrajWriter zeroes
+    // the header and padding and the rollout writes every section) before the sample is sent.
+    let buf = unsafe { &mut *(sample.payload_mut() as *mut [core::mem::MaybeUninit<u8>] as *mut [u8]) };
+    if let Err(e) = fill(buf) {
+        return Ok(Err(e));
+    }
+    let sample = unsafe { sample.assume_init() };
+    sample.send().map_err(|e| ActorError::Send(format!("send: {e:?}")))?;
+    Ok(Ok(()))
+}
+
+/// Loads the newest valid parameters on the topic if they are newer than the policy's (or the
+/// policy has none yet, `loaded` false). Rejected snapshots are counted. Returns whether it loaded.
+fn newest_params(sub: &BytesSubscriber, arch: u32, loaded: &mut bool, policy: &mut Policy, rejects: &mut RejectCounts) -> Result<bool, ActorError> {
+    let mut updated = false;
+    while let Ok(Some(sample)) = sub.receive() {
+        match ParamsView::parse(sample.payload(), Some(arch)) {
+            Ok(p) if !*loaded || p.header.version > policy.version => {
+                policy.model.load_flat(p.weights)?;
+                policy.version = p.header.version;
+                *loaded = true;
+                updated = true;
+            }
+            Ok(_) => {}
+            Err(r) => {
+                rejects.count(r.reason);
+                tracing::warn!("parameters rejected: {r}");
+            }
+        }
+    }
+    Ok(updated)
+}
+
+/// Runs until the learner says stop or `stop` is set.
+pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
+    let cfg = &plan.config;
+    let worlds = plan.agent_ids.iter().map(|_| make_world(&plan.world)).collect::<Result<Vec<_>, _>>().map_err(ActorError::Config)?;
+    let mut pool = AgentPool::new(worlds, plan.agent_ids.clone(), plan.seed, 0);
+    pool.record_episodes = cfg.send_episodes;
+    let spec = pool.spec();
+    let shape = pool.chunk_shape(cfg.t_max);
+    let bus = Bus::open(&plan.run_id, &format!("actor-{}", plan.index))?;
+    bus.cleanup_dead_nodes();
+    let traj = bus.traj_publisher(shape.total_len())?;
+    let episodes = bus.episode_publisher(64 * 1024)?;
+    let params = bus.params_subscriber()?;
+    let control = bus.control_subscriber()?;
+    let status_pub = bus.status_publisher()?;
+    let wake = bus.listener(topic::WAKE_ACTORS)?;
+    let wake_learner = bus.notifier(topic::WAKE_LEARNER)?;
+    let wake_replay = bus.notifier(topic::WAKE_REPLAY)?;
+    let arch = plan.net.arch_hash();
+    let mut policy = Policy { model: Model::new(plan.net, plan.seed)?, version: 0 };
+    let mut rejects = RejectCounts::default();
+    let mut status = ProcessStatus::new(Role::Actor, plan.index);
+    let mut loaded = false;
+    let mut rollouts_at_version = 0usize;
+    let mut phase = Phase::Train;
+    let (mut episodes_sent, mut tick, mut tick_steps, mut last_return) = (0u64, Instant::now(), 0u64, 0.0f64);
+
+    while !stop.load(Ordering::Relaxed) {
+        while let Ok(Some(c)) = control.receive() {
+            match c.validate(spec.num_targets) {
+                Ok(p) => {
+                    phase = p;
+                    pool.set_target(c.target_id);
+                }
+                Err(r) => {
+                    rejects.count(r.reason);
+                    tracing::warn!("control rejected: {r}");
+                }
+            }
+        }
+        if phase == Phase::Stop {
+            break;
+        }
+        if newest_params(&params, arch, &mut loaded, &mut policy, &mut rejects)? {
+            rollouts_at_version = 0;
+        }
+        // Bound the policy lag: wait for newer parameters once this version has served its rollouts.
+        let waited = Instant::now();
+        while !loaded || rollouts_at_version >= cfg.rollouts_per_version {
+            if stop.load(Ordering::Relaxed) || (loaded && waited.elapsed() >= Duration::from_millis(cfg.max_wait_ms)) {
+                break;
+            }
+            wait_for(&wake, Duration::from_millis(20));
+            if newest_params(&params, arch, &mut loaded, &mut policy, &mut rejects)? {
+                rollouts_at_version = 0;
+            }
+        }
+        if !loaded || stop.load(Ordering::Relaxed) {
+            continue;
+        }
+
+        let sent = send_in_place(&traj, shape.total_len(), |buf| -> Result<(), ActorError> {
+            let mut w = TrajWriter::new(buf, TrajKind::Chunk, shape).map_err(|r| ActorError::Config(r.to_string()))?;
+            pool.rollout(&policy, &mut w, plan.index)?;
+            Ok(())
+        })?;
+        sent?;
+        let _ = wake_learner.notify();
+        rollouts_at_version += 1;
+        tick_steps += (shape.steps * shape.agents) as u64;
+
+        for ep in pool.take_finished() {
+            last_return = ep.episode_return as f64;
+            if cfg.send_episodes {
+                let len = ep.shape(&spec).total_len();
+                send_in_place(&episodes, len, |buf| ep.write(&spec, plan.index, buf))?.map_err(|r| ActorError::Config(r.to_string()))?;
+                episodes_sent += 1;
+            }
+            pool.recycle(ep);
+        }
+        if cfg.send_episodes {
+            let _ = wake_replay.notify();
+        }
+
+        if tick.elapsed() >= Duration::from_secs(1) {
+            status.env_steps = pool.env_steps;
+            status.episodes = episodes_sent;
+            status.policy_version = policy.version;
+            status.frames_per_s = tick_steps as f64 / tick.elapsed().as_secs_f64();
+            status.mean_return = last_return;
+            status.rss_bytes = rss_bytes();
+            status.rejected = rejects.0;
+            let _ = status_pub.send_copy(status);
+            tick = Instant::now();
+            tick_steps = 0;
+        }
+    }
+    Ok(())
+}

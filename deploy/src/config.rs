@@ -1,0 +1,189 @@
+//! Run configs: `deploy/<name>.toml`, parsed in two stages — raw TOML (what the user wrote, with
+//! `--set key=value` overrides applied) → a validated [`RunConfig`]. Unknown keys and bad values are
+//! errors that name the file and the key.
+
+use anyhow::{bail, Context, Result};
+use opr_actor::worker::ActorConfig;
+use opr_learner::worker::LearnerConfig;
+use opr_replay::server::ReplayConfig;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// The `[run]` section.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunSection {
+    /// Run id: namespaces shared memory and names the run folder. `opr up` makes one when empty.
+    pub id: String,
+    /// Folder that holds run folders (`<runs_dir>/<id>/`).
+    pub runs_dir: PathBuf,
+    pub seed: u64,
+    /// The simulator: `cartpole`.
+    pub world: String,
+    /// Agents in all (A3C: 32).
+    pub agents: usize,
+    /// Actor processes the agents are packed into; 0 = one per core.
+    pub actor_procs: usize,
+    /// Restarts of one actor process before the run gives up.
+    pub max_restarts: u32,
+}
+
+impl Default for RunSection {
+    fn default() -> Self {
+        Self { id: String::new(), runs_dir: PathBuf::from("runs"), seed: 1, world: "cartpole".into(), agents: 32, actor_procs: 0, max_restarts: 20 }
+    }
+}
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    pub run: RunSection,
+    pub actor: ActorConfig,
+    pub learner: LearnerConfig,
+    pub replay: ReplayConfig,
+}
+
+/// Parses `key=value` (value as a TOML literal; a bare word is taken as a string).
+fn parse_override(s: &str) -> Result<(Vec<String>, toml::Value)> {
+    let (key, value) = s.split_once('=').with_context(|| format!("--set {s:?}: expected key=value, e.g. --set learner.max_env_steps=100000"))?;
+    let path: Vec<String> = key.trim().split('.').map(str::to_string).collect();
+    if path.iter().any(String::is_empty) {
+        bail!("--set {s:?}: empty key segment");
+    }
+    let value = value.trim();
+    let parsed = toml::from_str::<toml::Table>(&format!("v = {value}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(value.to_string()));
+    Ok((path, parsed))
+}
+
+fn apply_override(root: &mut toml::Table, path: &[String], value: toml::Value) -> Result<()> {
+    let mut table = root;
+    for seg in &path[..path.len() - 1] {
+        table = table
+            .entry(seg.clone())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
+            .as_table_mut()
+            .with_context(|| format!("--set {}: {seg} is not a table", path.join(".")))?;
+    }
+    table.insert(path[path.len() - 1].clone(), value);
+    Ok(())
+}
+
+impl RunConfig {
+    /// Loads `file` (or the defaults when `None`), applies `overrides`, validates.
+    pub fn load(file: Option<&Path>, overrides: &[String]) -> Result<Self> {
+        let (mut raw, origin) = match file {
+            Some(p) => {
+                let text = std::fs::read_to_string(p).with_context(|| format!("cannot read config {}", p.display()))?;
+                let raw: toml::Table = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+                (raw, p.display().to_string())
+            }
+            None => (toml::Table::new(), "built-in defaults".to_string()),
+        };
+        for o in overrides {
+            let (path, value) = parse_override(o)?;
+            apply_override(&mut raw, &path, value)?;
+        }
+        let text = toml::to_string(&raw).expect("a toml table serialises");
+        let de = toml::Deserializer::parse(&text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+        let cfg: RunConfig = serde_path_to_error::deserialize(de).map_err(|e| {
+            let key = e.path().to_string();
+            anyhow::anyhow!("{origin}: key `{key}`: {}", e.inner().message().trim())
+        })?;
+        cfg.validate().with_context(|| format!("{origin}: invalid value"))?;
+        Ok(cfg)
+    }
+
+    fn validate(&self) -> Result<()> {
+        let r = &self.run;
+        if r.agents == 0 {
+            bail!("key `run.agents`: must be at least 1");
+        }
+        opr_actor::world::make_world(&r.world).map_err(|e| anyhow::anyhow!("key `run.world`: {e}"))?;
+        if !r.id.is_empty() && !r.id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_') {
+            bail!("key `run.id`: {:?} may hold only letters, digits, '-' and '_'", r.id);
+        }
+        if self.actor.t_max == 0 || self.actor.t_max > 1000 {
+            bail!("key `actor.t_max`: {} is outside 1..=1000", self.actor.t_max);
+        }
+        if self.actor.rollouts_per_version == 0 {
+            bail!("key `actor.rollouts_per_version`: must be at least 1");
+        }
+        if self.learner.rollouts_per_update == 0 {
+            bail!("key `learner.rollouts_per_update`: must be at least 1");
+        }
+        if self.learner.hidden == 0 {
+            bail!("key `learner.hidden`: must be at least 1");
+        }
+        if self.replay.capacity == 0 {
+            bail!("key `replay.capacity`: must be at least 1");
+        }
+        Ok(())
+    }
+
+    /// Actor processes for this machine: `actor_procs`, or one per core, never more than agents.
+    pub fn actor_procs(&self) -> usize {
+        let p = if self.run.actor_procs > 0 { self.run.actor_procs } else { std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) };
+        p.clamp(1, self.run.agents)
+    }
+
+    /// The run-wide agent ids of actor process `index` (contiguous blocks, sizes differ by at most 1).
+    pub fn agents_of(&self, index: usize) -> Vec<u32> {
+        let (n, p) = (self.run.agents, self.actor_procs());
+        let start = index * n / p;
+        let end = (index + 1) * n / p;
+        (start as u32..end as u32).collect()
+    }
+
+    pub fn run_dir(&self) -> PathBuf {
+        self.run.runs_dir.join(&self.run.id)
+    }
+
+    pub fn net(&self) -> opr_learner::net::NetConfig {
+        let spec = opr_actor::world::make_world(&self.run.world).expect("validated").spec();
+        opr_learner::net::NetConfig { obs_len: spec.obs_len, num_actions: spec.num_actions, num_targets: spec.num_targets, hidden: self.learner.hidden }
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("config serialises")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unknown_keys_and_bad_values_name_the_key() {
+        let e = RunConfig::load(None, &["actor.t_maxx=3".into()]).unwrap_err().to_string();
+        assert!(e.contains("t_maxx"), "{e}");
+        let e = RunConfig::load(None, &["learner.max_env_steps=\"many\"".into()]).unwrap_err().to_string();
+        assert!(e.contains("learner.max_env_steps"), "{e}");
+        let e = format!("{:#}", RunConfig::load(None, &["run.world=chess".into()]).unwrap_err());
+        assert!(e.contains("run.world") && e.contains("chess"), "{e}");
+        let e = RunConfig::load(Some(Path::new("/nonexistent.toml")), &[]).unwrap_err().to_string();
+        assert!(e.contains("/nonexistent.toml"), "{e}");
+    }
+
+    #[test]
+    fn overrides_apply_and_agents_pack_into_processes() {
+        let c = RunConfig::load(None, &["run.agents=32".into(), "run.actor_procs=3".into(), "learner.a2c.lr=0.01".into()]).unwrap();
+        assert_eq!(c.learner.a2c.lr, 0.01);
+        let sizes: Vec<usize> = (0..3).map(|i| c.agents_of(i).len()).collect();
+        assert_eq!(sizes, vec![10, 11, 11]);
+        let all: Vec<u32> = (0..3).flat_map(|i| c.agents_of(i)).collect();
+        assert_eq!(all, (0..32).collect::<Vec<u32>>());
+    }
+
+    #[test]
+    fn shipped_configs_parse() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR"));
+        for entry in std::fs::read_dir(dir).unwrap().flatten() {
+            if entry.path().extension().is_some_and(|e| e == "toml") && entry.file_name() != "Cargo.toml" {
+                RunConfig::load(Some(&entry.path()), &[]).unwrap_or_else(|e| panic!("{}: {e:#}", entry.path().display()));
+            }
+        }
+    }
+}

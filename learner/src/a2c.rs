@@ -1,0 +1,237 @@
+//! On-policy A3C/A2C update on fresh rollouts, with truncated importance weights min(1, π/μ) that
+//! correct the policy lag of asynchronous actors.
+//!
+//! Read top to bottom: decode chunks into a [`RolloutBatch`] → one forward pass → n-step returns →
+//! loss → clipped gradient step → [`UpdateStats`].
+
+use crate::net::Model;
+use candle_core::{Result, Tensor, D};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use opr_proto::traj::{TrajView, FLAG_DONE, FLAG_TRUNCATED};
+use serde::{Deserialize, Serialize};
+
+/// Hyperparameters of the on-policy update (A3C's defaults; see DESIGN.md §3).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct A2cConfig {
+    /// Adam learning rate.
+    pub lr: f64,
+    /// Discount γ.
+    pub gamma: f32,
+    /// Entropy bonus β.
+    pub entropy_coef: f32,
+    /// Weight of the critic loss ½(R − Q(s,a))².
+    pub value_coef: f32,
+    /// Global gradient-norm clip.
+    pub max_grad_norm: f32,
+}
+
+impl Default for A2cConfig {
+    fn default() -> Self {
+        Self { lr: 4e-3, gamma: 0.99, entropy_coef: 0.01, value_coef: 0.5, max_grad_norm: 0.5 }
+    }
+}
+
+/// B agent-rollouts of T steps, decoded once to f32, agent-major (`b·(T+1) + t` for observations,
+/// `b·T + t` for steps).
+#[derive(Clone, Debug, Default)]
+pub struct RolloutBatch {
+    pub steps: usize,
+    pub obs_len: usize,
+    pub rollouts: usize,
+    pub obs: Vec<f32>,
+    pub targets: Vec<u32>,
+    pub actions: Vec<u32>,
+    pub rewards: Vec<f32>,
+    pub flags: Vec<u8>,
+    /// μ(a_t|s_t) of the action taken.
+    pub mu_taken: Vec<f32>,
+    pub policy_versions: Vec<u64>,
+}
+
+impl RolloutBatch {
+    /// Empties the batch, keeping its allocations.
+    pub fn clear(&mut self) {
+        self.rollouts = 0;
+        for v in [&mut self.obs, &mut self.rewards, &mut self.mu_taken] {
+            v.clear();
+        }
+        self.targets.clear();
+        self.actions.clear();
+        self.flags.clear();
+        self.policy_versions.clear();
+    }
+
+    /// Appends every agent of a validated chunk. Chunks of another length than the first start a
+    /// mismatch error (the actors of one run share t_max). O(chunk).
+    pub fn push_chunk(&mut self, v: &TrajView) -> std::result::Result<(), String> {
+        let s = v.shape;
+        if self.rollouts == 0 {
+            self.steps = s.steps;
+            self.obs_len = s.obs_len;
+        } else if s.steps != self.steps || s.obs_len != self.obs_len {
+            return Err(format!("chunk of {}×{} after chunks of {}×{}", s.steps, s.obs_len, self.steps, self.obs_len));
+        }
+        let (a_n, t_n, o, n) = (s.agents, s.steps, s.obs_len, s.num_actions);
+        let obs_f32 = v.obs_f32();
+        let obs_u8 = v.obs_bytes();
+        for a in 0..a_n {
+            for t in 0..=t_n {
+                let row = (t * a_n + a) * o;
+                match s.obs_dtype {
+                    opr_proto::traj::ObsDtype::F32 => self.obs.extend_from_slice(&obs_f32[row..row + o]),
+                    opr_proto::traj::ObsDtype::U8 => self.obs.extend(obs_u8[row..row + o].iter().map(|&x| x as f32 / 255.0)),
+                }
+            }
+            for t in 0..t_n {
+                let i = t * a_n + a;
+                let act = v.actions()[i];
+                self.actions.push(act as u32);
+                self.rewards.push(v.rewards()[i]);
+                self.flags.push(v.flags()[i]);
+                self.mu_taken.push(v.mu()[i * n + act as usize]);
+            }
+            self.targets.push(v.header.target_id);
+            self.policy_versions.push(v.header.policy_version);
+        }
+        self.rollouts += a_n;
+        Ok(())
+    }
+
+    pub fn samples(&self) -> usize {
+        self.rollouts * self.steps
+    }
+}
+
+/// n-step returns walking backwards from the bootstrap value V(s_T): R ← r + γR, restarted at a
+/// terminal step (R = r). After a time-out the next state is not in the chunk (the observation there
+/// is the next episode's first), so R = r + γ·V(s_t) stands in for r + γ·V(s_{t+1}).
+pub fn n_step_returns(rewards: &[f32], flags: &[u8], values: &[f32], steps: usize, gamma: f32) -> Vec<f32> {
+    let rollouts = rewards.len() / steps;
+    let mut out = vec![0.0; rewards.len()];
+    for b in 0..rollouts {
+        let mut r = values[b * (steps + 1) + steps];
+        for t in (0..steps).rev() {
+            let i = b * steps + t;
+            r = if flags[i] & FLAG_DONE != 0 {
+                rewards[i]
+            } else if flags[i] & FLAG_TRUNCATED != 0 {
+                rewards[i] + gamma * values[b * (steps + 1) + t]
+            } else {
+                rewards[i] + gamma * r
+            };
+            out[i] = r;
+        }
+    }
+    out
+}
+
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct UpdateStats {
+    pub loss: f32,
+    pub policy_loss: f32,
+    pub value_loss: f32,
+    pub entropy: f32,
+    /// Mean of the truncated importance weights min(1, π/μ) (1.0 when actors are on-policy).
+    pub mean_rho: f32,
+    pub grad_norm: f32,
+    pub samples: usize,
+}
+
+/// Scales all gradients so their global L2 norm is at most `max_norm`. Returns the norm before.
+pub fn clip_grad_norm(grads: &mut candle_core::backprop::GradStore, vars: &[candle_core::Var], max_norm: f32) -> Result<f32> {
+    let mut sq = 0.0f32;
+    for v in vars {
+        if let Some(g) = grads.get(v.as_tensor()) {
+            sq += g.sqr()?.sum_all()?.to_scalar::<f32>()?;
+        }
+    }
+    let norm = sq.sqrt();
+    if norm > max_norm && norm.is_finite() {
+        let scale = (max_norm / norm) as f64;
+        for v in vars {
+            if let Some(g) = grads.remove(v.as_tensor()) {
+                grads.insert(v.as_tensor(), (g * scale)?);
+            }
+        }
+    }
+    Ok(norm)
+}
+
+/// The learner's optimiser state for the on-policy update.
+pub struct A2c {
+    pub config: A2cConfig,
+    opt: AdamW,
+    vars: Vec<candle_core::Var>,
+}
+
+impl A2c {
+    pub fn new(model: &Model, config: A2cConfig) -> Result<Self> {
+        let vars = model.varmap.all_vars();
+        let params = ParamsAdamW { lr: config.lr, weight_decay: 0.0, ..Default::default() };
+        Ok(Self { config, opt: AdamW::new(vars.clone(), params)?, vars })
+    }
+
+    /// One gradient step on the batch. O(B·T) plus the network.
+    pub fn update(&mut self, model: &Model, batch: &RolloutBatch) -> Result<UpdateStats> {
+        let (t_n, b_n) = (batch.steps, batch.rollouts);
+        let dev = &model.device;
+        let targets_rows: Vec<u32> = batch.targets.iter().flat_map(|&t| std::iter::repeat_n(t, t_n + 1)).collect();
+        let heads = model.net.forward(&model.input(&batch.obs, &targets_rows)?)?;
+        let values: Vec<f32> = heads.value()?.detach().to_vec1()?;
+        let returns = n_step_returns(&batch.rewards, &batch.flags, &values, t_n, self.config.gamma);
+
+        // Rows of the taken steps (every row but each rollout's bootstrap row).
+        let step_rows: Vec<u32> = (0..b_n).flat_map(|b| (0..t_n).map(move |t| (b * (t_n + 1) + t) as u32)).collect();
+        let rows = Tensor::from_vec(step_rows.clone(), step_rows.len(), dev)?;
+        let actions = Tensor::from_slice(&batch.actions, (batch.actions.len(), 1), dev)?;
+        let log_pi = heads.log_pi.index_select(&rows, 0)?;
+        let pi = heads.pi.index_select(&rows, 0)?;
+        let q = heads.q.index_select(&rows, 0)?;
+        let log_pi_a = log_pi.gather(&actions, 1)?.squeeze(1)?;
+        let q_a = q.gather(&actions, 1)?.squeeze(1)?;
+
+        let pi_a: Vec<f32> = log_pi_a.detach().exp()?.to_vec1()?;
+        let rho: Vec<f32> = pi_a.iter().zip(&batch.mu_taken).map(|(p, m)| (p / m.max(1e-8)).min(1.0)).collect();
+        let adv: Vec<f32> = step_rows.iter().zip(&returns).map(|(&row, r)| r - values[row as usize]).collect();
+        let weighted_adv: Vec<f32> = rho.iter().zip(&adv).map(|(r, a)| r * a).collect();
+
+        let n = step_rows.len();
+        let weighted_adv = Tensor::from_vec(weighted_adv, n, dev)?;
+        let returns_t = Tensor::from_vec(returns, n, dev)?;
+        let policy_loss = (log_pi_a * weighted_adv)?.mean_all()?.neg()?;
+        let entropy = (pi * log_pi)?.sum(D::Minus1)?.mean_all()?.neg()?;
+        let value_loss = ((returns_t - q_a)?.sqr()?.mean_all()? * 0.5)?;
+        let loss = ((&policy_loss + (&value_loss * self.config.value_coef as f64)?)? - (&entropy * self.config.entropy_coef as f64)?)?;
+
+        let mut grads = loss.backward()?;
+        let grad_norm = clip_grad_norm(&mut grads, &self.vars, self.config.max_grad_norm)?;
+        self.opt.step(&grads)?;
+        Ok(UpdateStats {
+            loss: loss.to_scalar()?,
+            policy_loss: policy_loss.to_scalar()?,
+            value_loss: value_loss.to_scalar()?,
+            entropy: entropy.to_scalar()?,
+            mean_rho: rho.iter().sum::<f32>() / n.max(1) as f32,
+            grad_norm,
+            samples: n,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn n_step_returns_by_hand() {
+        // one rollout, 3 steps, bootstrap V(s_3) = 10
+        let values = [1.0, 2.0, 3.0, 10.0];
+        let r = n_step_returns(&[1.0, 1.0, 1.0], &[0, 0, 0], &values, 3, 0.5);
+        assert_eq!(r, vec![1.0 + 0.5 * (1.0 + 0.5 * (1.0 + 0.5 * 10.0)), 1.0 + 0.5 * (1.0 + 0.5 * 10.0), 1.0 + 0.5 * 10.0]);
+        let r = n_step_returns(&[1.0, 1.0, 1.0], &[0, FLAG_DONE, 0], &values, 3, 0.5);
+        assert_eq!(r, vec![1.5, 1.0, 6.0]);
+        let r = n_step_returns(&[1.0, 1.0, 1.0], &[0, FLAG_TRUNCATED, 0], &values, 3, 0.5);
+        assert_eq!(r, vec![1.0 + 0.5 * 2.0, 2.0, 6.0]);
+    }
+}

@@ -1,0 +1,133 @@
+//! Training metrics: episode statistics recovered from chunks, and the run folder's `metrics.csv`.
+
+use opr_proto::traj::{TrajView, FLAG_DONE, FLAG_SUCCESS, FLAG_TRUNCATED};
+use std::collections::{HashMap, VecDeque};
+use std::io::Write;
+use std::path::Path;
+
+/// Follows every agent's episode across its chunks and keeps the last `window` finished episodes.
+/// An episode whose chunks were lost (a killed actor) is dropped, not counted with a wrong return.
+#[derive(Debug)]
+pub struct EpisodeTracker {
+    window: usize,
+    running: HashMap<u32, (u32, f32, u32)>,
+    recent: VecDeque<(f32, u32, bool)>,
+    pub episodes: u64,
+}
+
+impl EpisodeTracker {
+    pub fn new(window: usize) -> Self {
+        Self { window, running: HashMap::new(), recent: VecDeque::new(), episodes: 0 }
+    }
+
+    /// O(chunk steps).
+    pub fn observe(&mut self, v: &TrajView) {
+        let a_n = v.shape.agents;
+        for (a, &agent) in v.agent_ids().iter().enumerate() {
+            for t in 0..v.shape.steps {
+                let i = t * a_n + a;
+                let ep = v.episode_ids()[i];
+                let entry = self.running.entry(agent).or_insert((ep, 0.0, 0));
+                if entry.0 != ep {
+                    *entry = (ep, 0.0, 0);
+                }
+                entry.1 += v.rewards()[i];
+                entry.2 += 1;
+                let f = v.flags()[i];
+                if f & (FLAG_DONE | FLAG_TRUNCATED) != 0 {
+                    self.recent.push_back((entry.1, entry.2, f & FLAG_SUCCESS != 0));
+                    if self.recent.len() > self.window {
+                        self.recent.pop_front();
+                    }
+                    self.episodes += 1;
+                    // The next episode has another id; mark this one finished.
+                    *entry = (ep.wrapping_add(1), 0.0, 0);
+                }
+            }
+        }
+    }
+
+    pub fn full(&self) -> bool {
+        self.recent.len() >= self.window
+    }
+
+    /// (mean return, mean length, success share) over the window; zeros before the first episode.
+    pub fn means(&self) -> (f64, f64, f64) {
+        let n = self.recent.len().max(1) as f64;
+        let (r, l, s) = self.recent.iter().fold((0.0, 0.0, 0.0), |acc, &(r, l, s)| (acc.0 + r as f64, acc.1 + l as f64, acc.2 + s as u8 as f64));
+        (r / n, l / n, s / n)
+    }
+}
+
+/// One row of `metrics.csv`.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+pub struct MetricsRow {
+    pub wall_s: f64,
+    pub env_steps: u64,
+    pub updates: u64,
+    pub frames_per_s: f64,
+    pub policy_lag: f64,
+    pub loss: f32,
+    pub policy_loss: f32,
+    pub value_loss: f32,
+    pub entropy: f32,
+    pub mean_rho: f32,
+    pub grad_norm: f32,
+    pub episodes: u64,
+    pub mean_return: f64,
+    pub mean_length: f64,
+    pub success: f64,
+    pub target: u32,
+}
+
+impl MetricsRow {
+    pub const HEADER: &'static str =
+        "wall_s,env_steps,updates,frames_per_s,policy_lag,loss,policy_loss,value_loss,entropy,mean_rho,grad_norm,episodes,mean_return,mean_length,success,target";
+
+    fn csv(&self) -> String {
+        format!(
+            "{:.3},{},{},{:.1},{:.3},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{},{:.3},{:.2},{:.3},{}",
+            self.wall_s,
+            self.env_steps,
+            self.updates,
+            self.frames_per_s,
+            self.policy_lag,
+            self.loss,
+            self.policy_loss,
+            self.value_loss,
+            self.entropy,
+            self.mean_rho,
+            self.grad_norm,
+            self.episodes,
+            self.mean_return,
+            self.mean_length,
+            self.success,
+            self.target
+        )
+    }
+}
+
+/// Appends rows to `metrics.csv`; writes the header when the file is new.
+pub struct MetricsCsv {
+    file: std::io::BufWriter<std::fs::File>,
+}
+
+impl MetricsCsv {
+    pub fn open(path: &Path) -> std::io::Result<Self> {
+        let new = !path.exists();
+        let file = std::fs::OpenOptions::new().create(true).append(true).open(path)?;
+        let mut file = std::io::BufWriter::new(file);
+        if new {
+            writeln!(file, "{}", MetricsRow::HEADER)?;
+        }
+        Ok(Self { file })
+    }
+
+    pub fn append(&mut self, row: &MetricsRow) -> std::io::Result<()> {
+        writeln!(self.file, "{}", row.csv())
+    }
+
+    pub fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
+}

@@ -1,0 +1,242 @@
+//! The replay server process: the only module of this crate that touches iceoryx2.
+//!
+//! One loop: drain the episodes topic (validate → offer), answer sample and stats requests, publish
+//! status. Actors publish into a 64-deep lossless buffer and never wait for an answer, so answering a
+//! request never stalls them; the loop waits on the replay wake-up event when idle.
+
+use crate::store::{EpisodeStore, Retention};
+use opr_proto::bus::{topic, wait_for, Bus};
+use opr_proto::sample::{write_reply_header, REPLY_START, STATUS_EMPTY, STATUS_OK, STATUS_REJECTED};
+use opr_proto::stats::{StatsReply, TargetStats};
+use opr_proto::status::{rss_bytes, ProcessStatus, Role};
+use opr_proto::traj::{Expect, TrajView};
+use opr_proto::{RejectCounts, MAX_TARGETS};
+use rand::{rngs::StdRng, SeedableRng};
+use serde::{Deserialize, Serialize};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// The `[replay]` section of a run config.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReplayConfig {
+    /// Total episode budget m, split m/n over the n targets seen.
+    pub capacity: usize,
+    pub retention: Retention,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        Self { capacity: 50_000, retention: Retention::Optimal }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct ReplayPlan {
+    pub run_id: String,
+    pub seed: u64,
+    /// Targets of the run's world (episodes of others are rejected).
+    pub num_targets: usize,
+    pub config: ReplayConfig,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    #[error(transparent)]
+    Bus(#[from] opr_proto::bus::BusError),
+    #[error("iceoryx2 {0}")]
+    Send(String),
+}
+
+/// Counters and rates for stats.
+struct Rates {
+    start: Instant,
+    inserts: u64,
+    samples: u64,
+    sampled_steps: u64,
+    window_start: Instant,
+    window_inserts: u64,
+    window_samples: u64,
+    insert_rate: f64,
+    sample_rate: f64,
+}
+
+impl Rates {
+    fn new() -> Self {
+        let now = Instant::now();
+        Self { start: now, inserts: 0, samples: 0, sampled_steps: 0, window_start: now, window_inserts: 0, window_samples: 0, insert_rate: 0.0, sample_rate: 0.0 }
+    }
+    /// Rates over windows of at least 2 s.
+    fn roll(&mut self) {
+        let dt = self.window_start.elapsed().as_secs_f64();
+        if dt >= 2.0 {
+            self.insert_rate = (self.inserts - self.window_inserts) as f64 / dt;
+            self.sample_rate = (self.samples - self.window_samples) as f64 / dt;
+            self.window_start = Instant::now();
+            self.window_inserts = self.inserts;
+            self.window_samples = self.samples;
+        }
+    }
+}
+
+pub fn stats_reply(store: &EpisodeStore, rates: &RatesView, rejects: &RejectCounts) -> StatsReply {
+    let mut r = StatsReply::empty();
+    r.retention = store.retention.as_u16();
+    r.num_targets = store.targets_seen() as u32;
+    r.capacity = store.capacity as u64;
+    r.stored_total = store.len() as u64;
+    for (i, t) in store.tables.iter().enumerate().take(MAX_TARGETS) {
+        r.targets[i] = TargetStats {
+            seen: t.seen as u32,
+            _pad: 0,
+            stored: t.len() as u64,
+            quota: t.quota as u64,
+            bytes: t.bytes,
+            mean_return: t.mean_return(),
+            mean_length: t.mean_length(),
+            success_share: t.success_share(),
+            evictions: t.evictions,
+            offered: t.offered,
+        };
+        r.bytes_total += t.bytes;
+    }
+    r.inserts_total = rates.inserts;
+    r.samples_total = rates.samples;
+    r.sampled_steps_total = rates.sampled_steps;
+    r.insert_rate = rates.insert_rate;
+    r.sample_rate = rates.sample_rate;
+    r.uptime_s = rates.uptime_s;
+    r.rejected = rejects.0;
+    r
+}
+
+/// The counters a stats reply reports.
+pub struct RatesView {
+    pub inserts: u64,
+    pub samples: u64,
+    pub sampled_steps: u64,
+    pub insert_rate: f64,
+    pub sample_rate: f64,
+    pub uptime_s: f64,
+}
+
+impl Rates {
+    fn view(&self) -> RatesView {
+        RatesView {
+            inserts: self.inserts,
+            samples: self.samples,
+            sampled_steps: self.sampled_steps,
+            insert_rate: self.insert_rate,
+            sample_rate: self.sample_rate,
+            uptime_s: self.start.elapsed().as_secs_f64(),
+        }
+    }
+}
+
+/// Runs the server until `stop` is set.
+pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
+    let bus = Bus::open(&plan.run_id, "replay")?;
+    bus.cleanup_dead_nodes();
+    let episodes = bus.episode_subscriber()?;
+    let sample_server = bus.sample_server()?;
+    let stats_server = bus.stats_server()?;
+    let status_pub = bus.status_publisher()?;
+    let wake = bus.listener(topic::WAKE_REPLAY)?;
+    let mut store = EpisodeStore::new(plan.config.retention, plan.config.capacity, plan.seed);
+    let mut rng = StdRng::seed_from_u64(plan.seed ^ 0x5eed);
+    let expect = Expect { num_targets: Some(plan.num_targets), ..Expect::any() };
+    let mut rejects = RejectCounts::default();
+    let mut rates = Rates::new();
+    let mut status = ProcessStatus::new(Role::Replay, 0);
+    let mut tick = Instant::now();
+
+    while !stop.load(Ordering::Relaxed) {
+        let mut busy = false;
+        // Bounded drains so requests are answered between bursts of inserts.
+        for _ in 0..256 {
+            let Ok(Some(sample)) = episodes.receive() else { break };
+            busy = true;
+            match TrajView::parse(sample.payload(), &expect) {
+                Ok(view) if view.kind == opr_proto::traj::TrajKind::Episode => {
+                    rates.inserts += 1;
+                    if let Err(e) = store.offer(&view) {
+                        rejects.count(opr_proto::RejectReason::TargetOutOfRange);
+                        tracing::warn!("episode refused: {e}");
+                    }
+                }
+                Ok(_) => rejects.count(opr_proto::RejectReason::BadKind),
+                Err(r) => {
+                    rejects.count(r.reason);
+                    tracing::warn!("episode rejected: {r}");
+                }
+            }
+        }
+        while let Ok(Some(request)) = sample_server.receive() {
+            busy = true;
+            let req = *request.payload();
+            let picked = match req.validate() {
+                Ok(()) => store.sample(req.target_mask, req.count as usize, &mut rng),
+                Err(r) => {
+                    rejects.count(r.reason);
+                    tracing::warn!("sample request rejected: {r}");
+                    Vec::new()
+                }
+            };
+            let mut total = REPLY_START;
+            let mut n = 0;
+            for ep in &picked {
+                if req.max_bytes > 0 && total + ep.bytes.len() > req.max_bytes as usize && n > 0 {
+                    break;
+                }
+                total += ep.bytes.len();
+                n += 1;
+            }
+            let status_code = if req.validate().is_err() { STATUS_REJECTED } else if n == 0 { STATUS_EMPTY } else { STATUS_OK };
+            let Ok(mut response) = request.loan_slice_uninit(total) else {
+                tracing::warn!("could not loan a {total}-byte sample reply");
+                continue;
+            };
+            // SAFETY: u8 has no invalid values; the header and every episode's bytes cover all
+            // `total` bytes before the response is sent.
+            let buf = unsafe { &mut *(response.payload_mut() as *mut [core::mem::MaybeUninit<u8>] as *mut [u8]) };
+            write_reply_header(&mut buf[..], n as u32, status_code);
+            let mut at = REPLY_START;
+            for ep in &picked[..n] {
+                buf[at..at + ep.bytes.len()].copy_from_slice(ep.bytes.as_bytes());
+                at += ep.bytes.len();
+                rates.sampled_steps += ep.len as u64;
+            }
+            rates.samples += n as u64;
+            let response = unsafe { response.assume_init() };
+            if let Err(e) = response.send() {
+                tracing::warn!("sample reply not delivered: {e:?}");
+            }
+        }
+        while let Ok(Some(request)) = stats_server.receive() {
+            busy = true;
+            if let Err(r) = request.payload().validate() {
+                rejects.count(r.reason);
+                tracing::warn!("stats request rejected: {r}");
+                continue;
+            }
+            rates.roll();
+            let reply = stats_reply(&store, &rates.view(), &rejects);
+            if let Err(e) = request.send_copy(reply) {
+                tracing::warn!("stats reply not delivered: {e:?}");
+            }
+        }
+        if tick.elapsed() >= Duration::from_secs(1) {
+            rates.roll();
+            status.episodes = store.len() as u64;
+            status.updates = rates.inserts;
+            status.rss_bytes = rss_bytes();
+            status.rejected = rejects.0;
+            let _ = status_pub.send_copy(status);
+            tick = Instant::now();
+        }
+        if !busy {
+            wait_for(&wake, Duration::from_millis(10));
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,414 @@
+//! The episode store: a [`Table`] per target, each a retention policy's ordering plus a quota.
+//!
+//! Every retention policy here is "keep the `quota` episodes with the greatest [`RetentionKey`]":
+//! * [`Retention::Optimal`] — the key is (return, then shorter, then newer); only successful episodes
+//!   are admitted. Keeps the best episodes of each target (OPR's optimal-episode storage).
+//! * [`Retention::Reservoir`] — the key is a uniform random number: keeping the largest k keys of a
+//!   stream is a uniform sample of everything offered (bottom-k reservoir sampling).
+//! * [`Retention::Fifo`] — the key is the arrival number: the newest are kept.
+//!
+//! Quotas: a total budget of `capacity` episodes split evenly over the targets seen so far (m/n each,
+//! the remainder to the earliest targets). When a new target appears every quota shrinks and each
+//! table evicts its lowest keys. The store knows nothing of transport. Never called concurrently.
+
+use opr_proto::traj::TrajView;
+use opr_proto::{AlignedBuf, MAX_TARGETS};
+use rand::{rngs::StdRng, Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeSet;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Retention {
+    Optimal,
+    Reservoir,
+    Fifo,
+}
+
+impl Retention {
+    pub fn as_u16(self) -> u16 {
+        match self {
+            Self::Optimal => 0,
+            Self::Reservoir => 1,
+            Self::Fifo => 2,
+        }
+    }
+    pub fn from_u16(v: u16) -> Option<Self> {
+        [Self::Optimal, Self::Reservoir, Self::Fifo].into_iter().find(|r| r.as_u16() == v)
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Optimal => "optimal",
+            Self::Reservoir => "reservoir",
+            Self::Fifo => "fifo",
+        }
+    }
+}
+
+/// Total order of episodes within a table: the table keeps the greatest keys.
+pub type RetentionKey = (u64, u64);
+
+/// Maps an f32 to a u32 with the same order (for keys).
+fn ordered_bits(x: f32) -> u32 {
+    let b = x.to_bits();
+    if b & 0x8000_0000 != 0 {
+        !b
+    } else {
+        b | 0x8000_0000
+    }
+}
+
+/// A stored episode: its validated message bytes and what retention and stats need.
+#[derive(Clone, Debug)]
+pub struct StoredEpisode {
+    pub bytes: AlignedBuf,
+    pub target: u32,
+    pub episode_return: f32,
+    pub len: u32,
+    pub success: bool,
+    pub seq: u64,
+}
+
+impl StoredEpisode {
+    pub fn from_view(v: &TrajView, seq: u64) -> Self {
+        Self {
+            bytes: AlignedBuf::from_bytes(v.bytes()),
+            target: v.header.target_id,
+            episode_return: v.header.episode_return,
+            len: v.shape.steps as u32,
+            success: v.success(),
+            seq,
+        }
+    }
+}
+
+/// What happened to an offered episode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Offer {
+    Stored,
+    /// Stored, and the lowest-key episode was evicted to make room.
+    Replaced,
+    /// Not admitted (unsuccessful under optimal retention, or not better than the worst stored).
+    Refused,
+}
+
+/// One target's episodes. Insert and evict O(log n), uniform sample O(1).
+#[derive(Debug, Default)]
+pub struct Table {
+    slots: Vec<Option<(RetentionKey, StoredEpisode)>>,
+    free: Vec<usize>,
+    order: BTreeSet<(RetentionKey, usize)>,
+    /// Occupied slots, dense, for uniform sampling.
+    live: Vec<usize>,
+    live_pos: Vec<usize>,
+    pub quota: usize,
+    pub bytes: u64,
+    pub evictions: u64,
+    pub offered: u64,
+    pub seen: bool,
+    return_sum: f64,
+    length_sum: f64,
+    successes: u64,
+}
+
+impl Table {
+    pub fn len(&self) -> usize {
+        self.live.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.live.is_empty()
+    }
+
+    fn insert(&mut self, key: RetentionKey, ep: StoredEpisode) {
+        self.bytes += ep.bytes.len() as u64;
+        self.return_sum += ep.episode_return as f64;
+        self.length_sum += ep.len as f64;
+        self.successes += ep.success as u64;
+        let slot = match self.free.pop() {
+            Some(s) => s,
+            None => {
+                self.slots.push(None);
+                self.live_pos.push(0);
+                self.slots.len() - 1
+            }
+        };
+        self.slots[slot] = Some((key, ep));
+        self.order.insert((key, slot));
+        self.live_pos[slot] = self.live.len();
+        self.live.push(slot);
+    }
+
+    /// Removes the lowest-key episode. O(log n).
+    fn evict_lowest(&mut self) -> Option<StoredEpisode> {
+        let (_, slot) = self.order.pop_first()?;
+        let (_, ep) = self.slots[slot].take().expect("ordered slot is occupied");
+        let pos = self.live_pos[slot];
+        self.live.swap_remove(pos);
+        if pos < self.live.len() {
+            self.live_pos[self.live[pos]] = pos;
+        }
+        self.free.push(slot);
+        self.bytes -= ep.bytes.len() as u64;
+        self.return_sum -= ep.episode_return as f64;
+        self.length_sum -= ep.len as f64;
+        self.successes -= ep.success as u64;
+        self.evictions += 1;
+        Some(ep)
+    }
+
+    fn lowest_key(&self) -> Option<RetentionKey> {
+        self.order.first().map(|(k, _)| *k)
+    }
+
+    /// Offers an episode under key `key`: admitted when there is room or when it outranks the lowest.
+    fn offer(&mut self, key: RetentionKey, ep: StoredEpisode) -> Offer {
+        self.offered += 1;
+        if self.quota == 0 {
+            return Offer::Refused;
+        }
+        if self.len() < self.quota {
+            self.insert(key, ep);
+            return Offer::Stored;
+        }
+        match self.lowest_key() {
+            Some(low) if key > low => {
+                self.evict_lowest();
+                self.insert(key, ep);
+                Offer::Replaced
+            }
+            _ => Offer::Refused,
+        }
+    }
+
+    fn shrink_to_quota(&mut self) {
+        while self.len() > self.quota {
+            self.evict_lowest();
+        }
+    }
+
+    /// A uniformly drawn stored episode. O(1).
+    pub fn sample(&self, rng: &mut StdRng) -> Option<&StoredEpisode> {
+        if self.live.is_empty() {
+            return None;
+        }
+        let slot = self.live[rng.random_range(0..self.live.len())];
+        self.slots[slot].as_ref().map(|(_, e)| e)
+    }
+
+    /// Stored episodes, best key first (the order retention keeps them in).
+    pub fn iter_best_first(&self) -> impl Iterator<Item = &StoredEpisode> {
+        self.order.iter().rev().map(|(_, s)| &self.slots[*s].as_ref().expect("ordered slot is occupied").1)
+    }
+
+    pub fn mean_return(&self) -> f64 {
+        if self.is_empty() { 0.0 } else { self.return_sum / self.len() as f64 }
+    }
+    pub fn mean_length(&self) -> f64 {
+        if self.is_empty() { 0.0 } else { self.length_sum / self.len() as f64 }
+    }
+    pub fn success_share(&self) -> f64 {
+        if self.is_empty() { 0.0 } else { self.successes as f64 / self.len() as f64 }
+    }
+}
+
+/// All tables of a replay server.
+#[derive(Debug)]
+pub struct EpisodeStore {
+    pub retention: Retention,
+    pub capacity: usize,
+    pub tables: Vec<Table>,
+    seq: u64,
+    rng: StdRng,
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum StoreError {
+    #[error("target {0} is outside 0..{MAX_TARGETS}")]
+    TargetOutOfRange(u32),
+}
+
+impl EpisodeStore {
+    pub fn new(retention: Retention, capacity: usize, seed: u64) -> Self {
+        Self { retention, capacity, tables: (0..MAX_TARGETS).map(|_| Table::default()).collect(), seq: 0, rng: StdRng::seed_from_u64(seed) }
+    }
+
+    pub fn targets_seen(&self) -> usize {
+        self.tables.iter().filter(|t| t.seen).count()
+    }
+
+    pub fn len(&self) -> usize {
+        self.tables.iter().map(Table::len).sum()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// m/n per seen target, the remainder to the earliest. O(targets).
+    fn rebalance(&mut self) {
+        let n = self.targets_seen();
+        if n == 0 {
+            return;
+        }
+        let (each, mut extra) = (self.capacity / n, self.capacity % n);
+        for t in self.tables.iter_mut().filter(|t| t.seen) {
+            t.quota = each + (extra > 0) as usize;
+            extra = extra.saturating_sub(1);
+            t.shrink_to_quota();
+        }
+    }
+
+    /// Makes `target` known (it gets a quota; the others shrink) without storing anything.
+    pub fn add_target(&mut self, target: u32) -> Result<(), StoreError> {
+        let t = self.tables.get_mut(target as usize).ok_or(StoreError::TargetOutOfRange(target))?;
+        if !t.seen {
+            t.seen = true;
+            self.rebalance();
+        }
+        Ok(())
+    }
+
+    fn key(&mut self, ep: &StoredEpisode) -> Option<RetentionKey> {
+        match self.retention {
+            Retention::Optimal if !ep.success => None,
+            Retention::Optimal => Some((((ordered_bits(ep.episode_return) as u64) << 32) | (u32::MAX - ep.len) as u64, ep.seq)),
+            Retention::Reservoir => Some((self.rng.random(), ep.seq)),
+            Retention::Fifo => Some((ep.seq, 0)),
+        }
+    }
+
+    /// Offers a validated episode. O(log n).
+    pub fn offer(&mut self, view: &TrajView) -> Result<Offer, StoreError> {
+        self.add_target(view.header.target_id)?;
+        self.seq += 1;
+        let ep = StoredEpisode::from_view(view, self.seq);
+        let table_idx = ep.target as usize;
+        match self.key(&ep) {
+            Some(key) => Ok(self.tables[table_idx].offer(key, ep)),
+            None => {
+                self.tables[table_idx].offered += 1;
+                Ok(Offer::Refused)
+            }
+        }
+    }
+
+    /// `count` episodes drawn uniformly (with replacement) over the stored episodes of the targets in
+    /// `mask`. O(count · targets).
+    pub fn sample(&mut self, mask: u64, count: usize, rng: &mut StdRng) -> Vec<&StoredEpisode> {
+        let sizes: Vec<usize> = (0..MAX_TARGETS).map(|t| if mask >> t & 1 == 1 { self.tables[t].len() } else { 0 }).collect();
+        let total: usize = sizes.iter().sum();
+        if total == 0 {
+            return Vec::new();
+        }
+        let mut out = Vec::with_capacity(count);
+        for _ in 0..count {
+            let mut u = rng.random_range(0..total);
+            let t = sizes.iter().position(|&s| if u < s { true } else { u -= s; false }).expect("u < total");
+            if let Some(ep) = self.tables[t].sample(rng) {
+                out.push(ep);
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use opr_proto::traj::{Expect, ObsDtype, TrajKind, TrajShape, TrajWriter};
+
+    fn episode(target: u32, ret: f32, len: usize, success: bool) -> AlignedBuf {
+        let shape = TrajShape { agents: 1, steps: len, obs_len: 2, obs_dtype: ObsDtype::U8, num_actions: 2 };
+        let mut buf = AlignedBuf::zeroed(shape.total_len());
+        let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Episode, shape).unwrap();
+        w.set_meta(target, 0, 0);
+        w.set_episode_summary(ret, len as f32, success);
+        for t in 0..len {
+            w.set_step(t, 0, 1, &[0u8, 1], 0, ret / len as f32, 0, &[0.5, 0.5], &[0.0, 0.0]);
+        }
+        w.set_bootstrap_obs(0, &[0u8, 0]);
+        buf
+    }
+
+    fn offer(s: &mut EpisodeStore, target: u32, ret: f32, len: usize, success: bool) -> Offer {
+        let b = episode(target, ret, len, success);
+        let v = TrajView::parse(b.as_bytes(), &Expect::any()).unwrap();
+        s.offer(&v).unwrap()
+    }
+
+    fn returns(t: &Table) -> Vec<f32> {
+        t.iter_best_first().map(|e| e.episode_return).collect()
+    }
+
+    #[test]
+    fn optimal_keeps_the_best_successful_and_prefers_shorter() {
+        let mut s = EpisodeStore::new(Retention::Optimal, 3, 0);
+        assert_eq!(offer(&mut s, 0, 9.0, 5, false), Offer::Refused);
+        for r in [1.0, 5.0, 3.0] {
+            assert_eq!(offer(&mut s, 0, r, 5, true), Offer::Stored);
+        }
+        assert_eq!(offer(&mut s, 0, 0.5, 5, true), Offer::Refused);
+        assert_eq!(offer(&mut s, 0, 4.0, 5, true), Offer::Replaced);
+        assert_eq!(returns(&s.tables[0]), vec![5.0, 4.0, 3.0]);
+        // equal return: the shorter wins over the longer
+        assert_eq!(offer(&mut s, 0, 3.0, 2, true), Offer::Replaced);
+        let t = &s.tables[0];
+        assert_eq!(t.iter_best_first().map(|e| e.len).collect::<Vec<_>>(), vec![5, 5, 2]);
+        assert_eq!(t.evictions, 2);
+    }
+
+    #[test]
+    fn quotas_split_m_over_n_and_rebalance_evicts_the_worst() {
+        let mut s = EpisodeStore::new(Retention::Optimal, 4, 0);
+        for r in [1.0, 2.0, 3.0, 4.0] {
+            offer(&mut s, 0, r, 3, true);
+        }
+        assert_eq!(s.tables[0].len(), 4);
+        offer(&mut s, 1, 7.0, 3, true);
+        assert_eq!((s.tables[0].quota, s.tables[1].quota), (2, 2));
+        assert_eq!(returns(&s.tables[0]), vec![4.0, 3.0]);
+        offer(&mut s, 2, 7.0, 3, true);
+        assert_eq!((s.tables[0].quota, s.tables[1].quota, s.tables[2].quota), (2, 1, 1));
+        assert_eq!(s.len(), 4);
+    }
+
+    #[test]
+    fn fifo_keeps_newest_and_reservoir_is_uniform() {
+        let mut s = EpisodeStore::new(Retention::Fifo, 2, 0);
+        for r in [1.0, 2.0, 3.0] {
+            offer(&mut s, 0, r, 3, false);
+        }
+        let mut kept = returns(&s.tables[0]);
+        kept.sort_by(f32::total_cmp);
+        assert_eq!(kept, vec![2.0, 3.0]);
+
+        // Reservoir of 10 over 100 offered: each item kept with p = 0.1; over 400 runs the first
+        // item's count is ~40 (binomial sd ~6).
+        let mut first_kept = 0;
+        for seed in 0..400 {
+            let mut s = EpisodeStore::new(Retention::Reservoir, 10, seed);
+            for i in 0..100 {
+                offer(&mut s, 0, i as f32, 3, false);
+            }
+            assert_eq!(s.tables[0].len(), 10);
+            first_kept += s.tables[0].iter_best_first().any(|e| e.episode_return == 0.0) as u32;
+        }
+        assert!((20..=60).contains(&first_kept), "{first_kept}");
+    }
+
+    #[test]
+    fn sampling_is_uniform_over_requested_targets() {
+        let mut s = EpisodeStore::new(Retention::Fifo, 30, 0);
+        for i in 0..10 {
+            offer(&mut s, 0, i as f32, 3, true);
+            offer(&mut s, 1, 100.0 + i as f32, 3, true);
+        }
+        let mut rng = StdRng::seed_from_u64(1);
+        let got = s.sample(0b10, 200, &mut rng);
+        assert_eq!(got.len(), 200);
+        assert!(got.iter().all(|e| e.target == 1));
+        let got = s.sample(0b11, 2000, &mut rng);
+        let from0 = got.iter().filter(|e| e.target == 0).count();
+        assert!((850..1150).contains(&from0), "{from0}");
+        assert!(s.sample(0b100, 5, &mut rng).is_empty());
+    }
+}
