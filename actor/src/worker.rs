@@ -5,7 +5,7 @@ use crate::pool::{AgentPool, Policy};
 use crate::world::make_world;
 use opr_learner::net::{Model, NetConfig};
 use opr_proto::bus::{topic, wait_for, Bus, BytesPublisher, BytesSubscriber};
-use opr_proto::control::Phase;
+use opr_proto::control::{Credits, Phase};
 use opr_proto::params::ParamsView;
 use opr_proto::status::{rss_bytes, ProcessStatus, Role};
 use opr_proto::traj::{TrajKind, TrajWriter};
@@ -20,11 +20,11 @@ use std::time::{Duration, Instant};
 pub struct ActorConfig {
     /// Steps per rollout chunk (A3C's t_max).
     pub t_max: usize,
-    /// Rollouts an actor may collect with one parameter version before it waits for a newer one:
-    /// bounds the policy lag (1 = synchronous A2C, 2 = one rollout in flight while the learner updates).
-    pub rollouts_per_version: usize,
-    /// After waiting this long for newer parameters, collect anyway (a learner that is busy or
-    /// waiting for a dead actor's chunks must not stall the others).
+    /// Chunks this process may have sent that the learner has not consumed yet: bounds the policy lag
+    /// (1 = synchronous A2C; 2 = one rollout is collected while the learner updates on the other).
+    pub max_inflight: u64,
+    /// After waiting this long for the learner, collect anyway (a learner that restarted or waits for
+    /// a dead actor's chunks must not stall the others).
     pub max_wait_ms: u64,
     /// Send finished episodes to the replay server.
     pub send_episodes: bool,
@@ -32,7 +32,7 @@ pub struct ActorConfig {
 
 impl Default for ActorConfig {
     fn default() -> Self {
-        Self { t_max: 20, rollouts_per_version: 2, max_wait_ms: 1000, send_episodes: true }
+        Self { t_max: 20, max_inflight: 2, max_wait_ms: 1000, send_episodes: true }
     }
 }
 
@@ -98,6 +98,29 @@ fn newest_params(sub: &BytesSubscriber, arch: u32, loaded: &mut bool, policy: &m
     Ok(updated)
 }
 
+/// This actor's view of the learner's flow-control credits.
+#[derive(Debug, Default)]
+struct Inflight {
+    incarnation: Option<u64>,
+    sent: u64,
+    consumed: u64,
+}
+
+impl Inflight {
+    fn update(&mut self, c: &Credits, index: usize) {
+        let consumed = c.consumed.get(index).copied().unwrap_or(0);
+        if self.incarnation != Some(c.incarnation) {
+            // A new learner (or our first credits): start counting from what it has consumed.
+            self.incarnation = Some(c.incarnation);
+            self.sent = consumed;
+        }
+        self.consumed = consumed;
+    }
+    fn count(&self) -> u64 {
+        self.sent.saturating_sub(self.consumed)
+    }
+}
+
 /// Runs until the learner says stop or `stop` is set.
 pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
     let cfg = &plan.config;
@@ -112,6 +135,8 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
     let episodes = bus.episode_publisher(64 * 1024)?;
     let params = bus.params_subscriber()?;
     let control = bus.control_subscriber()?;
+    let credits = bus.credits_subscriber()?;
+    let mut inflight = Inflight::default();
     let status_pub = bus.status_publisher()?;
     let wake = bus.listener(topic::WAKE_ACTORS)?;
     let wake_learner = bus.notifier(topic::WAKE_LEARNER)?;
@@ -121,7 +146,6 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
     let mut rejects = RejectCounts::default();
     let mut status = ProcessStatus::new(Role::Actor, plan.index);
     let mut loaded = false;
-    let mut rollouts_at_version = 0usize;
     let mut phase = Phase::Train;
     let (mut episodes_sent, mut tick, mut tick_steps, mut last_return) = (0u64, Instant::now(), 0u64, 0.0f64);
 
@@ -141,19 +165,21 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
         if phase == Phase::Stop {
             break;
         }
-        if newest_params(&params, arch, &mut loaded, &mut policy, &mut rejects)? {
-            rollouts_at_version = 0;
-        }
-        // Bound the policy lag: wait for newer parameters once this version has served its rollouts.
+        // Bound the policy lag: wait while the learner has not consumed our earlier chunks.
         let waited = Instant::now();
-        while !loaded || rollouts_at_version >= cfg.rollouts_per_version {
-            if stop.load(Ordering::Relaxed) || (loaded && waited.elapsed() >= Duration::from_millis(cfg.max_wait_ms)) {
+        loop {
+            newest_params(&params, arch, &mut loaded, &mut policy, &mut rejects)?;
+            while let Ok(Some(c)) = credits.receive() {
+                match c.validate() {
+                    Ok(()) => inflight.update(&c, plan.index as usize),
+                    Err(r) => rejects.count(r.reason),
+                }
+            }
+            let ready = loaded && inflight.count() < cfg.max_inflight;
+            if ready || stop.load(Ordering::Relaxed) || (loaded && waited.elapsed() >= Duration::from_millis(cfg.max_wait_ms)) {
                 break;
             }
             wait_for(&wake, Duration::from_millis(20));
-            if newest_params(&params, arch, &mut loaded, &mut policy, &mut rejects)? {
-                rollouts_at_version = 0;
-            }
         }
         if !loaded || stop.load(Ordering::Relaxed) {
             continue;
@@ -166,7 +192,7 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
         })?;
         sent?;
         let _ = wake_learner.notify();
-        rollouts_at_version += 1;
+        inflight.sent += 1;
         tick_steps += (shape.steps * shape.agents) as u64;
 
         for ep in pool.take_finished() {

@@ -1,11 +1,413 @@
-//! Benchmarks (filled in below).
-use anyhow::Result;
-use clap::Args;
-use std::process::ExitCode;
+//! `opr bench transport|learner|e2e|replay`: figures a person can compare. Every benchmark that
+//! crosses processes starts real ones (`opr bench-peer …`, `opr replay`), on the same shared memory
+//! the service uses. `--json` prints one JSON object.
+
+use crate::config::RunConfig;
+use anyhow::{bail, Context, Result};
+use clap::{Args, ValueEnum};
+use opr_proto::bus::{remove_run_files, topic, Bus, BytesPublisher, BytesSubscriber};
+use opr_proto::sample::{parse_reply, SampleRequest};
+use opr_proto::traj::{Expect, ObsDtype, TrajKind, TrajShape, TrajView, TrajWriter};
+use serde_json::{json, Value};
+use std::process::{Child, Command, ExitCode, Stdio};
+use std::sync::atomic::AtomicBool;
+use std::time::{Duration, Instant};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Which {
+    /// Trajectory chunks between two processes: GB/s and msg/s at 4 KiB / 64 KiB / 1 MiB, latency.
+    Transport,
+    /// Learner updates on CartPole-sized chunks: samples/s.
+    Learner,
+    /// The whole service on CartPole with 32 agents: trained frames/s and peak RSS.
+    E2e,
+    /// 50-step objnav-sized episodes inserted into and sampled from a replay server process.
+    Replay,
+}
 
 #[derive(Args)]
-pub struct BenchArgs {}
+pub struct BenchArgs {
+    which: Which,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+    /// Seconds per measurement (transport and replay phases, learner updates).
+    #[arg(long, default_value_t = 2.0)]
+    seconds: f64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum PeerMode {
+    /// Receive and validate chunks (or raw bytes), report counts and latencies.
+    Recv,
+    /// Receive raw byte messages and checksum them (the iceoryx2 baseline).
+    RecvRaw,
+    /// Insert objnav-sized episodes into the replay server.
+    Insert,
+    /// Request samples from the replay server.
+    Sample,
+}
+
 #[derive(Args)]
-pub struct PeerArgs {}
-pub fn run(_a: BenchArgs) -> Result<ExitCode> { anyhow::bail!("bench: not built yet") }
-pub fn peer(_a: PeerArgs) -> Result<ExitCode> { anyhow::bail!("bench: not built yet") }
+pub struct PeerArgs {
+    #[arg(long)]
+    mode: PeerMode,
+    #[arg(long)]
+    run_id: String,
+    /// Messages to receive (recv modes).
+    #[arg(long, default_value_t = 0)]
+    count: u64,
+    /// Seconds to run (insert / sample).
+    #[arg(long, default_value_t = 2.0)]
+    seconds: f64,
+    /// Recv: each chunk carries its send time (CLOCK_MONOTONIC ns) as policy version; acknowledge each.
+    #[arg(long)]
+    latency: bool,
+}
+
+const OBJNAV_OBS: usize = 32 * 12 * 2;
+const OBJNAV_ACTIONS: usize = 6;
+
+fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+fn spawn_peer(run_id: &str, mode: &str, extra: &[String]) -> Result<Child> {
+    let mut cmd = Command::new(std::env::current_exe()?);
+    cmd.args(["bench-peer", "--mode", mode, "--run-id", run_id]).args(extra).stdin(Stdio::null()).stdout(Stdio::null());
+    cmd.spawn().context("cannot start a bench peer")
+}
+
+/// Sends a byte message: loan, `fill` writes every byte, send.
+fn send_bytes(publisher: &BytesPublisher, len: usize, fill: impl FnOnce(&mut [u8])) -> Result<()> {
+    let mut s = publisher.loan_slice_uninit(len).map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
+    // SAFETY: u8 has no invalid values and `fill` writes all of it.
+    let buf = unsafe { &mut *(s.payload_mut() as *mut [core::mem::MaybeUninit<u8>] as *mut [u8]) };
+    fill(buf);
+    unsafe { s.assume_init() }.send().map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
+    Ok(())
+}
+
+/// Waits for the next message on `sub` (busy-polling) and returns a copy.
+fn recv_bytes(sub: &BytesSubscriber, timeout: Duration) -> Result<Vec<u8>> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(s) = sub.receive().map_err(|e| anyhow::anyhow!("receive: {e:?}"))? {
+            return Ok(s.payload().to_vec());
+        }
+        if Instant::now() > deadline {
+            bail!("bench peer did not answer within {timeout:?}");
+        }
+        std::hint::spin_loop();
+    }
+}
+
+/// Writes a complete chunk of `shape` into `buf`: header, every section, observations filled.
+fn write_chunk(buf: &mut [u8], shape: TrajShape, stamp: u64) {
+    let mut w = TrajWriter::new(buf, TrajKind::Chunk, shape).expect("shape fits");
+    w.set_meta(0, 0, stamp);
+    w.set_agent_ids(&[0]);
+    let obs = vec![(stamp & 0xff) as u8; shape.obs_len];
+    for t in 0..shape.steps {
+        w.set_step(t, 0, 1, &obs, 1, 1.0, 0, &[0.5, 0.5], &[0.0, 0.0]);
+    }
+    w.set_bootstrap_obs(0, &obs);
+}
+
+fn checksum(bytes: &[u8]) -> u64 {
+    let words: &[u64] = bytemuck::cast_slice(&bytes[..bytes.len() / 8 * 8]);
+    words.iter().fold(0u64, |a, &w| a.wrapping_add(w))
+}
+
+/// One throughput run: `count` messages of `size`, chunk path or raw bytes.
+fn throughput(run_id: &str, size: usize, raw: bool, count: u64) -> Result<(f64, f64)> {
+    let bus = Bus::open(run_id, &format!("bench-pub-{}", std::process::id()))?;
+    let publisher = bus.bench_publisher(topic::BENCH, size)?;
+    let acks = bus.bench_subscriber(topic::BENCH_ACK)?;
+    let mut peer = spawn_peer(run_id, if raw { "recv-raw" } else { "recv" }, &["--count".into(), count.to_string()])?;
+    recv_bytes(&acks, Duration::from_secs(10))?; // ready
+    let shape = TrajShape::for_message_size(size);
+    let len = if raw { size } else { shape.total_len() };
+    // The raw baseline copies a prepared buffer, as a sender of real data would.
+    let source = vec![3u8; len];
+    let t0 = Instant::now();
+    for i in 0..count {
+        if raw {
+            send_bytes(&publisher, len, |b| b.copy_from_slice(&source))?;
+        } else {
+            send_bytes(&publisher, len, |b| write_chunk(b, shape, i))?;
+        }
+    }
+    let report: Value = serde_json::from_slice(&recv_bytes(&acks, Duration::from_secs(60))?)?;
+    let dt = t0.elapsed().as_secs_f64();
+    let _ = peer.wait();
+    if report["received"].as_u64() != Some(count) {
+        bail!("peer received {} of {count} messages", report["received"]);
+    }
+    Ok((count as f64 * len as f64 / dt / 1e9, count as f64 / dt))
+}
+
+/// One-way latency of 4 KiB chunks, ping-pong paced, measured by the receiver on CLOCK_MONOTONIC.
+fn latency(run_id: &str, count: u64) -> Result<(f64, f64)> {
+    let bus = Bus::open(run_id, &format!("bench-lat-{}", std::process::id()))?;
+    let publisher = bus.bench_publisher(topic::BENCH, 4096)?;
+    let acks = bus.bench_subscriber(topic::BENCH_ACK)?;
+    let mut peer = spawn_peer(run_id, "recv", &["--count".into(), count.to_string(), "--latency".into()])?;
+    recv_bytes(&acks, Duration::from_secs(10))?;
+    let shape = TrajShape::for_message_size(4096);
+    let mut report = Value::Null;
+    for _ in 0..count {
+        send_bytes(&publisher, shape.total_len(), |b| write_chunk(b, shape, monotonic_ns()))?;
+        let ack = recv_bytes(&acks, Duration::from_secs(10))?;
+        if ack.len() > 8 {
+            report = serde_json::from_slice(&ack)?;
+        }
+    }
+    if report.is_null() {
+        report = serde_json::from_slice(&recv_bytes(&acks, Duration::from_secs(10))?)?;
+    }
+    let _ = peer.wait();
+    Ok((report["p50_us"].as_f64().unwrap_or(f64::NAN), report["p99_us"].as_f64().unwrap_or(f64::NAN)))
+}
+
+fn bench_transport(seconds: f64) -> Result<Value> {
+    let run_id = format!("bench-{}", std::process::id());
+    let mut out = serde_json::Map::new();
+    for (name, size) in [("4kib", 4096usize), ("64kib", 65536), ("1mib", 1 << 20)] {
+        // Sized for roughly `seconds` at the expected rate.
+        let count = ((seconds * 4e9 / size as f64) as u64).clamp(1000, 2_000_000);
+        let (gbs, mps) = throughput(&run_id, size, false, count)?;
+        let (raw_gbs, raw_mps) = throughput(&run_id, size, true, count)?;
+        out.insert(format!("gb_per_s_{name}"), json!(gbs));
+        out.insert(format!("msgs_per_s_{name}"), json!(mps));
+        out.insert(format!("raw_gb_per_s_{name}"), json!(raw_gbs));
+        out.insert(format!("raw_msgs_per_s_{name}"), json!(raw_mps));
+        out.insert(format!("chunk_vs_raw_{name}"), json!(mps / raw_mps));
+    }
+    let (p50, p99) = latency(&run_id, 20_000)?;
+    out.insert("p50_us".into(), json!(p50));
+    out.insert("p99_us".into(), json!(p99));
+    remove_run_files(&run_id);
+    Ok(Value::Object(out))
+}
+
+fn bench_learner(seconds: f64) -> Result<Value> {
+    use opr_actor::pool::{AgentPool, Policy};
+    use opr_learner::a2c::{A2c, RolloutBatch};
+    use opr_learner::net::Model;
+    let cfg = RunConfig::load(None, &[])?;
+    let net = cfg.net();
+    let worlds = (0..32).map(|_| opr_actor::world::make_world("cartpole").expect("known world")).collect();
+    let mut pool = AgentPool::new(worlds, (0..32).collect(), 1, 0);
+    pool.record_episodes = false;
+    let policy = Policy { model: Model::new(net, 1)?, version: 0 };
+    let shape = pool.chunk_shape(cfg.actor.t_max);
+    let mut buf = opr_proto::AlignedBuf::zeroed(shape.total_len());
+    let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Chunk, shape)?;
+    pool.rollout(&policy, &mut w, 0)?;
+    let mut batch = RolloutBatch::default();
+    batch.push_chunk(&TrajView::parse(buf.as_bytes(), &Expect::any())?).map_err(anyhow::Error::msg)?;
+    let model = Model::new(net, 2)?;
+    let mut a2c = A2c::new(&model, cfg.learner.a2c)?;
+    let t0 = Instant::now();
+    let mut updates = 0u64;
+    while t0.elapsed().as_secs_f64() < seconds {
+        a2c.update(&model, &batch)?;
+        updates += 1;
+    }
+    let dt = t0.elapsed().as_secs_f64();
+    Ok(json!({
+        "samples_per_s": (updates * batch.samples() as u64) as f64 / dt,
+        "updates_per_s": updates as f64 / dt,
+        "batch_samples": batch.samples(),
+        "hidden": net.hidden,
+        "threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all cores".into()),
+    }))
+}
+
+fn bench_e2e() -> Result<Value> {
+    let dir = std::env::temp_dir().join(format!("opr-bench-{}", std::process::id()));
+    let cfg = RunConfig::load(
+        None,
+        &[
+            format!("run.runs_dir={:?}", dir.display().to_string()),
+            format!("run.id=\"bench-e2e-{}\"", std::process::id()),
+            "learner.solve_return=0".into(),
+            "learner.max_env_steps=2000000".into(),
+            "replay.capacity=2000".into(),
+        ],
+    )?;
+    let stop = AtomicBool::new(false);
+    let summary = crate::launcher::up(&cfg, &stop, false)?;
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(json!({
+        "frames_per_s": summary["frames_per_s"],
+        "peak_rss_mb_total": summary["peak_rss_mb_total"],
+        "peak_rss_mb": summary["peak_rss_mb"],
+        "env_steps": summary["env_steps"],
+        "wall_s": summary["wall_s"],
+        "agents": summary["agents"],
+        "actor_procs": summary["actor_procs"],
+        "mean_policy_lag": summary["mean_policy_lag"],
+    }))
+}
+
+fn bench_replay(seconds: f64) -> Result<Value> {
+    let run_id = format!("bench-replay-{}", std::process::id());
+    let mut server = Command::new(std::env::current_exe()?)
+        .args(["replay", "--run-id", &run_id, "--set", "replay.capacity=20000", "--set", "run.world=\"cartpole\""])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .context("cannot start the replay server")?;
+    let result = (|| -> Result<Value> {
+        let before = wait_for_stats(&run_id)?;
+        let secs = ["--seconds".to_string(), seconds.to_string()];
+        let mut peers = vec![spawn_peer(&run_id, "insert", &secs)?, spawn_peer(&run_id, "sample", &secs)?];
+        let t0 = Instant::now();
+        for p in &mut peers {
+            p.wait()?;
+        }
+        let after = crate::stats::query(&run_id, Duration::from_secs(5))?;
+        let dt = t0.elapsed().as_secs_f64();
+        let d = |k: &str| after[k].as_f64().unwrap_or(0.0) - before[k].as_f64().unwrap_or(0.0);
+        Ok(json!({
+            "episodes_inserted_per_s": d("inserts_total") / dt,
+            "steps_sampled_per_s": d("sampled_steps_total") / dt,
+            "episodes_sampled_per_s": d("samples_total") / dt,
+            "episode_bytes": TrajShape { agents: 1, steps: 50, obs_len: OBJNAV_OBS, obs_dtype: ObsDtype::U8, num_actions: OBJNAV_ACTIONS }.total_len(),
+            "stored": after["stored_total"],
+            "rejected_total": after["rejected_total"],
+        }))
+    })();
+    unsafe { libc::kill(server.id() as i32, libc::SIGTERM) };
+    let _ = server.wait();
+    remove_run_files(&run_id);
+    result
+}
+
+fn wait_for_stats(run_id: &str) -> Result<Value> {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        match crate::stats::query(run_id, Duration::from_millis(300)) {
+            Ok(v) => return Ok(v),
+            Err(e) if Instant::now() > deadline => return Err(e),
+            Err(_) => {}
+        }
+    }
+}
+
+pub fn run(args: BenchArgs) -> Result<ExitCode> {
+    let v = match args.which {
+        Which::Transport => bench_transport(args.seconds)?,
+        Which::Learner => bench_learner(args.seconds)?,
+        Which::E2e => bench_e2e()?,
+        Which::Replay => bench_replay(args.seconds)?,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string(&v)?);
+    } else {
+        println!("opr bench {:?}", args.which);
+        for (k, val) in v.as_object().into_iter().flatten() {
+            match val.as_f64() {
+                Some(x) if !val.is_u64() => println!("  {k:<28} {x:>14.3}"),
+                _ => println!("  {k:<28} {val:>14}"),
+            }
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The processes on the other side of a benchmark.
+pub fn peer(args: PeerArgs) -> Result<ExitCode> {
+    let bus = Bus::open(&args.run_id, &format!("bench-peer-{}", std::process::id()))?;
+    match args.mode {
+        PeerMode::Recv | PeerMode::RecvRaw => {
+            let sub = bus.bench_subscriber(topic::BENCH)?;
+            let acks = bus.bench_publisher(topic::BENCH_ACK, 4096)?;
+            send_bytes(&acks, 8, |b| b.fill(0))?;
+            let raw = args.mode == PeerMode::RecvRaw;
+            let (mut received, mut sum, mut rejected) = (0u64, 0u64, 0u64);
+            let mut lat = Vec::with_capacity(args.count as usize);
+            while received < args.count {
+                let Some(s) = sub.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? else {
+                    std::hint::spin_loop();
+                    continue;
+                };
+                let now = monotonic_ns();
+                let bytes = s.payload();
+                if !raw {
+                    match TrajView::parse(bytes, &Expect::any()) {
+                        Ok(v) if args.latency => lat.push((now.saturating_sub(v.header.policy_version)) as f64 / 1000.0),
+                        Ok(_) => {}
+                        Err(_) => rejected += 1,
+                    }
+                }
+                sum = sum.wrapping_add(checksum(bytes));
+                received += 1;
+                drop(s);
+                if args.latency && received < args.count {
+                    send_bytes(&acks, 8, |b| b.fill(1))?;
+                }
+            }
+            lat.sort_by(f64::total_cmp);
+            let pct = |p: f64| if lat.is_empty() { f64::NAN } else { lat[((lat.len() - 1) as f64 * p) as usize] };
+            let report = serde_json::to_vec(&json!({"received": received, "rejected": rejected, "checksum": sum, "p50_us": pct(0.5), "p99_us": pct(0.99)}))?;
+            send_bytes(&acks, report.len(), |b| b.copy_from_slice(&report))?;
+        }
+        PeerMode::Insert => {
+            let publisher = bus.episode_publisher(64 * 1024)?;
+            let wake = bus.notifier(topic::WAKE_REPLAY)?;
+            let shape = TrajShape { agents: 1, steps: 50, obs_len: OBJNAV_OBS, obs_dtype: ObsDtype::U8, num_actions: OBJNAV_ACTIONS };
+            let mu = [1.0 / OBJNAV_ACTIONS as f32; OBJNAV_ACTIONS];
+            let q = [0.0f32; OBJNAV_ACTIONS];
+            let obs = vec![7u8; OBJNAV_OBS];
+            let t0 = Instant::now();
+            let mut i = 0u64;
+            while t0.elapsed().as_secs_f64() < args.seconds {
+                send_bytes(&publisher, shape.total_len(), |b| {
+                    let mut w = TrajWriter::new(b, TrajKind::Episode, shape).expect("shape fits");
+                    w.set_meta(0, 0, i);
+                    w.set_episode_summary(5.0 - (i % 97) as f32 * 0.01, 10.0, true);
+                    w.set_agent_ids(&[0]);
+                    for t in 0..50 {
+                        w.set_step(t, 0, i as u32, &obs, (t % OBJNAV_ACTIONS) as u8, -0.01, 0, &mu, &q);
+                    }
+                    w.set_bootstrap_obs(0, &obs);
+                })?;
+                i += 1;
+                if i % 16 == 0 {
+                    let _ = wake.notify();
+                }
+            }
+            let _ = wake.notify();
+        }
+        PeerMode::Sample => {
+            let client = bus.sample_client()?;
+            let wake = bus.notifier(topic::WAKE_REPLAY)?;
+            let t0 = Instant::now();
+            let mut seed = 0u64;
+            while t0.elapsed().as_secs_f64() < args.seconds {
+                seed += 1;
+                let pending = client.send_copy(SampleRequest::new(1, 32, seed)).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+                let _ = wake.notify();
+                let deadline = Instant::now() + Duration::from_secs(5);
+                loop {
+                    if let Some(r) = pending.receive().map_err(|e| anyhow::anyhow!("{e:?}"))? {
+                        let (_, eps) = parse_reply(r.payload(), &Expect::any()).map_err(|e| anyhow::anyhow!("bad reply: {e}"))?;
+                        std::hint::black_box(eps.len());
+                        break;
+                    }
+                    if Instant::now() > deadline {
+                        bail!("no sample reply within 5 s");
+                    }
+                    std::thread::yield_now();
+                }
+            }
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}

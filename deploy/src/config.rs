@@ -108,8 +108,8 @@ impl RunConfig {
         if self.actor.t_max == 0 || self.actor.t_max > 1000 {
             bail!("key `actor.t_max`: {} is outside 1..=1000", self.actor.t_max);
         }
-        if self.actor.rollouts_per_version == 0 {
-            bail!("key `actor.rollouts_per_version`: must be at least 1");
+        if self.actor.max_inflight == 0 {
+            bail!("key `actor.max_inflight`: must be at least 1");
         }
         if self.learner.rollouts_per_update == 0 {
             bail!("key `learner.rollouts_per_update`: must be at least 1");

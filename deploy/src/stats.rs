@@ -29,14 +29,17 @@ pub fn query(run_id: &str, timeout: Duration) -> Result<Value> {
         std::thread::sleep(Duration::from_millis(2));
     };
     reply.validate().map_err(|r| anyhow::anyhow!("stats reply rejected: {r}"))?;
-    // Status messages are history-1 per process: a new subscriber gets each process's latest.
-    std::thread::sleep(Duration::from_millis(50));
+    // Every process publishes its status once a second; listen that long to hear from all.
     let mut procs: Vec<ProcessStatus> = Vec::new();
-    while let Ok(Some(s)) = status_sub.receive() {
-        if s.validate().is_ok() {
-            procs.retain(|p| (p.role, p.index) != (s.role, s.index));
-            procs.push(*s);
+    let listen_until = Instant::now() + Duration::from_millis(1100);
+    while Instant::now() < listen_until {
+        while let Ok(Some(s)) = status_sub.receive() {
+            if s.validate().is_ok() {
+                procs.retain(|p| (p.role, p.index) != (s.role, s.index));
+                procs.push(*s);
+            }
         }
+        std::thread::sleep(Duration::from_millis(20));
     }
     procs.sort_by_key(|p| (p.role, p.index));
     Ok(to_json(run_id, &reply, &procs))
@@ -101,6 +104,7 @@ pub fn to_json(run_id: &str, r: &StatsReply, procs: &[ProcessStatus]) -> Value {
 pub fn render(v: &Value) -> String {
     let mut s = String::new();
     let f = |x: &Value| x.as_f64().unwrap_or(0.0);
+    let u = |x: &Value| x.as_u64().unwrap_or(0);
     s += &format!(
         "run {}   retention {}   capacity {}   up {:.0}s\n\n",
         v["run_id"].as_str().unwrap_or("?"),
@@ -112,14 +116,14 @@ pub fn render(v: &Value) -> String {
     for t in v["targets"].as_array().into_iter().flatten() {
         s += &format!(
             "{:>6} {:>8} {:>8} {:>10.2} {:>11.2} {:>11.1} {:>7.0}% {:>9}\n",
-            t["target"], t["stored"], t["quota"], f(&t["bytes"]) / 1048576.0, f(&t["mean_return"]), f(&t["mean_length"]), 100.0 * f(&t["success_share"]), t["evictions"]
+            u(&t["target"]), u(&t["stored"]), u(&t["quota"]), f(&t["bytes"]) / 1048576.0, f(&t["mean_return"]), f(&t["mean_length"]), 100.0 * f(&t["success_share"]), u(&t["evictions"])
         );
     }
     s += &format!(
         "{:>6} {:>8} {:>8} {:>10.2}\n\ninserts {} ({:.1}/s)   sampled {} episodes ({:.1}/s), {} steps\n",
         "total",
-        v["stored_total"],
-        v["capacity"],
+        u(&v["stored_total"]),
+        u(&v["capacity"]),
         f(&v["bytes_total"]) / 1048576.0,
         v["inserts_total"],
         f(&v["insert_rate"]),
@@ -139,7 +143,7 @@ pub fn render(v: &Value) -> String {
     for p in v["processes"].as_array().into_iter().flatten() {
         let name = if p["role"] == "actor" { format!("actor-{}", p["index"]) } else { p["role"].as_str().unwrap_or("?").to_string() };
         let rej: u64 = p["rejected"].as_object().into_iter().flatten().map(|(_, n)| n.as_u64().unwrap_or(0)).sum();
-        s += &format!("{name:<10} {:>6} {:>10} {:>11.0} {:>9.1} {:>9}\n", p["pid"], p["env_steps"], f(&p["frames_per_s"]), f(&p["rss_mb"]), rej);
+        s += &format!("{name:<10} {:>6} {:>10} {:>11.0} {:>9.1} {:>9}\n", u(&p["pid"]), u(&p["env_steps"]), f(&p["frames_per_s"]), f(&p["rss_mb"]), rej);
     }
     s
 }

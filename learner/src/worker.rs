@@ -4,7 +4,7 @@ use crate::a2c::{A2c, A2cConfig, RolloutBatch, UpdateStats};
 use crate::metrics::{EpisodeTracker, MetricsCsv, MetricsRow};
 use crate::net::{Model, NetConfig};
 use opr_proto::bus::{topic, wait_for, Bus, BytesPublisher};
-use opr_proto::control::{Control, Phase};
+use opr_proto::control::{Control, Credits, Phase};
 use opr_proto::params::{params_len, write_params};
 use opr_proto::status::{rss_bytes, ProcessStatus, Role};
 use opr_proto::traj::{Expect, TrajView};
@@ -104,6 +104,9 @@ pub fn run(plan: &LearnerPlan, stop: &AtomicBool) -> Result<Summary, LearnerErro
     let arch = plan.net.arch_hash();
     let params = bus.params_publisher(params_len(model.num_params()))?;
     let control = bus.control_publisher()?;
+    let credits_pub = bus.credits_publisher()?;
+    let mut credits = Credits::new(std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(1) ^ std::process::id() as u64);
+    let _ = credits_pub.send_copy(credits);
     let status_pub = bus.status_publisher()?;
     let mut a2c = A2c::new(&model, cfg.a2c)?;
 
@@ -134,6 +137,9 @@ pub fn run(plan: &LearnerPlan, stop: &AtomicBool) -> Result<Summary, LearnerErro
             match TrajView::parse(sample.payload(), &expect) {
                 Ok(view) => {
                     tracker.observe(&view);
+                    if let Some(c) = credits.consumed.get_mut(view.header.actor_id as usize) {
+                        *c += 1;
+                    }
                     if let Err(e) = batch.push_chunk(&view) {
                         rejects.count(opr_proto::RejectReason::BadShape);
                         tracing::warn!("chunk refused: {e}");
@@ -159,6 +165,7 @@ pub fn run(plan: &LearnerPlan, stop: &AtomicBool) -> Result<Summary, LearnerErro
             updates += 1;
             version += 1;
             publish_params(&params, version, arch, &model.flat_params()?)?;
+            let _ = credits_pub.send_copy(credits);
             let _ = wake_actors.notify();
             batch.clear();
             batch_lag = 0.0;

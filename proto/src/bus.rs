@@ -5,7 +5,7 @@
 //! All files of a run live under the iceoryx2 prefix `opr_<run>_`, so two runs on one host never meet,
 //! and [`remove_run_files`] can delete what a run left behind.
 
-use crate::control::Control;
+use crate::control::{Control, Credits};
 use crate::sample::SampleRequest;
 use crate::stats::{StatsReply, StatsRequest};
 use crate::status::ProcessStatus;
@@ -47,6 +47,7 @@ pub mod topic {
     pub const PARAMS: &str = "opr/params";
     pub const CONTROL: &str = "opr/control";
     pub const STATUS: &str = "opr/status";
+    pub const CREDITS: &str = "opr/credits";
     pub const SAMPLE: &str = "opr/sample";
     pub const STATS: &str = "opr/stats";
     /// Events: who is woken.
@@ -195,6 +196,12 @@ impl Bus {
     }
     pub fn control_subscriber(&self) -> Result<Subscriber<Ipc, Control, ()>, BusError> {
         self.latest_typed::<Control>(topic::CONTROL)?.subscriber_builder().buffer_size(1).history_request(1).create().map_err(ice("create subscriber"))
+    }
+    pub fn credits_publisher(&self) -> Result<Publisher<Ipc, Credits, ()>, BusError> {
+        self.latest_typed::<Credits>(topic::CREDITS)?.publisher_builder().create().map_err(ice("create publisher"))
+    }
+    pub fn credits_subscriber(&self) -> Result<Subscriber<Ipc, Credits, ()>, BusError> {
+        self.latest_typed::<Credits>(topic::CREDITS)?.subscriber_builder().buffer_size(1).history_request(1).create().map_err(ice("create subscriber"))
     }
     pub fn status_publisher(&self) -> Result<Publisher<Ipc, ProcessStatus, ()>, BusError> {
         self.latest_typed::<ProcessStatus>(topic::STATUS)?.publisher_builder().create().map_err(ice("create publisher"))

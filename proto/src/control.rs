@@ -57,3 +57,29 @@ impl Control {
         Ok(phase)
     }
 }
+
+/// Most actor processes one run can have (bounds [`Credits`]).
+pub const MAX_ACTOR_PROCS: usize = 256;
+
+/// Flow control (learner → actors, history 1): chunks the learner has consumed from each actor
+/// process. An actor keeps `sent − consumed` at most its in-flight limit, which bounds the policy lag
+/// without a deep queue. `incarnation` changes when the learner restarts (counts start over).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ZeroCopySend)]
+#[type_name("opr::Credits")]
+pub struct Credits {
+    pub magic: u32,
+    pub version: u16,
+    pub _pad: u16,
+    pub incarnation: u64,
+    pub consumed: [u64; MAX_ACTOR_PROCS],
+}
+
+impl Credits {
+    pub fn new(incarnation: u64) -> Self {
+        Self { magic: MAGIC, version: LAYOUT_VERSION, _pad: 0, incarnation, consumed: [0; MAX_ACTOR_PROCS] }
+    }
+    pub fn validate(&self) -> Result<(), Reject> {
+        check_magic_version(self.magic, self.version)
+    }
+}

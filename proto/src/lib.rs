@@ -12,6 +12,7 @@
 //! | `episodes`       | [`traj`] episode (1 × len)    | actors → replay            | per actor in completion order, lossless |
 //! | `params`         | [`params`] snapshot           | learner → actors           | history 1: a late actor gets the latest |
 //! | `control`        | [`control::Control`]          | learner → actors           | history 1: the latest phase/target    |
+//! | `credits`        | [`control::Credits`]          | learner → actors           | history 1: chunks consumed per actor  |
 //! | `sample`         | [`sample::SampleRequest`] → sample reply bytes | learner/bench → replay | request-response        |
 //! | `stats`          | [`stats::StatsRequest`] → [`stats::StatsReply`] | `opr stats` → replay | request-response        |
 //! | `status`         | [`status::ProcessStatus`]     | every process → supervisor | history 1 per process, lossy          |
