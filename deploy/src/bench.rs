@@ -388,6 +388,7 @@ pub fn peer(args: PeerArgs) -> Result<ExitCode> {
         PeerMode::Sample => {
             let client = bus.sample_client()?;
             let wake = bus.notifier(topic::WAKE_REPLAY)?;
+            let answered = bus.listener(topic::WAKE_CLIENTS)?;
             let t0 = Instant::now();
             let mut seed = 0u64;
             while t0.elapsed().as_secs_f64() < args.seconds {
@@ -404,7 +405,7 @@ pub fn peer(args: PeerArgs) -> Result<ExitCode> {
                     if Instant::now() > deadline {
                         bail!("no sample reply within 5 s");
                     }
-                    std::thread::yield_now();
+                    opr_proto::bus::wait_for(&answered, Duration::from_millis(1));
                 }
             }
         }

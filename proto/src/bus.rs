@@ -54,6 +54,8 @@ pub mod topic {
     pub const WAKE_LEARNER: &str = "opr/wake/learner";
     pub const WAKE_REPLAY: &str = "opr/wake/replay";
     pub const WAKE_ACTORS: &str = "opr/wake/actors";
+    /// The replay server notifies after answering requests, so clients block instead of polling.
+    pub const WAKE_CLIENTS: &str = "opr/wake/clients";
     /// Benchmarks' own topics (same QoS as `traj`).
     pub const BENCH: &str = "opr/bench/traj";
     pub const BENCH_ACK: &str = "opr/bench/ack";
@@ -77,6 +79,9 @@ impl Bus {
         if run_id.is_empty() || !run_id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_') || run_id.len() > 64 {
             return Err(BusError::BadRunId(run_id.to_string()));
         }
+        // iceoryx2 warns on stderr about resources another process already cleaned up; keep its
+        // log to errors unless IOX2_LOG_LEVEL says otherwise.
+        set_log_level_from_env_or(LogLevel::Error);
         let mut config = Config::default();
         config.global.prefix = FileName::new(run_prefix(run_id).as_bytes()).map_err(|_| BusError::BadRunId(run_id.to_string()))?;
         let name = NodeName::new(node_name).map_err(ice("node name"))?;

@@ -142,6 +142,7 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
     let stats_server = bus.stats_server()?;
     let status_pub = bus.status_publisher()?;
     let wake = bus.listener(topic::WAKE_REPLAY)?;
+    let wake_clients = bus.notifier(topic::WAKE_CLIENTS)?;
     let mut store = EpisodeStore::new(plan.config.retention, plan.config.capacity, plan.seed);
     let mut rng = StdRng::seed_from_u64(plan.seed ^ 0x5eed);
     let expect = Expect { num_targets: Some(plan.num_targets), ..Expect::any() };
@@ -171,8 +172,10 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
                 }
             }
         }
+        let mut answered = false;
         while let Ok(Some(request)) = sample_server.receive() {
             busy = true;
+            answered = true;
             let req = *request.payload();
             let picked = match req.validate() {
                 Ok(()) => store.sample(req.target_mask, req.count as usize, &mut rng),
@@ -214,6 +217,7 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
         }
         while let Ok(Some(request)) = stats_server.receive() {
             busy = true;
+            answered = true;
             if let Err(r) = request.payload().validate() {
                 rejects.count(r.reason);
                 tracing::warn!("stats request rejected: {r}");
@@ -224,6 +228,9 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
             if let Err(e) = request.send_copy(reply) {
                 tracing::warn!("stats reply not delivered: {e:?}");
             }
+        }
+        if answered {
+            let _ = wake_clients.notify();
         }
         if tick.elapsed() >= Duration::from_secs(1) {
             rates.roll();

@@ -1,0 +1,217 @@
+//! End-to-end tests: the real `opr` binary, real processes, real shared memory.
+//! They run one at a time (a lock), since each uses both cores.
+
+use opr_proto::bus::{topic, Bus};
+use opr_proto::control::Control;
+use opr_proto::params::{params_len, write_params};
+use opr_proto::sample::SampleRequest;
+use opr_proto::stats::StatsRequest;
+use opr_proto::traj::{ObsDtype, TrajKind, TrajShape, TrajWriter};
+use opr_proto::AlignedBuf;
+use serde_json::Value;
+use std::path::Path;
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+fn opr() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_opr"));
+    c.current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/..")).env("OPR_LOG", "warn");
+    c
+}
+
+fn up_args(run_dir: &Path, extra: &[&str]) -> Vec<String> {
+    let mut a: Vec<String> = ["up", "deploy/cartpole.toml", "--agents", "32", "--actor-procs", "2", "--seed", "1", "--quiet", "--run-dir"].iter().map(|s| s.to_string()).collect();
+    a.push(run_dir.display().to_string());
+    a.extend(extra.iter().map(|s| s.to_string()));
+    a
+}
+
+fn summary_of(out: &Output) -> Value {
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "opr up failed: {}\nstdout: {stdout}\nstderr: {}", out.status, String::from_utf8_lossy(&out.stderr));
+    serde_json::from_str(&stdout).unwrap_or_else(|e| panic!("summary is not JSON ({e}): {stdout}"))
+}
+
+fn shm_files_of(run_id: &str) -> Vec<String> {
+    let prefix = opr_proto::bus::run_prefix(run_id);
+    std::fs::read_dir("/dev/shm").map(|d| d.flatten().map(|e| e.file_name().to_string_lossy().to_string()).filter(|n| n.starts_with(&prefix)).collect()).unwrap_or_default()
+}
+
+/// Pids of this run's processes whose command line contains `needle`.
+fn pids_with(run_dir: &Path, needle: &str) -> Vec<i32> {
+    let cfg = run_dir.join("config.toml").display().to_string();
+    let mut out = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else { continue };
+        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+        if cmd.contains(&cfg) && cmd.contains(needle) {
+            out.push(pid);
+        }
+    }
+    out
+}
+
+fn wait_until(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
+    let t0 = Instant::now();
+    while !f() {
+        assert!(t0.elapsed() < timeout, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn stats_json(run_id: &str) -> Value {
+    let out = opr().args(["stats", "--json", "--run-id", run_id]).output().unwrap();
+    assert!(out.status.success(), "opr stats failed: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn finish(child: Child) -> Output {
+    child.wait_with_output().unwrap()
+}
+
+#[test]
+fn cartpole_is_solved_by_32_agents_in_2_actor_processes() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let run_dir = tmp.path().join("solve");
+    let out = opr().args(up_args(&run_dir, &[])).output().unwrap();
+    let s = summary_of(&out);
+    // Step budget: learner.max_env_steps = 3 M in deploy/cartpole.toml.
+    assert_eq!(s["solved"], true, "{s}");
+    assert!(s["mean_return_last20"].as_f64().unwrap() >= 475.0, "{s}");
+    assert!(s["env_steps"].as_u64().unwrap() <= 3_000_000, "{s}");
+    assert!(s["wall_s"].as_f64().unwrap() > 0.0);
+    assert_eq!(s["actor_procs"], 2);
+    let on_disk: Value = serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(on_disk["solved"], true);
+    let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap();
+    assert!(csv.lines().count() >= 2 && csv.starts_with("wall_s,env_steps"), "{csv}");
+    assert!(run_dir.join("config.toml").exists() && run_dir.join("logs/learner.log").exists());
+    assert!(shm_files_of("solve").is_empty(), "shared memory left behind: {:?}", shm_files_of("solve"));
+}
+
+#[test]
+fn a_killed_actor_is_restarted_and_the_run_goes_on() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let run_dir = tmp.path().join("kill");
+    let child = opr()
+        .args(up_args(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=1500000"]))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_until("actor 1 to start", Duration::from_secs(20), || !pids_with(&run_dir, "--index 1").is_empty());
+    std::thread::sleep(Duration::from_millis(1500));
+    let victim = pids_with(&run_dir, "--index 1")[0];
+    unsafe { libc::kill(victim, libc::SIGKILL) };
+    wait_until("actor 1 to come back", Duration::from_secs(20), || pids_with(&run_dir, "--index 1").iter().any(|&p| p != victim));
+    let out = finish(child);
+    let s = summary_of(&out);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("actor-1 exited (signal 9)"), "{stderr}");
+    assert!(s["restarts"].as_u64().unwrap() >= 1, "{s}");
+    assert!(s["env_steps"].as_u64().unwrap() >= 1_500_000, "{s}");
+}
+
+fn chunk(edit: impl FnOnce(&mut [u8], &TrajShape)) -> AlignedBuf {
+    let shape = TrajShape { agents: 1, steps: 20, obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2 };
+    let mut buf = AlignedBuf::zeroed(shape.total_len());
+    let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Chunk, shape).unwrap();
+    for t in 0..20 {
+        w.set_step(t, 0, 1, &[0.0f32; 4], 0, 1.0, 0, &[0.5, 0.5], &[0.0, 0.0]);
+    }
+    edit(buf.as_mut_bytes(), &shape);
+    buf
+}
+
+fn publish(p: &opr_proto::bus::BytesPublisher, bytes: &[u8]) {
+    let s = p.loan_slice_uninit(bytes.len()).unwrap();
+    s.write_from_slice(bytes).send().unwrap();
+}
+
+#[test]
+fn malformed_messages_on_every_topic_are_rejected_counted_and_harmless() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let run_dir = tmp.path().join("hostile");
+    let child = opr()
+        .args(up_args(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=2500000"]))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_until("the replay server", Duration::from_secs(20), || opr().args(["stats", "--json", "--run-id", "hostile", "--timeout-s", "0.5"]).output().unwrap().status.success());
+
+    let bus = Bus::open("hostile", "hostile-test").unwrap();
+    let traj = bus.traj_publisher(4096).unwrap();
+    let episodes = bus.episode_publisher(4096).unwrap();
+    let params = bus.params_publisher(4096).unwrap();
+    let control = bus.control_publisher().unwrap();
+    let l = TrajShape { agents: 1, steps: 20, obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2 }.layout();
+    // traj → learner
+    publish(&traj, chunk(|b, _| b[0] ^= 0xff).as_bytes());
+    publish(&traj, chunk(|b, _| b[l.rewards..l.rewards + 4].copy_from_slice(&f32::NAN.to_ne_bytes())).as_bytes());
+    publish(&traj, chunk(|b, _| b[l.actions] = 7).as_bytes());
+    publish(&traj, &chunk(|_, _| {}).as_bytes()[..100]);
+    // episodes → replay
+    publish(&episodes, chunk(|b, _| b[4] = 99).as_bytes());
+    publish(&episodes, &[1, 2, 3]);
+    // params → actors (wrong architecture)
+    let mut p = AlignedBuf::zeroed(params_len(3));
+    write_params(p.as_mut_bytes(), u64::MAX, 0xdead, &[1.0, 2.0, 3.0]);
+    publish(&params, p.as_bytes());
+    // control → actors (unknown phase)
+    let mut c = Control::new(opr_proto::control::Phase::Train, 0, 99);
+    c.phase = 42;
+    control.send_copy(c).unwrap();
+    // sample and stats requests → replay
+    let sample = bus.sample_client().unwrap();
+    let _pending = sample.send_copy(SampleRequest::new(1, 0, 1)).unwrap();
+    let stats = bus.stats_client().unwrap();
+    let mut bad = StatsRequest::new();
+    bad.version = 999;
+    let _pending2 = stats.send_copy(bad).unwrap();
+    for t in [topic::WAKE_LEARNER, topic::WAKE_REPLAY, topic::WAKE_ACTORS] {
+        bus.notifier(t).unwrap().notify().unwrap();
+    }
+
+    let mut v = Value::Null;
+    wait_until("the rejections to show in stats", Duration::from_secs(20), || {
+        v = stats_json("hostile");
+        let r = &v["rejected_all_processes"];
+        let n = |k: &str| r[k].as_u64().unwrap_or(0);
+        n("bad_magic") >= 1 && n("non_finite") >= 1 && n("action_out_of_range") >= 1 && n("bad_version") >= 2 && n("truncated") >= 1 && n("bad_length") >= 1 && n("bad_shape") >= 2 && n("bad_field") >= 3
+    });
+    // The documented fields of `opr stats --json`.
+    for k in ["run_id", "retention", "capacity", "stored_total", "bytes_total", "inserts_total", "samples_total", "insert_rate", "sample_rate", "uptime_s", "targets", "rejected", "rejected_all_processes", "rejected_total", "processes"] {
+        assert!(v.get(k).is_some(), "stats has no {k}: {v}");
+    }
+    let t = &v["targets"][0];
+    for k in ["target", "stored", "quota", "bytes", "mean_return", "mean_length", "success_share", "evictions"] {
+        assert!(t.get(k).is_some(), "target stats have no {k}: {t}");
+    }
+    drop((traj, episodes, params, control, sample, stats, bus));
+    // Nothing crashed: the run reaches its budget with no restarts.
+    let out = finish(child);
+    let s = summary_of(&out);
+    assert_eq!(s["restarts"], 0, "{s}");
+    assert!(s["env_steps"].as_u64().unwrap() >= 2_500_000, "{s}");
+}
+
+#[test]
+fn config_errors_name_the_key() {
+    let out = opr().args(["up", "deploy/cartpole.toml", "--set", "actor.t_maxx=3"]).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("t_maxx") && err.contains("deploy/cartpole.toml"), "{err}");
+    let out = opr().args(["replay", "/nonexistent/run.toml", "--run-id", "x"]).output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/run.toml"));
+    let out = opr().args(["stats", "--run-id", "nobody-runs-this", "--timeout-s", "0.3"]).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("no replay server answered"));
+}
+
