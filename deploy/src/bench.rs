@@ -172,14 +172,26 @@ fn latency(run_id: &str, count: u64) -> Result<(f64, f64)> {
     Ok((report["p50_us"].as_f64().unwrap_or(f64::NAN), report["p99_us"].as_f64().unwrap_or(f64::NAN)))
 }
 
+/// The run with the median message rate.
+fn median_pair(mut runs: Vec<(f64, f64)>) -> (f64, f64) {
+    runs.sort_by(|a, b| a.1.total_cmp(&b.1));
+    runs[runs.len() / 2]
+}
+
 fn bench_transport(seconds: f64) -> Result<Value> {
     let run_id = format!("bench-{}", std::process::id());
     let mut out = serde_json::Map::new();
     for (name, size) in [("4kib", 4096usize), ("64kib", 65536), ("1mib", 1 << 20)] {
         // Sized for roughly `seconds` at the expected rate.
-        let count = ((seconds * 4e9 / size as f64) as u64).clamp(1000, 2_000_000);
-        let (gbs, mps) = throughput(&run_id, size, false, count)?;
-        let (raw_gbs, raw_mps) = throughput(&run_id, size, true, count)?;
+        let count = ((seconds * 2e9 / size as f64) as u64).clamp(1000, 1_000_000);
+        // Chunk path and raw bytes alternate, three runs each; the medians are reported.
+        let (mut chunk, mut raw) = (Vec::new(), Vec::new());
+        for _ in 0..3 {
+            chunk.push(throughput(&run_id, size, false, count)?);
+            raw.push(throughput(&run_id, size, true, count)?);
+        }
+        let (gbs, mps) = median_pair(chunk);
+        let (raw_gbs, raw_mps) = median_pair(raw);
         out.insert(format!("gb_per_s_{name}"), json!(gbs));
         out.insert(format!("msgs_per_s_{name}"), json!(mps));
         out.insert(format!("raw_gb_per_s_{name}"), json!(raw_gbs));
