@@ -6,6 +6,8 @@
 //! boundaries, loans chunks from shared memory, and sends finished episodes to the replay server.
 
 pub mod cartpole;
+pub mod objnav;
+pub mod pointgoal;
 pub mod pool;
 pub mod worker;
 pub mod world;

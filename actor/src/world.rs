@@ -76,7 +76,9 @@ pub fn decode_obs(dtype: ObsDtype, bytes: &[u8], out: &mut [f32]) {
 pub fn make_world(name: &str) -> Result<Box<dyn World>, String> {
     match name {
         "cartpole" => Ok(Box::new(crate::cartpole::CartPole::new())),
-        other => Err(format!("unknown world {other:?} (available: cartpole)")),
+        "objnav" => Ok(Box::new(crate::objnav::ObjNav::new(crate::objnav::ObjNavParams::default()))),
+        "pointgoal" => Ok(Box::new(crate::pointgoal::PointGoal::new(crate::pointgoal::PointGoalParams::default()))),
+        other => Err(format!("unknown world {other:?} (available: cartpole, objnav, pointgoal)")),
     }
 }
 
