@@ -395,11 +395,12 @@ impl Scene {
                 let c = self.cell(g.i, g.j);
                 if dist[c] > 0.0 {
                     dist[c] = 0.0;
-                    heap.push(std::cmp::Reverse((0u32, c)));
+                    heap.push(std::cmp::Reverse((0f32.to_bits(), c)));
                 }
             }
-            while let Some(std::cmp::Reverse((d_mm, c))) = heap.pop() {
-                let d = d_mm as f32 / 1000.0;
+            // Non-negative f32s order like their bit patterns.
+            while let Some(std::cmp::Reverse((d_bits, c))) = heap.pop() {
+                let d = f32::from_bits(d_bits);
                 if d > dist[c] {
                     continue;
                 }
@@ -410,7 +411,7 @@ impl Scene {
                         let nd = d + if h % 2 == 1 { GRID * std::f32::consts::SQRT_2 } else { GRID };
                         if nd < dist[n] {
                             dist[n] = nd;
-                            heap.push(std::cmp::Reverse(((nd * 1000.0).round() as u32, n)));
+                            heap.push(std::cmp::Reverse((nd.to_bits(), n)));
                         }
                     }
                 }
@@ -510,13 +511,14 @@ fn layout(scene: u64, object_seed: u64) -> Vec<SceneBox> {
         b.push(cuboid([lx, 0.0, lz], [lx + 0.05, 0.7, lz + 0.05], TABLE));
     }
 
+    // Top surfaces (x and z extents, height) the small objects stand on.
     let counter_surfaces = [
-        Surface { x: (cx0 + 0.1, stove_at - 0.1), z: (d - 0.4, d - 0.25), y: 0.9 },
-        Surface { x: (stove_at + 0.85, cx0 + counter_len - 0.1), z: (d - 0.4, d - 0.25), y: 0.9 },
+        Surface { x: (cx0 + 0.05, stove_at - 0.05), z: (d - 0.48, d - 0.02), y: 0.9 },
+        Surface { x: (stove_at + 0.8, cx0 + counter_len - 0.05), z: (d - 0.48, d - 0.02), y: 0.9 },
     ];
-    let stove = Surface { x: (stove_at + 0.05, stove_at + 0.7), z: (d - 0.45, d - 0.25), y: 0.9 };
-    let table = Surface { x: (tx + 0.1, tx + 1.15), z: (tz + 0.1, tz + 0.65), y: 0.75 };
-    let shelves = [0.8f32, 1.2, 1.6].map(|y| Surface { x: (0.05, 0.3), z: (shelf_z0 + 0.1, shelf_z0 + shelf_len - 0.1), y });
+    let stove = Surface { x: (stove_at + 0.03, stove_at + 0.72), z: (d - 0.48, d - 0.02), y: 0.9 };
+    let table = Surface { x: (tx + 0.05, tx + 1.2), z: (tz + 0.05, tz + 0.7), y: 0.75 };
+    let shelves = [0.8f32, 1.2, 1.6].map(|y| Surface { x: (0.02, 0.33), z: (shelf_z0 + 0.05, shelf_z0 + shelf_len - 0.05), y });
     // Where each small target may stand (object placement draws among these).
     let homes: [Vec<Surface>; 9] = [
         shelves.to_vec(),                  // AlarmClock
@@ -533,16 +535,13 @@ fn layout(scene: u64, object_seed: u64) -> Vec<SceneBox> {
     let mut placed: Vec<SceneBox> = Vec::new();
     for (t, surfaces) in homes.iter().enumerate() {
         let size = TARGET_SIZE[t];
-        // Rejection sampling for a spot that overlaps no other object on the same surface.
+        // Rejection sampling for a spot that overlaps no other object; the last try is kept anyway,
+        // so every target is always in the scene.
+        let half = Vector3::from(size) / 2.0;
         for attempt in 0..200 {
             let s = surfaces[orng.random_range(0..surfaces.len())];
-            let (x0, x1) = (s.x.0 + size[0] / 2.0, s.x.1 - size[0] / 2.0);
-            let (z0, z1) = (s.z.0 + size[2] / 2.0, s.z.1 - size[2] / 2.0);
-            if x1 <= x0 || z1 <= z0 {
-                continue;
-            }
-            let c = Vector3::new(orng.random_range(x0..x1), s.y + size[1] / 2.0, orng.random_range(z0..z1));
-            let half = Vector3::from(size) / 2.0;
+            let draw = |rng: &mut StdRng, (lo, hi): (f32, f32), h: f32| if hi - lo > 2.0 * h { rng.random_range(lo + h..hi - h) } else { (lo + hi) / 2.0 };
+            let c = Vector3::new(draw(&mut orng, s.x, half.x), s.y + half.y, draw(&mut orng, s.z, half.z));
             let clash = placed.iter().any(|o| (o.center - c).abs().iter().zip((o.half + half).iter()).all(|(d, h)| d < h));
             if !clash || attempt == 199 {
                 placed.push(SceneBox { center: c, half, class: TARGET_CLASS0 + t as u8 });

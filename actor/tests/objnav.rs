@@ -1,0 +1,118 @@
+//! objnav's rules: collisions, exact pose changes, Done's success condition, reachability of every
+//! target in every scene, and an oracle that succeeds.
+
+use opr_actor::objnav::{class, cuboid, Action, GridPose, ObjNav, ObjNavParams, Scene, HEADINGS, TARGETS};
+use opr_actor::world::World;
+use std::sync::Arc;
+
+fn world(scene: u64) -> ObjNav {
+    ObjNav::new(ObjNavParams { scene, ..Default::default() })
+}
+
+#[test]
+fn move_ahead_into_a_wall_leaves_the_pose_unchanged() {
+    let mut w = world(0);
+    let s = w.scene().clone();
+    // A free cell of the first free row (j = 1: row 0 is within the agent's radius of the wall),
+    // facing the wall at z = 0 (heading 4 faces −z).
+    assert!((0..s.nx).all(|i| !s.is_free(i, 0)));
+    let i = (0..s.nx).find(|&i| s.is_free(i, 1)).expect("a free cell along the front wall");
+    let p = GridPose { i, j: 1, heading: 4, horizon: 1 };
+    w.set_pose(p);
+    w.step(Action::MoveAhead as u8);
+    assert_eq!(w.pose(), p);
+    // Facing into the room it moves one cell.
+    w.set_pose(GridPose { heading: 0, ..p });
+    w.step(Action::MoveAhead as u8);
+    assert_eq!((w.pose().i, w.pose().j), (i, 2));
+}
+
+#[test]
+fn rotations_and_looks_change_the_pose_exactly() {
+    let mut w = world(1);
+    let s = w.scene().clone();
+    let c = s.start_cells[0];
+    let p = GridPose { i: c % s.nx, j: c / s.nx, heading: 0, horizon: 1 };
+    w.set_pose(p);
+    w.step(Action::RotateLeft as u8);
+    assert_eq!(w.pose(), GridPose { heading: 1, ..p });
+    w.step(Action::RotateRight as u8);
+    w.step(Action::RotateRight as u8);
+    assert_eq!(w.pose(), GridPose { heading: HEADINGS - 1, ..p });
+    w.set_pose(p);
+    w.step(Action::LookUp as u8);
+    assert_eq!(w.pose().horizon, 0);
+    w.step(Action::LookUp as u8); // clamped at −30°
+    assert_eq!(w.pose().horizon, 0);
+    for _ in 0..5 {
+        w.step(Action::LookDown as u8);
+    }
+    assert_eq!(w.pose().horizon, 3); // clamped at 60°
+}
+
+/// A 3 m × 3 m room with one target (a Kettle, id 4) at the given distance in front of the agent,
+/// optionally behind a thin wall.
+fn done_in_front(distance: f32, occluded: bool) -> bool {
+    let params = ObjNavParams::default();
+    let mut boxes = vec![cuboid([-1.0, -0.1, -1.0], [4.0, 0.0, 4.0], class::FLOOR)];
+    // Agent at cell (5, 2) → (1.375, 0.625); the kettle at camera height, straight ahead in +z.
+    let (x, z) = (1.375, 0.625 + distance);
+    boxes.push(cuboid([x - 0.1, 1.4, z], [x + 0.1, 1.6, z + 0.2], class::TARGET_CLASS0 + 4));
+    if occluded {
+        boxes.push(cuboid([0.5, 0.0, z - 0.12], [2.25, 2.0, z - 0.1], class::WALL));
+    }
+    let scene = Arc::new(Scene::from_boxes(params, 12, 12, boxes));
+    let mut w = ObjNav::with_scene(scene);
+    w.reset(1, 4);
+    w.set_pose(GridPose { i: 5, j: 2, heading: 0, horizon: 1 });
+    let out = w.step(Action::Done as u8);
+    assert!(out.terminal, "Done always ends the episode");
+    w.episode_info().success
+}
+
+#[test]
+fn done_succeeds_only_for_a_visible_target_within_the_threshold() {
+    assert!(done_in_front(0.6, false), "visible at 0.6 m");
+    assert!(!done_in_front(1.6, false), "too far at 1.6 m");
+    assert!(!done_in_front(0.6, true), "occluded by a wall");
+}
+
+#[test]
+fn every_target_is_reachable_and_visible_in_every_scene() {
+    for scene in 0..8 {
+        let s = Scene::build(ObjNavParams { scene, ..Default::default() }, 0);
+        for (t, name) in TARGETS.iter().enumerate() {
+            let goals = s.success_poses(t);
+            assert!(!goals.is_empty(), "scene {scene}: {name} cannot be seen from any free pose");
+            let dist = s.action_distances(t);
+            let reachable = s.start_cells.iter().filter(|&&c| (0..HEADINGS).all(|h| dist[(c * HEADINGS + h) * 4 + 1] != u16::MAX)).count();
+            assert!(reachable * 10 >= s.start_cells.len() * 9, "scene {scene}: {name} reachable from only {reachable}/{} start cells", s.start_cells.len());
+        }
+    }
+}
+
+#[test]
+fn a_shortest_path_oracle_succeeds_for_every_target() {
+    for scene in 0..3 {
+        let mut w = world(scene);
+        w.set_max_steps(200);
+        for t in 0..TARGETS.len() {
+            let (mut ok, n) = (0u64, 40u64);
+            for ep in 0..n {
+                w.reset(1000 * scene + 10 * t as u64 + ep, t as u32);
+                let s = w.scene().clone();
+                loop {
+                    let a = s.oracle_action(w.pose(), t);
+                    if w.step(a as u8).ended() {
+                        break;
+                    }
+                }
+                let info = w.episode_info();
+                ok += info.success as u64;
+                // SPL's shortest path is a lower bound of the path taken.
+                assert!(info.path_length + 1e-4 >= info.shortest_path.unwrap(), "{info:?}");
+            }
+            assert!(ok * 100 >= n * 99, "scene {scene} target {}: oracle succeeded {ok}/{n}", TARGETS[t]);
+        }
+    }
+}
