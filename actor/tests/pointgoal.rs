@@ -1,0 +1,107 @@
+//! pointgoal: eq. 5/6 by hand at chosen states, eq. 4's dynamics, and a hand-written controller
+//! that reaches the goal in most maps.
+
+use nalgebra::Vector2;
+use opr_actor::pointgoal::{shaped_reward, PointGoal, PointGoalParams, ACTIONS};
+use opr_actor::world::World;
+
+fn obstacle_free_world() -> PointGoal {
+    let mut w = PointGoal::new(PointGoalParams::default());
+    // Find a seed whose map leaves (5, 5)±2 m free of obstacles.
+    for seed in 0..1000 {
+        w.reset(seed, 0);
+        let clear = (0..=8).all(|k| {
+            let p = Vector2::new(3.0 + 0.5 * k as f32, 5.0);
+            !w.crashes_at(p)
+        });
+        if clear {
+            return w;
+        }
+    }
+    panic!("no open map")
+}
+
+#[test]
+fn rewards_equal_eq5_and_eq6_by_hand() {
+    // f(d, v) = −d²/100 − min(3v² − 80, 0)(d² + 1)/(3d² + 1) − 80
+    assert_eq!(shaped_reward(0.0, 0.0), -0.0 / 100.0 + 80.0 * 1.0 / 1.0 - 80.0);
+    let (d, v) = (2.0f32, 1.0f32);
+    let by_hand = -4.0 / 100.0 - (3.0 - 80.0) * 5.0 / 13.0 - 80.0;
+    assert!((shaped_reward(d, v) - by_hand).abs() < 1e-4);
+    // fast (3v² ≥ 80): the speed term vanishes
+    assert!((shaped_reward(3.0, 6.0) - (-9.0 / 100.0 - 80.0)).abs() < 1e-4);
+
+    let mut w = obstacle_free_world();
+    w.set_state(Vector2::new(5.0, 5.0), Vector2::new(1.0, 0.0), Vector2::new(7.0, 5.0));
+    assert!((w.reward_now() - by_hand).abs() < 1e-4, "eq. 5 case");
+    w.set_state(Vector2::new(5.0, 5.0), Vector2::new(0.3, 0.0), Vector2::new(5.2, 5.0));
+    assert_eq!(w.reward_now(), 10.0, "goal: ‖d‖ < ε and ‖v‖ < ϵ");
+    w.set_state(Vector2::new(5.0, 5.0), Vector2::new(0.6, 0.0), Vector2::new(5.2, 5.0));
+    assert_ne!(w.reward_now(), 10.0, "too fast for the goal");
+    w.set_state(Vector2::new(0.1, 5.0), Vector2::zeros(), Vector2::new(5.2, 5.0));
+    assert_eq!(w.reward_now(), -10.0, "crash: outside the map");
+}
+
+#[test]
+fn dynamics_follow_eq4() {
+    let mut w = obstacle_free_world();
+    let p = w.params;
+    w.set_state(Vector2::new(5.0, 5.0), Vector2::new(0.5, 0.0), Vector2::new(9.0, 9.0));
+    let out = w.step(2); // +y
+    let k = p.force / p.v_max;
+    let v0 = Vector2::new(0.5f32, 0.0);
+    let a = Vector2::from(ACTIONS[2]);
+    assert!((w.pos - (Vector2::new(5.0, 5.0) + v0 * p.dt)).norm() < 1e-6);
+    assert!((w.vel - (v0 + (a * p.force - v0 * k) * p.dt)).norm() < 1e-6);
+    assert!(!out.terminal);
+    // Full throttle converges to v_max.
+    for _ in 0..400 {
+        w.set_state(Vector2::new(5.0, 5.0), w.vel, Vector2::new(9.0, 9.0));
+        w.step(0);
+    }
+    assert!((w.vel.x - p.v_max).abs() < 1e-3, "{}", w.vel.x);
+}
+
+/// Potential field: pull to the goal, damping near it, push away from occupied lattice points.
+fn controller(obs: &[f32], lattice: &[Vector2<f32>]) -> u8 {
+    let d = Vector2::new(obs[0], obs[1]);
+    let v = Vector2::new(obs[2], obs[3]);
+    let mut want = d.normalize() * d.norm().min(0.8) - v;
+    for (bit, l) in obs[4..].iter().zip(lattice) {
+        if *bit > 0.5 {
+            want -= l.normalize() * (0.5 / l.norm_squared());
+        }
+    }
+    (0..4).max_by(|&a, &b| Vector2::from(ACTIONS[a]).dot(&want).total_cmp(&Vector2::from(ACTIONS[b]).dot(&want))).unwrap() as u8
+}
+
+#[test]
+fn a_hand_written_controller_reaches_the_goal_in_most_maps() {
+    let p = PointGoalParams::default();
+    let lattice: Vec<Vector2<f32>> = p
+        .lattice_radii
+        .iter()
+        .flat_map(|&r| (0..p.lattice_points).map(move |k| {
+            let a = k as f32 * std::f32::consts::TAU / p.lattice_points as f32;
+            Vector2::new(r * a.cos(), r * a.sin())
+        }))
+        .collect();
+    let mut w = PointGoal::new(p);
+    let (mut reached, mut crashed, n) = (0u64, 0u64, 200u64);
+    let mut obs = vec![0u8; w.spec().obs_bytes()];
+    for seed in 0..n {
+        w.reset(seed, 0);
+        loop {
+            w.observe(&mut obs);
+            let out = w.step(controller(bytemuck::cast_slice(&obs), &lattice));
+            if out.ended() {
+                break;
+            }
+        }
+        reached += w.episode_info().success as u64;
+        crashed += (!w.episode_info().success && w.reward_now() == -10.0) as u64;
+    }
+    eprintln!("controller reached the goal in {reached}/{n} maps ({crashed} crashes)");
+    // Measured: 140/200 with seeds 0..200. A potential field gets stuck behind some obstacles.
+    assert!(reached * 10 >= n * 6, "only {reached}/{n}");
+}
