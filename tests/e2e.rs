@@ -215,3 +215,26 @@ fn config_errors_name_the_key() {
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("no replay server answered"));
 }
 
+
+#[test]
+fn render_draws_an_episode_to_png() {
+    let tmp = tempfile::tempdir().unwrap();
+    let png = tmp.path().join("scene.png");
+    let out = opr().args(["render", "--scene", "2", "--target", "Toaster", "--seed", "3", "--step", "1", "--out"]).arg(&png).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    assert!(String::from_utf8_lossy(&out.stdout).contains("success true"), "the oracle reaches the toaster: {}", String::from_utf8_lossy(&out.stdout));
+    let bad = opr().args(["render", "--target", "Sofa"]).output().unwrap();
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("unknown target"));
+}
+
+#[test]
+fn bench_worlds_prints_steps_per_core_for_every_world() {
+    let out = opr().args(["bench", "worlds", "--json", "--seconds", "0.3"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    for w in ["cartpole", "pointgoal", "objnav"] {
+        assert!(v[format!("{w}_steps_per_s_per_core")].as_f64().unwrap() > 1000.0, "{v}");
+    }
+}

@@ -2,7 +2,7 @@
 //! into a loaned chunk → send → finished episodes to the replay server → status.
 
 use crate::pool::{AgentPool, Policy};
-use crate::world::make_world;
+use crate::world::make_worlds;
 use opr_learner::net::{Model, NetConfig};
 use opr_proto::bus::{topic, wait_for, Bus, BytesPublisher, BytesSubscriber};
 use opr_proto::control::{Credits, Phase};
@@ -80,7 +80,15 @@ pub fn send_in_place<E>(publisher: &BytesPublisher, len: usize, fill: impl FnOnc
 /// policy has none yet, `loaded` false). Rejected snapshots are counted. Returns whether it loaded.
 fn newest_params(sub: &BytesSubscriber, arch: u32, loaded: &mut bool, policy: &mut Policy, rejects: &mut RejectCounts) -> Result<bool, ActorError> {
     let mut updated = false;
-    while let Ok(Some(sample)) = sub.receive() {
+    loop {
+        let sample = match sub.receive() {
+            Ok(Some(s)) => s,
+            Ok(None) => break,
+            Err(e) => {
+                tracing::warn!("receiving parameters: {e:?}");
+                break;
+            }
+        };
         match ParamsView::parse(sample.payload(), Some(arch)) {
             Ok(p) if !*loaded || p.header.version > policy.version => {
                 policy.model.load_flat(p.weights)?;
@@ -124,7 +132,7 @@ impl Inflight {
 /// Runs until the learner says stop or `stop` is set.
 pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
     let cfg = &plan.config;
-    let worlds = plan.agent_ids.iter().map(|_| make_world(&plan.world)).collect::<Result<Vec<_>, _>>().map_err(ActorError::Config)?;
+    let worlds = make_worlds(&plan.world, plan.agent_ids.len()).map_err(ActorError::Config)?;
     let mut pool = AgentPool::new(worlds, plan.agent_ids.clone(), plan.seed, 0);
     pool.record_episodes = cfg.send_episodes;
     let spec = pool.spec();

@@ -82,6 +82,16 @@ pub fn make_world(name: &str) -> Result<Box<dyn World>, String> {
     }
 }
 
+/// `n` worlds for the agents of one process. Worlds with a fixed layout share one scene, so each
+/// camera view is ray cast once per process rather than once per agent.
+pub fn make_worlds(name: &str, n: usize) -> Result<Vec<Box<dyn World>>, String> {
+    if name == "objnav" {
+        let scene = std::sync::Arc::new(crate::objnav::Scene::build(crate::objnav::ObjNavParams::default(), 0));
+        return Ok((0..n).map(|_| Box::new(crate::objnav::ObjNav::with_scene(scene.clone())) as Box<dyn World>).collect());
+    }
+    (0..n).map(|_| make_world(name)).collect()
+}
+
 /// Mixes seeds (splitmix64), so per-agent and per-episode seeds are independent.
 pub fn mix_seed(a: u64, b: u64) -> u64 {
     let mut z = a ^ b.wrapping_mul(0x9e37_79b9_7f4a_7c15);

@@ -23,6 +23,8 @@ pub enum Which {
     E2e,
     /// 50-step objnav-sized episodes inserted into and sampled from a replay server process.
     Replay,
+    /// Steps per second on one core of every world (random actions, resets included).
+    Worlds,
 }
 
 #[derive(Args)]
@@ -301,6 +303,55 @@ fn bench_replay(seconds: f64) -> Result<Value> {
     result
 }
 
+/// Random-action steps/s of one world on this thread, observation included.
+fn world_steps_per_s(name: &str, seconds: f64) -> Result<f64> {
+    let mut w = opr_actor::world::make_world(name).map_err(anyhow::Error::msg)?;
+    let spec = w.spec();
+    let mut obs = vec![0u8; spec.obs_bytes()];
+    let mut rng = 7u64;
+    let (mut steps, mut episode) = (0u64, 0u64);
+    w.reset(episode, 0);
+    let t0 = Instant::now();
+    while t0.elapsed().as_secs_f64() < seconds {
+        for _ in 0..1000 {
+            rng = opr_actor::world::mix_seed(rng, steps);
+            if w.step((rng % spec.num_actions as u64) as u8).ended() {
+                episode += 1;
+                w.reset(episode, (episode % spec.num_targets as u64) as u32);
+            }
+            w.observe(&mut obs);
+            steps += 1;
+        }
+    }
+    Ok(steps as f64 / t0.elapsed().as_secs_f64())
+}
+
+fn bench_worlds(seconds: f64) -> Result<Value> {
+    let mut out = serde_json::Map::new();
+    for name in ["cartpole", "pointgoal", "objnav"] {
+        out.insert(format!("{name}_steps_per_s_per_core"), json!(world_steps_per_s(name, seconds)?));
+    }
+    // objnav's camera image is ray cast on a pose's first visit: time that alone on a fresh scene.
+    let scene = opr_actor::objnav::Scene::build(opr_actor::objnav::ObjNavParams::default(), 0);
+    let cells: Vec<usize> = scene.start_cells.iter().copied().take(40).collect();
+    let t0 = Instant::now();
+    let mut n = 0;
+    for &c in &cells {
+        for heading in 0..opr_actor::objnav::HEADINGS {
+            let p = opr_actor::objnav::GridPose { i: c % scene.nx, j: c / scene.nx, heading, horizon: 1 };
+            std::hint::black_box(scene.observation(p));
+            n += 1;
+        }
+    }
+    let per_view = t0.elapsed().as_secs_f64() / n as f64;
+    let rays = scene.params.cols * scene.params.rows;
+    out.insert("objnav_first_view_us".into(), json!(per_view * 1e6));
+    out.insert("objnav_rays_per_view".into(), json!(rays));
+    out.insert("objnav_ray_ns".into(), json!(per_view * 1e9 / rays as f64));
+    out.insert("objnav_uncached_steps_per_s_per_core".into(), json!(1.0 / per_view));
+    Ok(Value::Object(out))
+}
+
 fn wait_for_stats(run_id: &str) -> Result<Value> {
     let deadline = Instant::now() + Duration::from_secs(10);
     loop {
@@ -318,6 +369,7 @@ pub fn run(args: BenchArgs) -> Result<ExitCode> {
         Which::Learner => bench_learner(args.seconds)?,
         Which::E2e => bench_e2e()?,
         Which::Replay => bench_replay(args.seconds)?,
+        Which::Worlds => bench_worlds(args.seconds)?,
     };
     if args.json {
         println!("{}", serde_json::to_string(&v)?);

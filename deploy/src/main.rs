@@ -3,6 +3,7 @@
 mod bench;
 mod config;
 mod launcher;
+mod render;
 mod stats;
 
 use anyhow::{Context, Result};
@@ -115,8 +116,10 @@ enum Cmd {
         #[arg(long, default_value_t = 3.0)]
         timeout_s: f64,
     },
-    /// Benchmarks: transport, learner, e2e, replay.
+    /// Benchmarks: transport, learner, e2e, replay, worlds.
     Bench(bench::BenchArgs),
+    /// Draw an objnav scene and an episode's path top-down to PNG, with the camera's rays.
+    Render(render::RenderArgs),
     #[command(hide = true)]
     BenchPeer(bench::PeerArgs),
 }
@@ -241,6 +244,10 @@ fn run() -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Bench(args) => bench::run(args),
+        Cmd::Render(args) => {
+            render::run(args)?;
+            Ok(ExitCode::SUCCESS)
+        }
         Cmd::BenchPeer(args) => bench::peer(args),
     }
 }

@@ -3,6 +3,7 @@
 use crate::a2c::{A2c, A2cConfig, RolloutBatch, UpdateStats};
 use crate::metrics::{EpisodeTracker, MetricsCsv, MetricsRow};
 use crate::net::{Model, NetConfig};
+use iceoryx2::port::update_connections::UpdateConnections;
 use opr_proto::bus::{topic, wait_for, Bus, BytesPublisher};
 use opr_proto::control::{Control, Credits, Phase};
 use opr_proto::params::{params_len, write_params};
@@ -170,6 +171,11 @@ pub fn run(plan: &LearnerPlan, stop: &AtomicBool) -> Result<Summary, LearnerErro
             batch.clear();
             batch_lag = 0.0;
         } else if !got {
+            // A history-1 topic hands its latest sample to a late subscriber only when the publisher
+            // looks at its connections: do so while idle, so a (re)started actor gets parameters.
+            let _ = params.update_connections();
+            let _ = control.update_connections();
+            let _ = credits_pub.update_connections();
             wait_for(&wake, Duration::from_millis(10));
         }
 
