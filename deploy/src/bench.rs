@@ -254,7 +254,7 @@ fn bench_e2e() -> Result<Value> {
         ],
     )?;
     let stop = AtomicBool::new(false);
-    let summary = crate::launcher::up(&cfg, &stop, false)?;
+    let summary = crate::launcher::up(&cfg, &stop, false, false)?;
     let _ = std::fs::remove_dir_all(&dir);
     Ok(json!({
         "frames_per_s": summary["frames_per_s"],

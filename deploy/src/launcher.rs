@@ -24,7 +24,9 @@ struct Proc {
     peak_rss_kb: u64,
 }
 
-fn spawn(run_dir: &Path, role: Role, index: usize) -> Result<Child> {
+/// Starts one process of the run. `resume`: the replay server rebuilds from its log and the learner
+/// continues from its checkpoint (after a crash, or for `opr up --resume`).
+fn spawn(run_dir: &Path, role: Role, index: usize, resume: bool) -> Result<Child> {
     let config = run_dir.join("config.toml");
     let name = proc_name(role, index);
     let log_path = run_dir.join("logs").join(format!("{name}.log"));
@@ -33,6 +35,8 @@ fn spawn(run_dir: &Path, role: Role, index: usize) -> Result<Child> {
     cmd.arg(role.as_str()).arg(&config);
     if role == Role::Actor {
         cmd.arg("--index").arg(index.to_string());
+    } else if resume {
+        cmd.arg("--resume");
     }
     // Small networks: one thread per process beats a thread pool fighting the other processes.
     cmd.env("RAYON_NUM_THREADS", "1").stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log);
@@ -87,7 +91,7 @@ pub fn prepare_run_dir(cfg: &RunConfig) -> Result<PathBuf> {
 }
 
 /// Runs the whole service until the learner finishes or `stop` is set. Returns the summary JSON.
-pub fn up(cfg: &RunConfig, stop: &AtomicBool, progress: bool) -> Result<serde_json::Value> {
+pub fn up(cfg: &RunConfig, stop: &AtomicBool, progress: bool, resume: bool) -> Result<serde_json::Value> {
     let run_dir = prepare_run_dir(cfg)?;
     let run_id = cfg.run.id.clone();
     // Stale files of an earlier run with this id (a killed supervisor) would confuse the new one.
@@ -102,7 +106,7 @@ pub fn up(cfg: &RunConfig, stop: &AtomicBool, progress: bool) -> Result<serde_js
 
     let mut procs = Vec::new();
     let mut start = |role, index| -> Result<()> {
-        let child = spawn(&run_dir, role, index)?;
+        let child = spawn(&run_dir, role, index, resume)?;
         procs.push(Proc { name: proc_name(role, index), role, index, child, restarts: 0, peak_rss_kb: 0 });
         Ok(())
     };
@@ -153,10 +157,6 @@ pub fn up(cfg: &RunConfig, stop: &AtomicBool, progress: bool) -> Result<serde_js
             let p = &procs[i];
             match p.role {
                 Role::Learner if status.success() => break 'run,
-                Role::Learner => {
-                    outcome = Err(anyhow::anyhow!("the learner failed ({}); see {}/logs/learner.log", describe(status), run_dir.display()));
-                    break 'run;
-                }
                 role => {
                     if p.restarts >= cfg.run.max_restarts {
                         outcome = Err(anyhow::anyhow!("{} failed {} times ({}); giving up, see its log", p.name, p.restarts + 1, describe(status)));
@@ -166,7 +166,8 @@ pub fn up(cfg: &RunConfig, stop: &AtomicBool, progress: bool) -> Result<serde_js
                     bar.suspend(|| eprintln!("opr: {} exited ({}); restarting in {:?} (restart #{})", p.name, describe(status), delay, p.restarts + 1));
                     std::thread::sleep(delay);
                     let index = p.index;
-                    procs[i].child = spawn(&run_dir, role, index)?;
+                    // The replay server and the learner come back from their log and checkpoint.
+                    procs[i].child = spawn(&run_dir, role, index, role != Role::Actor)?;
                     procs[i].restarts += 1;
                     total_restarts += 1;
                 }

@@ -2,6 +2,7 @@
 
 mod bench;
 mod config;
+mod episodes;
 mod launcher;
 mod render;
 mod stats;
@@ -79,17 +80,28 @@ enum Cmd {
         /// No progress line.
         #[arg(long)]
         quiet: bool,
+        /// Continue the run in this folder: its config, replay contents and learner checkpoint.
+        #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "run_dir"])]
+        resume: Option<PathBuf>,
     },
     /// Run the replay server alone.
     Replay {
         #[command(flatten)]
         cfg: ConfigArgs,
+        /// Rebuild the tables from the run's episode log (<run>/episodes/*.mcap) before serving.
+        #[arg(long)]
+        resume: bool,
     },
     /// Run the learner alone.
     Learner {
         #[command(flatten)]
         cfg: ConfigArgs,
+        /// Continue from the run's last checkpoint (<run>/checkpoint.json).
+        #[arg(long)]
+        resume: bool,
     },
+    /// List the episodes a run's replay server stored (its MCAP episode log), or export them.
+    Episodes(episodes::EpisodesArgs),
     /// Run one actor process alone.
     Actor {
         #[command(flatten)]
@@ -149,7 +161,15 @@ fn run() -> Result<ExitCode> {
     let cli = Cli::parse();
     init_logging();
     match cli.cmd {
-        Cmd::Up { cfg, agents, actor_procs, run_dir, quiet } => {
+        Cmd::Up { cfg, agents, actor_procs, run_dir, quiet, resume } => {
+            if let Some(dir) = resume {
+                let config = RunConfig::load(Some(&dir.join("config.toml")), &cfg.set)?;
+                anyhow::ensure!(config.run_dir() == dir || dir.ends_with(config.run_dir()), "{}/config.toml names run folder {}", dir.display(), config.run_dir().display());
+                let stop = install_stop();
+                let summary = launcher::up(&config, &stop, !quiet, true)?;
+                println!("{}", serde_json::to_string_pretty(&summary)?);
+                return Ok(ExitCode::SUCCESS);
+            }
             let mut extra = Vec::new();
             if let Some(a) = agents {
                 extra.push(format!("run.agents={a}"));
@@ -170,27 +190,34 @@ fn run() -> Result<ExitCode> {
                 config.run.id = format!("{}-{}", config.run.world, timestamp());
             }
             let stop = install_stop();
-            let summary = launcher::up(&config, &stop, !quiet)?;
+            let summary = launcher::up(&config, &stop, !quiet, false)?;
             println!("{}", serde_json::to_string_pretty(&summary)?);
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Replay { cfg } => {
+        Cmd::Replay { cfg, resume } => {
             let config = cfg.load(&[])?;
             need_run_id(&config)?;
             let stop = install_stop();
             let spec = opr_actor::world::make_world(&config.run.world).map_err(anyhow::Error::msg)?.spec();
-            let plan = opr_replay::server::ReplayPlan { run_id: config.run.id.clone(), seed: config.run.seed, num_targets: spec.num_targets, config: config.replay.clone() };
+            let plan = opr_replay::server::ReplayPlan {
+                run_id: config.run.id.clone(),
+                seed: config.run.seed,
+                num_targets: spec.num_targets,
+                config: config.replay.clone(),
+                episodes_dir: config.run_dir().join("episodes"),
+                resume,
+            };
             tracing::info!("replay server for run {} ({} retention, capacity {})", plan.run_id, plan.config.retention.name(), plan.config.capacity);
             opr_replay::server::run(&plan, &stop)?;
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Learner { cfg } => {
+        Cmd::Learner { cfg, resume } => {
             let config = cfg.load(&[])?;
             need_run_id(&config)?;
             let stop = install_stop();
             let run_dir = config.run_dir();
             std::fs::create_dir_all(&run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
-            let plan = opr_learner::worker::LearnerPlan { run_id: config.run.id.clone(), run_dir, seed: config.run.seed, net: config.net(), config: config.learner.clone() };
+            let plan = opr_learner::worker::LearnerPlan { run_id: config.run.id.clone(), run_dir, seed: config.run.seed, net: config.net(), config: config.learner.clone(), resume };
             tracing::info!("learner for run {}: {:?}", plan.run_id, plan.net);
             let summary = opr_learner::worker::run(&plan, &stop)?;
             tracing::info!("learner done: {}", summary.stop_reason);
@@ -243,6 +270,7 @@ fn run() -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        Cmd::Episodes(args) => episodes::run(args),
         Cmd::Bench(args) => bench::run(args),
         Cmd::Render(args) => {
             render::run(args)?;

@@ -6,7 +6,6 @@
 
 use crate::net::Model;
 use candle_core::{Result, Tensor, D};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use opr_proto::traj::{TrajView, FLAG_DONE, FLAG_TRUNCATED};
 use serde::{Deserialize, Serialize};
 
@@ -158,18 +157,61 @@ pub fn clip_grad_norm(grads: &mut candle_core::backprop::GradStore, vars: &[cand
     Ok(norm)
 }
 
+/// Adam (β₁ 0.9, β₂ 0.999, ε 1e-8, no weight decay) with its moments in the open, so a
+/// checkpoint can save and restore them (candle's own optimisers keep theirs private).
+pub struct Adam {
+    pub lr: f64,
+    /// Steps taken (for the bias correction).
+    pub t: u64,
+    /// (name, variable, first moment, second moment), in name order.
+    pub state: Vec<(String, candle_core::Var, Tensor, Tensor)>,
+}
+
+impl Adam {
+    const B1: f64 = 0.9;
+    const B2: f64 = 0.999;
+    const EPS: f64 = 1e-8;
+
+    pub fn new(model: &Model, lr: f64) -> Result<Self> {
+        let state = model
+            .sorted_vars()
+            .into_iter()
+            .map(|(name, v)| {
+                let z = v.as_tensor().zeros_like()?;
+                Ok((name, v, z.clone(), z))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self { lr, t: 0, state })
+    }
+
+    /// One step on `grads`. O(params).
+    pub fn step(&mut self, grads: &candle_core::backprop::GradStore) -> Result<()> {
+        self.t += 1;
+        let c1 = 1.0 - Self::B1.powi(self.t as i32);
+        let c2 = 1.0 - Self::B2.powi(self.t as i32);
+        for (_, var, m, v) in &mut self.state {
+            let Some(g) = grads.get(var.as_tensor()) else { continue };
+            *m = ((&*m * Self::B1)? + (g * (1.0 - Self::B1))?)?;
+            *v = ((&*v * Self::B2)? + (g.sqr()? * (1.0 - Self::B2))?)?;
+            let update = ((&*m / c1)? / ((&*v / c2)?.sqrt()? + Self::EPS)?)?;
+            var.set(&(var.as_tensor() - (update * self.lr)?)?)?;
+        }
+        Ok(())
+    }
+}
+
 /// The learner's optimiser state for the on-policy update.
 pub struct A2c {
     pub config: A2cConfig,
-    opt: AdamW,
+    pub opt: Adam,
     vars: Vec<candle_core::Var>,
 }
 
 impl A2c {
     pub fn new(model: &Model, config: A2cConfig) -> Result<Self> {
-        let vars = model.varmap.all_vars();
-        let params = ParamsAdamW { lr: config.lr, weight_decay: 0.0, ..Default::default() };
-        Ok(Self { config, opt: AdamW::new(vars.clone(), params)?, vars })
+        let opt = Adam::new(model, config.lr)?;
+        let vars = opt.state.iter().map(|(_, v, _, _)| v.clone()).collect();
+        Ok(Self { config, opt, vars })
     }
 
     /// One gradient step on the batch. O(B·T) plus the network.

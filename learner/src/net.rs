@@ -125,7 +125,8 @@ impl Model {
         Ok(model)
     }
 
-    fn sorted_vars(&self) -> Vec<(String, candle_core::Var)> {
+    /// The variables by name, in name order.
+    pub fn sorted_vars(&self) -> Vec<(String, candle_core::Var)> {
         let data = self.varmap.data().lock().expect("varmap lock");
         let mut vars: Vec<(String, candle_core::Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
         vars.sort_by(|a, b| a.0.cmp(&b.0));

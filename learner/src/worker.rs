@@ -28,13 +28,15 @@ pub struct LearnerConfig {
     /// Stop early once the mean return over the last `solve_window` episodes reaches this (0: never).
     pub solve_return: f64,
     pub solve_window: usize,
+    /// Write a checkpoint every this many updates (and at stop); 0 = only at stop.
+    pub checkpoint_every: u64,
     /// On-policy update hyperparameters.
     pub a2c: A2cConfig,
 }
 
 impl Default for LearnerConfig {
     fn default() -> Self {
-        Self { hidden: 64, rollouts_per_update: 32, max_env_steps: 3_000_000, solve_return: 475.0, solve_window: 20, a2c: A2cConfig::default() }
+        Self { hidden: 64, rollouts_per_update: 32, max_env_steps: 3_000_000, solve_return: 475.0, solve_window: 20, checkpoint_every: 200, a2c: A2cConfig::default() }
     }
 }
 
@@ -46,6 +48,8 @@ pub struct LearnerPlan {
     pub seed: u64,
     pub net: NetConfig,
     pub config: LearnerConfig,
+    /// Continue from the run folder's checkpoint (a missing one starts fresh, with a warning).
+    pub resume: bool,
 }
 
 /// What the run achieved; written as `summary.json`.
@@ -76,6 +80,8 @@ pub enum LearnerError {
     Io { path: PathBuf, err: std::io::Error },
     #[error("iceoryx2 {0}")]
     Send(String),
+    #[error(transparent)]
+    Checkpoint(#[from] crate::checkpoint::CheckpointError),
 }
 
 fn io(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> LearnerError + '_ {
@@ -114,6 +120,16 @@ pub fn run(plan: &LearnerPlan, stop: &AtomicBool) -> Result<Summary, LearnerErro
     let metrics_path = plan.run_dir.join("metrics.csv");
     let mut csv = MetricsCsv::open(&metrics_path).map_err(io(&metrics_path))?;
     let mut version = 0u64;
+    let (mut env_steps, mut updates, mut episodes_before, mut wall_before) = (0u64, 0u64, 0u64, 0.0f64);
+    if plan.resume {
+        match crate::checkpoint::load(&plan.run_dir, &model, &mut a2c.opt)? {
+            Some(m) => {
+                tracing::info!("resumed from {}: version {}, {} env steps, {} updates", m.tensors, m.policy_version, m.env_steps, m.updates);
+                (version, env_steps, updates, episodes_before, wall_before) = (m.policy_version, m.env_steps, m.updates, m.episodes, m.wall_s);
+            }
+            None => tracing::warn!("--resume: no checkpoint in {}; starting fresh", plan.run_dir.display()),
+        }
+    }
     publish_params(&params, version, arch, &model.flat_params()?)?;
     control.send_copy(Control::new(Phase::Train, 0, 1)).map_err(|e| LearnerError::Send(format!("{e:?}")))?;
     let _ = wake_actors.notify();
@@ -123,9 +139,23 @@ pub fn run(plan: &LearnerPlan, stop: &AtomicBool) -> Result<Summary, LearnerErro
     let mut tracker = EpisodeTracker::new(cfg.solve_window.max(1));
     let mut batch = RolloutBatch::default();
     let mut last = UpdateStats::default();
-    let (mut env_steps, mut updates, mut lag_sum, mut lag_n) = (0u64, 0u64, 0.0f64, 0u64);
+    let (mut lag_sum, mut lag_n) = (0.0f64, 0u64);
     let mut batch_lag = 0.0;
     let start = Instant::now();
+    let checkpoint = |model: &Model, a2c: &A2c, version, env_steps, updates, episodes, wall_s| {
+        let meta = crate::checkpoint::CheckpointMeta {
+            tensors: String::new(),
+            policy_version: version,
+            env_steps,
+            updates,
+            episodes,
+            adam_t: a2c.opt.t,
+            target: 0,
+            arch_hash: arch,
+            wall_s,
+        };
+        crate::checkpoint::save(&plan.run_dir, model, &a2c.opt, meta)
+    };
     let (mut tick, mut tick_steps) = (Instant::now(), 0u64);
     let mut status = ProcessStatus::new(Role::Learner, 0);
     let mut stop_reason = String::from("stopped by signal");
@@ -167,6 +197,9 @@ pub fn run(plan: &LearnerPlan, stop: &AtomicBool) -> Result<Summary, LearnerErro
             version += 1;
             publish_params(&params, version, arch, &model.flat_params()?)?;
             let _ = credits_pub.send_copy(credits);
+            if cfg.checkpoint_every > 0 && updates % cfg.checkpoint_every == 0 {
+                checkpoint(&model, &a2c, version, env_steps, updates, episodes_before + tracker.episodes, wall_before + start.elapsed().as_secs_f64())?;
+            }
             let _ = wake_actors.notify();
             batch.clear();
             batch_lag = 0.0;
@@ -192,7 +225,7 @@ pub fn run(plan: &LearnerPlan, stop: &AtomicBool) -> Result<Summary, LearnerErro
             tick = Instant::now();
             tick_steps = 0;
             let row = MetricsRow {
-                wall_s: start.elapsed().as_secs_f64(),
+                wall_s: wall_before + start.elapsed().as_secs_f64(),
                 env_steps,
                 updates,
                 frames_per_s: fps,
@@ -203,7 +236,7 @@ pub fn run(plan: &LearnerPlan, stop: &AtomicBool) -> Result<Summary, LearnerErro
                 entropy: last.entropy,
                 mean_rho: last.mean_rho,
                 grad_norm: last.grad_norm,
-                episodes: tracker.episodes,
+                episodes: episodes_before + tracker.episodes,
                 mean_return,
                 mean_length,
                 success,
@@ -212,7 +245,7 @@ pub fn run(plan: &LearnerPlan, stop: &AtomicBool) -> Result<Summary, LearnerErro
             csv.append(&row).and_then(|_| csv.flush()).map_err(io(&metrics_path))?;
             status.env_steps = env_steps;
             status.updates = updates;
-            status.episodes = tracker.episodes;
+            status.episodes = episodes_before + tracker.episodes;
             status.policy_version = version;
             status.frames_per_s = fps;
             status.mean_return = mean_return;
@@ -227,11 +260,12 @@ pub fn run(plan: &LearnerPlan, stop: &AtomicBool) -> Result<Summary, LearnerErro
             break;
         }
     }
+    checkpoint(&model, &a2c, version, env_steps, updates, episodes_before + tracker.episodes, wall_before + start.elapsed().as_secs_f64())?;
     // Tell the actors to stop either way: a stopped learner has no use for their chunks.
     let _ = control.send_copy(Control::new(Phase::Stop, 0, 2));
     let _ = wake_actors.notify();
     let (mean_return, mean_length, success) = tracker.means();
-    let wall_s = start.elapsed().as_secs_f64();
+    let wall_s = wall_before + start.elapsed().as_secs_f64();
     let summary = Summary {
         run_id: plan.run_id.clone(),
         solved,
@@ -240,7 +274,7 @@ pub fn run(plan: &LearnerPlan, stop: &AtomicBool) -> Result<Summary, LearnerErro
         success_last20: success,
         env_steps,
         updates,
-        episodes: tracker.episodes,
+        episodes: episodes_before + tracker.episodes,
         wall_s,
         frames_per_s: env_steps as f64 / wall_s.max(1e-9),
         mean_policy_lag: if lag_n > 0 { lag_sum / lag_n as f64 } else { 0.0 },

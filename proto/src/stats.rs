@@ -62,6 +62,8 @@ pub struct StatsReply {
     pub stored_total: u64,
     pub bytes_total: u64,
     pub inserts_total: u64,
+    /// Stored episodes written to the episode log and fsynced (see opr-replay's `persist`).
+    pub acknowledged_total: u64,
     pub samples_total: u64,
     pub sampled_steps_total: u64,
     pub insert_rate: f64,
@@ -83,6 +85,7 @@ impl StatsReply {
             stored_total: 0,
             bytes_total: 0,
             inserts_total: 0,
+            acknowledged_total: 0,
             samples_total: 0,
             sampled_steps_total: 0,
             insert_rate: 0.0,

@@ -4,5 +4,6 @@
 //! a total budget split m/n over the targets seen; [`server`] is the process around it (the only
 //! module here that knows iceoryx2).
 
+pub mod persist;
 pub mod server;
 pub mod store;

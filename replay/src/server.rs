@@ -4,7 +4,8 @@
 //! status. Actors publish into a 64-deep lossless buffer and never wait for an answer, so answering a
 //! request never stalls them; the loop waits on the replay wake-up event when idle.
 
-use crate::store::{EpisodeStore, Retention};
+use crate::persist::EpisodeLog;
+use crate::store::{EpisodeStore, Retention, StoreEvent};
 use opr_proto::bus::{topic, wait_for, Bus};
 use opr_proto::sample::{write_reply_header, REPLY_START, STATUS_EMPTY, STATUS_OK, STATUS_REJECTED};
 use opr_proto::stats::{StatsReply, TargetStats};
@@ -23,11 +24,13 @@ pub struct ReplayConfig {
     /// Total episode budget m, split m/n over the n targets seen.
     pub capacity: usize,
     pub retention: Retention,
+    /// Log every stored episode and eviction to MCAP in `<run>/episodes/` (see `persist`).
+    pub persist: bool,
 }
 
 impl Default for ReplayConfig {
     fn default() -> Self {
-        Self { capacity: 50_000, retention: Retention::Optimal }
+        Self { capacity: 50_000, retention: Retention::Optimal, persist: true }
     }
 }
 
@@ -38,6 +41,10 @@ pub struct ReplayPlan {
     /// Targets of the run's world (episodes of others are rejected).
     pub num_targets: usize,
     pub config: ReplayConfig,
+    /// Where the episode log lives (`<run>/episodes`).
+    pub episodes_dir: std::path::PathBuf,
+    /// Rebuild the tables from the episode log before serving.
+    pub resume: bool,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -46,6 +53,57 @@ pub enum ReplayError {
     Bus(#[from] opr_proto::bus::BusError),
     #[error("iceoryx2 {0}")]
     Send(String),
+    #[error(transparent)]
+    Persist(#[from] crate::persist::PersistError),
+    #[error("{0}")]
+    Resume(String),
+}
+
+/// Opens the episode log: rebuilds `store` from it when resuming, refuses to mix runs otherwise.
+fn open_log(plan: &ReplayPlan, store: &mut EpisodeStore) -> Result<Option<EpisodeLog>, ReplayError> {
+    if !plan.config.persist {
+        return Ok(None);
+    }
+    let existing = crate::persist::segments(&plan.episodes_dir);
+    if plan.resume {
+        let (records, reports) = crate::persist::recover(&plan.episodes_dir)?;
+        store.restore(&records).map_err(ReplayError::Resume)?;
+        for r in &reports {
+            match &r.torn_tail {
+                Some(t) => tracing::warn!("{}: {} records, torn tail skipped ({t})", r.path.display(), r.records),
+                None => tracing::info!("{}: {} records", r.path.display(), r.records),
+            }
+        }
+        tracing::info!("resumed {} stored episodes over {} targets from {} segment(s)", store.len(), store.targets_seen(), reports.len());
+    } else if !existing.is_empty() {
+        return Err(ReplayError::Resume(format!(
+            "{} already holds an episode log; resume it (`opr replay --resume`, `opr up --resume`) or start a new run",
+            plan.episodes_dir.display()
+        )));
+    }
+    Ok(Some(EpisodeLog::create(&plan.episodes_dir)?))
+}
+
+/// Writes the store's new events to the log and commits them (they are then acknowledged).
+fn log_and_commit(log: &mut Option<EpisodeLog>, store: &mut EpisodeStore) -> Result<(), ReplayError> {
+    let events = store.take_journal();
+    let Some(log) = log.as_mut() else { return Ok(()) };
+    if events.is_empty() {
+        return Ok(());
+    }
+    for e in &events {
+        let bytes = match *e {
+            StoreEvent::Stored { seq, target, .. } => store.episode_bytes(target, seq),
+            _ => None,
+        };
+        // An episode stored and evicted within one batch has no bytes left: log the eviction only.
+        if matches!(e, StoreEvent::Stored { .. }) && bytes.is_none() {
+            continue;
+        }
+        log.append(e, bytes)?;
+    }
+    log.commit()?;
+    Ok(())
 }
 
 /// Counters and rates for stats.
@@ -144,6 +202,7 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
     let wake = bus.listener(topic::WAKE_REPLAY)?;
     let wake_clients = bus.notifier(topic::WAKE_CLIENTS)?;
     let mut store = EpisodeStore::new(plan.config.retention, plan.config.capacity, plan.seed);
+    let mut log = open_log(plan, &mut store)?;
     let mut rng = StdRng::seed_from_u64(plan.seed ^ 0x5eed);
     let expect = Expect { num_targets: Some(plan.num_targets), ..Expect::any() };
     let mut rejects = RejectCounts::default();
@@ -173,6 +232,9 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
             }
         }
         let mut answered = false;
+        // Commit before answering: nothing a reply shows can be lost to a crash.
+        log_and_commit(&mut log, &mut store)?;
+        let acknowledged = log.as_ref().map(|l| l.committed_episodes).unwrap_or(0);
         while let Ok(Some(request)) = sample_server.receive() {
             busy = true;
             answered = true;
@@ -224,7 +286,8 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
                 continue;
             }
             rates.roll();
-            let reply = stats_reply(&store, &rates.view(), &rejects);
+            let mut reply = stats_reply(&store, &rates.view(), &rejects);
+            reply.acknowledged_total = acknowledged;
             if let Err(e) = request.send_copy(reply) {
                 tracing::warn!("stats reply not delivered: {e:?}");
             }
@@ -244,6 +307,18 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
         if !busy {
             wait_for(&wake, Duration::from_millis(10));
         }
+    }
+    // Drain what actors already sent, so a clean stop loses nothing either.
+    while let Ok(Some(sample)) = episodes.receive() {
+        if let Ok(view) = TrajView::parse(sample.payload(), &expect) {
+            if view.kind == opr_proto::traj::TrajKind::Episode {
+                let _ = store.offer(&view);
+            }
+        }
+    }
+    log_and_commit(&mut log, &mut store)?;
+    if let Some(log) = log {
+        log.finish()?;
     }
     Ok(())
 }

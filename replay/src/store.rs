@@ -15,7 +15,7 @@ use opr_proto::traj::TrajView;
 use opr_proto::{AlignedBuf, MAX_TARGETS};
 use rand::{rngs::StdRng, Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeSet;
+use std::collections::{BTreeSet, HashMap};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -92,10 +92,19 @@ pub enum Offer {
     Refused,
 }
 
+/// A change to the store, in the order it happened: what the episode log records.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StoreEvent {
+    TargetAdded(u32),
+    Stored { seq: u64, key: RetentionKey, target: u32 },
+    Evicted { seq: u64, target: u32 },
+}
+
 /// One target's episodes. Insert and evict O(log n), uniform sample O(1).
 #[derive(Debug, Default)]
 pub struct Table {
     slots: Vec<Option<(RetentionKey, StoredEpisode)>>,
+    by_seq: HashMap<u64, usize>,
     free: Vec<usize>,
     order: BTreeSet<(RetentionKey, usize)>,
     /// Occupied slots, dense, for uniform sampling.
@@ -132,6 +141,7 @@ impl Table {
                 self.slots.len() - 1
             }
         };
+        self.by_seq.insert(ep.seq, slot);
         self.slots[slot] = Some((key, ep));
         self.order.insert((key, slot));
         self.live_pos[slot] = self.live.len();
@@ -140,8 +150,24 @@ impl Table {
 
     /// Removes the lowest-key episode. O(log n).
     fn evict_lowest(&mut self) -> Option<StoredEpisode> {
-        let (_, slot) = self.order.pop_first()?;
-        let (_, ep) = self.slots[slot].take().expect("ordered slot is occupied");
+        let (_, slot) = *self.order.first()?;
+        self.remove_slot(slot)
+    }
+
+    /// Removes the episode with arrival number `seq`, if stored. O(log n).
+    pub fn remove_seq(&mut self, seq: u64) -> Option<StoredEpisode> {
+        let slot = *self.by_seq.get(&seq)?;
+        self.remove_slot(slot)
+    }
+
+    pub fn get_seq(&self, seq: u64) -> Option<&StoredEpisode> {
+        self.by_seq.get(&seq).and_then(|&s| self.slots[s].as_ref()).map(|(_, e)| e)
+    }
+
+    fn remove_slot(&mut self, slot: usize) -> Option<StoredEpisode> {
+        let (key, ep) = self.slots[slot].take()?;
+        self.order.remove(&(key, slot));
+        self.by_seq.remove(&ep.seq);
         let pos = self.live_pos[slot];
         self.live.swap_remove(pos);
         if pos < self.live.len() {
@@ -160,30 +186,37 @@ impl Table {
         self.order.first().map(|(k, _)| *k)
     }
 
-    /// Offers an episode under key `key`: admitted when there is room or when it outranks the lowest.
-    fn offer(&mut self, key: RetentionKey, ep: StoredEpisode) -> Offer {
+    /// Offers an episode under key `key`: admitted when there is room or when it outranks the
+    /// lowest. Returns the outcome and the evicted episode's seq.
+    fn offer(&mut self, key: RetentionKey, ep: StoredEpisode) -> (Offer, Option<u64>) {
         self.offered += 1;
         if self.quota == 0 {
-            return Offer::Refused;
+            return (Offer::Refused, None);
         }
         if self.len() < self.quota {
             self.insert(key, ep);
-            return Offer::Stored;
+            return (Offer::Stored, None);
         }
         match self.lowest_key() {
             Some(low) if key > low => {
-                self.evict_lowest();
+                let evicted = self.evict_lowest().map(|e| e.seq);
                 self.insert(key, ep);
-                Offer::Replaced
+                (Offer::Replaced, evicted)
             }
-            _ => Offer::Refused,
+            _ => (Offer::Refused, None),
         }
     }
 
-    fn shrink_to_quota(&mut self) {
+    /// Evicts the lowest keys until the table fits its quota; returns their seqs.
+    fn shrink_to_quota(&mut self) -> Vec<u64> {
+        let mut out = Vec::new();
         while self.len() > self.quota {
-            self.evict_lowest();
+            match self.evict_lowest() {
+                Some(e) => out.push(e.seq),
+                None => break,
+            }
         }
+        out
     }
 
     /// A uniformly drawn stored episode. O(1).
@@ -193,6 +226,14 @@ impl Table {
         }
         let slot = self.live[rng.random_range(0..self.live.len())];
         self.slots[slot].as_ref().map(|(_, e)| e)
+    }
+
+    /// Stored episodes with their keys, lowest key first.
+    pub fn iter_keyed(&self) -> impl Iterator<Item = (RetentionKey, &StoredEpisode)> {
+        self.order.iter().map(|(_, s)| {
+            let (k, e) = self.slots[*s].as_ref().expect("ordered slot is occupied");
+            (*k, e)
+        })
     }
 
     /// Stored episodes, best key first (the order retention keeps them in).
@@ -219,6 +260,9 @@ pub struct EpisodeStore {
     pub tables: Vec<Table>,
     seq: u64,
     rng: StdRng,
+    journal: Vec<StoreEvent>,
+    /// Targets in the order they were added (quotas follow from it).
+    order: Vec<u32>,
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -229,7 +273,7 @@ pub enum StoreError {
 
 impl EpisodeStore {
     pub fn new(retention: Retention, capacity: usize, seed: u64) -> Self {
-        Self { retention, capacity, tables: (0..MAX_TARGETS).map(|_| Table::default()).collect(), seq: 0, rng: StdRng::seed_from_u64(seed) }
+        Self { retention, capacity, tables: (0..MAX_TARGETS).map(|_| Table::default()).collect(), seq: 0, rng: StdRng::seed_from_u64(seed), journal: Vec::new(), order: Vec::new() }
     }
 
     pub fn targets_seen(&self) -> usize {
@@ -250,10 +294,12 @@ impl EpisodeStore {
             return;
         }
         let (each, mut extra) = (self.capacity / n, self.capacity % n);
-        for t in self.tables.iter_mut().filter(|t| t.seen) {
+        for (i, t) in self.tables.iter_mut().enumerate().filter(|(_, t)| t.seen) {
             t.quota = each + (extra > 0) as usize;
             extra = extra.saturating_sub(1);
-            t.shrink_to_quota();
+            for seq in t.shrink_to_quota() {
+                self.journal.push(StoreEvent::Evicted { seq, target: i as u32 });
+            }
         }
     }
 
@@ -262,8 +308,51 @@ impl EpisodeStore {
         let t = self.tables.get_mut(target as usize).ok_or(StoreError::TargetOutOfRange(target))?;
         if !t.seen {
             t.seen = true;
+            self.order.push(target);
+            self.journal.push(StoreEvent::TargetAdded(target));
             self.rebalance();
         }
+        Ok(())
+    }
+
+    /// Targets in the order they got a quota.
+    pub fn target_order(&self) -> Vec<u32> {
+        self.order.clone()
+    }
+
+    /// Events since the last call, in order (for the episode log).
+    pub fn take_journal(&mut self) -> Vec<StoreEvent> {
+        std::mem::take(&mut self.journal)
+    }
+
+    /// The message bytes of a stored episode.
+    pub fn episode_bytes(&self, target: u32, seq: u64) -> Option<&[u8]> {
+        self.tables.get(target as usize)?.get_seq(seq).map(|e| e.bytes.as_bytes())
+    }
+
+    /// Rebuilds the store from its log, record by record, in order. Records that no longer apply
+    /// (an eviction of an episode a rebalance already evicted) are no-ops.
+    pub fn restore(&mut self, records: &[crate::persist::LogRecord]) -> Result<(), String> {
+        use crate::persist::LogRecord;
+        for r in records {
+            match r {
+                LogRecord::Target(t) => self.add_target(*t).map_err(|e| e.to_string())?,
+                LogRecord::Episode { seq, key, bytes } => {
+                    let buf = AlignedBuf::from_bytes(bytes);
+                    let view = TrajView::parse(buf.as_bytes(), &opr_proto::traj::Expect::any()).map_err(|e| format!("logged episode {seq}: {e}"))?;
+                    let ep = StoredEpisode::from_view(&view, *seq);
+                    self.add_target(ep.target).map_err(|e| e.to_string())?;
+                    self.tables[ep.target as usize].insert(*key, ep);
+                    self.seq = self.seq.max(*seq);
+                }
+                LogRecord::Eviction { seq, target } => {
+                    if let Some(t) = self.tables.get_mut(*target as usize) {
+                        t.remove_seq(*seq);
+                    }
+                }
+            }
+        }
+        self.journal.clear();
         Ok(())
     }
 
@@ -282,8 +371,18 @@ impl EpisodeStore {
         self.seq += 1;
         let ep = StoredEpisode::from_view(view, self.seq);
         let table_idx = ep.target as usize;
+        let (seq, target) = (ep.seq, ep.target);
         match self.key(&ep) {
-            Some(key) => Ok(self.tables[table_idx].offer(key, ep)),
+            Some(key) => {
+                let (outcome, evicted) = self.tables[table_idx].offer(key, ep);
+                if let Some(old) = evicted {
+                    self.journal.push(StoreEvent::Evicted { seq: old, target });
+                }
+                if outcome != Offer::Refused {
+                    self.journal.push(StoreEvent::Stored { seq, key, target });
+                }
+                Ok(outcome)
+            }
             None => {
                 self.tables[table_idx].offered += 1;
                 Ok(Offer::Refused)
@@ -393,6 +492,52 @@ mod tests {
             first_kept += s.tables[0].iter_best_first().any(|e| e.episode_return == 0.0) as u32;
         }
         assert!((20..=60).contains(&first_kept), "{first_kept}");
+    }
+
+    #[test]
+    fn a_store_rebuilt_from_its_log_equals_the_original() {
+        use crate::persist::{recover, EpisodeLog};
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = EpisodeStore::new(Retention::Optimal, 5, 0);
+        let mut log = EpisodeLog::create(dir.path()).unwrap();
+        for i in 0..40 {
+            offer(&mut s, (i % 3) as u32, (i * 7 % 11) as f32, 3 + i % 4, i % 5 != 0);
+            for e in s.take_journal() {
+                let bytes = match e {
+                    StoreEvent::Stored { seq, target, .. } => s.episode_bytes(target, seq).map(|b| b.to_vec()),
+                    _ => None,
+                };
+                log.append(&e, bytes.as_deref()).unwrap();
+            }
+            if i % 7 == 0 {
+                log.commit().unwrap();
+            }
+        }
+        log.commit().unwrap();
+        // No finish(): the server was killed. Everything committed is recovered.
+        let (records, reports) = recover(dir.path()).unwrap();
+        assert_eq!(reports[0].torn_tail, None);
+        let mut r = EpisodeStore::new(Retention::Optimal, 5, 0);
+        r.restore(&records).unwrap();
+        for t in 0..3 {
+            let a: Vec<u64> = s.tables[t].iter_best_first().map(|e| e.seq).collect();
+            let b: Vec<u64> = r.tables[t].iter_best_first().map(|e| e.seq).collect();
+            assert_eq!(a, b, "target {t}");
+            assert_eq!(s.tables[t].quota, r.tables[t].quota);
+            assert_eq!(s.tables[t].bytes, r.tables[t].bytes);
+        }
+        // A torn tail: cut the file inside its last chunk. Everything before is recovered.
+        let seg = crate::persist::segments(dir.path())[0].clone();
+        let full = std::fs::read(&seg).unwrap();
+        for cut in [full.len() - 10, full.len() / 2] {
+            std::fs::write(&seg, &full[..cut]).unwrap();
+            let (partial, reports) = recover(dir.path()).unwrap();
+            assert!(reports[0].torn_tail.is_some(), "cut at {cut}: tear not detected");
+            assert!(partial[..] == records[..partial.len()], "cut at {cut}: not a prefix");
+            if cut == full.len() / 2 {
+                assert!(partial.len() < records.len());
+            }
+        }
     }
 
     #[test]

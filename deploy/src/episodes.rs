@@ -1,0 +1,82 @@
+//! `opr episodes RUN_DIR`: what a run's replay server stored, read from its MCAP episode log
+//! (works on a stopped or crashed run); `--export FILE.mcap` writes the live episodes compacted.
+
+use crate::config::RunConfig;
+use anyhow::{Context, Result};
+use clap::Args;
+use opr_replay::persist;
+use opr_replay::store::EpisodeStore;
+use serde_json::json;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Args)]
+pub struct EpisodesArgs {
+    /// The run folder (holds config.toml and episodes/).
+    run_dir: PathBuf,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
+    /// Also list every stored episode (seq, target, return, length, success).
+    #[arg(long)]
+    all: bool,
+    /// Write the stored episodes to this MCAP file.
+    #[arg(long, value_name = "FILE.mcap")]
+    export: Option<PathBuf>,
+}
+
+pub fn run(a: EpisodesArgs) -> Result<ExitCode> {
+    let cfg = RunConfig::load(Some(&a.run_dir.join("config.toml")), &[])?;
+    let dir = a.run_dir.join("episodes");
+    anyhow::ensure!(dir.is_dir(), "{} has no episode log (was replay.persist off?)", dir.display());
+    let (records, reports) = persist::recover(&dir)?;
+    let mut store = EpisodeStore::new(cfg.replay.retention, cfg.replay.capacity, cfg.run.seed);
+    store.restore(&records).map_err(anyhow::Error::msg).with_context(|| format!("rebuilding from {}", dir.display()))?;
+    let segments: Vec<_> = reports
+        .iter()
+        .map(|r| json!({"file": r.path.display().to_string(), "records": r.records, "episodes": r.episodes, "torn_tail": r.torn_tail}))
+        .collect();
+    let targets: Vec<_> = store
+        .tables
+        .iter()
+        .enumerate()
+        .filter(|(_, t)| t.seen)
+        .map(|(i, t)| json!({"target": i, "stored": t.len(), "quota": t.quota, "bytes": t.bytes, "mean_return": t.mean_return(), "mean_length": t.mean_length(), "success_share": t.success_share(), "evictions": t.evictions}))
+        .collect();
+    let mut out = json!({"run_dir": a.run_dir.display().to_string(), "retention": cfg.replay.retention.name(), "capacity": cfg.replay.capacity, "stored_total": store.len(), "segments": segments, "targets": targets});
+    if a.all {
+        let eps: Vec<_> = store
+            .tables
+            .iter()
+            .flat_map(|t| t.iter_best_first())
+            .map(|e| json!({"seq": e.seq, "target": e.target, "return": e.episode_return, "length": e.len, "success": e.success}))
+            .collect();
+        out["episodes"] = json!(eps);
+    }
+    if let Some(path) = &a.export {
+        let n = persist::export(&store, path)?;
+        out["exported"] = json!({"file": path.display().to_string(), "episodes": n});
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&out)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    println!("{}: {} episodes stored ({} retention, capacity {})", a.run_dir.display(), store.len(), cfg.replay.retention.name(), cfg.replay.capacity);
+    for s in &reports {
+        let torn = s.torn_tail.as_deref().map(|t| format!(", torn tail skipped: {t}")).unwrap_or_default();
+        println!("  {}: {} records, {} episodes{torn}", s.path.display(), s.records, s.episodes);
+    }
+    println!("{:>6} {:>8} {:>8} {:>11} {:>11} {:>8}", "target", "stored", "quota", "mean ret", "mean len", "success");
+    for (i, t) in store.tables.iter().enumerate().filter(|(_, t)| t.seen) {
+        println!("{i:>6} {:>8} {:>8} {:>11.2} {:>11.1} {:>7.0}%", t.len(), t.quota, t.mean_return(), t.mean_length(), 100.0 * t.success_share());
+    }
+    if let Some(eps) = out["episodes"].as_array() {
+        for e in eps {
+            println!("  {e}");
+        }
+    }
+    if let Some(x) = out.get("exported") {
+        println!("exported {} episodes to {}", x["episodes"], x["file"]);
+    }
+    Ok(ExitCode::SUCCESS)
+}

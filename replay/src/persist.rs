@@ -1,0 +1,242 @@
+//! The episode log: every change to the store, appended to MCAP files in the run folder, so a
+//! restarted server rebuilds exactly the tables it had.
+//!
+//! Files: `<run>/episodes/segment-NNNN.mcap`, one per server incarnation, read in order on resume.
+//! Channels (zstd chunks):
+//! * `/replay/targets` — JSON `{"target": t}` when a target gets a quota (quotas follow from the
+//!   order targets were added);
+//! * `/replay/episodes` — schema `opr.StoredEpisode`: 24 bytes `seq u64 | key u64 | key u64`
+//!   (native endian) then the episode exactly as it travelled (`opr_proto::traj`, layout version 1);
+//! * `/replay/evictions` — JSON `{"seq": s, "target": t}`.
+//!
+//! **Acknowledged** means: [`EpisodeLog::commit`] returned — the chunk holding the episode is closed
+//! and `fdatasync` completed. The server commits after every batch it drains (at most 256 episodes)
+//! and before it answers any request that could reveal the batch, and reports the count as
+//! `acknowledged_total`. A SIGKILL can only tear the chunk being written after the last commit;
+//! [`recover`] reads every complete record, detects the torn tail, skips and reports it.
+
+use crate::store::{RetentionKey, StoreEvent};
+use mcap::records::MessageHeader;
+use mcap::{Compression, WriteOptions};
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum PersistError {
+    #[error("{path}: {err}")]
+    Io { path: PathBuf, err: std::io::Error },
+    #[error("{path}: mcap: {err}")]
+    Mcap { path: PathBuf, err: mcap::McapError },
+}
+
+pub const SCHEMA_TEXT: &str = "opr.StoredEpisode: seq u64 | key.0 u64 | key.1 u64 | opr_proto::traj episode message (MsgHeader magic OPR1, layout version 1)";
+const RECORD_HEADER: usize = 24;
+
+/// One logged change.
+#[derive(Clone, Debug, PartialEq)]
+pub enum LogRecord {
+    Target(u32),
+    Episode { seq: u64, key: RetentionKey, bytes: Vec<u8> },
+    Eviction { seq: u64, target: u32 },
+}
+
+/// Appends store events to the current segment.
+pub struct EpisodeLog {
+    path: PathBuf,
+    writer: mcap::Writer<BufWriter<File>>,
+    sync: File,
+    ch_targets: u16,
+    ch_episodes: u16,
+    ch_evictions: u16,
+    sequence: u32,
+    uncommitted: usize,
+    pub committed_episodes: u64,
+}
+
+fn now_ns() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
+}
+
+/// Segment files of a run's episode folder, in order.
+pub fn segments(dir: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map(|d| d.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|e| e == "mcap") && p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("segment-"))).collect())
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+impl EpisodeLog {
+    /// Opens a new segment after the existing ones in `dir`.
+    pub fn create(dir: &Path) -> Result<Self, PersistError> {
+        std::fs::create_dir_all(dir).map_err(|err| PersistError::Io { path: dir.into(), err })?;
+        let n = segments(dir).len() + 1;
+        Self::create_file(&dir.join(format!("segment-{n:04}.mcap")))
+    }
+
+    /// Opens a new log file at `path` (which must not exist).
+    pub fn create_file(path: &Path) -> Result<Self, PersistError> {
+        let path = path.to_path_buf();
+        let io = |err| PersistError::Io { path: path.clone(), err };
+        let file = std::fs::OpenOptions::new().create_new(true).write(true).open(&path).map_err(io)?;
+        let sync = file.try_clone().map_err(io)?;
+        let mcap = |err| PersistError::Mcap { path: path.clone(), err };
+        let mut writer = WriteOptions::new()
+            .compression(Some(Compression::Zstd))
+            .compression_level(1)
+            .profile("opr")
+            .chunk_size(Some(4 << 20))
+            .create(BufWriter::with_capacity(1 << 20, file))
+            .map_err(mcap)?;
+        let json = writer.add_schema("opr.Json", "jsonschema", br#"{"type":"object"}"#).map_err(mcap)?;
+        let ep = writer.add_schema("opr.StoredEpisode", "opr-traj", SCHEMA_TEXT.as_bytes()).map_err(mcap)?;
+        let meta = BTreeMap::new();
+        let ch_targets = writer.add_channel(json, "/replay/targets", "json", &meta).map_err(mcap)?;
+        let ch_episodes = writer.add_channel(ep, "/replay/episodes", "opr-traj-v1", &meta).map_err(mcap)?;
+        let ch_evictions = writer.add_channel(json, "/replay/evictions", "json", &meta).map_err(mcap)?;
+        let mut log = Self { path, writer, sync, ch_targets, ch_episodes, ch_evictions, sequence: 0, uncommitted: 0, committed_episodes: 0 };
+        log.commit()?;
+        Ok(log)
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn write(&mut self, channel: u16, data: &[u8]) -> Result<(), PersistError> {
+        self.sequence = self.sequence.wrapping_add(1);
+        let t = now_ns();
+        let header = MessageHeader { channel_id: channel, sequence: self.sequence, log_time: t, publish_time: t };
+        self.writer.write_to_known_channel(&header, data).map_err(|err| PersistError::Mcap { path: self.path.clone(), err })
+    }
+
+    /// Appends one store event; `bytes_of(seq)` gives a stored episode's message bytes.
+    pub fn append(&mut self, event: &StoreEvent, bytes: Option<&[u8]>) -> Result<(), PersistError> {
+        match *event {
+            StoreEvent::TargetAdded(t) => self.write(self.ch_targets, format!("{{\"target\":{t}}}").as_bytes()),
+            StoreEvent::Evicted { seq, target } => self.write(self.ch_evictions, format!("{{\"seq\":{seq},\"target\":{target}}}").as_bytes()),
+            StoreEvent::Stored { seq, key, .. } => {
+                let bytes = bytes.expect("a stored episode has bytes");
+                let mut data = Vec::with_capacity(RECORD_HEADER + bytes.len());
+                data.extend_from_slice(&seq.to_ne_bytes());
+                data.extend_from_slice(&key.0.to_ne_bytes());
+                data.extend_from_slice(&key.1.to_ne_bytes());
+                data.extend_from_slice(bytes);
+                self.uncommitted += 1;
+                self.write(self.ch_episodes, &data)
+            }
+        }
+    }
+
+    /// Closes the current chunk and waits for the disk: everything appended so far is acknowledged.
+    pub fn commit(&mut self) -> Result<(), PersistError> {
+        self.writer.flush().map_err(|err| PersistError::Mcap { path: self.path.clone(), err })?;
+        self.sync.sync_data().map_err(|err| PersistError::Io { path: self.path.clone(), err })?;
+        self.committed_episodes += self.uncommitted as u64;
+        self.uncommitted = 0;
+        Ok(())
+    }
+
+    /// Writes the summary and footer (a clean stop). A killed server leaves a file without them,
+    /// which [`recover`] reads all the same.
+    pub fn finish(mut self) -> Result<(), PersistError> {
+        self.commit()?;
+        self.writer.finish().map_err(|err| PersistError::Mcap { path: self.path.clone(), err })?;
+        self.sync.sync_data().map_err(|err| PersistError::Io { path: self.path.clone(), err })
+    }
+}
+
+/// What recovery found in one segment.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct SegmentReport {
+    pub path: PathBuf,
+    pub records: usize,
+    pub episodes: usize,
+    /// The error at which reading stopped before the end (a torn tail), if any.
+    pub torn_tail: Option<String>,
+}
+
+/// Reads every complete record of every segment in `dir`, in order. A segment that ends in a torn
+/// write yields the records before the tear and reports it; nothing after it in that file is used.
+pub fn recover(dir: &Path) -> Result<(Vec<LogRecord>, Vec<SegmentReport>), PersistError> {
+    let mut records = Vec::new();
+    let mut reports = Vec::new();
+    for path in segments(dir) {
+        let buf = std::fs::read(&path).map_err(|err| PersistError::Io { path: path.clone(), err })?;
+        let mut report = SegmentReport { path: path.clone(), ..Default::default() };
+        read_segment(&buf, &mut records, &mut report);
+        if let Some(t) = &report.torn_tail {
+            tracing::warn!("{}: torn tail skipped after {} records: {t}", path.display(), report.records);
+        }
+        reports.push(report);
+    }
+    Ok((records, reports))
+}
+
+/// Parses one segment's bytes (never panics on any input; the fuzz target for recovery).
+pub fn read_segment(buf: &[u8], records: &mut Vec<LogRecord>, report: &mut SegmentReport) {
+    use mcap::read::Options;
+    let stream = match mcap::MessageStream::new_with_options(buf, Options::IgnoreEndMagic | Options::ValidateChunkCrcs) {
+        Ok(s) => s,
+        Err(e) => {
+            report.torn_tail = Some(format!("unreadable start: {e}"));
+            return;
+        }
+    };
+    for msg in stream {
+        let msg = match msg {
+            Ok(m) => m,
+            Err(e) => {
+                report.torn_tail = Some(e.to_string());
+                return;
+            }
+        };
+        let rec = match msg.channel.topic.as_ref() {
+            "/replay/episodes" if msg.data.len() >= RECORD_HEADER => {
+                let word = |i: usize| u64::from_ne_bytes(msg.data[i * 8..i * 8 + 8].try_into().expect("8 bytes"));
+                report.episodes += 1;
+                LogRecord::Episode { seq: word(0), key: (word(1), word(2)), bytes: msg.data[RECORD_HEADER..].to_vec() }
+            }
+            "/replay/targets" | "/replay/evictions" => {
+                let Ok(v) = serde_json::from_slice::<serde_json::Value>(&msg.data) else {
+                    report.torn_tail = Some("a JSON record does not parse".into());
+                    return;
+                };
+                match (v["target"].as_u64(), v["seq"].as_u64()) {
+                    (Some(t), Some(seq)) => LogRecord::Eviction { seq, target: t as u32 },
+                    (Some(t), None) => LogRecord::Target(t as u32),
+                    _ => {
+                        report.torn_tail = Some("a JSON record lacks its fields".into());
+                        return;
+                    }
+                }
+            }
+            other => {
+                report.torn_tail = Some(format!("unexpected record on {other:?}"));
+                return;
+            }
+        };
+        report.records += 1;
+        records.push(rec);
+    }
+}
+
+/// Writes the live contents of `store` as one compacted log file (targets in order, then every
+/// stored episode), readable by [`recover`] and any MCAP tool.
+pub fn export(store: &crate::store::EpisodeStore, path: &Path) -> Result<usize, PersistError> {
+    let mut log = EpisodeLog::create_file(path)?;
+    let mut n = 0;
+    for target in store.target_order() {
+        log.append(&StoreEvent::TargetAdded(target), None)?;
+    }
+    for (t, table) in store.tables.iter().enumerate() {
+        for (key, ep) in table.iter_keyed() {
+            log.append(&StoreEvent::Stored { seq: ep.seq, key, target: t as u32 }, Some(ep.bytes.as_bytes()))?;
+            n += 1;
+        }
+    }
+    log.finish()?;
+    Ok(n)
+}
