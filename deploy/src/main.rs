@@ -3,6 +3,7 @@
 mod bench;
 mod config;
 mod episodes;
+mod fuzz;
 mod launcher;
 mod render;
 mod stats;
@@ -130,6 +131,8 @@ enum Cmd {
     },
     /// Benchmarks: transport, learner, e2e, replay, worlds.
     Bench(bench::BenchArgs),
+    /// Feed every decoder (and MCAP recovery) mutated messages; fails if any panics.
+    Fuzz(fuzz::FuzzArgs),
     /// Draw an objnav scene and an episode's path top-down to PNG, with the camera's rays.
     Render(render::RenderArgs),
     #[command(hide = true)]
@@ -271,6 +274,7 @@ fn run() -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Episodes(args) => episodes::run(args),
+        Cmd::Fuzz(args) => fuzz::run(args),
         Cmd::Bench(args) => bench::run(args),
         Cmd::Render(args) => {
             render::run(args)?;

@@ -72,6 +72,11 @@ pub fn parse_reply<'a>(bytes: &'a [u8], expect: &Expect) -> Result<(SampleReplyH
         return Err(Reject::new(RejectReason::Truncated, "shorter than the reply header"));
     }
     let h: SampleReplyHeader = bytemuck::pod_read_unaligned(&bytes[MsgHeader::SIZE..REPLY_START]);
+    // The count is untrusted: each episode needs at least a trajectory header.
+    let most = (bytes.len() - REPLY_START) / crate::traj::TrajShape::HEADER_END;
+    if h.count as usize > most {
+        return Err(Reject::new(RejectReason::BadLength, format!("{} episodes cannot fit in {} bytes", h.count, bytes.len())));
+    }
     let mut at = REPLY_START;
     let mut out = Vec::with_capacity(h.count as usize);
     for _ in 0..h.count {

@@ -176,51 +176,94 @@ pub fn recover(dir: &Path) -> Result<(Vec<LogRecord>, Vec<SegmentReport>), Persi
 }
 
 /// Parses one segment's bytes (never panics on any input; the fuzz target for recovery).
+///
+/// The record framing (opcode u8, length u64, body) is walked here, every length checked against
+/// the bytes that are there, chunks decompressed here into at most their declared (and bounded)
+/// size; mcap's `parse_record` reads each record's fields. So a corrupt length can neither run past
+/// the buffer nor make anything allocate more than the file could hold.
 pub fn read_segment(buf: &[u8], records: &mut Vec<LogRecord>, report: &mut SegmentReport) {
-    use mcap::read::Options;
-    let stream = match mcap::MessageStream::new_with_options(buf, Options::IgnoreEndMagic | Options::ValidateChunkCrcs) {
-        Ok(s) => s,
-        Err(e) => {
-            report.torn_tail = Some(format!("unreadable start: {e}"));
-            return;
-        }
-    };
-    for msg in stream {
-        let msg = match msg {
-            Ok(m) => m,
-            Err(e) => {
-                report.torn_tail = Some(e.to_string());
-                return;
-            }
-        };
-        let rec = match msg.channel.topic.as_ref() {
-            "/replay/episodes" if msg.data.len() >= RECORD_HEADER => {
-                let word = |i: usize| u64::from_ne_bytes(msg.data[i * 8..i * 8 + 8].try_into().expect("8 bytes"));
-                report.episodes += 1;
-                LogRecord::Episode { seq: word(0), key: (word(1), word(2)), bytes: msg.data[RECORD_HEADER..].to_vec() }
-            }
-            "/replay/targets" | "/replay/evictions" => {
-                let Ok(v) = serde_json::from_slice::<serde_json::Value>(&msg.data) else {
-                    report.torn_tail = Some("a JSON record does not parse".into());
-                    return;
-                };
-                match (v["target"].as_u64(), v["seq"].as_u64()) {
-                    (Some(t), Some(seq)) => LogRecord::Eviction { seq, target: t as u32 },
-                    (Some(t), None) => LogRecord::Target(t as u32),
-                    _ => {
-                        report.torn_tail = Some("a JSON record lacks its fields".into());
-                        return;
-                    }
-                }
-            }
-            other => {
-                report.torn_tail = Some(format!("unexpected record on {other:?}"));
-                return;
-            }
-        };
-        report.records += 1;
-        records.push(rec);
+    const MAGIC: &[u8] = b"\x89MCAP0\r\n";
+    if buf.len() < MAGIC.len() || &buf[..MAGIC.len()] != MAGIC {
+        report.torn_tail = Some("no MCAP magic at the start".into());
+        return;
     }
+    let mut topics = std::collections::HashMap::new();
+    if let Err(e) = walk(&buf[MAGIC.len()..], true, &mut topics, records, report) {
+        report.torn_tail = Some(e);
+    }
+}
+
+/// Walks records in `buf`; `top` is the file level (where chunks and the end magic may appear).
+fn walk(buf: &[u8], top: bool, topics: &mut std::collections::HashMap<u16, String>, records: &mut Vec<LogRecord>, report: &mut SegmentReport) -> Result<(), String> {
+    use mcap::records::Record;
+    const END_MAGIC: &[u8] = b"\x89MCAP0\r\n";
+    let mut at = 0;
+    while at < buf.len() {
+        if top && &buf[at..] == END_MAGIC {
+            return Ok(());
+        }
+        let header = buf.get(at..at + 9).ok_or_else(|| format!("torn record header at byte {at}"))?;
+        let op = header[0];
+        let len = u64::from_le_bytes(header[1..9].try_into().expect("8 bytes"));
+        let body_at = at + 9;
+        if len > (buf.len() - body_at) as u64 {
+            return Err(format!("record at byte {at} runs past the end ({len} bytes)"));
+        }
+        let body = &buf[body_at..body_at + len as usize];
+        at = body_at + len as usize;
+        match mcap::parse_record(op, body).map_err(|e| format!("record at byte {}: {e}", body_at - 9))? {
+            Record::Channel(c) => {
+                topics.insert(c.id, c.topic);
+            }
+            Record::Message { header, data } => take_message(topics, header.channel_id, &data, records, report)?,
+            Record::Chunk { header, data } if top => {
+                if header.uncompressed_size > MAX_CHUNK {
+                    return Err(format!("implausible chunk of {} bytes", header.uncompressed_size));
+                }
+                let plain = match header.compression.as_str() {
+                    "" => data.into_owned(),
+                    "zstd" => zstd::bulk::decompress(&data, header.uncompressed_size as usize).map_err(|e| format!("chunk does not decompress: {e}"))?,
+                    other => return Err(format!("chunk compression {other:?} is not ours")),
+                };
+                if plain.len() as u64 != header.uncompressed_size {
+                    return Err("chunk size differs from its header".into());
+                }
+                if header.uncompressed_crc != 0 && crc32fast::hash(&plain) != header.uncompressed_crc {
+                    return Err("chunk CRC mismatch".into());
+                }
+                walk(&plain, false, topics, records, report)?;
+            }
+            Record::DataEnd(_) if top => return Ok(()),
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
+/// The largest chunk recovery decompresses: ours are 4 MiB; a header claiming more is corrupt.
+const MAX_CHUNK: u64 = 256 << 20;
+
+fn take_message(topics: &std::collections::HashMap<u16, String>, channel: u16, data: &[u8], records: &mut Vec<LogRecord>, report: &mut SegmentReport) -> Result<(), String> {
+    let topic = topics.get(&channel).ok_or_else(|| format!("message on unknown channel {channel}"))?;
+    let rec = match topic.as_str() {
+        "/replay/episodes" if data.len() >= RECORD_HEADER => {
+            let word = |i: usize| u64::from_ne_bytes(data[i * 8..i * 8 + 8].try_into().expect("8 bytes"));
+            report.episodes += 1;
+            LogRecord::Episode { seq: word(0), key: (word(1), word(2)), bytes: data[RECORD_HEADER..].to_vec() }
+        }
+        "/replay/targets" | "/replay/evictions" => {
+            let v = serde_json::from_slice::<serde_json::Value>(data).map_err(|_| "a JSON record does not parse".to_string())?;
+            match (v["target"].as_u64(), v["seq"].as_u64()) {
+                (Some(t), Some(seq)) if t <= u32::MAX as u64 => LogRecord::Eviction { seq, target: t as u32 },
+                (Some(t), None) if t <= u32::MAX as u64 => LogRecord::Target(t as u32),
+                _ => return Err("a JSON record lacks its fields".into()),
+            }
+        }
+        other => return Err(format!("unexpected record on {other:?}")),
+    };
+    report.records += 1;
+    records.push(rec);
+    Ok(())
 }
 
 /// Writes the live contents of `store` as one compacted log file (targets in order, then every
