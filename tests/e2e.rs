@@ -238,3 +238,197 @@ fn bench_worlds_prints_steps_per_core_for_every_world() {
         assert!(v[format!("{w}_steps_per_s_per_core")].as_f64().unwrap() > 1000.0, "{v}");
     }
 }
+
+fn replay_stats(run_id: &str) -> Option<Value> {
+    let out = opr().args(["stats", "--json", "--run-id", run_id, "--timeout-s", "0.5"]).output().ok()?;
+    out.status.success().then(|| serde_json::from_slice(&out.stdout).unwrap())
+}
+
+fn start_replay(runs_dir: &Path, run_id: &str, resume: bool) -> Child {
+    let mut c = opr();
+    c.args(["replay", "deploy/cartpole.toml", "--run-id", run_id, "--set", "replay.capacity=300", "--set"]).arg(format!("run.runs_dir={:?}", runs_dir.display().to_string()));
+    if resume {
+        c.arg("--resume");
+    }
+    c.stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap()
+}
+
+fn insert_for(run_id: &str, seconds: &str) -> Child {
+    opr().args(["bench-peer", "--mode", "insert", "--run-id", run_id, "--seconds", seconds]).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap()
+}
+
+/// What a client can see of the tables, for before/after comparisons.
+fn tables(v: &Value) -> Vec<(u64, u64, u64, String, String)> {
+    v["targets"].as_array().unwrap().iter().map(|t| (t["stored"].as_u64().unwrap(), t["quota"].as_u64().unwrap(), t["bytes"].as_u64().unwrap(), format!("{:.4}", t["mean_return"]), format!("{:.4}", t["mean_length"]))).collect()
+}
+
+fn episodes_json(run_dir: &Path) -> Value {
+    let out = opr().arg("episodes").arg(run_dir).args(["--json", "--all"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn a_killed_replay_server_resumes_with_nothing_acknowledged_lost() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let (runs, id) = (tmp.path(), "replaykill");
+    let run_dir = runs.join(id);
+    std::fs::create_dir_all(&run_dir).unwrap();
+    std::fs::copy(concat!(env!("CARGO_MANIFEST_DIR"), "/cartpole.toml"), run_dir.join("config.toml")).unwrap();
+    let mut server = start_replay(runs, id, false);
+    wait_until("the replay server", Duration::from_secs(20), || replay_stats(id).is_some());
+
+    // 1. Insert, let everything be acknowledged, kill, resume: the same tables and episodes.
+    insert_for(id, "1.0").wait().unwrap();
+    let mut before = Value::Null;
+    wait_until("every insert to be acknowledged", Duration::from_secs(10), || {
+        before = replay_stats(id).unwrap();
+        before["acknowledged_total"].as_u64() >= Some(before["stored_total"].as_u64().unwrap()) && before["inserts_total"].as_u64().unwrap() > 300
+    });
+    let eps_before = episodes_json(&run_dir);
+    unsafe { libc::kill(server.id() as i32, libc::SIGKILL) };
+    server.wait().unwrap();
+    let mut server = start_replay(runs, id, true);
+    wait_until("the resumed replay server", Duration::from_secs(20), || replay_stats(id).is_some());
+    let after = replay_stats(id).unwrap();
+    assert_eq!(tables(&before), tables(&after), "tables differ after resume");
+    assert_eq!(after["stored_total"], before["stored_total"]);
+    let eps_after = episodes_json(&run_dir);
+    assert_eq!(eps_before["episodes"], eps_after["episodes"], "stored episodes differ after resume");
+
+    // 2. Kill it while an actor-like process inserts: every acknowledged episode is in the log.
+    let mut inserter = insert_for(id, "3.0");
+    std::thread::sleep(Duration::from_millis(1200));
+    let acked = replay_stats(id).unwrap()["acknowledged_total"].as_u64().unwrap();
+    unsafe { libc::kill(server.id() as i32, libc::SIGKILL) };
+    server.wait().unwrap();
+    let _ = inserter.kill();
+    let _ = inserter.wait();
+    let log = episodes_json(&run_dir);
+    let seg2 = &log["segments"][1];
+    assert!(seg2["episodes"].as_u64().unwrap() >= acked, "acknowledged {acked}, the log holds {seg2}");
+    assert!(acked > 0);
+    // The log reads, torn tail or not, and the server resumes from it.
+    let mut server = start_replay(runs, id, true);
+    wait_until("the replay server after the second kill", Duration::from_secs(20), || replay_stats(id).is_some());
+    assert_eq!(replay_stats(id).unwrap()["stored_total"].as_u64().unwrap(), log["stored_total"].as_u64().unwrap());
+    unsafe { libc::kill(server.id() as i32, libc::SIGTERM) };
+    server.wait().unwrap();
+    // The files open with any MCAP reader: check the framing of every segment.
+    for s in log["segments"].as_array().unwrap() {
+        let bytes = std::fs::read(s["file"].as_str().unwrap()).unwrap();
+        assert_eq!(&bytes[..8], b"\x89MCAP0\r\n");
+    }
+    opr_proto::bus::remove_run_files(id);
+}
+
+fn learner_log_line(run_dir: &Path) -> Option<String> {
+    std::fs::read_to_string(run_dir.join("logs/learner.log")).ok()?.lines().find(|l| l.contains("resumed from")).map(str::to_string)
+}
+
+#[test]
+fn a_killed_learner_resumes_from_its_checkpoint() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let run_dir = tmp.path().join("learnerkill");
+    let child = opr()
+        .args(up_args(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=1500000", "--set", "learner.checkpoint_every=50"]))
+        .env("OPR_LOG", "info")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let ckpt = run_dir.join("checkpoint.json");
+    wait_until("a checkpoint past 100 updates", Duration::from_secs(30), || {
+        std::fs::read_to_string(&ckpt).ok().and_then(|t| serde_json::from_str::<Value>(&t).ok()).is_some_and(|v| v["updates"].as_u64().unwrap_or(0) >= 100)
+    });
+    let victim = pids_with(&run_dir, " learner ")[0];
+    unsafe { libc::kill(victim, libc::SIGKILL) };
+    // Read the last checkpoint before the supervisor's restart (≥ 100 ms back-off) can write one.
+    let meta: Value = serde_json::from_str(&std::fs::read_to_string(&ckpt).unwrap()).unwrap();
+    let net = opr_learner::net::NetConfig { obs_len: 4, num_actions: 2, num_targets: 1, hidden: 64 };
+    let model = opr_learner::net::Model::new(net, 99).unwrap();
+    let mut adam = opr_learner::a2c::Adam::new(&model, 1e-3).unwrap();
+    opr_learner::checkpoint::load(&run_dir, &model, &mut adam).unwrap().expect("a checkpoint");
+    let l1: f64 = model.flat_params().unwrap().iter().map(|w| w.abs() as f64).sum();
+    wait_until("the learner to resume", Duration::from_secs(30), || learner_log_line(&run_dir).is_some());
+    let line = learner_log_line(&run_dir).unwrap();
+    let want = format!("version {}, {} env steps, {} updates, weights L1 {l1:.6}", meta["policy_version"], meta["env_steps"], meta["updates"]);
+    assert!(line.contains(&want), "resumed with other state:\n{line}\nexpected: {want}");
+    let out = finish(child);
+    let s = summary_of(&out);
+    assert!(s["restarts"].as_u64().unwrap() >= 1, "{s}");
+    assert!(s["updates"].as_u64().unwrap() > meta["updates"].as_u64().unwrap());
+    assert!(s["env_steps"].as_u64().unwrap() >= 1_500_000);
+    // metrics.csv continues: env_steps never goes back below the checkpoint's after the restart.
+    let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap();
+    let steps: Vec<u64> = csv.lines().skip(1).map(|l| l.split(',').nth(1).unwrap().parse().unwrap()).collect();
+    let ck = meta["env_steps"].as_u64().unwrap();
+    let first_after = steps.iter().position(|&x| x >= ck).unwrap();
+    assert!(steps[first_after..].iter().all(|&x| x >= ck), "metrics went back below the checkpoint: {steps:?}");
+}
+
+/// Inodes of the IP sockets on this host (TCP and UDP, v4 and v6).
+fn ip_socket_inodes() -> std::collections::HashSet<String> {
+    let mut out = std::collections::HashSet::new();
+    for f in ["/proc/net/tcp", "/proc/net/tcp6", "/proc/net/udp", "/proc/net/udp6"] {
+        for line in std::fs::read_to_string(f).unwrap_or_default().lines().skip(1) {
+            if let Some(inode) = line.split_whitespace().nth(9) {
+                out.insert(inode.to_string());
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn actors_killed_again_and_again_the_run_still_solves_and_opens_no_port() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let run_dir = tmp.path().join("manykills");
+    let child = opr().args(up_args(&run_dir, &[])).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    wait_until("both actors", Duration::from_secs(20), || pids_with(&run_dir, "--index 1").len() == 1 && pids_with(&run_dir, "--index 0").len() == 1);
+    // No process of the run holds an IP socket; shared memory is the owner's only.
+    let ip = ip_socket_inodes();
+    for pid in pids_with(&run_dir, "") {
+        for fd in std::fs::read_dir(format!("/proc/{pid}/fd")).into_iter().flatten().flatten() {
+            let target = std::fs::read_link(fd.path()).map(|p| p.display().to_string()).unwrap_or_default();
+            if let Some(inode) = target.strip_prefix("socket:[").and_then(|s| s.strip_suffix(']')) {
+                assert!(!ip.contains(inode), "process {pid} holds an IP socket");
+            }
+        }
+    }
+    let prefix = opr_proto::bus::run_prefix("manykills");
+    for e in std::fs::read_dir("/dev/shm").unwrap().flatten() {
+        if e.file_name().to_string_lossy().starts_with(&prefix) {
+            use std::os::unix::fs::PermissionsExt;
+            let mode = e.metadata().unwrap().permissions().mode() & 0o777;
+            assert_eq!(mode & 0o077, 0, "{:?} is mode {mode:o}", e.file_name());
+        }
+    }
+    let mut kills = 0;
+    for k in 0..6 {
+        let victims = pids_with(&run_dir, &format!("--index {}", k % 2));
+        if let Some(&v) = victims.first() {
+            unsafe { libc::kill(v, libc::SIGKILL) };
+            kills += 1;
+        }
+        std::thread::sleep(Duration::from_millis(400));
+    }
+    let out = finish(child);
+    let s = summary_of(&out);
+    assert_eq!(s["solved"], true, "{s}");
+    assert!(s["restarts"].as_u64().unwrap() >= kills.min(1), "{s}");
+}
+
+#[test]
+fn fuzzing_every_decoder_finds_no_panic() {
+    let out = opr().args(["fuzz", "--inputs", "20000", "--json"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    for d in ["traj_chunk", "traj_episode", "params", "sample_reply", "control", "sample_request", "stats_request", "mcap_recovery"] {
+        assert_eq!(v[d]["panics"], 0, "{d}: {v}");
+        assert!(v[d]["rejected"].as_u64().unwrap() > 0, "{d}: mutations were all accepted: {v}");
+    }
+}

@@ -87,6 +87,7 @@ pub fn to_json(run_id: &str, r: &StatsReply, procs: &[ProcessStatus]) -> Value {
         "stored_total": r.stored_total,
         "bytes_total": r.bytes_total,
         "inserts_total": r.inserts_total,
+        "acknowledged_total": r.acknowledged_total,
         "samples_total": r.samples_total,
         "sampled_steps_total": r.sampled_steps_total,
         "insert_rate": r.insert_rate,

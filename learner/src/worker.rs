@@ -124,7 +124,8 @@ pub fn run(plan: &LearnerPlan, stop: &AtomicBool) -> Result<Summary, LearnerErro
     if plan.resume {
         match crate::checkpoint::load(&plan.run_dir, &model, &mut a2c.opt)? {
             Some(m) => {
-                tracing::info!("resumed from {}: version {}, {} env steps, {} updates", m.tensors, m.policy_version, m.env_steps, m.updates);
+                let weights_l1: f64 = model.flat_params()?.iter().map(|w| w.abs() as f64).sum();
+                tracing::info!("resumed from {}: version {}, {} env steps, {} updates, weights L1 {weights_l1:.6}", m.tensors, m.policy_version, m.env_steps, m.updates);
                 (version, env_steps, updates, episodes_before, wall_before) = (m.policy_version, m.env_steps, m.updates, m.episodes, m.wall_s);
             }
             None => tracing::warn!("--resume: no checkpoint in {}; starting fresh", plan.run_dir.display()),

@@ -91,6 +91,7 @@ impl Bus {
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Ipc>()
             .map_err(ice("node create"))?;
+        restrict_run_files(run_id);
         Ok(Self { node, config })
     }
 
@@ -288,6 +289,25 @@ impl Bus {
 /// Waits on a listener for up to `timeout`, taking every pending event. Returns whether any arrived.
 pub fn wait_for(listener: &Listener<Ipc>, timeout: Duration) -> bool {
     listener.timed_wait(|_| {}, timeout).is_ok_and(|n| n > 0)
+}
+
+/// Makes every shared-memory file of the run readable and writable by its owner only. iceoryx2
+/// creates its data segments so already; its global management segment it creates world-writable.
+pub fn restrict_run_files(run_id: &str) {
+    use std::os::unix::fs::PermissionsExt;
+    let prefix = run_prefix(run_id);
+    let Ok(entries) = std::fs::read_dir("/dev/shm") else { return };
+    for e in entries.flatten() {
+        if !e.file_name().to_string_lossy().starts_with(&prefix) {
+            continue;
+        }
+        if let Ok(meta) = e.metadata() {
+            let mode = meta.permissions().mode();
+            if mode & 0o077 != 0 {
+                let _ = std::fs::set_permissions(e.path(), std::fs::Permissions::from_mode(mode & 0o700));
+            }
+        }
+    }
 }
 
 /// Deletes every file a run left in shared memory and in iceoryx2's directory. Call only when no
