@@ -432,3 +432,21 @@ fn fuzzing_every_decoder_finds_no_panic() {
         assert!(v[d]["rejected"].as_u64().unwrap() > 0, "{d}: mutations were all accepted: {v}");
     }
 }
+
+#[test]
+fn up_resume_continues_a_stopped_run() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let run_dir = tmp.path().join("resumed");
+    let first = summary_of(&opr().args(up_args(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=300000", "--set", "replay.capacity=100"])).output().unwrap());
+    let stored_before = episodes_json(&run_dir)["stored_total"].as_u64().unwrap();
+    let out = opr().env("OPR_LOG", "info").args(["up", "--quiet", "--resume"]).arg(&run_dir).args(["--set", "learner.max_env_steps=600000"]).output().unwrap();
+    let second = summary_of(&out);
+    assert_eq!(second["run_id"], first["run_id"]);
+    assert!(second["updates"].as_u64().unwrap() > first["updates"].as_u64().unwrap());
+    assert!(second["env_steps"].as_u64().unwrap() >= 600_000, "{second}");
+    let log = std::fs::read_to_string(run_dir.join("logs/learner.log")).unwrap();
+    assert!(log.contains(&format!("{} env steps, {} updates", first["env_steps"], first["updates"])), "{log}");
+    let replay_log = std::fs::read_to_string(run_dir.join("logs/replay.log")).unwrap();
+    assert!(replay_log.contains(&format!("resumed {stored_before} stored episodes")), "{replay_log}");
+}

@@ -270,8 +270,10 @@ fn bench_e2e() -> Result<Value> {
 
 fn bench_replay(seconds: f64) -> Result<Value> {
     let run_id = format!("bench-replay-{}", std::process::id());
+    let runs_dir = std::env::temp_dir().join(&run_id);
     let mut server = Command::new(std::env::current_exe()?)
-        .args(["replay", "--run-id", &run_id, "--set", "replay.capacity=20000", "--set", "run.world=\"cartpole\""])
+        .args(["replay", "--run-id", &run_id, "--set", "replay.capacity=20000", "--set", "run.world=\"cartpole\"", "--set"])
+        .arg(format!("run.runs_dir={:?}", runs_dir.display().to_string()))
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::null())
@@ -294,12 +296,14 @@ fn bench_replay(seconds: f64) -> Result<Value> {
             "episodes_sampled_per_s": d("samples_total") / dt,
             "episode_bytes": TrajShape { agents: 1, steps: 50, obs_len: OBJNAV_OBS, obs_dtype: ObsDtype::U8, num_actions: OBJNAV_ACTIONS }.total_len(),
             "stored": after["stored_total"],
+            "acknowledged": after["acknowledged_total"],
             "rejected_total": after["rejected_total"],
         }))
     })();
     unsafe { libc::kill(server.id() as i32, libc::SIGTERM) };
     let _ = server.wait();
     remove_run_files(&run_id);
+    let _ = std::fs::remove_dir_all(&runs_dir);
     result
 }
 
