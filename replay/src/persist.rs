@@ -10,9 +10,9 @@
 //! * `/replay/evictions` — JSON `{"seq": s, "target": t}`.
 //!
 //! **Acknowledged** means: [`EpisodeLog::commit`] returned — the chunk holding the episode is closed
-//! and `fdatasync` completed. The server commits after every batch it drains (at most 256 episodes)
-//! and before it answers any request that could reveal the batch, and reports the count as
-//! `acknowledged_total`. A SIGKILL can only tear the chunk being written after the last commit;
+//! and `fdatasync` completed. The server hands every batch it drains (at most 256 episodes) to its
+//! log thread, which commits it and only then counts it in `acknowledged_total`. (A sample reply may
+//! show an episode a few milliseconds before it is acknowledged.) A SIGKILL can only tear the chunk being written after the last commit;
 //! [`recover`] reads every complete record, detects the torn tail, skips and reports it.
 
 use crate::store::{RetentionKey, StoreEvent};

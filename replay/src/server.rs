@@ -59,8 +59,73 @@ pub enum ReplayError {
     Resume(String),
 }
 
+/// The episode log on its own thread: the server hands it each batch of store events (with the
+/// stored episodes' bytes) and goes on serving; the thread appends, commits (fsync) and then counts
+/// the batch's episodes as acknowledged. A full queue (4 batches) makes the server wait for the disk.
+struct LogWriter {
+    tx: Option<std::sync::mpsc::SyncSender<Vec<(StoreEvent, Option<Vec<u8>>)>>>,
+    thread: Option<std::thread::JoinHandle<Result<(), crate::persist::PersistError>>>,
+    acknowledged: std::sync::Arc<std::sync::atomic::AtomicU64>,
+}
+
+impl LogWriter {
+    fn start(mut log: EpisodeLog) -> Self {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<(StoreEvent, Option<Vec<u8>>)>>(4);
+        let acknowledged = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let ack = acknowledged.clone();
+        let thread = std::thread::Builder::new()
+            .name("episode-log".into())
+            .spawn(move || {
+                for batch in rx {
+                    for (event, bytes) in &batch {
+                        log.append(event, bytes.as_deref())?;
+                    }
+                    log.commit()?;
+                    ack.store(log.committed_episodes, Ordering::Release);
+                }
+                log.finish()
+            })
+            .expect("spawn the episode-log thread");
+        Self { tx: Some(tx), thread: Some(thread), acknowledged }
+    }
+
+    /// Queues the store's new events. Fails when the log thread stopped on an error.
+    fn submit(&mut self, store: &mut EpisodeStore) -> Result<(), ReplayError> {
+        let events = store.take_journal();
+        if events.is_empty() {
+            return Ok(());
+        }
+        let batch: Vec<(StoreEvent, Option<Vec<u8>>)> = events
+            .into_iter()
+            .filter_map(|e| match e {
+                // An episode stored and evicted within one batch has no bytes left: log the eviction only.
+                StoreEvent::Stored { seq, target, .. } => store.episode_bytes(target, seq).map(|b| (e, Some(b.to_vec()))),
+                _ => Some((e, None)),
+            })
+            .collect();
+        if self.tx.as_ref().is_some_and(|tx| tx.send(batch).is_ok()) {
+            return Ok(());
+        }
+        self.finish().and(Err(ReplayError::Resume("the episode log thread stopped".into())))
+    }
+
+    fn acknowledged(&self) -> u64 {
+        self.acknowledged.load(Ordering::Acquire)
+    }
+
+    /// Commits what is queued, writes the footer, and returns the thread's error if it had one.
+    fn finish(&mut self) -> Result<(), ReplayError> {
+        self.tx.take();
+        match self.thread.take().map(|t| t.join()) {
+            Some(Ok(r)) => r.map_err(ReplayError::from),
+            Some(Err(_)) => Err(ReplayError::Resume("the episode log thread panicked".into())),
+            None => Ok(()),
+        }
+    }
+}
+
 /// Opens the episode log: rebuilds `store` from it when resuming, refuses to mix runs otherwise.
-fn open_log(plan: &ReplayPlan, store: &mut EpisodeStore) -> Result<Option<EpisodeLog>, ReplayError> {
+fn open_log(plan: &ReplayPlan, store: &mut EpisodeStore) -> Result<Option<LogWriter>, ReplayError> {
     if !plan.config.persist {
         return Ok(None);
     }
@@ -81,29 +146,7 @@ fn open_log(plan: &ReplayPlan, store: &mut EpisodeStore) -> Result<Option<Episod
             plan.episodes_dir.display()
         )));
     }
-    Ok(Some(EpisodeLog::create(&plan.episodes_dir)?))
-}
-
-/// Writes the store's new events to the log and commits them (they are then acknowledged).
-fn log_and_commit(log: &mut Option<EpisodeLog>, store: &mut EpisodeStore) -> Result<(), ReplayError> {
-    let events = store.take_journal();
-    let Some(log) = log.as_mut() else { return Ok(()) };
-    if events.is_empty() {
-        return Ok(());
-    }
-    for e in &events {
-        let bytes = match *e {
-            StoreEvent::Stored { seq, target, .. } => store.episode_bytes(target, seq),
-            _ => None,
-        };
-        // An episode stored and evicted within one batch has no bytes left: log the eviction only.
-        if matches!(e, StoreEvent::Stored { .. }) && bytes.is_none() {
-            continue;
-        }
-        log.append(e, bytes)?;
-    }
-    log.commit()?;
-    Ok(())
+    Ok(Some(LogWriter::start(EpisodeLog::create(&plan.episodes_dir)?)))
 }
 
 /// Counters and rates for stats.
@@ -232,9 +275,10 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
             }
         }
         let mut answered = false;
-        // Commit before answering: nothing a reply shows can be lost to a crash.
-        log_and_commit(&mut log, &mut store)?;
-        let acknowledged = log.as_ref().map(|l| l.committed_episodes).unwrap_or(0);
+        if let Some(log) = log.as_mut() {
+            log.submit(&mut store)?;
+        }
+        let acknowledged = log.as_ref().map(LogWriter::acknowledged).unwrap_or(0);
         while let Ok(Some(request)) = sample_server.receive() {
             busy = true;
             answered = true;
@@ -316,8 +360,8 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
             }
         }
     }
-    log_and_commit(&mut log, &mut store)?;
-    if let Some(log) = log {
+    if let Some(mut log) = log {
+        log.submit(&mut store)?;
         log.finish()?;
     }
     Ok(())
