@@ -68,6 +68,20 @@ impl Default for PointGoalParams {
     }
 }
 
+impl PointGoalParams {
+    /// The collision lattice's points relative to the agent: `lattice_points` per ring, ring by ring.
+    pub fn lattice_offsets(&self) -> Vec<Vector2<f32>> {
+        let n = self.lattice_points;
+        self.lattice_radii
+            .iter()
+            .flat_map(|&r| (0..n).map(move |k| {
+                let a = k as f32 * std::f32::consts::TAU / n as f32;
+                Vector2::new(r * a.cos(), r * a.sin())
+            }))
+            .collect()
+    }
+}
+
 /// Accelerations of the 4 actions.
 pub const ACTIONS: [[f32; 2]; 4] = [[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]];
 
@@ -106,14 +120,7 @@ pub struct PointGoal {
 
 impl PointGoal {
     pub fn new(params: PointGoalParams) -> Self {
-        let lattice = params
-            .lattice_radii
-            .iter()
-            .flat_map(|&r| (0..params.lattice_points).map(move |k| {
-                let a = k as f32 * std::f32::consts::TAU / params.lattice_points as f32;
-                Vector2::new(r * a.cos(), r * a.sin())
-            }))
-            .collect();
+        let lattice = params.lattice_offsets();
         let mut w = Self {
             params,
             world: PhysicsWorld::new(),

@@ -78,14 +78,7 @@ fn controller(obs: &[f32], lattice: &[Vector2<f32>]) -> u8 {
 #[test]
 fn a_hand_written_controller_reaches_the_goal_in_most_maps() {
     let p = PointGoalParams::default();
-    let lattice: Vec<Vector2<f32>> = p
-        .lattice_radii
-        .iter()
-        .flat_map(|&r| (0..p.lattice_points).map(move |k| {
-            let a = k as f32 * std::f32::consts::TAU / p.lattice_points as f32;
-            Vector2::new(r * a.cos(), r * a.sin())
-        }))
-        .collect();
+    let lattice = p.lattice_offsets();
     let mut w = PointGoal::new(p);
     let (mut reached, mut crashed, n) = (0u64, 0u64, 200u64);
     let mut obs = vec![0u8; w.spec().obs_bytes()];
