@@ -6,6 +6,7 @@
 //! and metrics, and decides when the run is done.
 
 pub mod a2c;
+pub mod acer;
 pub mod checkpoint;
 pub mod metrics;
 pub mod net;

@@ -1,0 +1,240 @@
+//! Off-policy ACER on stored episodes, with CLEAR's cloning terms (DESIGN.md §3) — the replay half
+//! of Optimal Policy Replay. The targets are computed on the CPU from detached values; the losses
+//! are candle tensors.
+//!
+//! Walking an episode backwards, with ρ(a) = π(a|x)/μ(a|x):
+//! `Q_ret ← r + γ·Q_ret` is the target of step t, then `Q_ret ← min(1, ρ(a_t))·(Q_ret − Q(x_t,a_t)) + V(x_t)`;
+//! Q_ret starts at 0 after a terminal Done and at V(x_T) after a time-out.
+//! Policy: `min(c, ρ(a_t))·(Q_ret − V)·∇log π(a_t)` + bias correction
+//! `Σ_a [1 − c/ρ(a)]₊ π(a)(Q(x,a) − V(x))·∇log π(a)`; critic `½(Q_ret − Q(x,a))²`;
+//! CLEAR `0.01·KL(μ ‖ π) + 0.005·(V − V_stored)²`.
+
+use crate::net::Model;
+use candle_core::{Result, Tensor, D};
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AcerConfig {
+    pub gamma: f32,
+    /// Truncation c of the importance weight (ACER: 10).
+    pub truncation: f32,
+    pub entropy_coef: f32,
+    pub q_coef: f32,
+    /// CLEAR's policy cloning weight on KL(μ ‖ π).
+    pub kl_coef: f32,
+    /// CLEAR's value cloning weight on (V − V_stored)².
+    pub value_clone_coef: f32,
+}
+
+impl Default for AcerConfig {
+    fn default() -> Self {
+        Self { gamma: 0.99, truncation: 10.0, entropy_coef: 0.01, q_coef: 0.5, kl_coef: 0.01, value_clone_coef: 0.005 }
+    }
+}
+
+/// Retrace targets Q_ret for every step of one episode (see the module docs). O(T).
+/// `bootstrap` is V(x_T), used when the episode was cut by the time limit (`terminal` false).
+pub fn retrace_targets(rewards: &[f32], q_taken: &[f32], values: &[f32], rho_taken: &[f32], gamma: f32, terminal: bool, bootstrap: f32) -> Vec<f32> {
+    let mut q_ret = if terminal { 0.0 } else { bootstrap };
+    let mut out = vec![0.0; rewards.len()];
+    for t in (0..rewards.len()).rev() {
+        q_ret = rewards[t] + gamma * q_ret;
+        out[t] = q_ret;
+        q_ret = rho_taken[t].min(1.0) * (q_ret - q_taken[t]) + values[t];
+    }
+    out
+}
+
+/// `[1 − c/ρ]₊` for each ρ: the weight of the bias-correction term.
+pub fn bias_correction_weights(rho: &[f32], c: f32) -> Vec<f32> {
+    rho.iter().map(|&r| if r > 0.0 { (1.0 - c / r).max(0.0) } else { 0.0 }).collect()
+}
+
+/// KL(μ ‖ π) = Σ_a μ(a) (log μ(a) − log π(a)) for one state.
+pub fn kl_mu_pi(mu: &[f32], pi: &[f32]) -> f32 {
+    mu.iter().zip(pi).filter(|(m, _)| **m > 0.0).map(|(m, p)| m * (m.ln() - p.max(1e-12).ln())).sum()
+}
+
+/// k ~ Poisson(r) (Knuth's method; r is small: the replay ratio).
+pub fn poisson(rng: &mut impl Rng, r: f64) -> u32 {
+    let limit = (-r).exp();
+    let (mut k, mut p) = (0u32, 1.0f64);
+    loop {
+        p *= rng.random::<f64>();
+        if p <= limit {
+            return k;
+        }
+        k += 1;
+    }
+}
+
+/// One stored episode, decoded for the network.
+#[derive(Clone, Debug, Default)]
+pub struct StoredEpisodeBatch {
+    /// T+1 observations (f32, decoded), row-major.
+    pub obs: Vec<f32>,
+    pub target: u32,
+    pub actions: Vec<u32>,
+    pub rewards: Vec<f32>,
+    /// μ(·|x_t), T × N.
+    pub mu: Vec<f32>,
+    /// Q(x_t,·) as the actor computed it, T × N.
+    pub q_stored: Vec<f32>,
+    /// Ended by the world's rules (Done), not by the time limit.
+    pub terminal: bool,
+}
+
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct AcerStats {
+    pub loss: f32,
+    pub policy_loss: f32,
+    pub bias_loss: f32,
+    pub q_loss: f32,
+    pub kl: f32,
+    pub value_clone: f32,
+    pub mean_rho: f32,
+}
+
+/// The ACER + CLEAR loss of one episode. The caller steps the optimiser.
+pub fn acer_loss(model: &Model, ep: &StoredEpisodeBatch, cfg: &AcerConfig) -> Result<(Tensor, AcerStats)> {
+    let t_n = ep.actions.len();
+    let n = model.net.config.num_actions;
+    let dev = &model.device;
+    let heads = model.net.forward(&model.input(&ep.obs, &vec![ep.target; t_n + 1])?)?;
+    let values_all: Vec<f32> = heads.value()?.detach().to_vec1()?;
+    let pi_all: Vec<f32> = heads.pi.detach().flatten_all()?.to_vec1()?;
+    let q_all: Vec<f32> = heads.q.detach().flatten_all()?.to_vec1()?;
+
+    let rho: Vec<f32> = (0..t_n * n).map(|i| pi_all[i] / ep.mu[i].max(1e-8)).collect();
+    let rho_taken: Vec<f32> = (0..t_n).map(|t| rho[t * n + ep.actions[t] as usize]).collect();
+    let q_taken: Vec<f32> = (0..t_n).map(|t| q_all[t * n + ep.actions[t] as usize]).collect();
+    let q_ret = retrace_targets(&ep.rewards, &q_taken, &values_all[..t_n], &rho_taken, cfg.gamma, ep.terminal, values_all[t_n]);
+
+    let steps = Tensor::arange(0u32, t_n as u32, dev)?;
+    let log_pi = heads.log_pi.index_select(&steps, 0)?;
+    let pi = heads.pi.index_select(&steps, 0)?;
+    let q = heads.q.index_select(&steps, 0)?;
+    let actions = Tensor::from_slice(&ep.actions, (t_n, 1), dev)?;
+    let log_pi_a = log_pi.gather(&actions, 1)?.squeeze(1)?;
+    let q_a = q.gather(&actions, 1)?.squeeze(1)?;
+
+    let w: Vec<f32> = (0..t_n).map(|t| rho_taken[t].min(cfg.truncation) * (q_ret[t] - values_all[t])).collect();
+    let policy_loss = (log_pi_a * Tensor::from_vec(w, t_n, dev)?)?.mean_all()?.neg()?;
+    let bc = bias_correction_weights(&rho, cfg.truncation);
+    let g: Vec<f32> = (0..t_n * n).map(|i| bc[i] * pi_all[i] * (q_all[i] - values_all[i / n])).collect();
+    let bias_loss = (&log_pi * Tensor::from_vec(g, (t_n, n), dev)?)?.sum(D::Minus1)?.mean_all()?.neg()?;
+    let q_loss = ((Tensor::from_vec(q_ret, t_n, dev)? - q_a)?.sqr()?.mean_all()? * 0.5)?;
+    let entropy = (&pi * &log_pi)?.sum(D::Minus1)?.mean_all()?.neg()?;
+
+    let mu = Tensor::from_slice(&ep.mu, (t_n, n), dev)?;
+    let kl = (&mu * (mu.clamp(1e-12, 1.0)?.log()? - &log_pi)?)?.sum(D::Minus1)?.mean_all()?;
+    let v = (&pi * &q)?.sum(D::Minus1)?;
+    let v_stored = (&mu * Tensor::from_slice(&ep.q_stored, (t_n, n), dev)?)?.sum(D::Minus1)?;
+    let value_clone = (v - v_stored)?.sqr()?.mean_all()?;
+
+    let loss = (((&policy_loss + &bias_loss)? + (&q_loss * cfg.q_coef as f64)?)? - (&entropy * cfg.entropy_coef as f64)?)?;
+    let loss = ((loss + (&kl * cfg.kl_coef as f64)?)? + (&value_clone * cfg.value_clone_coef as f64)?)?;
+    let stats = AcerStats {
+        loss: loss.to_scalar()?,
+        policy_loss: policy_loss.to_scalar()?,
+        bias_loss: bias_loss.to_scalar()?,
+        q_loss: q_loss.to_scalar()?,
+        kl: kl.to_scalar()?,
+        value_clone: value_clone.to_scalar()?,
+        mean_rho: rho_taken.iter().sum::<f32>() / t_n.max(1) as f32,
+    };
+    Ok((loss, stats))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::net::NetConfig;
+    use rand::SeedableRng;
+
+    #[test]
+    fn retrace_on_a_three_step_episode_by_hand() {
+        let (r, q, v, rho) = ([1.0, 0.0, 2.0], [0.5, 0.2, 1.0], [0.4, 0.3, 0.8], [0.5, 2.0, 1.0]);
+        let g = 0.9;
+        // Terminal: Q_ret starts at 0.
+        let t2 = 2.0; // r2 + γ·0
+        let carry2 = 1.0 * (t2 - 1.0) + 0.8; // min(1, 1.0)·(Q_ret − Q) + V = 1.8
+        let t1 = 0.0 + g * carry2; // 1.62
+        let carry1 = 1.0 * (t1 - 0.2) + 0.3; // min(1, 2.0) = 1 → 1.72
+        let t0 = 1.0 + g * carry1; // 2.548
+        let got = retrace_targets(&r, &q, &v, &rho, g, true, 99.0);
+        for (a, b) in got.iter().zip([t0, t1, t2]) {
+            assert!((a - b).abs() < 1e-5, "{got:?}");
+        }
+        // Time-out: Q_ret starts at V(x_T) = 5.
+        let got = retrace_targets(&r, &q, &v, &rho, g, false, 5.0);
+        assert!((got[2] - (2.0 + 0.9 * 5.0)).abs() < 1e-5);
+        // The trace is truncated at 1: ρ = 0.5 at step 0 halves what flows back... into nothing
+        // (step 0 is first), so only steps ≥ 1 see truncation; check ρ < 1 at step 1 instead.
+        let got = retrace_targets(&r, &q, &v, &[1.0, 0.25, 1.0], g, true, 0.0);
+        let carry1 = 0.25 * (g * 1.8 - 0.2) + 0.3;
+        assert!((got[0] - (1.0 + g * carry1)).abs() < 1e-5);
+    }
+
+    #[test]
+    fn truncation_and_bias_correction_for_given_pi_mu() {
+        let pi = [0.6f32, 0.3, 0.1];
+        let mu = [0.05f32, 0.15, 0.8];
+        let rho: Vec<f32> = pi.iter().zip(&mu).map(|(p, m)| p / m).collect(); // 12, 2, 0.125
+        assert_eq!(rho[0].min(10.0), 10.0);
+        assert_eq!(rho[1].min(10.0), 2.0);
+        let bc = bias_correction_weights(&rho, 10.0);
+        assert!((bc[0] - (1.0 - 10.0 / 12.0)).abs() < 1e-6);
+        assert_eq!(&bc[1..], &[0.0, 0.0]);
+    }
+
+    #[test]
+    fn kl_is_mu_relative_to_pi() {
+        let (mu, pi) = ([0.9f32, 0.1], [0.5f32, 0.5]);
+        let want = 0.9 * (0.9f32 / 0.5).ln() + 0.1 * (0.1f32 / 0.5).ln();
+        assert!((kl_mu_pi(&mu, &pi) - want).abs() < 1e-6);
+        assert!((kl_mu_pi(&mu, &pi) - kl_mu_pi(&pi, &mu)).abs() > 1e-3, "KL is not symmetric");
+        assert!(kl_mu_pi(&pi, &pi).abs() < 1e-7);
+    }
+
+    #[test]
+    fn poisson_draws_have_mean_r() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        for r in [0.5, 2.0, 4.0] {
+            let n = 20_000;
+            let mean = (0..n).map(|_| poisson(&mut rng, r) as f64).sum::<f64>() / n as f64;
+            assert!((mean - r).abs() < 0.05 * r.max(1.0), "r {r}: mean {mean}");
+        }
+    }
+
+    #[test]
+    fn the_kl_cloning_term_pulls_pi_towards_mu() {
+        let cfg = NetConfig { obs_len: 3, num_actions: 3, num_targets: 1, hidden: 16 };
+        let ep = StoredEpisodeBatch {
+            obs: vec![0.1, 0.2, 0.3, 0.3, 0.2, 0.1, 0.0, 0.5, 0.5],
+            target: 0,
+            actions: vec![0, 0],
+            rewards: vec![0.0, 0.0],
+            mu: vec![0.9, 0.05, 0.05, 0.9, 0.05, 0.05],
+            q_stored: vec![0.0; 6],
+            terminal: true,
+        };
+        let train = |kl_coef: f32| {
+            let model = Model::new(cfg, 1).unwrap();
+            let mut adam = crate::a2c::Adam::new(&model, 1e-2).unwrap();
+            let c = AcerConfig { kl_coef, entropy_coef: 0.0, ..AcerConfig::default() };
+            let (_, first) = acer_loss(&model, &ep, &c).unwrap();
+            for _ in 0..100 {
+                let (loss, stats) = acer_loss(&model, &ep, &c).unwrap();
+                assert!(stats.loss.is_finite());
+                adam.step(&loss.backward().unwrap()).unwrap();
+            }
+            (first.kl, acer_loss(&model, &ep, &c).unwrap().1.kl)
+        };
+        let (first, with) = train(1.0);
+        let (_, without) = train(0.0);
+        assert!(with < first * 0.2 && with < without, "KL(μ‖π) {first} → {with} with cloning, {without} without");
+    }
+}
