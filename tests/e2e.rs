@@ -450,3 +450,29 @@ fn up_resume_continues_a_stopped_run() {
     let replay_log = std::fs::read_to_string(run_dir.join("logs/replay.log")).unwrap();
     assert!(replay_log.contains(&format!("resumed {stored_before} stored episodes")), "{replay_log}");
 }
+
+#[test]
+fn ctrl_c_stops_every_process_and_removes_shared_memory() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let run_dir = tmp.path().join("ctrlc");
+    let child = opr()
+        .args(up_args(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=100000000", "--set", "run.world=\"objnav:2:random\""]))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_until("the objnav run to train", Duration::from_secs(60), || {
+        let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap_or_default();
+        csv.lines().last().and_then(|l| l.split(',').nth(1)).and_then(|x| x.parse::<u64>().ok()).is_some_and(|x| x > 0)
+    });
+    assert!(!shm_files_of("ctrlc").is_empty());
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let out = finish(child);
+    assert!(!out.status.success(), "a stopped run exits non-zero");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("stopped by Ctrl-C"));
+    assert!(pids_with(&run_dir, "").is_empty(), "processes left running");
+    assert!(shm_files_of("ctrlc").is_empty(), "shared memory left behind: {:?}", shm_files_of("ctrlc"));
+    let s: Value = serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap()).unwrap();
+    assert!(s["env_steps"].as_u64().unwrap() > 0, "the objnav run trained: {s}");
+}

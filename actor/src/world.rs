@@ -72,21 +72,42 @@ pub fn decode_obs(dtype: ObsDtype, bytes: &[u8], out: &mut [f32]) {
     }
 }
 
+/// objnav's parameters from a world name: `objnav`, `objnav:<scene>`, `objnav:<scene>:random`
+/// (objects re-placed every episode).
+fn objnav_params(name: &str) -> Option<crate::objnav::ObjNavParams> {
+    let mut parts = name.split(':');
+    if parts.next()? != "objnav" {
+        return None;
+    }
+    let mut p = crate::objnav::ObjNavParams::default();
+    if let Some(scene) = parts.next() {
+        p.scene = scene.parse().ok()?;
+    }
+    match parts.next() {
+        None => {}
+        Some("random") => p.randomize_objects = true,
+        Some(_) => return None,
+    }
+    parts.next().is_none().then_some(p)
+}
+
 /// Builds a world by name (the `world` key of a run config).
 pub fn make_world(name: &str) -> Result<Box<dyn World>, String> {
     match name {
         "cartpole" => Ok(Box::new(crate::cartpole::CartPole::new())),
-        "objnav" => Ok(Box::new(crate::objnav::ObjNav::new(crate::objnav::ObjNavParams::default()))),
         "pointgoal" => Ok(Box::new(crate::pointgoal::PointGoal::new(crate::pointgoal::PointGoalParams::default()))),
-        other => Err(format!("unknown world {other:?} (available: cartpole, objnav, pointgoal)")),
+        other => match objnav_params(other) {
+            Some(p) => Ok(Box::new(crate::objnav::ObjNav::new(p))),
+            None => Err(format!("unknown world {other:?} (available: cartpole, pointgoal, objnav, objnav:<scene>, objnav:<scene>:random)")),
+        },
     }
 }
 
 /// `n` worlds for the agents of one process. Worlds with a fixed layout share one scene, so each
 /// camera view is ray cast once per process rather than once per agent.
 pub fn make_worlds(name: &str, n: usize) -> Result<Vec<Box<dyn World>>, String> {
-    if name == "objnav" {
-        let scene = std::sync::Arc::new(crate::objnav::Scene::build(crate::objnav::ObjNavParams::default(), 0));
+    if let Some(p) = objnav_params(name).filter(|p| !p.randomize_objects) {
+        let scene = std::sync::Arc::new(crate::objnav::Scene::build(p, 0));
         return Ok((0..n).map(|_| Box::new(crate::objnav::ObjNav::with_scene(scene.clone())) as Box<dyn World>).collect());
     }
     (0..n).map(|_| make_world(name)).collect()

@@ -171,8 +171,7 @@ mod tests {
         // Time-out: Q_ret starts at V(x_T) = 5.
         let got = retrace_targets(&r, &q, &v, &rho, g, false, 5.0);
         assert!((got[2] - (2.0 + 0.9 * 5.0)).abs() < 1e-5);
-        // The trace is truncated at 1: ρ = 0.5 at step 0 halves what flows back... into nothing
-        // (step 0 is first), so only steps ≥ 1 see truncation; check ρ < 1 at step 1 instead.
+        // A trace weight below 1 shrinks the correction that flows back: ρ = 0.25 at step 1.
         let got = retrace_targets(&r, &q, &v, &[1.0, 0.25, 1.0], g, true, 0.0);
         let carry1 = 0.25 * (g * 1.8 - 0.2) + 0.3;
         assert!((got[0] - (1.0 + g * carry1)).abs() < 1e-5);
