@@ -1,5 +1,6 @@
 //! End-to-end tests: the real `opr` binary, real processes, real shared memory.
-//! They run one at a time (a lock), since each uses both cores.
+//! They run one at a time (a lock), since each uses both cores; waits are generous because CI
+//! machines are shared.
 
 use opr_proto::bus::{topic, Bus};
 use opr_proto::control::Control;
@@ -105,11 +106,11 @@ fn a_killed_actor_is_restarted_and_the_run_goes_on() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    wait_until("actor 1 to start", Duration::from_secs(20), || !pids_with(&run_dir, "--index 1").is_empty());
+    wait_until("actor 1 to start", Duration::from_secs(60), || !pids_with(&run_dir, "--index 1").is_empty());
     std::thread::sleep(Duration::from_millis(1500));
     let victim = pids_with(&run_dir, "--index 1")[0];
     unsafe { libc::kill(victim, libc::SIGKILL) };
-    wait_until("actor 1 to come back", Duration::from_secs(20), || pids_with(&run_dir, "--index 1").iter().any(|&p| p != victim));
+    wait_until("actor 1 to come back", Duration::from_secs(60), || pids_with(&run_dir, "--index 1").iter().any(|&p| p != victim));
     let out = finish(child);
     let s = summary_of(&out);
     let stderr = String::from_utf8_lossy(&out.stderr);
@@ -145,7 +146,7 @@ fn malformed_messages_on_every_topic_are_rejected_counted_and_harmless() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    wait_until("the replay server", Duration::from_secs(20), || opr().args(["stats", "--json", "--run-id", "hostile", "--timeout-s", "0.5"]).output().unwrap().status.success());
+    wait_until("the replay server", Duration::from_secs(90), || opr().args(["stats", "--json", "--run-id", "hostile", "--timeout-s", "2"]).output().unwrap().status.success());
 
     let bus = Bus::open("hostile", "hostile-test").unwrap();
     let traj = bus.traj_publisher(4096).unwrap();
@@ -181,7 +182,7 @@ fn malformed_messages_on_every_topic_are_rejected_counted_and_harmless() {
     }
 
     let mut v = Value::Null;
-    wait_until("the rejections to show in stats", Duration::from_secs(20), || {
+    wait_until("the rejections to show in stats", Duration::from_secs(60), || {
         v = stats_json("hostile");
         let r = &v["rejected_all_processes"];
         let n = |k: &str| r[k].as_u64().unwrap_or(0);
@@ -205,6 +206,7 @@ fn malformed_messages_on_every_topic_are_rejected_counted_and_harmless() {
 
 #[test]
 fn config_errors_name_the_key() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let out = opr().args(["up", "deploy/cartpole.toml", "--set", "actor.t_maxx=3"]).output().unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
@@ -218,6 +220,7 @@ fn config_errors_name_the_key() {
 
 #[test]
 fn render_draws_an_episode_to_png() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let tmp = tempfile::tempdir().unwrap();
     let png = tmp.path().join("scene.png");
     let out = opr().args(["render", "--scene", "2", "--target", "Toaster", "--seed", "3", "--step", "1", "--out"]).arg(&png).output().unwrap();
@@ -231,6 +234,7 @@ fn render_draws_an_episode_to_png() {
 
 #[test]
 fn bench_worlds_prints_steps_per_core_for_every_world() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let out = opr().args(["bench", "worlds", "--json", "--seconds", "0.3"]).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
@@ -240,7 +244,7 @@ fn bench_worlds_prints_steps_per_core_for_every_world() {
 }
 
 fn replay_stats(run_id: &str) -> Option<Value> {
-    let out = opr().args(["stats", "--json", "--run-id", run_id, "--timeout-s", "0.5"]).output().ok()?;
+    let out = opr().args(["stats", "--json", "--run-id", run_id, "--timeout-s", "2"]).output().ok()?;
     out.status.success().then(|| serde_json::from_slice(&out.stdout).unwrap())
 }
 
@@ -277,12 +281,12 @@ fn a_killed_replay_server_resumes_with_nothing_acknowledged_lost() {
     std::fs::create_dir_all(&run_dir).unwrap();
     std::fs::copy(concat!(env!("CARGO_MANIFEST_DIR"), "/cartpole.toml"), run_dir.join("config.toml")).unwrap();
     let mut server = start_replay(runs, id, false);
-    wait_until("the replay server", Duration::from_secs(20), || replay_stats(id).is_some());
+    wait_until("the replay server", Duration::from_secs(60), || replay_stats(id).is_some());
 
     // 1. Insert, let everything be acknowledged, kill, resume: the same tables and episodes.
     insert_for(id, "1.0").wait().unwrap();
     let mut before = Value::Null;
-    wait_until("every insert to be acknowledged", Duration::from_secs(10), || {
+    wait_until("every insert to be acknowledged", Duration::from_secs(60), || {
         before = replay_stats(id).unwrap();
         before["acknowledged_total"].as_u64() >= Some(before["stored_total"].as_u64().unwrap()) && before["inserts_total"].as_u64().unwrap() > 300
     });
@@ -290,7 +294,7 @@ fn a_killed_replay_server_resumes_with_nothing_acknowledged_lost() {
     unsafe { libc::kill(server.id() as i32, libc::SIGKILL) };
     server.wait().unwrap();
     let mut server = start_replay(runs, id, true);
-    wait_until("the resumed replay server", Duration::from_secs(20), || replay_stats(id).is_some());
+    wait_until("the resumed replay server", Duration::from_secs(60), || replay_stats(id).is_some());
     let after = replay_stats(id).unwrap();
     assert_eq!(tables(&before), tables(&after), "tables differ after resume");
     assert_eq!(after["stored_total"], before["stored_total"]);
@@ -311,7 +315,7 @@ fn a_killed_replay_server_resumes_with_nothing_acknowledged_lost() {
     assert!(acked > 0);
     // The log reads, torn tail or not, and the server resumes from it.
     let mut server = start_replay(runs, id, true);
-    wait_until("the replay server after the second kill", Duration::from_secs(20), || replay_stats(id).is_some());
+    wait_until("the replay server after the second kill", Duration::from_secs(60), || replay_stats(id).is_some());
     assert_eq!(replay_stats(id).unwrap()["stored_total"].as_u64().unwrap(), log["stored_total"].as_u64().unwrap());
     unsafe { libc::kill(server.id() as i32, libc::SIGTERM) };
     server.wait().unwrap();
@@ -340,7 +344,7 @@ fn a_killed_learner_resumes_from_its_checkpoint() {
         .spawn()
         .unwrap();
     let ckpt = run_dir.join("checkpoint.json");
-    wait_until("a checkpoint past 100 updates", Duration::from_secs(30), || {
+    wait_until("a checkpoint past 100 updates", Duration::from_secs(90), || {
         std::fs::read_to_string(&ckpt).ok().and_then(|t| serde_json::from_str::<Value>(&t).ok()).is_some_and(|v| v["updates"].as_u64().unwrap_or(0) >= 100)
     });
     let victim = pids_with(&run_dir, " learner ")[0];
@@ -352,7 +356,7 @@ fn a_killed_learner_resumes_from_its_checkpoint() {
     let mut adam = opr_learner::a2c::Adam::new(&model, 1e-3).unwrap();
     opr_learner::checkpoint::load(&run_dir, &model, &mut adam).unwrap().expect("a checkpoint");
     let l1: f64 = model.flat_params().unwrap().iter().map(|w| w.abs() as f64).sum();
-    wait_until("the learner to resume", Duration::from_secs(30), || learner_log_line(&run_dir).is_some());
+    wait_until("the learner to resume", Duration::from_secs(90), || learner_log_line(&run_dir).is_some());
     let line = learner_log_line(&run_dir).unwrap();
     let want = format!("version {}, {} env steps, {} updates, weights L1 {l1:.6}", meta["policy_version"], meta["env_steps"], meta["updates"]);
     assert!(line.contains(&want), "resumed with other state:\n{line}\nexpected: {want}");
@@ -388,7 +392,7 @@ fn actors_killed_again_and_again_the_run_still_solves_and_opens_no_port() {
     let tmp = tempfile::tempdir().unwrap();
     let run_dir = tmp.path().join("manykills");
     let child = opr().args(up_args(&run_dir, &[])).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
-    wait_until("both actors", Duration::from_secs(20), || pids_with(&run_dir, "--index 1").len() == 1 && pids_with(&run_dir, "--index 0").len() == 1);
+    wait_until("both actors", Duration::from_secs(60), || pids_with(&run_dir, "--index 1").len() == 1 && pids_with(&run_dir, "--index 0").len() == 1);
     // No process of the run holds an IP socket; shared memory is the owner's only.
     let ip = ip_socket_inodes();
     for pid in pids_with(&run_dir, "") {
@@ -424,6 +428,7 @@ fn actors_killed_again_and_again_the_run_still_solves_and_opens_no_port() {
 
 #[test]
 fn fuzzing_every_decoder_finds_no_panic() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let out = opr().args(["fuzz", "--inputs", "20000", "--json"]).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
