@@ -250,7 +250,8 @@ fn replay_stats(run_id: &str) -> Option<Value> {
 
 fn start_replay(runs_dir: &Path, run_id: &str, resume: bool) -> Child {
     let mut c = opr();
-    c.args(["replay", "deploy/cartpole.toml", "--run-id", run_id, "--set", "replay.capacity=300", "--set"]).arg(format!("run.runs_dir={:?}", runs_dir.display().to_string()));
+    // Small segments, so the test also covers rotation.
+    c.args(["replay", "deploy/cartpole.toml", "--run-id", run_id, "--set", "replay.capacity=300", "--set", "replay.segment_chunks=8", "--set"]).arg(format!("run.runs_dir={:?}", runs_dir.display().to_string()));
     if resume {
         c.arg("--resume");
     }
@@ -310,8 +311,11 @@ fn a_killed_replay_server_resumes_with_nothing_acknowledged_lost() {
     let _ = inserter.kill();
     let _ = inserter.wait();
     let log = episodes_json(&run_dir);
-    let seg2 = &log["segments"][1];
-    assert!(seg2["episodes"].as_u64().unwrap() >= acked, "acknowledged {acked}, the log holds {seg2}");
+    // Segments written by the killed server: those after the first incarnation's.
+    let first_run_segments = eps_before["segments"].as_array().unwrap().len();
+    let logged: u64 = log["segments"].as_array().unwrap()[first_run_segments..].iter().map(|s| s["episodes"].as_u64().unwrap()).sum();
+    assert!(logged >= acked, "acknowledged {acked}, the log holds {logged}: {}", log["segments"]);
+    assert!(log["segments"].as_array().unwrap().len() > first_run_segments + 1, "segments rotate: {}", log["segments"]);
     assert!(acked > 0);
     // The log reads, torn tail or not, and the server resumes from it.
     let mut server = start_replay(runs, id, true);

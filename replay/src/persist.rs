@@ -1,7 +1,8 @@
 //! The episode log: every change to the store, appended to MCAP files in the run folder, so a
 //! restarted server rebuilds exactly the tables it had.
 //!
-//! Files: `<run>/episodes/segment-NNNN.mcap`, one per server incarnation, read in order on resume.
+//! Files: `<run>/episodes/segment-NNNN.mcap`, a new one per server start and every
+//! `replay.segment_chunks` commits (4096), read in order on resume.
 //! Channels (zstd chunks):
 //! * `/replay/targets` — JSON `{"target": t}` when a target gets a quota (quotas follow from the
 //!   order targets were added);
@@ -53,6 +54,9 @@ pub struct EpisodeLog {
     sequence: u32,
     uncommitted: usize,
     pub committed_episodes: u64,
+    /// Chunks closed in this file: the writer keeps an index entry per chunk in memory until
+    /// `finish`, so the server starts a new segment every `replay.segment_chunks` commits.
+    pub chunks: u64,
 }
 
 fn now_ns() -> u64 {
@@ -96,7 +100,7 @@ impl EpisodeLog {
         let ch_targets = writer.add_channel(json, "/replay/targets", "json", &meta).map_err(mcap)?;
         let ch_episodes = writer.add_channel(ep, "/replay/episodes", "opr-traj-v1", &meta).map_err(mcap)?;
         let ch_evictions = writer.add_channel(json, "/replay/evictions", "json", &meta).map_err(mcap)?;
-        let mut log = Self { path, writer, sync, ch_targets, ch_episodes, ch_evictions, sequence: 0, uncommitted: 0, committed_episodes: 0 };
+        let mut log = Self { path, writer, sync, ch_targets, ch_episodes, ch_evictions, sequence: 0, uncommitted: 0, committed_episodes: 0, chunks: 0 };
         log.commit()?;
         Ok(log)
     }
@@ -136,6 +140,7 @@ impl EpisodeLog {
         self.sync.sync_data().map_err(|err| PersistError::Io { path: self.path.clone(), err })?;
         self.committed_episodes += self.uncommitted as u64;
         self.uncommitted = 0;
+        self.chunks += 1;
         Ok(())
     }
 

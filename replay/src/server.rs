@@ -26,11 +26,13 @@ pub struct ReplayConfig {
     pub retention: Retention,
     /// Log every stored episode and eviction to MCAP in `<run>/episodes/` (see `persist`).
     pub persist: bool,
+    /// Commits (MCAP chunks) per log segment before a new one starts; bounds the writer's memory.
+    pub segment_chunks: u64,
 }
 
 impl Default for ReplayConfig {
     fn default() -> Self {
-        Self { capacity: 50_000, retention: Retention::Optimal, persist: true }
+        Self { capacity: 50_000, retention: Retention::Optimal, persist: true, segment_chunks: 4096 }
     }
 }
 
@@ -69,19 +71,25 @@ struct LogWriter {
 }
 
 impl LogWriter {
-    fn start(mut log: EpisodeLog) -> Self {
+    fn start(mut log: EpisodeLog, dir: std::path::PathBuf, segment_chunks: u64) -> Self {
         let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<(StoreEvent, Option<Vec<u8>>)>>(4);
         let acknowledged = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
         let ack = acknowledged.clone();
         let thread = std::thread::Builder::new()
             .name("episode-log".into())
             .spawn(move || {
+                let mut earlier_segments = 0;
                 for batch in rx {
                     for (event, bytes) in &batch {
                         log.append(event, bytes.as_deref())?;
                     }
                     log.commit()?;
-                    ack.store(log.committed_episodes, Ordering::Release);
+                    ack.store(earlier_segments + log.committed_episodes, Ordering::Release);
+                    if log.chunks >= segment_chunks.max(1) {
+                        earlier_segments += log.committed_episodes;
+                        log.finish()?;
+                        log = EpisodeLog::create(&dir)?;
+                    }
                 }
                 log.finish()
             })
@@ -146,7 +154,7 @@ fn open_log(plan: &ReplayPlan, store: &mut EpisodeStore) -> Result<Option<LogWri
             plan.episodes_dir.display()
         )));
     }
-    Ok(Some(LogWriter::start(EpisodeLog::create(&plan.episodes_dir)?)))
+    Ok(Some(LogWriter::start(EpisodeLog::create(&plan.episodes_dir)?, plan.episodes_dir.clone(), plan.config.segment_chunks)))
 }
 
 /// Counters and rates for stats.
