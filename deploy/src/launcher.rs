@@ -63,9 +63,13 @@ fn vm_hwm_kb(pid: u32) -> Option<u64> {
     s.lines().find(|l| l.starts_with("VmHWM:"))?.split_whitespace().nth(1)?.parse().ok()
 }
 
+/// SIGTERM to every child still running, then SIGKILL after `grace`. Children already reaped are
+/// skipped (their pid may belong to another process by now).
 fn terminate(procs: &mut [Proc], grace: Duration) {
-    for p in procs.iter() {
-        unsafe { libc::kill(p.child.id() as i32, libc::SIGTERM) };
+    for p in procs.iter_mut() {
+        if let Ok(None) = p.child.try_wait() {
+            unsafe { libc::kill(p.child.id() as i32, libc::SIGTERM) };
+        }
     }
     let deadline = Instant::now() + grace;
     for p in procs.iter_mut() {
@@ -79,6 +83,29 @@ fn terminate(procs: &mut [Proc], grace: Duration) {
             let _ = p.child.kill();
             let _ = p.child.wait();
         }
+    }
+}
+
+/// The run's children; dropping it (an early error return included) stops those still running, so
+/// `opr up` never leaves a half-run behind.
+struct Supervised(Vec<Proc>);
+
+impl Drop for Supervised {
+    fn drop(&mut self) {
+        terminate(&mut self.0, Duration::from_secs(5));
+    }
+}
+
+impl std::ops::Deref for Supervised {
+    type Target = Vec<Proc>;
+    fn deref(&self) -> &Vec<Proc> {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for Supervised {
+    fn deref_mut(&mut self) -> &mut Vec<Proc> {
+        &mut self.0
     }
 }
 
@@ -104,7 +131,7 @@ pub fn up(cfg: &RunConfig, stop: &AtomicBool, progress: bool, resume: bool) -> R
         run_dir.display()
     );
 
-    let mut procs = Vec::new();
+    let mut procs = Supervised(Vec::new());
     let mut start = |role, index| -> Result<()> {
         let child = spawn(&run_dir, role, index, resume)?;
         procs.push(Proc { name: proc_name(role, index), role, index, child, restarts: 0, peak_rss_kb: 0 });
@@ -167,7 +194,14 @@ pub fn up(cfg: &RunConfig, stop: &AtomicBool, progress: bool, resume: bool) -> R
                     std::thread::sleep(delay);
                     let index = p.index;
                     // The replay server and the learner come back from their log and checkpoint.
-                    procs[i].child = spawn(&run_dir, role, index, role != Role::Actor)?;
+                    match spawn(&run_dir, role, index, role != Role::Actor) {
+                        Ok(child) => procs[i].child = child,
+                        Err(e) => {
+                            // Stop the others too: never leave a half-run behind.
+                            outcome = Err(e.context(format!("restarting {}", procs[i].name)));
+                            break 'run;
+                        }
+                    }
                     procs[i].restarts += 1;
                     total_restarts += 1;
                 }
