@@ -283,8 +283,10 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
             }
         }
         let mut answered = false;
-        if let Some(log) = log.as_mut() {
-            log.submit(&mut store)?;
+        match log.as_mut() {
+            Some(log) => log.submit(&mut store)?,
+            // Without a log the journal has no reader: drop it so it cannot grow.
+            None => drop(store.take_journal()),
         }
         let acknowledged = log.as_ref().map(LogWriter::acknowledged).unwrap_or(0);
         while let Ok(Some(request)) = sample_server.receive() {
