@@ -305,18 +305,20 @@ fn a_killed_replay_server_resumes_with_nothing_acknowledged_lost() {
     // 2. Kill it while an actor-like process inserts: every acknowledged episode is in the log.
     let mut inserter = insert_for(id, "3.0");
     std::thread::sleep(Duration::from_millis(1200));
-    let acked = replay_stats(id).unwrap()["acknowledged_total"].as_u64().unwrap();
+    let live = replay_stats(id).unwrap();
+    let acked = live["acknowledged_total"].as_u64().unwrap();
     unsafe { libc::kill(server.id() as i32, libc::SIGKILL) };
     server.wait().unwrap();
     let _ = inserter.kill();
     let _ = inserter.wait();
     let log = episodes_json(&run_dir);
-    // Segments written by the killed server: those after the first incarnation's.
-    let first_run_segments = eps_before["segments"].as_array().unwrap().len();
-    let logged: u64 = log["segments"].as_array().unwrap()[first_run_segments..].iter().map(|s| s["episodes"].as_u64().unwrap()).sum();
-    assert!(logged >= acked, "acknowledged {acked}, the log holds {logged}: {}", log["segments"]);
-    assert!(log["segments"].as_array().unwrap().len() > first_run_segments + 1, "segments rotate: {}", log["segments"]);
-    assert!(acked > 0);
+    // The store was full (300) and every acknowledged batch is on disk: the log rebuilds a full store.
+    // (Segments whose episodes were all evicted are deleted as the log rotates.)
+    assert!(acked > 300, "{live}");
+    assert_eq!(live["stored_total"], 300);
+    assert_eq!(log["stored_total"], 300, "{}", log["segments"]);
+    let logged: u64 = log["segments"].as_array().unwrap().iter().map(|s| s["episodes"].as_u64().unwrap()).sum();
+    assert!(logged >= 300, "{logged}");
     // The log reads, torn tail or not, and the server resumes from it.
     let mut server = start_replay(runs, id, true);
     wait_until("the replay server after the second kill", Duration::from_secs(60), || replay_stats(id).is_some());

@@ -68,7 +68,8 @@ pub fn segments(dir: &Path) -> Vec<PathBuf> {
     let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
         .map(|d| d.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|e| e == "mcap") && p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("segment-"))).collect())
         .unwrap_or_default();
-    v.sort();
+    // By number: segment-10000 comes after segment-9999.
+    v.sort_by_key(|p| (p.file_stem().and_then(|s| s.to_str()).and_then(|s| s.strip_prefix("segment-")).and_then(|n| n.parse::<u64>().ok()).unwrap_or(u64::MAX), p.clone()));
     v
 }
 
@@ -76,8 +77,13 @@ impl EpisodeLog {
     /// Opens a new segment after the existing ones in `dir`.
     pub fn create(dir: &Path) -> Result<Self, PersistError> {
         std::fs::create_dir_all(dir).map_err(|err| PersistError::Io { path: dir.into(), err })?;
-        let n = segments(dir).len() + 1;
-        Self::create_file(&dir.join(format!("segment-{n:04}.mcap")))
+        // After the last existing one (older ones may have been collected, so not len() + 1).
+        let last = segments(dir)
+            .iter()
+            .filter_map(|p| p.file_stem()?.to_str()?.strip_prefix("segment-")?.parse::<u64>().ok())
+            .max()
+            .unwrap_or(0);
+        Self::create_file(&dir.join(format!("segment-{:04}.mcap", last + 1)))
     }
 
     /// Opens a new log file at `path` (which must not exist).
@@ -150,6 +156,61 @@ impl EpisodeLog {
         self.commit()?;
         self.writer.finish().map_err(|err| PersistError::Mcap { path: self.path.clone(), err })?;
         self.sync.sync_data().map_err(|err| PersistError::Io { path: self.path.clone(), err })
+    }
+}
+
+/// Which segments still hold live episodes, so old ones can be deleted (the log thread's view; it
+/// sees every event in order). A segment may go once none of its episodes is stored any more and
+/// every older segment has gone; each new segment repeats the targets, so quotas survive deletion.
+#[derive(Debug, Default)]
+pub struct SegmentTracker {
+    /// Live episode → index of the segment it was logged in.
+    home: std::collections::HashMap<u64, usize>,
+    /// Live episodes per segment, oldest first; `first` is the index of `live[0]`.
+    live: std::collections::VecDeque<usize>,
+    first: usize,
+    paths: std::collections::VecDeque<PathBuf>,
+    /// Targets in the order they were added.
+    pub targets: Vec<u32>,
+}
+
+impl SegmentTracker {
+    /// A new segment at `path` becomes the current one.
+    pub fn open_segment(&mut self, path: PathBuf) {
+        self.live.push_back(0);
+        self.paths.push_back(path);
+    }
+
+    /// Records an event written to the current segment.
+    pub fn note(&mut self, event: &StoreEvent) {
+        let current = self.first + self.live.len() - 1;
+        match *event {
+            StoreEvent::TargetAdded(t) => {
+                if !self.targets.contains(&t) {
+                    self.targets.push(t);
+                }
+            }
+            StoreEvent::Stored { seq, .. } => {
+                self.home.insert(seq, current);
+                *self.live.back_mut().expect("a segment is open") += 1;
+            }
+            StoreEvent::Evicted { seq, .. } => {
+                if let Some(s) = self.home.remove(&seq) {
+                    self.live[s - self.first] -= 1;
+                }
+            }
+        }
+    }
+
+    /// Old segments that hold no live episode (never the current one): delete them, in order.
+    pub fn collectable(&mut self) -> Vec<PathBuf> {
+        let mut out = Vec::new();
+        while self.live.len() > 1 && self.live[0] == 0 {
+            self.live.pop_front();
+            out.push(self.paths.pop_front().expect("paths follow live"));
+            self.first += 1;
+        }
+        out
     }
 }
 
@@ -287,4 +348,31 @@ pub fn export(store: &crate::store::EpisodeStore, path: &Path) -> Result<usize, 
     }
     log.finish()?;
     Ok(n)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_segment_is_collected_once_its_episodes_are_gone_and_older_ones_went_first() {
+        let mut t = SegmentTracker::default();
+        let stored = |seq| StoreEvent::Stored { seq, key: (0, 0), target: 0 };
+        let evicted = |seq| StoreEvent::Evicted { seq, target: 0 };
+        t.open_segment("a".into());
+        t.note(&StoreEvent::TargetAdded(0));
+        t.note(&stored(1));
+        t.note(&stored(2));
+        t.open_segment("b".into());
+        t.note(&stored(3));
+        t.note(&evicted(3)); // b is empty, but a is not: nothing goes
+        assert!(t.collectable().is_empty());
+        t.note(&evicted(1));
+        t.note(&evicted(2));
+        t.open_segment("c".into());
+        assert_eq!(t.collectable(), vec![PathBuf::from("a"), PathBuf::from("b")]);
+        t.note(&evicted(99)); // unknown episodes (stored and evicted in one batch) are ignored
+        assert!(t.collectable().is_empty(), "the current segment is never collected");
+        assert_eq!(t.targets, vec![0]);
+    }
 }

@@ -4,7 +4,7 @@
 //! status. Actors publish into a 64-deep lossless buffer and never wait for an answer, so answering a
 //! request never stalls them; the loop waits on the replay wake-up event when idle.
 
-use crate::persist::EpisodeLog;
+use crate::persist::{EpisodeLog, SegmentTracker};
 use crate::store::{EpisodeStore, Retention, StoreEvent};
 use opr_proto::bus::{topic, wait_for, Bus};
 use opr_proto::sample::{write_reply_header, REPLY_START, STATUS_EMPTY, STATUS_OK, STATUS_REJECTED};
@@ -79,9 +79,17 @@ impl LogWriter {
             .name("episode-log".into())
             .spawn(move || {
                 let mut earlier_segments = 0;
+                let mut tracker = SegmentTracker::default();
+                // Segments of earlier server runs: their liveness is unknown here, so they stay.
+                for old in crate::persist::segments(&dir).into_iter().filter(|p| p != log.path()) {
+                    tracker.open_segment(old);
+                    tracker.note(&StoreEvent::Stored { seq: u64::MAX, key: (0, 0), target: 0 });
+                }
+                tracker.open_segment(log.path().to_path_buf());
                 for batch in rx {
                     for (event, bytes) in &batch {
                         log.append(event, bytes.as_deref())?;
+                        tracker.note(event);
                     }
                     log.commit()?;
                     ack.store(earlier_segments + log.committed_episodes, Ordering::Release);
@@ -89,6 +97,17 @@ impl LogWriter {
                         earlier_segments += log.committed_episodes;
                         log.finish()?;
                         log = EpisodeLog::create(&dir)?;
+                        tracker.open_segment(log.path().to_path_buf());
+                        // Every segment starts with the targets, so older ones can go.
+                        for t in tracker.targets.clone() {
+                            log.append(&StoreEvent::TargetAdded(t), None)?;
+                        }
+                        log.commit()?;
+                        for path in tracker.collectable() {
+                            if let Err(e) = std::fs::remove_file(&path) {
+                                tracing::warn!("{}: cannot remove a collected segment: {e}", path.display());
+                            }
+                        }
                     }
                 }
                 log.finish()
