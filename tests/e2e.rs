@@ -30,6 +30,11 @@ fn up_args(run_dir: &Path, extra: &[&str]) -> Vec<String> {
     a
 }
 
+/// `opr up` in the background, its output captured.
+fn spawn_up(run_dir: &Path, extra: &[&str]) -> Child {
+    opr().args(up_args(run_dir, extra)).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap()
+}
+
 fn summary_of(out: &Output) -> Value {
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "opr up failed: {}\nstdout: {stdout}\nstderr: {}", out.status, String::from_utf8_lossy(&out.stderr));
@@ -100,12 +105,7 @@ fn a_killed_actor_is_restarted_and_the_run_goes_on() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let tmp = tempfile::tempdir().unwrap();
     let run_dir = tmp.path().join("kill");
-    let child = opr()
-        .args(up_args(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=1500000"]))
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let child = spawn_up(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=1500000"]);
     wait_until("actor 1 to start", Duration::from_secs(60), || !pids_with(&run_dir, "--index 1").is_empty());
     std::thread::sleep(Duration::from_millis(1500));
     let victim = pids_with(&run_dir, "--index 1")[0];
@@ -140,12 +140,7 @@ fn malformed_messages_on_every_topic_are_rejected_counted_and_harmless() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let tmp = tempfile::tempdir().unwrap();
     let run_dir = tmp.path().join("hostile");
-    let child = opr()
-        .args(up_args(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=2500000"]))
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let child = spawn_up(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=2500000"]);
     wait_until("the replay server", Duration::from_secs(90), || opr().args(["stats", "--json", "--run-id", "hostile", "--timeout-s", "2"]).output().unwrap().status.success());
 
     let bus = Bus::open("hostile", "hostile-test").unwrap();
@@ -467,12 +462,7 @@ fn ctrl_c_stops_every_process_and_removes_shared_memory() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let tmp = tempfile::tempdir().unwrap();
     let run_dir = tmp.path().join("ctrlc");
-    let child = opr()
-        .args(up_args(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=100000000", "--set", "run.world=\"objnav:2:random\""]))
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let child = spawn_up(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=100000000", "--set", "run.world=\"objnav:2:random\""]);
     wait_until("the objnav run to train", Duration::from_secs(60), || {
         let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap_or_default();
         csv.lines().last().and_then(|l| l.split(',').nth(1)).and_then(|x| x.parse::<u64>().ok()).is_some_and(|x| x > 0)
