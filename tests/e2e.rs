@@ -477,3 +477,19 @@ fn ctrl_c_stops_every_process_and_removes_shared_memory() {
     let s: Value = serde_json::from_str(&std::fs::read_to_string(run_dir.join("summary.json")).unwrap()).unwrap();
     assert!(s["env_steps"].as_u64().unwrap() > 0, "the objnav run trained: {s}");
 }
+
+#[test]
+fn two_runs_on_one_host_do_not_collide() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = (tmp.path().join("twin-a"), tmp.path().join("twin-b"));
+    let budget = ["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=600000"];
+    let (ca, cb) = (spawn_up(&a, &budget), spawn_up(&b, &budget));
+    let (sa, sb) = (summary_of(&finish(ca)), summary_of(&finish(cb)));
+    for s in [&sa, &sb] {
+        assert!(s["env_steps"].as_u64().unwrap() >= 600_000, "{s}");
+        assert_eq!(s["restarts"], 0, "{s}");
+        assert_eq!(s["rejected"], 0, "a run saw the other's messages: {s}");
+    }
+    assert_ne!(sa["run_id"], sb["run_id"]);
+}
