@@ -36,6 +36,9 @@ pub struct BenchArgs {
     /// Seconds per measurement (transport and replay phases, learner updates).
     #[arg(long, default_value_t = 2.0)]
     seconds: f64,
+    /// Config overrides for the processes a benchmark starts (replay, e2e), e.g. --set replay.persist=false.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -241,18 +244,17 @@ fn bench_learner(seconds: f64) -> Result<Value> {
     }))
 }
 
-fn bench_e2e() -> Result<Value> {
+fn bench_e2e(set: &[String]) -> Result<Value> {
     let dir = std::env::temp_dir().join(format!("opr-bench-{}", std::process::id()));
-    let cfg = RunConfig::load(
-        None,
-        &[
-            format!("run.runs_dir={:?}", dir.display().to_string()),
-            format!("run.id=\"bench-e2e-{}\"", std::process::id()),
-            "learner.solve_return=0".into(),
-            "learner.max_env_steps=2000000".into(),
-            "replay.capacity=2000".into(),
-        ],
-    )?;
+    let mut overrides = vec![
+        format!("run.runs_dir={:?}", dir.display().to_string()),
+        format!("run.id=\"bench-e2e-{}\"", std::process::id()),
+        "learner.solve_return=0".into(),
+        "learner.max_env_steps=2000000".into(),
+        "replay.capacity=2000".into(),
+    ];
+    overrides.extend_from_slice(set);
+    let cfg = RunConfig::load(None, &overrides)?;
     let stop = AtomicBool::new(false);
     let summary = crate::launcher::up(&cfg, &stop, false, false)?;
     let _ = std::fs::remove_dir_all(&dir);
@@ -268,12 +270,13 @@ fn bench_e2e() -> Result<Value> {
     }))
 }
 
-fn bench_replay(seconds: f64) -> Result<Value> {
+fn bench_replay(seconds: f64, set: &[String]) -> Result<Value> {
     let run_id = format!("bench-replay-{}", std::process::id());
     let runs_dir = std::env::temp_dir().join(&run_id);
     let mut server = Command::new(std::env::current_exe()?)
         .args(["replay", "--run-id", &run_id, "--set", "replay.capacity=20000", "--set", "run.world=\"cartpole\"", "--set"])
         .arg(format!("run.runs_dir={:?}", runs_dir.display().to_string()))
+        .args(set.iter().flat_map(|kv| ["--set".to_string(), kv.clone()]))
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(Stdio::null())
@@ -371,8 +374,8 @@ pub fn run(args: BenchArgs) -> Result<ExitCode> {
     let v = match args.which {
         Which::Transport => bench_transport(args.seconds)?,
         Which::Learner => bench_learner(args.seconds)?,
-        Which::E2e => bench_e2e()?,
-        Which::Replay => bench_replay(args.seconds)?,
+        Which::E2e => bench_e2e(&args.set)?,
+        Which::Replay => bench_replay(args.seconds, &args.set)?,
         Which::Worlds => bench_worlds(args.seconds)?,
     };
     if args.json {
