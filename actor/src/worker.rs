@@ -4,7 +4,7 @@
 use crate::pool::{AgentPool, Policy};
 use crate::world::make_worlds;
 use opr_learner::net::{Model, NetConfig};
-use opr_proto::bus::{topic, wait_for, Bus, BytesPublisher, BytesSubscriber};
+use opr_proto::bus::{send_in_place, topic, wait_for, Bus, BytesSubscriber};
 use opr_proto::control::{Credits, Phase};
 use opr_proto::params::ParamsView;
 use opr_proto::status::{rss_bytes, ProcessStatus, Role};
@@ -60,20 +60,6 @@ pub enum ActorError {
     Config(String),
     #[error("iceoryx2 {0}")]
     Send(String),
-}
-
-/// Loans `len` bytes from `publisher`, lets `fill` write all of them, and sends.
-pub fn send_in_place<E>(publisher: &BytesPublisher, len: usize, fill: impl FnOnce(&mut [u8]) -> Result<(), E>) -> Result<Result<(), E>, ActorError> {
-    let mut sample = publisher.loan_slice_uninit(len).map_err(|e| ActorError::Send(format!("loan: {e:?}")))?;
-    // SAFETY: u8 has no invalid values; `fill` writes every byte of the layout (TrajWriter zeroes
-    // the header and padding and the rollout writes every section) before the sample is sent.
-    let buf = unsafe { &mut *(sample.payload_mut() as *mut [core::mem::MaybeUninit<u8>] as *mut [u8]) };
-    if let Err(e) = fill(buf) {
-        return Ok(Err(e));
-    }
-    let sample = unsafe { sample.assume_init() };
-    sample.send().map_err(|e| ActorError::Send(format!("send: {e:?}")))?;
-    Ok(Ok(()))
 }
 
 /// Loads the newest valid parameters on the topic if they are newer than the policy's (or the

@@ -85,14 +85,13 @@ fn spawn_peer(run_id: &str, mode: &str, extra: &[String]) -> Result<Child> {
     cmd.spawn().context("cannot start a bench peer")
 }
 
-/// Sends a byte message: loan, `fill` writes every byte, send.
+/// Sends a byte message written in place by `fill` (which writes every byte).
 fn send_bytes(publisher: &BytesPublisher, len: usize, fill: impl FnOnce(&mut [u8])) -> Result<()> {
-    let mut s = publisher.loan_slice_uninit(len).map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
-    // SAFETY: u8 has no invalid values and `fill` writes all of it.
-    let buf = unsafe { &mut *(s.payload_mut() as *mut [core::mem::MaybeUninit<u8>] as *mut [u8]) };
-    fill(buf);
-    unsafe { s.assume_init() }.send().map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
-    Ok(())
+    opr_proto::bus::send_in_place(publisher, len, |b| {
+        fill(b);
+        Ok::<(), std::convert::Infallible>(())
+    })?
+    .map_err(|never| match never {})
 }
 
 /// Waits for the next message on `sub` (busy-polling) and returns a copy.

@@ -89,14 +89,11 @@ fn io(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> LearnerError + '
 }
 
 fn publish_params(publisher: &BytesPublisher, version: u64, arch: u32, weights: &[f32]) -> Result<(), LearnerError> {
-    let len = params_len(weights.len());
-    let mut sample = publisher.loan_slice_uninit(len).map_err(|e| LearnerError::Send(format!("loan params: {e:?}")))?;
-    // SAFETY: u8 has no invalid values and write_params writes all `len` bytes before send.
-    let buf = unsafe { &mut *(sample.payload_mut() as *mut [core::mem::MaybeUninit<u8>] as *mut [u8]) };
-    write_params(buf, version, arch, weights);
-    let sample = unsafe { sample.assume_init() };
-    sample.send().map_err(|e| LearnerError::Send(format!("send params: {e:?}")))?;
-    Ok(())
+    opr_proto::bus::send_in_place(publisher, params_len(weights.len()), |buf| {
+        write_params(buf, version, arch, weights);
+        Ok::<(), std::convert::Infallible>(())
+    })?
+    .map_err(|never| match never {})
 }
 
 /// Runs until the stop condition (budget or solved) or until `stop` is set. Returns the summary.

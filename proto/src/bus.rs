@@ -286,6 +286,20 @@ impl Bus {
     }
 }
 
+/// Loans `len` bytes from `publisher`, lets `fill` write every one of them in place, and sends.
+/// An error from `fill` drops the loan unsent and is returned inside `Ok`.
+pub fn send_in_place<E>(publisher: &BytesPublisher, len: usize, fill: impl FnOnce(&mut [u8]) -> Result<(), E>) -> Result<Result<(), E>, BusError> {
+    let mut sample = publisher.loan_slice_uninit(len).map_err(ice("loan"))?;
+    // SAFETY: u8 has no invalid values, and `fill` writes every byte (the layouts' writers zero
+    // their headers and padding) before the sample is sent.
+    let buf = unsafe { &mut *(sample.payload_mut() as *mut [core::mem::MaybeUninit<u8>] as *mut [u8]) };
+    if let Err(e) = fill(buf) {
+        return Ok(Err(e));
+    }
+    unsafe { sample.assume_init() }.send().map_err(ice("send"))?;
+    Ok(Ok(()))
+}
+
 /// Waits on a listener for up to `timeout`, taking every pending event. Returns whether any arrived.
 pub fn wait_for(listener: &Listener<Ipc>, timeout: Duration) -> bool {
     listener.timed_wait(|_| {}, timeout).is_ok_and(|n| n > 0)
