@@ -352,7 +352,7 @@ fn a_killed_learner_resumes_from_its_checkpoint() {
     unsafe { libc::kill(victim, libc::SIGKILL) };
     // Read the last checkpoint before the supervisor's restart (≥ 100 ms back-off) can write one.
     let meta: Value = serde_json::from_str(&std::fs::read_to_string(&ckpt).unwrap()).unwrap();
-    let net = opr_learner::net::NetConfig { obs_len: 4, num_actions: 2, num_targets: 1, hidden: 64 };
+    let net = opr_learner::net::NetConfig::mlp(4, 2, 1, 64);
     let model = opr_learner::net::Model::new(net, 99).unwrap();
     let mut adam = opr_learner::a2c::Adam::new(&model, 1e-3).unwrap();
     opr_learner::checkpoint::load(&run_dir, &model, &mut adam).unwrap().expect("a checkpoint");
@@ -492,4 +492,40 @@ fn two_runs_on_one_host_do_not_collide() {
         assert_eq!(s["rejected"], 0, "a run saw the other's messages: {s}");
     }
     assert_ne!(sa["run_id"], sb["run_id"]);
+}
+
+/// Issue 4's short version: three objnav targets one after another, no replay against OPR, through
+/// the real service (`opr experiment` starts `opr up` for each), evaluated greedily. OPR's final AS
+/// must beat no replay's: without replay the earlier targets are forgotten.
+#[test]
+fn opr_keeps_earlier_targets_that_sequential_a3c_forgets() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let out_dir = std::env::temp_dir().join(format!("opr-e2e-table-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out_dir);
+    let out = opr().args(["experiment", "deploy/table1-short.toml", "--out"]).arg(&out_dir).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "opr experiment failed: {}\n{stdout}\n{}", out.status, String::from_utf8_lossy(&out.stderr));
+    let matrix = std::fs::read_to_string(out_dir.join("matrix.csv")).unwrap();
+    // Final AS per method: the stage-end rows of the last stage.
+    let final_as = |method: &str| {
+        let rows: Vec<f64> = matrix
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').collect::<Vec<_>>())
+            .filter(|f| f[0] == method && f[3] == "2" && f[12] == "1")
+            .map(|f| f[9].parse::<f64>().unwrap())
+            .collect();
+        assert_eq!(rows.len(), 3, "{method}: three targets evaluated after the last stage\n{matrix}");
+        rows.iter().sum::<f64>() / 3.0
+    };
+    let (none, opr_as) = (final_as("none"), final_as("opr"));
+    assert!(opr_as > none + 0.1, "final AS: OPR {opr_as:.3} vs no replay {none:.3}\n{stdout}");
+    for f in ["table.md", "as.png", "curves-none-s1.png", "curves-opr-m2000-s1.png"] {
+        assert!(std::fs::metadata(out_dir.join(f)).map(|m| m.len() > 0).unwrap_or(false), "{f} missing");
+    }
+    // The OPR run collected and replayed: its replay table holds episodes of the earlier targets.
+    let summary: Value = serde_json::from_str(&std::fs::read_to_string(out_dir.join("runs/opr-m2000-s1/summary.json")).unwrap()).unwrap();
+    assert!(summary["off_policy_updates"].as_u64().unwrap() > 100, "{summary}");
+    assert_eq!(summary["stages_done"].as_u64(), Some(3));
+    let _ = std::fs::remove_dir_all(&out_dir);
 }

@@ -44,7 +44,7 @@ impl Default for CartPole {
 
 impl World for CartPole {
     fn spec(&self) -> WorldSpec {
-        WorldSpec { obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2, num_targets: 1, max_steps: MAX_STEPS }
+        WorldSpec { obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2, num_targets: 1, max_steps: MAX_STEPS, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false }
     }
 
     fn reset(&mut self, seed: u64, _target: u32) {

@@ -34,6 +34,8 @@ pub mod class {
     pub const SHELF: u8 = 5;
     pub const STOVE: u8 = 6;
     pub const TARGET_CLASS0: u8 = 10;
+    /// Class ids in use: 0..COUNT.
+    pub const COUNT: usize = TARGET_CLASS0 as usize + super::TARGETS.len();
 }
 
 pub const GRID: f32 = 0.25;
@@ -564,6 +566,7 @@ pub struct ObjNav {
     success: bool,
     path_length: f32,
     shortest: f32,
+    last_action: u8,
 }
 
 impl ObjNav {
@@ -575,7 +578,7 @@ impl ObjNav {
     pub fn with_scene(scene: Arc<Scene>) -> Self {
         let start = scene.start_cells[0];
         let pose = GridPose { i: start % scene.nx, j: start / scene.nx, heading: 0, horizon: HORIZON0 };
-        Self { params: scene.params, scene, pose, target: 0, steps: 0, done: false, success: false, path_length: 0.0, shortest: 0.0 }
+        Self { params: scene.params, scene, pose, target: 0, steps: 0, done: false, success: false, path_length: 0.0, shortest: 0.0, last_action: Action::ALL.len() as u8 }
     }
 
     pub fn scene(&self) -> &Arc<Scene> {
@@ -599,11 +602,15 @@ impl ObjNav {
 impl World for ObjNav {
     fn spec(&self) -> WorldSpec {
         WorldSpec {
-            obs_len: 2 * self.params.cols * self.params.rows,
+            obs_len: 2 * self.params.cols * self.params.rows + 1,
             obs_dtype: ObsDtype::U8,
             num_actions: Action::ALL.len(),
             num_targets: TARGETS.len(),
             max_steps: self.params.max_steps,
+            camera_cols: self.params.cols,
+            camera_rows: self.params.rows,
+            camera_classes: class::COUNT,
+            prev_action: true,
         }
     }
 
@@ -624,10 +631,12 @@ impl World for ObjNav {
         self.done = false;
         self.success = false;
         self.path_length = 0.0;
+        self.last_action = Action::ALL.len() as u8;
     }
 
     fn step(&mut self, action: u8) -> StepOutcome {
         let a = Action::from_u8(action);
+        self.last_action = a as u8;
         self.steps += 1;
         let mut reward = -0.01;
         if a == Action::Done {
@@ -647,8 +656,16 @@ impl World for ObjNav {
         StepOutcome { reward, terminal: self.done, truncated }
     }
 
+    /// The camera image, then the previous action (6 = none yet): an agent knows what it just did,
+    /// and a Done-less policy needs it to tell a blocked MoveAhead from a free one.
     fn observe(&self, out: &mut [u8]) {
-        out.copy_from_slice(self.scene.observation(self.pose));
+        let (camera, last) = out.split_at_mut(out.len() - 1);
+        camera.copy_from_slice(self.scene.observation(self.pose));
+        last[0] = self.last_action;
+    }
+
+    fn set_episode_limit(&mut self, steps: usize) {
+        self.params.max_steps = steps;
     }
 
     fn episode_info(&self) -> EpisodeInfo {

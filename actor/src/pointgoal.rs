@@ -203,7 +203,7 @@ impl PointGoal {
 
 impl World for PointGoal {
     fn spec(&self) -> WorldSpec {
-        WorldSpec { obs_len: 4 + self.lattice.len(), obs_dtype: ObsDtype::F32, num_actions: 4, num_targets: 1, max_steps: self.params.max_steps }
+        WorldSpec { obs_len: 4 + self.lattice.len(), obs_dtype: ObsDtype::F32, num_actions: 4, num_targets: 1, max_steps: self.params.max_steps, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false }
     }
 
     fn reset(&mut self, seed: u64, _target: u32) {

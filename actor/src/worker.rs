@@ -141,6 +141,9 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
     let mut status = ProcessStatus::new(Role::Actor, plan.index);
     let mut loaded = false;
     let mut phase = Phase::Train;
+    let mut store = true;
+    // Collection rollouts are not trained on: they are written here and only their episodes leave.
+    let mut scratch = opr_proto::AlignedBuf::zeroed(shape.total_len());
     let (mut episodes_sent, mut tick, mut tick_steps, mut last_return) = (0u64, Instant::now(), 0u64, 0.0f64);
 
     while !stop.load(Ordering::Relaxed) {
@@ -148,6 +151,7 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
             match c.validate(spec.num_targets) {
                 Ok(p) => {
                     phase = p;
+                    store = c.stores_episodes();
                     pool.set_target(c.target_id);
                 }
                 Err(r) => {
@@ -158,6 +162,21 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
         }
         if phase == Phase::Stop {
             break;
+        }
+        if phase != Phase::Train {
+            // Collect (and Evaluate, which the experiment runs from snapshots): run the trained
+            // policy with no chunks for the learner, so no flow control either.
+            newest_params(&params, arch, &mut loaded, &mut policy, &mut rejects)?;
+            if !loaded || phase != Phase::Collect {
+                wait_for(&wake, Duration::from_millis(20));
+                continue;
+            }
+            let mut w = TrajWriter::new(scratch.as_mut_bytes(), TrajKind::Chunk, shape).map_err(|r| ActorError::Config(r.to_string()))?;
+            pool.rollout(&policy, &mut w, plan.index)?;
+            tick_steps += (shape.steps * shape.agents) as u64;
+            episodes_sent += send_finished(&mut pool, &episodes, &spec, plan.index, cfg.send_episodes && store, &mut last_return)?;
+            let _ = wake_replay.notify();
+            continue;
         }
         // Bound the policy lag: wait while the learner has not consumed our earlier chunks.
         let waited = Instant::now();
@@ -189,16 +208,8 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
         inflight.sent += 1;
         tick_steps += (shape.steps * shape.agents) as u64;
 
-        for ep in pool.take_finished() {
-            last_return = ep.episode_return as f64;
-            if cfg.send_episodes {
-                let len = ep.shape(&spec).total_len();
-                send_in_place(&episodes, len, |buf| ep.write(&spec, plan.index, buf))?.map_err(|r| ActorError::Config(r.to_string()))?;
-                episodes_sent += 1;
-            }
-            pool.recycle(ep);
-        }
-        if cfg.send_episodes {
+        episodes_sent += send_finished(&mut pool, &episodes, &spec, plan.index, cfg.send_episodes && store, &mut last_return)?;
+        if cfg.send_episodes && store {
             let _ = wake_replay.notify();
         }
 
@@ -216,4 +227,19 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
         }
     }
     Ok(())
+}
+
+/// Sends the pool's finished episodes to the replay server (when `send`) and recycles them.
+fn send_finished(pool: &mut AgentPool, episodes: &opr_proto::bus::BytesPublisher, spec: &crate::world::WorldSpec, index: u32, send: bool, last_return: &mut f64) -> Result<u64, ActorError> {
+    let mut sent = 0;
+    for ep in pool.take_finished() {
+        *last_return = ep.episode_return as f64;
+        if send {
+            let len = ep.shape(spec).total_len();
+            send_in_place(episodes, len, |buf| ep.write(spec, index, buf))?.map_err(|r| ActorError::Config(r.to_string()))?;
+            sent += 1;
+        }
+        pool.recycle(ep);
+    }
+    Ok(sent)
 }

@@ -13,6 +13,14 @@ pub struct WorldSpec {
     pub num_targets: usize,
     /// Steps after which an episode is cut (truncated, not terminal).
     pub max_steps: usize,
+    /// The observation starts with a semantic-depth camera of cols × rows rays (depths, then class
+    /// ids, row-major; 0 × 0: no camera).
+    pub camera_cols: usize,
+    pub camera_rows: usize,
+    /// Class ids the camera reports (0..camera_classes).
+    pub camera_classes: usize,
+    /// The observation ends with the id of the previous action (`num_actions` after a reset).
+    pub prev_action: bool,
 }
 
 impl WorldSpec {
@@ -58,6 +66,9 @@ pub trait World: Send {
     /// Writes the current observation, `spec().obs_bytes()` bytes in the wire dtype.
     fn observe(&self, out: &mut [u8]);
     fn episode_info(&self) -> EpisodeInfo;
+    /// Sets the step limit of the following episodes (evaluation runs longer ones); worlds with
+    /// a fixed limit ignore it.
+    fn set_episode_limit(&mut self, _steps: usize) {}
 }
 
 /// Decodes one wire observation to the network's f32 input (u8 → [0, 1]).
@@ -72,8 +83,8 @@ pub fn decode_obs(dtype: ObsDtype, bytes: &[u8], out: &mut [f32]) {
     }
 }
 
-/// objnav's parameters from a world name: `objnav`, `objnav:<scene>`, `objnav:<scene>:random`
-/// (objects re-placed every episode).
+/// objnav's parameters from a world name: `objnav`, `objnav:<scene>`, then any of `:random`
+/// (objects re-placed every episode) and `:reach=<metres>` (the success distance; 1.5 is HiNL's).
 fn objnav_params(name: &str) -> Option<crate::objnav::ObjNavParams> {
     let mut parts = name.split(':');
     if parts.next()? != "objnav" {
@@ -83,12 +94,14 @@ fn objnav_params(name: &str) -> Option<crate::objnav::ObjNavParams> {
     if let Some(scene) = parts.next() {
         p.scene = scene.parse().ok()?;
     }
-    match parts.next() {
-        None => {}
-        Some("random") => p.randomize_objects = true,
-        Some(_) => return None,
+    for part in parts {
+        match part.split_once('=') {
+            None if part == "random" => p.randomize_objects = true,
+            Some(("reach", m)) => p.success_distance = m.parse().ok().filter(|d: &f32| (0.25..=5.0).contains(d))?,
+            _ => return None,
+        }
     }
-    parts.next().is_none().then_some(p)
+    Some(p)
 }
 
 /// Builds a world by name (the `world` key of a run config).
@@ -98,7 +111,7 @@ pub fn make_world(name: &str) -> Result<Box<dyn World>, String> {
         "pointgoal" => Ok(Box::new(crate::pointgoal::PointGoal::new(crate::pointgoal::PointGoalParams::default()))),
         other => match objnav_params(other) {
             Some(p) => Ok(Box::new(crate::objnav::ObjNav::new(p))),
-            None => Err(format!("unknown world {other:?} (available: cartpole, pointgoal, objnav, objnav:<scene>, objnav:<scene>:random)")),
+            None => Err(format!("unknown world {other:?} (available: cartpole, pointgoal, objnav, objnav:<scene>[:random][:reach=<0.25..5 m>])")),
         },
     }
 }

@@ -16,7 +16,7 @@ fn a2c_learns_cartpole_in_one_process() {
     let worlds = (0..agents).map(|_| make_world("cartpole").unwrap()).collect();
     let mut pool = AgentPool::new(worlds, (0..agents as u32).collect(), seed, 0);
     let spec = pool.spec();
-    let cfg = NetConfig { obs_len: spec.obs_len, num_actions: spec.num_actions, num_targets: 1, hidden: 64 };
+    let cfg = NetConfig::mlp(spec.obs_len, spec.num_actions, 1, 64);
     let model = Model::new(cfg, seed).unwrap();
     let mut a2c = A2c::new(&model, A2cConfig::default()).unwrap();
     let policy_model = Model::new(cfg, seed).unwrap();
@@ -36,7 +36,7 @@ fn a2c_learns_cartpole_in_one_process() {
         let view = TrajView::parse(buf.as_bytes(), &Expect::any()).unwrap();
         batch.clear();
         batch.push_chunk(&view).unwrap();
-        let s = a2c.update(&model, &batch).unwrap();
+        let s = a2c.update(&model, &batch, None).unwrap();
         policy.model.load_flat(&model.flat_params().unwrap()).unwrap();
         policy.version += 1;
         let last20 = returns.iter().rev().take(20).sum::<f32>() / 20.0;

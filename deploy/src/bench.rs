@@ -209,20 +209,27 @@ fn bench_transport(seconds: f64) -> Result<Value> {
     Ok(Value::Object(out))
 }
 
-fn bench_learner(seconds: f64) -> Result<Value> {
+fn bench_learner(seconds: f64, set: &[String]) -> Result<Value> {
     use opr_actor::pool::{AgentPool, Policy};
     use opr_learner::a2c::{A2c, RolloutBatch};
     use opr_learner::net::Model;
-    let cfg = RunConfig::load(None, &[])?;
+    let cfg = RunConfig::load(None, set)?;
     let net = cfg.net();
-    let worlds = (0..32).map(|_| opr_actor::world::make_world("cartpole").expect("known world")).collect();
+    let worlds = opr_actor::world::make_worlds(&cfg.run.world, 32).map_err(anyhow::Error::msg)?;
     let mut pool = AgentPool::new(worlds, (0..32).collect(), 1, 0);
-    pool.record_episodes = false;
     let policy = Policy { model: Model::new(net, 1)?, version: 0 };
     let shape = pool.chunk_shape(cfg.actor.t_max);
     let mut buf = opr_proto::AlignedBuf::zeroed(shape.total_len());
-    let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Chunk, shape)?;
-    pool.rollout(&policy, &mut w, 0)?;
+    // Roll out until 16 episodes finished (for the off-policy figure); the last chunk is the batch.
+    let mut finished = Vec::new();
+    for _ in 0..200 {
+        let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Chunk, shape)?;
+        pool.rollout(&policy, &mut w, 0)?;
+        finished.extend(pool.take_finished());
+        if finished.len() >= 16 {
+            break;
+        }
+    }
     let mut batch = RolloutBatch::default();
     batch.push_chunk(&TrajView::parse(buf.as_bytes(), &Expect::any())?).map_err(anyhow::Error::msg)?;
     let model = Model::new(net, 2)?;
@@ -230,12 +237,33 @@ fn bench_learner(seconds: f64) -> Result<Value> {
     let t0 = Instant::now();
     let mut updates = 0u64;
     while t0.elapsed().as_secs_f64() < seconds {
-        a2c.update(&model, &batch)?;
+        a2c.update(&model, &batch, None)?;
         updates += 1;
     }
     let dt = t0.elapsed().as_secs_f64();
+    // Off-policy: ACER + CLEAR on 16 replayed episodes of the rollout's agents.
+    let episodes: Vec<opr_learner::acer::StoredEpisodeBatch> = finished
+        .iter()
+        .take(16)
+        .map(|e| {
+            let mut b = opr_proto::AlignedBuf::zeroed(e.shape(&pool.spec()).total_len());
+            e.write(&pool.spec(), 0, b.as_mut_bytes()).expect("episode fits");
+            opr_learner::acer::StoredEpisodeBatch::from_view(&TrajView::parse(b.as_bytes(), &Expect::any()).expect("valid episode"))
+        })
+        .collect();
+    let (mut off_updates, mut off_steps) = (0u64, 0u64);
+    let t1 = Instant::now();
+    while !episodes.is_empty() && t1.elapsed().as_secs_f64() < seconds {
+        off_steps += a2c.off_policy_update(&model, &episodes, &cfg.learner.curriculum.acer, None)?.steps as u64;
+        off_updates += 1;
+    }
+    let dt1 = t1.elapsed().as_secs_f64();
     Ok(json!({
+        "world": cfg.run.world,
         "samples_per_s": (updates * batch.samples() as u64) as f64 / dt,
+        "off_policy_steps_per_s": off_steps as f64 / dt1,
+        "off_policy_updates_per_s": off_updates as f64 / dt1,
+        "off_policy_episodes": episodes.len(),
         "updates_per_s": updates as f64 / dt,
         "batch_samples": batch.samples(),
         "hidden": net.hidden,
@@ -372,7 +400,7 @@ fn wait_for_stats(run_id: &str) -> Result<Value> {
 pub fn run(args: BenchArgs) -> Result<ExitCode> {
     let v = match args.which {
         Which::Transport => bench_transport(args.seconds)?,
-        Which::Learner => bench_learner(args.seconds)?,
+        Which::Learner => bench_learner(args.seconds, &args.set)?,
         Which::E2e => bench_e2e(&args.set)?,
         Which::Replay => bench_replay(args.seconds, &args.set)?,
         Which::Worlds => bench_worlds(args.seconds)?,

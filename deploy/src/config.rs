@@ -120,6 +120,18 @@ impl RunConfig {
         if self.replay.capacity == 0 {
             bail!("key `replay.capacity`: must be at least 1");
         }
+        let spec = opr_actor::world::make_world(&r.world).expect("checked above").spec();
+        let cur = &self.learner.curriculum;
+        cur.validate(spec.num_targets).map_err(|e| anyhow::anyhow!(e))?;
+        if let Some(want) = cur.method.retention().filter(|_| cur.enabled()) {
+            if self.replay.retention.name() != want {
+                bail!(
+                    "key `replay.retention`: method {} needs replay.retention = \"{want}\", not \"{}\" (set both, e.g. --set replay.retention={want})",
+                    cur.method.name(),
+                    self.replay.retention.name()
+                );
+            }
+        }
         Ok(())
     }
 
@@ -143,7 +155,16 @@ impl RunConfig {
 
     pub fn net(&self) -> opr_learner::net::NetConfig {
         let spec = opr_actor::world::make_world(&self.run.world).expect("validated").spec();
-        opr_learner::net::NetConfig { obs_len: spec.obs_len, num_actions: spec.num_actions, num_targets: spec.num_targets, hidden: self.learner.hidden }
+        opr_learner::net::NetConfig {
+            obs_len: spec.obs_len,
+            num_actions: spec.num_actions,
+            num_targets: spec.num_targets,
+            hidden: self.learner.hidden,
+            camera_cols: spec.camera_cols,
+            camera_rows: spec.camera_rows,
+            camera_classes: spec.camera_classes,
+            prev_action: spec.prev_action,
+        }
     }
 
     pub fn to_toml(&self) -> String {
@@ -178,10 +199,29 @@ mod tests {
     }
 
     #[test]
+    fn a_curriculum_method_needs_its_retention() {
+        let objnav = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/objnav-opr.toml"));
+        let c = RunConfig::load(Some(objnav), &[]).unwrap();
+        assert_eq!(c.learner.curriculum.targets.len(), 10);
+        let e = format!("{:#}", RunConfig::load(Some(objnav), &["learner.curriculum.method=gdm".into()]).unwrap_err());
+        assert!(e.contains("replay.retention") && e.contains("reservoir"), "{e}");
+        RunConfig::load(Some(objnav), &["learner.curriculum.method=gdm".into(), "replay.retention=reservoir".into()]).unwrap();
+        let e = format!("{:#}", RunConfig::load(Some(objnav), &["learner.curriculum.targets=[0,10]".into()]).unwrap_err());
+        assert!(e.contains("learner.curriculum.targets"), "{e}");
+        let e = format!("{:#}", RunConfig::load(Some(objnav), &["learner.curriculum.method=forget".into()]).unwrap_err());
+        assert!(e.contains("learner.curriculum.method"), "{e}");
+    }
+
+    #[test]
     fn shipped_configs_parse() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR"));
         for entry in std::fs::read_dir(dir).unwrap().flatten() {
             if entry.path().extension().is_some_and(|e| e == "toml") && entry.file_name() != "Cargo.toml" {
+                let text = std::fs::read_to_string(entry.path()).unwrap();
+                if text.parse::<toml::Table>().unwrap().contains_key("experiment") {
+                    crate::experiment::load_sweep(&entry.path()).unwrap_or_else(|e| panic!("{}: {e:#}", entry.path().display()));
+                    continue;
+                }
                 RunConfig::load(Some(&entry.path()), &[]).unwrap_or_else(|e| panic!("{}: {e:#}", entry.path().display()));
             }
         }

@@ -3,6 +3,7 @@
 mod bench;
 mod config;
 mod episodes;
+mod experiment;
 mod fuzz;
 mod launcher;
 mod render;
@@ -129,6 +130,9 @@ enum Cmd {
         #[arg(long, default_value_t = 3.0)]
         timeout_s: f64,
     },
+    /// Run a sweep of curriculum runs (methods × memory sizes × seeds), evaluate them greedily and
+    /// write matrix.csv, table.md and plots.
+    Experiment(experiment::ExperimentArgs),
     /// Benchmarks: transport, learner, e2e, replay, worlds.
     Bench(bench::BenchArgs),
     /// Feed every decoder (and MCAP recovery) mutated messages; fails if any panics.
@@ -275,6 +279,7 @@ fn run() -> Result<ExitCode> {
         }
         Cmd::Episodes(args) => episodes::run(args),
         Cmd::Fuzz(args) => fuzz::run(args),
+        Cmd::Experiment(args) => experiment::run(args).map(|()| ExitCode::SUCCESS),
         Cmd::Bench(args) => bench::run(args),
         Cmd::Render(args) => {
             render::run(args)?;

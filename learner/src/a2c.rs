@@ -214,8 +214,26 @@ impl A2c {
         Ok(Self { config, opt, vars })
     }
 
-    /// One gradient step on the batch. O(B·T) plus the network.
-    pub fn update(&mut self, model: &Model, batch: &RolloutBatch) -> Result<UpdateStats> {
+    /// One clipped Adam step on `loss` (plus `penalty`, e.g. EWC's). Returns the gradient norm.
+    pub fn step(&mut self, loss: &Tensor, penalty: Option<Tensor>) -> Result<f32> {
+        let mut grads = match penalty {
+            Some(p) => (loss + p)?.backward()?,
+            None => loss.backward()?,
+        };
+        let grad_norm = clip_grad_norm(&mut grads, &self.vars, self.config.max_grad_norm)?;
+        self.opt.step(&grads)?;
+        Ok(grad_norm)
+    }
+
+    /// One off-policy ACER + CLEAR step on replayed episodes.
+    pub fn off_policy_update(&mut self, model: &Model, eps: &[crate::acer::StoredEpisodeBatch], cfg: &crate::acer::AcerConfig, penalty: Option<Tensor>) -> Result<crate::acer::AcerStats> {
+        let (loss, stats) = crate::acer::acer_loss(model, eps, cfg)?;
+        self.step(&loss, penalty)?;
+        Ok(stats)
+    }
+
+    /// One gradient step on the batch (with an optional extra penalty). O(B·T) plus the network.
+    pub fn update(&mut self, model: &Model, batch: &RolloutBatch, penalty: Option<Tensor>) -> Result<UpdateStats> {
         let (t_n, b_n) = (batch.steps, batch.rollouts);
         let dev = &model.device;
         let targets_rows: Vec<u32> = batch.targets.iter().flat_map(|&t| std::iter::repeat_n(t, t_n + 1)).collect();
@@ -246,9 +264,7 @@ impl A2c {
         let value_loss = ((returns_t - q_a)?.sqr()?.mean_all()? * 0.5)?;
         let loss = ((&policy_loss + (&value_loss * self.config.value_coef as f64)?)? - (&entropy * self.config.entropy_coef as f64)?)?;
 
-        let mut grads = loss.backward()?;
-        let grad_norm = clip_grad_norm(&mut grads, &self.vars, self.config.max_grad_norm)?;
-        self.opt.step(&grads)?;
+        let grad_norm = self.step(&loss, penalty)?;
         Ok(UpdateStats {
             loss: loss.to_scalar()?,
             policy_loss: policy_loss.to_scalar()?,

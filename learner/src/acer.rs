@@ -86,6 +86,26 @@ pub struct StoredEpisodeBatch {
     pub terminal: bool,
 }
 
+impl StoredEpisodeBatch {
+    /// Decodes a validated episode message (1 agent × T steps). O(episode).
+    pub fn from_view(v: &opr_proto::traj::TrajView) -> Self {
+        let s = v.shape;
+        let obs = match s.obs_dtype {
+            opr_proto::traj::ObsDtype::F32 => v.obs_f32().to_vec(),
+            opr_proto::traj::ObsDtype::U8 => v.obs_bytes().iter().map(|&x| x as f32 / 255.0).collect(),
+        };
+        Self {
+            obs,
+            target: v.header.target_id,
+            actions: v.actions().iter().map(|&a| a as u32).collect(),
+            rewards: v.rewards().to_vec(),
+            mu: v.mu().to_vec(),
+            q_stored: v.q().to_vec(),
+            terminal: v.flags().last().is_some_and(|f| f & opr_proto::traj::FLAG_DONE != 0),
+        }
+    }
+}
+
 #[derive(Clone, Copy, Debug, Default, Serialize)]
 pub struct AcerStats {
     pub loss: f32,
@@ -95,43 +115,69 @@ pub struct AcerStats {
     pub kl: f32,
     pub value_clone: f32,
     pub mean_rho: f32,
+    pub steps: usize,
 }
 
-/// The ACER + CLEAR loss of one episode. The caller steps the optimiser.
-pub fn acer_loss(model: &Model, ep: &StoredEpisodeBatch, cfg: &AcerConfig) -> Result<(Tensor, AcerStats)> {
-    let t_n = ep.actions.len();
+/// The ACER + CLEAR loss of a batch of episodes (one forward pass over all their observations),
+/// averaged over their steps. The caller steps the optimiser.
+pub fn acer_loss(model: &Model, eps: &[StoredEpisodeBatch], cfg: &AcerConfig) -> Result<(Tensor, AcerStats)> {
     let n = model.net.config.num_actions;
     let dev = &model.device;
-    let heads = model.net.forward(&model.input(&ep.obs, &vec![ep.target; t_n + 1])?)?;
+    let obs: Vec<f32> = eps.iter().flat_map(|e| e.obs.iter().copied()).collect();
+    let row_targets: Vec<u32> = eps.iter().flat_map(|e| std::iter::repeat_n(e.target, e.actions.len() + 1)).collect();
+    let heads = model.net.forward(&model.input(&obs, &row_targets)?)?;
     let values_all: Vec<f32> = heads.value()?.detach().to_vec1()?;
     let pi_all: Vec<f32> = heads.pi.detach().flatten_all()?.to_vec1()?;
     let q_all: Vec<f32> = heads.q.detach().flatten_all()?.to_vec1()?;
 
-    let rho: Vec<f32> = (0..t_n * n).map(|i| pi_all[i] / ep.mu[i].max(1e-8)).collect();
-    let rho_taken: Vec<f32> = (0..t_n).map(|t| rho[t * n + ep.actions[t] as usize]).collect();
-    let q_taken: Vec<f32> = (0..t_n).map(|t| q_all[t * n + ep.actions[t] as usize]).collect();
-    let q_ret = retrace_targets(&ep.rewards, &q_taken, &values_all[..t_n], &rho_taken, cfg.gamma, ep.terminal, values_all[t_n]);
-
-    let steps = Tensor::arange(0u32, t_n as u32, dev)?;
-    let log_pi = heads.log_pi.index_select(&steps, 0)?;
-    let pi = heads.pi.index_select(&steps, 0)?;
-    let q = heads.q.index_select(&steps, 0)?;
-    let actions = Tensor::from_slice(&ep.actions, (t_n, 1), dev)?;
+    // Per step (over all episodes): the row it reads, ρ(·), targets and weights.
+    let (mut rows, mut actions, mut w, mut g, mut q_ret_all, mut mu, mut q_stored) = (vec![], vec![], vec![], vec![], vec![], vec![], vec![]);
+    let mut rho_sum = 0.0f32;
+    let mut row0 = 0usize;
+    for ep in eps {
+        let t_n = ep.actions.len();
+        let rho: Vec<f32> = (0..t_n * n).map(|i| pi_all[row0 * n + i] / ep.mu[i].max(1e-8)).collect();
+        let rho_taken: Vec<f32> = (0..t_n).map(|t| rho[t * n + ep.actions[t] as usize]).collect();
+        let q_taken: Vec<f32> = (0..t_n).map(|t| q_all[(row0 + t) * n + ep.actions[t] as usize]).collect();
+        let values = &values_all[row0..row0 + t_n + 1];
+        let q_ret = retrace_targets(&ep.rewards, &q_taken, &values[..t_n], &rho_taken, cfg.gamma, ep.terminal, values[t_n]);
+        let bc = bias_correction_weights(&rho, cfg.truncation);
+        for t in 0..t_n {
+            rows.push((row0 + t) as u32);
+            actions.push(ep.actions[t]);
+            w.push(rho_taken[t].min(cfg.truncation) * (q_ret[t] - values[t]));
+            for a in 0..n {
+                let i = t * n + a;
+                g.push(bc[i] * pi_all[(row0 + t) * n + a] * (q_all[(row0 + t) * n + a] - values[t]));
+            }
+            rho_sum += rho_taken[t];
+        }
+        q_ret_all.extend(q_ret);
+        mu.extend_from_slice(&ep.mu);
+        q_stored.extend_from_slice(&ep.q_stored);
+        row0 += t_n + 1;
+    }
+    let steps = rows.len();
+    if steps == 0 {
+        candle_core::bail!("no steps in the episode batch");
+    }
+    let rows = Tensor::from_vec(rows, steps, dev)?;
+    let log_pi = heads.log_pi.index_select(&rows, 0)?;
+    let pi = heads.pi.index_select(&rows, 0)?;
+    let q = heads.q.index_select(&rows, 0)?;
+    let actions = Tensor::from_vec(actions, (steps, 1), dev)?;
     let log_pi_a = log_pi.gather(&actions, 1)?.squeeze(1)?;
     let q_a = q.gather(&actions, 1)?.squeeze(1)?;
 
-    let w: Vec<f32> = (0..t_n).map(|t| rho_taken[t].min(cfg.truncation) * (q_ret[t] - values_all[t])).collect();
-    let policy_loss = (log_pi_a * Tensor::from_vec(w, t_n, dev)?)?.mean_all()?.neg()?;
-    let bc = bias_correction_weights(&rho, cfg.truncation);
-    let g: Vec<f32> = (0..t_n * n).map(|i| bc[i] * pi_all[i] * (q_all[i] - values_all[i / n])).collect();
-    let bias_loss = (&log_pi * Tensor::from_vec(g, (t_n, n), dev)?)?.sum(D::Minus1)?.mean_all()?.neg()?;
-    let q_loss = ((Tensor::from_vec(q_ret, t_n, dev)? - q_a)?.sqr()?.mean_all()? * 0.5)?;
+    let policy_loss = (log_pi_a * Tensor::from_vec(w, steps, dev)?)?.mean_all()?.neg()?;
+    let bias_loss = (&log_pi * Tensor::from_vec(g, (steps, n), dev)?)?.sum(D::Minus1)?.mean_all()?.neg()?;
+    let q_loss = ((Tensor::from_vec(q_ret_all, steps, dev)? - q_a)?.sqr()?.mean_all()? * 0.5)?;
     let entropy = (&pi * &log_pi)?.sum(D::Minus1)?.mean_all()?.neg()?;
 
-    let mu = Tensor::from_slice(&ep.mu, (t_n, n), dev)?;
+    let mu = Tensor::from_vec(mu, (steps, n), dev)?;
     let kl = (&mu * (mu.clamp(1e-12, 1.0)?.log()? - &log_pi)?)?.sum(D::Minus1)?.mean_all()?;
     let v = (&pi * &q)?.sum(D::Minus1)?;
-    let v_stored = (&mu * Tensor::from_slice(&ep.q_stored, (t_n, n), dev)?)?.sum(D::Minus1)?;
+    let v_stored = (&mu * Tensor::from_vec(q_stored, (steps, n), dev)?)?.sum(D::Minus1)?;
     let value_clone = (v - v_stored)?.sqr()?.mean_all()?;
 
     let loss = (((&policy_loss + &bias_loss)? + (&q_loss * cfg.q_coef as f64)?)? - (&entropy * cfg.entropy_coef as f64)?)?;
@@ -143,7 +189,8 @@ pub fn acer_loss(model: &Model, ep: &StoredEpisodeBatch, cfg: &AcerConfig) -> Re
         q_loss: q_loss.to_scalar()?,
         kl: kl.to_scalar()?,
         value_clone: value_clone.to_scalar()?,
-        mean_rho: rho_taken.iter().sum::<f32>() / t_n.max(1) as f32,
+        mean_rho: rho_sum / steps as f32,
+        steps,
     };
     Ok((loss, stats))
 }
@@ -209,8 +256,32 @@ mod tests {
     }
 
     #[test]
+    fn a_batch_of_episodes_averages_over_all_their_steps() {
+        let model = Model::new(NetConfig::mlp(2, 2, 1, 8), 3).unwrap();
+        let ep = |len: usize, r: f32| StoredEpisodeBatch {
+            obs: (0..(len + 1) * 2).map(|i| i as f32 * 0.1).collect(),
+            target: 0,
+            actions: (0..len).map(|t| (t % 2) as u32).collect(),
+            rewards: vec![r; len],
+            mu: vec![0.5; len * 2],
+            q_stored: vec![0.0; len * 2],
+            terminal: true,
+        };
+        let (a, b) = (ep(3, 1.0), ep(1, -1.0));
+        let cfg = AcerConfig::default();
+        let (_, sa) = acer_loss(&model, std::slice::from_ref(&a), &cfg).unwrap();
+        let (_, sb) = acer_loss(&model, std::slice::from_ref(&b), &cfg).unwrap();
+        let (_, both) = acer_loss(&model, &[a, b], &cfg).unwrap();
+        assert_eq!(both.steps, 4);
+        // Step-weighted means of the per-episode losses (each term is a mean over steps).
+        for (x, y, z) in [(sa.q_loss, sb.q_loss, both.q_loss), (sa.kl, sb.kl, both.kl), (sa.policy_loss, sb.policy_loss, both.policy_loss)] {
+            assert!(((3.0 * x + y) / 4.0 - z).abs() < 1e-5, "{x} {y} {z}");
+        }
+    }
+
+    #[test]
     fn the_kl_cloning_term_pulls_pi_towards_mu() {
-        let cfg = NetConfig { obs_len: 3, num_actions: 3, num_targets: 1, hidden: 16 };
+        let cfg = NetConfig::mlp(3, 3, 1, 16);
         let ep = StoredEpisodeBatch {
             obs: vec![0.1, 0.2, 0.3, 0.3, 0.2, 0.1, 0.0, 0.5, 0.5],
             target: 0,
@@ -224,13 +295,13 @@ mod tests {
             let model = Model::new(cfg, 1).unwrap();
             let mut adam = crate::a2c::Adam::new(&model, 1e-2).unwrap();
             let c = AcerConfig { kl_coef, entropy_coef: 0.0, ..AcerConfig::default() };
-            let (_, first) = acer_loss(&model, &ep, &c).unwrap();
+            let (_, first) = acer_loss(&model, std::slice::from_ref(&ep), &c).unwrap();
             for _ in 0..100 {
-                let (loss, stats) = acer_loss(&model, &ep, &c).unwrap();
+                let (loss, stats) = acer_loss(&model, std::slice::from_ref(&ep), &c).unwrap();
                 assert!(stats.loss.is_finite());
                 adam.step(&loss.backward().unwrap()).unwrap();
             }
-            (first.kl, acer_loss(&model, &ep, &c).unwrap().1.kl)
+            (first.kl, acer_loss(&model, std::slice::from_ref(&ep), &c).unwrap().1.kl)
         };
         let (first, with) = train(1.0);
         let (_, without) = train(0.0);

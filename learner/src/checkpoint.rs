@@ -22,8 +22,12 @@ pub struct CheckpointMeta {
     pub updates: u64,
     pub episodes: u64,
     pub adam_t: u64,
-    /// Curriculum position: the target being trained.
+    /// Curriculum position: the target being trained, its stage and the stage's env steps so far.
     pub target: u32,
+    #[serde(default)]
+    pub stage: usize,
+    #[serde(default)]
+    pub stage_steps: u64,
     /// The network's architecture hash (a checkpoint of another architecture is refused).
     pub arch_hash: u32,
     pub wall_s: f64,

@@ -74,15 +74,20 @@ pub struct MetricsRow {
     pub mean_length: f64,
     pub success: f64,
     pub target: u32,
+    /// Curriculum stage, whether it is collecting, off-policy updates so far and the last one's losses.
+    pub stage: u32,
+    pub collecting: u32,
+    pub off_updates: u64,
+    pub acer: crate::acer::AcerStats,
 }
 
 impl MetricsRow {
     pub const HEADER: &'static str =
-        "wall_s,env_steps,updates,frames_per_s,policy_lag,loss,policy_loss,value_loss,entropy,mean_rho,grad_norm,episodes,mean_return,mean_length,success,target";
+        "wall_s,env_steps,updates,frames_per_s,policy_lag,loss,policy_loss,value_loss,entropy,mean_rho,grad_norm,episodes,mean_return,mean_length,success,target,stage,collecting,off_updates,acer_loss,acer_q_loss,acer_kl,acer_rho";
 
     fn csv(&self) -> String {
         format!(
-            "{:.3},{},{},{:.1},{:.3},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{},{:.3},{:.2},{:.3},{}",
+            "{:.3},{},{},{:.1},{:.3},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{},{:.3},{:.2},{:.3},{},{},{},{},{:.5},{:.5},{:.5},{:.4}",
             self.wall_s,
             self.env_steps,
             self.updates,
@@ -98,7 +103,14 @@ impl MetricsRow {
             self.mean_return,
             self.mean_length,
             self.success,
-            self.target
+            self.target,
+            self.stage,
+            self.collecting,
+            self.off_updates,
+            self.acer.loss,
+            self.acer.q_loss,
+            self.acer.kl,
+            self.acer.mean_rho
         )
     }
 }

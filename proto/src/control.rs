@@ -36,7 +36,8 @@ impl Phase {
 pub struct Control {
     pub magic: u32,
     pub version: u16,
-    pub _pad: u16,
+    /// [`Control::STORE_EPISODES`]: actors send their finished episodes to the replay server.
+    pub flags: u16,
     pub phase: u32,
     pub target_id: u32,
     /// Incremented on every change, so a receiver can tell a new command from a repeat.
@@ -44,8 +45,20 @@ pub struct Control {
 }
 
 impl Control {
+    pub const STORE_EPISODES: u16 = 1;
+
+    /// A command with episodes stored (the service's default outside a curriculum).
     pub fn new(phase: Phase, target_id: u32, seq: u64) -> Self {
-        Self { magic: MAGIC, version: LAYOUT_VERSION, _pad: 0, phase: phase as u32, target_id, seq }
+        Self { magic: MAGIC, version: LAYOUT_VERSION, flags: Self::STORE_EPISODES, phase: phase as u32, target_id, seq }
+    }
+
+    pub fn with_store(mut self, store: bool) -> Self {
+        self.flags = if store { Self::STORE_EPISODES } else { 0 };
+        self
+    }
+
+    pub fn stores_episodes(&self) -> bool {
+        self.flags & Self::STORE_EPISODES != 0
     }
 
     pub fn validate(&self, num_targets: usize) -> Result<Phase, Reject> {
