@@ -254,7 +254,7 @@ fn bench_learner(seconds: f64, set: &[String]) -> Result<Value> {
     let (mut off_updates, mut off_steps) = (0u64, 0u64);
     let t1 = Instant::now();
     while !episodes.is_empty() && t1.elapsed().as_secs_f64() < seconds {
-        off_steps += a2c.off_policy_update(&model, &episodes, &cfg.learner.curriculum.acer, None)?.steps as u64;
+        off_steps += a2c.off_policy_update(&model, &episodes, &cfg.learner.curriculum.acer, None, None)?.steps as u64;
         off_updates += 1;
     }
     let dt1 = t1.elapsed().as_secs_f64();

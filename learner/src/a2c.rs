@@ -225,9 +225,10 @@ impl A2c {
         Ok(grad_norm)
     }
 
-    /// One off-policy ACER + CLEAR step on replayed episodes.
-    pub fn off_policy_update(&mut self, model: &Model, eps: &[crate::acer::StoredEpisodeBatch], cfg: &crate::acer::AcerConfig, penalty: Option<Tensor>) -> Result<crate::acer::AcerStats> {
-        let (loss, stats) = crate::acer::acer_loss(model, eps, cfg)?;
+    /// One off-policy ACER + CLEAR step on replayed episodes; `average` is the trust region's
+    /// average network (see [`crate::acer::AcerConfig::trust_region`]).
+    pub fn off_policy_update(&mut self, model: &Model, eps: &[crate::acer::StoredEpisodeBatch], cfg: &crate::acer::AcerConfig, penalty: Option<Tensor>, average: Option<&Model>) -> Result<crate::acer::AcerStats> {
+        let (loss, stats) = crate::acer::acer_loss(model, eps, cfg, average)?;
         self.step(&loss, penalty)?;
         Ok(stats)
     }

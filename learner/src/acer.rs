@@ -26,11 +26,17 @@ pub struct AcerConfig {
     pub kl_coef: f32,
     /// CLEAR's value cloning weight on (V − V_stored)².
     pub value_clone_coef: f32,
+    /// ACER's trust region: the policy part of the gradient (with respect to π) is projected so
+    /// that it moves KL(π_avg ‖ π) by at most `trust_delta`; π_avg is an average network,
+    /// θ_avg ← α·θ_avg + (1 − α)·θ after every update (α = `trust_alpha`).
+    pub trust_region: bool,
+    pub trust_delta: f32,
+    pub trust_alpha: f32,
 }
 
 impl Default for AcerConfig {
     fn default() -> Self {
-        Self { gamma: 0.99, truncation: 10.0, entropy_coef: 0.01, q_coef: 0.5, kl_coef: 0.01, value_clone_coef: 0.005 }
+        Self { gamma: 0.99, truncation: 10.0, entropy_coef: 0.01, q_coef: 0.5, kl_coef: 0.01, value_clone_coef: 0.005, trust_region: false, trust_delta: 1.0, trust_alpha: 0.99 }
     }
 }
 
@@ -45,6 +51,15 @@ pub fn retrace_targets(rewards: &[f32], q_taken: &[f32], values: &[f32], rho_tak
         q_ret = rho_taken[t].min(1.0) * (q_ret - q_taken[t]) + values[t];
     }
     out
+}
+
+/// ACER's trust-region projection of one state's gradient `g` (of the objective, with respect to
+/// the policy's probabilities) given `k` = ∇KL(π_avg ‖ π): z = g − max(0, (kᵀg − δ)/‖k‖²)·k.
+pub fn project_trust_region(g: &[f32], k: &[f32], delta: f32) -> Vec<f32> {
+    let kg: f32 = k.iter().zip(g).map(|(a, b)| a * b).sum();
+    let kk: f32 = k.iter().map(|a| a * a).sum::<f32>().max(1e-12);
+    let scale = ((kg - delta) / kk).max(0.0);
+    g.iter().zip(k).map(|(g, k)| g - scale * k).collect()
 }
 
 /// `[1 − c/ρ]₊` for each ρ: the weight of the bias-correction term.
@@ -120,12 +135,14 @@ pub struct AcerStats {
 
 /// The ACER + CLEAR loss of a batch of episodes (one forward pass over all their observations),
 /// averaged over their steps. The caller steps the optimiser.
-pub fn acer_loss(model: &Model, eps: &[StoredEpisodeBatch], cfg: &AcerConfig) -> Result<(Tensor, AcerStats)> {
+/// With `average` (the trust region's average network), the policy terms' gradient is projected.
+pub fn acer_loss(model: &Model, eps: &[StoredEpisodeBatch], cfg: &AcerConfig, average: Option<&Model>) -> Result<(Tensor, AcerStats)> {
     let n = model.net.config.num_actions;
     let dev = &model.device;
     let obs: Vec<f32> = eps.iter().flat_map(|e| e.obs.iter().copied()).collect();
     let row_targets: Vec<u32> = eps.iter().flat_map(|e| std::iter::repeat_n(e.target, e.actions.len() + 1)).collect();
-    let heads = model.net.forward(&model.input(&obs, &row_targets)?)?;
+    let input = model.input(&obs, &row_targets)?;
+    let heads = model.net.forward(&input)?;
     let values_all: Vec<f32> = heads.value()?.detach().to_vec1()?;
     let pi_all: Vec<f32> = heads.pi.detach().flatten_all()?.to_vec1()?;
     let q_all: Vec<f32> = heads.q.detach().flatten_all()?.to_vec1()?;
@@ -161,6 +178,7 @@ pub fn acer_loss(model: &Model, eps: &[StoredEpisodeBatch], cfg: &AcerConfig) ->
     if steps == 0 {
         candle_core::bail!("no steps in the episode batch");
     }
+    let (w_host, g_host, actions_host) = (w.clone(), g.clone(), actions.clone());
     let rows = Tensor::from_vec(rows, steps, dev)?;
     let log_pi = heads.log_pi.index_select(&rows, 0)?;
     let pi = heads.pi.index_select(&rows, 0)?;
@@ -180,7 +198,31 @@ pub fn acer_loss(model: &Model, eps: &[StoredEpisodeBatch], cfg: &AcerConfig) ->
     let v_stored = (&mu * Tensor::from_vec(q_stored, (steps, n), dev)?)?.sum(D::Minus1)?;
     let value_clone = (v - v_stored)?.sqr()?.mean_all()?;
 
-    let loss = (((&policy_loss + &bias_loss)? + (&q_loss * cfg.q_coef as f64)?)? - (&entropy * cfg.entropy_coef as f64)?)?;
+    let policy_part = match average {
+        None => ((&policy_loss + &bias_loss)? - (&entropy * cfg.entropy_coef as f64)?)?,
+        Some(avg) => {
+            // The policy part's gradient with respect to π, per step (times the step count),
+            // projected, and applied through a surrogate Σ ∇·π.
+            let pi_avg: Vec<f32> = avg.net.forward(&input)?.pi.index_select(&rows, 0)?.flatten_all()?.to_vec1()?;
+            let pi_steps: Vec<f32> = pi.detach().flatten_all()?.to_vec1()?;
+            let (wv, gv): (Vec<f32>, Vec<f32>) = (w_host.clone(), g_host.clone());
+            let mut grad = Vec::with_capacity(steps * n);
+            for r in 0..steps {
+                let p = &pi_steps[r * n..(r + 1) * n];
+                let obj: Vec<f32> = (0..n)
+                    .map(|a| {
+                        let pa = p[a].max(1e-8);
+                        let taken = if a as u32 == actions_host[r] { wv[r] / pa } else { 0.0 };
+                        taken + gv[r * n + a] / pa - cfg.entropy_coef * (pa.ln() + 1.0)
+                    })
+                    .collect();
+                let k: Vec<f32> = (0..n).map(|a| -pi_avg[r * n + a] / p[a].max(1e-8)).collect();
+                grad.extend(project_trust_region(&obj, &k, cfg.trust_delta).into_iter().map(|z| -z / steps as f32));
+            }
+            (&pi * Tensor::from_vec(grad, (steps, n), dev)?)?.sum_all()?
+        }
+    };
+    let loss = (policy_part + (&q_loss * cfg.q_coef as f64)?)?;
     let loss = ((loss + (&kl * cfg.kl_coef as f64)?)? + (&value_clone * cfg.value_clone_coef as f64)?)?;
     let stats = AcerStats {
         loss: loss.to_scalar()?,
@@ -256,6 +298,48 @@ mod tests {
     }
 
     #[test]
+    fn the_trust_region_projection_by_hand() {
+        // kᵀg = 2·1 + 0·1 = 2 > δ = 1: z = g − ((2 − 1)/4)·k = (1 − 0.5, 1) = (0.5, 1).
+        assert_eq!(project_trust_region(&[1.0, 1.0], &[2.0, 0.0], 1.0), vec![0.5, 1.0]);
+        // Inside the region nothing changes.
+        assert_eq!(project_trust_region(&[1.0, 1.0], &[0.25, 0.25], 1.0), vec![1.0, 1.0]);
+        // After the projection kᵀz = δ exactly.
+        let (g, k) = ([3.0f32, -1.0, 0.5], [1.0f32, 2.0, -1.0]);
+        let z = project_trust_region(&g, &k, 0.2);
+        let kz: f32 = k.iter().zip(&z).map(|(a, b)| a * b).sum();
+        assert!((kz - 0.2).abs() < 1e-5, "{kz}");
+    }
+
+    #[test]
+    fn with_the_trust_region_the_loss_still_trains_and_matches_without_it_at_the_average() {
+        // With π_avg = π and a gradient inside the region, the projected surrogate has the same
+        // gradient as the plain policy terms: one step from the same weights gives the same weights.
+        let cfg = NetConfig::mlp(2, 3, 1, 8);
+        let ep = StoredEpisodeBatch {
+            obs: vec![0.1, 0.2, 0.3, 0.1, 0.0, 0.4],
+            target: 0,
+            actions: vec![1, 2],
+            rewards: vec![0.0, 1.0],
+            mu: vec![0.3, 0.4, 0.3, 0.2, 0.2, 0.6],
+            q_stored: vec![0.0; 6],
+            terminal: true,
+        };
+        let step = |tr: bool| {
+            let model = Model::new(cfg, 4).unwrap();
+            let avg = Model::new(cfg, 4).unwrap();
+            let c = AcerConfig { trust_region: tr, trust_delta: 1e6, ..AcerConfig::default() };
+            let (loss, _) = acer_loss(&model, std::slice::from_ref(&ep), &c, tr.then_some(&avg)).unwrap();
+            let grads = loss.backward().unwrap();
+            let mut adam = crate::a2c::Adam::new(&model, 1e-2).unwrap();
+            adam.step(&grads).unwrap();
+            model.flat_params().unwrap()
+        };
+        let (a, b) = (step(false), step(true));
+        let diff: f32 = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+        assert!(diff < 1e-5, "max weight difference {diff}");
+    }
+
+    #[test]
     fn a_batch_of_episodes_averages_over_all_their_steps() {
         let model = Model::new(NetConfig::mlp(2, 2, 1, 8), 3).unwrap();
         let ep = |len: usize, r: f32| StoredEpisodeBatch {
@@ -269,9 +353,9 @@ mod tests {
         };
         let (a, b) = (ep(3, 1.0), ep(1, -1.0));
         let cfg = AcerConfig::default();
-        let (_, sa) = acer_loss(&model, std::slice::from_ref(&a), &cfg).unwrap();
-        let (_, sb) = acer_loss(&model, std::slice::from_ref(&b), &cfg).unwrap();
-        let (_, both) = acer_loss(&model, &[a, b], &cfg).unwrap();
+        let (_, sa) = acer_loss(&model, std::slice::from_ref(&a), &cfg, None).unwrap();
+        let (_, sb) = acer_loss(&model, std::slice::from_ref(&b), &cfg, None).unwrap();
+        let (_, both) = acer_loss(&model, &[a, b], &cfg, None).unwrap();
         assert_eq!(both.steps, 4);
         // Step-weighted means of the per-episode losses (each term is a mean over steps).
         for (x, y, z) in [(sa.q_loss, sb.q_loss, both.q_loss), (sa.kl, sb.kl, both.kl), (sa.policy_loss, sb.policy_loss, both.policy_loss)] {
@@ -295,13 +379,13 @@ mod tests {
             let model = Model::new(cfg, 1).unwrap();
             let mut adam = crate::a2c::Adam::new(&model, 1e-2).unwrap();
             let c = AcerConfig { kl_coef, entropy_coef: 0.0, ..AcerConfig::default() };
-            let (_, first) = acer_loss(&model, std::slice::from_ref(&ep), &c).unwrap();
+            let (_, first) = acer_loss(&model, std::slice::from_ref(&ep), &c, None).unwrap();
             for _ in 0..100 {
-                let (loss, stats) = acer_loss(&model, std::slice::from_ref(&ep), &c).unwrap();
+                let (loss, stats) = acer_loss(&model, std::slice::from_ref(&ep), &c, None).unwrap();
                 assert!(stats.loss.is_finite());
                 adam.step(&loss.backward().unwrap()).unwrap();
             }
-            (first.kl, acer_loss(&model, std::slice::from_ref(&ep), &c).unwrap().1.kl)
+            (first.kl, acer_loss(&model, std::slice::from_ref(&ep), &c, None).unwrap().1.kl)
         };
         let (first, with) = train(1.0);
         let (_, without) = train(0.0);

@@ -229,7 +229,7 @@ pub fn run(plan: &LearnerPlan, stop: &AtomicBool) -> Result<Summary, LearnerErro
         match crate::checkpoint::load(&plan.run_dir, &model, &mut a2c.opt)? {
             Some(m) => {
                 let weights_l1: f64 = model.flat_params()?.iter().map(|w| w.abs() as f64).sum();
-                tracing::info!("resumed from {}: version {}, {} env steps, {} updates, stage {}, weights L1 {weights_l1:.6}", m.tensors, m.policy_version, m.env_steps, m.updates, m.stage);
+                tracing::info!("resumed from {}: version {}, {} env steps, {} updates, weights L1 {weights_l1:.6}, stage {} ({} steps in)", m.tensors, m.policy_version, m.env_steps, m.updates, m.stage, m.stage_steps);
                 (version, env_steps, updates, episodes_before, wall_before) = (m.policy_version, m.env_steps, m.updates, m.episodes, m.wall_s);
                 (stage, stage_steps) = (m.stage.min(order.len() - 1), m.stage_steps);
                 if ewc.is_some() && stage > 0 {
@@ -240,6 +240,19 @@ pub fn run(plan: &LearnerPlan, stop: &AtomicBool) -> Result<Summary, LearnerErro
         }
     }
     publish_params(&params, version, arch, &model.flat_params()?)?;
+    // ACER's trust region: an average network that follows the weights slowly.
+    let average = if cur.acer.trust_region { Some(Model::new(plan.net, plan.seed)?) } else { None };
+    if let Some(avg) = &average {
+        avg.load_flat(&model.flat_params()?)?;
+    }
+    let follow = |avg: &Option<Model>, model: &Model| -> Result<(), LearnerError> {
+        if let Some(avg) = avg {
+            let a = cur.acer.trust_alpha;
+            let blended: Vec<f32> = avg.flat_params()?.iter().zip(model.flat_params()?).map(|(x, y)| a * x + (1.0 - a) * y).collect();
+            avg.load_flat(&blended)?;
+        }
+        Ok(())
+    };
     let mut control_seq = 1u64;
     let store_in_training = !curriculum || cur.method.stores_during_training(cur.online);
     let mut command = |phase: Phase, target: u32, store: bool| {
@@ -325,6 +338,7 @@ pub fn run(plan: &LearnerPlan, stop: &AtomicBool) -> Result<Summary, LearnerErro
                 None => None,
             };
             last = a2c.update(&model, &batch, penalty)?;
+            follow(&average, &model)?;
             // OPR's off-policy half: k ~ Poisson(r) ACER updates on replayed episodes.
             let mask = if curriculum { cur.method.replay_mask(&order, stage) } else { 0 };
             if mask != 0 {
@@ -333,7 +347,8 @@ pub fn run(plan: &LearnerPlan, stop: &AtomicBool) -> Result<Summary, LearnerErro
                     if eps.is_empty() {
                         break;
                     }
-                    last_acer = a2c.off_policy_update(&model, &eps, &cur.acer, None)?;
+                    last_acer = a2c.off_policy_update(&model, &eps, &cur.acer, None, average.as_ref())?;
+                    follow(&average, &model)?;
                     off_updates += 1;
                 }
             }
