@@ -146,7 +146,9 @@ pub fn up(cfg: &RunConfig, stop: &AtomicBool, progress: bool, resume: bool) -> R
     let bus = Bus::open(&run_id, "supervisor")?;
     let status_sub = bus.status_subscriber()?;
     let mut latest: HashMap<(u32, u32), ProcessStatus> = HashMap::new();
-    let bar = ProgressBar::with_draw_target(Some(cfg.learner.max_env_steps), if progress { ProgressDrawTarget::stderr() } else { ProgressDrawTarget::hidden() });
+    let cur = &cfg.learner.curriculum;
+    let budget = if cur.enabled() { cur.steps_per_target * cur.targets.len() as u64 } else { cfg.learner.max_env_steps };
+    let bar = ProgressBar::with_draw_target(Some(budget), if progress { ProgressDrawTarget::stderr() } else { ProgressDrawTarget::hidden() });
     bar.set_style(ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {human_pos}/{human_len} steps  {msg}").expect("template").progress_chars("=> "));
     let plain_progress = progress && !std::io::stderr().is_terminal();
     let (t0, mut last_line, mut last_rss) = (Instant::now(), Instant::now(), Instant::now());

@@ -205,15 +205,14 @@ pub fn acer_loss(model: &Model, eps: &[StoredEpisodeBatch], cfg: &AcerConfig, av
             // projected, and applied through a surrogate Σ ∇·π.
             let pi_avg: Vec<f32> = avg.net.forward(&input)?.pi.index_select(&rows, 0)?.flatten_all()?.to_vec1()?;
             let pi_steps: Vec<f32> = pi.detach().flatten_all()?.to_vec1()?;
-            let (wv, gv): (Vec<f32>, Vec<f32>) = (w_host.clone(), g_host.clone());
             let mut grad = Vec::with_capacity(steps * n);
             for r in 0..steps {
                 let p = &pi_steps[r * n..(r + 1) * n];
                 let obj: Vec<f32> = (0..n)
                     .map(|a| {
                         let pa = p[a].max(1e-8);
-                        let taken = if a as u32 == actions_host[r] { wv[r] / pa } else { 0.0 };
-                        taken + gv[r * n + a] / pa - cfg.entropy_coef * (pa.ln() + 1.0)
+                        let taken = if a as u32 == actions_host[r] { w_host[r] / pa } else { 0.0 };
+                        taken + g_host[r * n + a] / pa - cfg.entropy_coef * (pa.ln() + 1.0)
                     })
                     .collect();
                 let k: Vec<f32> = (0..n).map(|a| -pi_avg[r * n + a] / p[a].max(1e-8)).collect();

@@ -89,6 +89,8 @@ pub enum LearnerError {
     Send(String),
     #[error(transparent)]
     Checkpoint(#[from] crate::checkpoint::CheckpointError),
+    #[error("snapshot {0}")]
+    Snapshot(String),
 }
 
 fn io(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> LearnerError + '_ {
@@ -162,7 +164,8 @@ fn save_snapshot(run_dir: &std::path::Path, model: &Model, entry: &SnapshotEntry
     std::fs::create_dir_all(&dir).map_err(io(&dir))?;
     let path = dir.join(&entry.file);
     let flat = model.flat_params()?;
-    let t = candle_core::Tensor::from_vec(flat.clone(), flat.len(), &model.device)?;
+    let n = flat.len();
+    let t = candle_core::Tensor::from_vec(flat, n, &model.device)?;
     let map: std::collections::HashMap<String, candle_core::Tensor> = [("flat".to_string(), t)].into();
     candle_core::safetensors::save(&map, &path)?;
     let index = dir.join("index.jsonl");
@@ -188,7 +191,7 @@ pub struct SnapshotEntry {
 /// Loads a snapshot's weights into `model`.
 pub fn load_snapshot(path: &std::path::Path, model: &Model) -> Result<(), LearnerError> {
     let map = candle_core::safetensors::load(path, &model.device)?;
-    let flat = map.get("flat").ok_or_else(|| LearnerError::Send(format!("{}: no tensor `flat`", path.display())))?;
+    let flat = map.get("flat").ok_or_else(|| LearnerError::Snapshot(format!("{}: no tensor `flat` (not a learner snapshot)", path.display())))?;
     model.load_flat(&flat.to_vec1::<f32>()?)?;
     Ok(())
 }
