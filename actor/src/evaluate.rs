@@ -26,8 +26,8 @@ pub fn evaluate_greedy(world: &str, policy: &Policy, target: u32, episodes: usiz
     let (ob, o, n) = (spec.obs_bytes(), spec.obs_len, spec.num_actions);
     let mut wire = vec![0u8; lanes * ob];
     let mut obs = vec![0f32; lanes * o];
-    // Per lane: the episode it runs (None: idle) and its step count.
-    let mut running: Vec<Option<(usize, usize)>> = vec![None; lanes];
+    // Per lane: the steps of the episode it runs (None: idle).
+    let mut running: Vec<Option<usize>> = vec![None; lanes];
     let mut next = 0usize;
     let (mut done, mut successes, mut spl_sum, mut len_sum) = (0usize, 0usize, 0.0f64, 0usize);
     let start = |w: &mut Box<dyn crate::world::World>, k: usize| {
@@ -36,7 +36,7 @@ pub fn evaluate_greedy(world: &str, policy: &Policy, target: u32, episodes: usiz
     };
     for (lane, w) in worlds.iter_mut().enumerate() {
         start(w, next);
-        running[lane] = Some((next, 0));
+        running[lane] = Some(0);
         next += 1;
     }
     let targets = vec![target; lanes];
@@ -47,7 +47,7 @@ pub fn evaluate_greedy(world: &str, policy: &Policy, target: u32, episodes: usiz
         }
         let (pi, _) = policy.act(&obs, &targets).map_err(|e| e.to_string())?;
         for lane in 0..lanes {
-            let Some((k, steps)) = running[lane] else { continue };
+            let Some(steps) = running[lane] else { continue };
             let probs = &pi[lane * n..(lane + 1) * n];
             let action = probs.iter().enumerate().fold(0, |best, (i, &p)| if p > probs[best] { i } else { best }) as u8;
             let out = worlds[lane].step(action);
@@ -63,13 +63,13 @@ pub fn evaluate_greedy(world: &str, policy: &Policy, target: u32, episodes: usiz
                 }
                 if next < episodes {
                     start(&mut worlds[lane], next);
-                    running[lane] = Some((next, 0));
+                    running[lane] = Some(0);
                     next += 1;
                 } else {
                     running[lane] = None;
                 }
             } else {
-                running[lane] = Some((k, steps));
+                running[lane] = Some(steps);
             }
         }
     }

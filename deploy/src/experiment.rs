@@ -205,7 +205,6 @@ fn evaluate_run(run_dir: &Path, cfg: &crate::config::RunConfig, sweep: &Sweep, b
         let _ = writeln!(out, "{file},{},{},{},{},{}", r.target, r.episodes, r.success, r.spl, r.mean_length);
     }
     std::fs::write(&cache_path, out).with_context(|| format!("writing {}", cache_path.display()))?;
-    policy.version = 0;
     Ok(points)
 }
 

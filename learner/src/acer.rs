@@ -178,17 +178,16 @@ pub fn acer_loss(model: &Model, eps: &[StoredEpisodeBatch], cfg: &AcerConfig, av
     if steps == 0 {
         candle_core::bail!("no steps in the episode batch");
     }
-    let (w_host, g_host, actions_host) = (w.clone(), g.clone(), actions.clone());
     let rows = Tensor::from_vec(rows, steps, dev)?;
     let log_pi = heads.log_pi.index_select(&rows, 0)?;
     let pi = heads.pi.index_select(&rows, 0)?;
     let q = heads.q.index_select(&rows, 0)?;
-    let actions = Tensor::from_vec(actions, (steps, 1), dev)?;
-    let log_pi_a = log_pi.gather(&actions, 1)?.squeeze(1)?;
-    let q_a = q.gather(&actions, 1)?.squeeze(1)?;
+    let actions_t = Tensor::from_slice(&actions, (steps, 1), dev)?;
+    let log_pi_a = log_pi.gather(&actions_t, 1)?.squeeze(1)?;
+    let q_a = q.gather(&actions_t, 1)?.squeeze(1)?;
 
-    let policy_loss = (log_pi_a * Tensor::from_vec(w, steps, dev)?)?.mean_all()?.neg()?;
-    let bias_loss = (&log_pi * Tensor::from_vec(g, (steps, n), dev)?)?.sum(D::Minus1)?.mean_all()?.neg()?;
+    let policy_loss = (log_pi_a * Tensor::from_slice(&w, steps, dev)?)?.mean_all()?.neg()?;
+    let bias_loss = (&log_pi * Tensor::from_slice(&g, (steps, n), dev)?)?.sum(D::Minus1)?.mean_all()?.neg()?;
     let q_loss = ((Tensor::from_vec(q_ret_all, steps, dev)? - q_a)?.sqr()?.mean_all()? * 0.5)?;
     let entropy = (&pi * &log_pi)?.sum(D::Minus1)?.mean_all()?.neg()?;
 
@@ -211,8 +210,8 @@ pub fn acer_loss(model: &Model, eps: &[StoredEpisodeBatch], cfg: &AcerConfig, av
                 let obj: Vec<f32> = (0..n)
                     .map(|a| {
                         let pa = p[a].max(1e-8);
-                        let taken = if a as u32 == actions_host[r] { w_host[r] / pa } else { 0.0 };
-                        taken + g_host[r * n + a] / pa - cfg.entropy_coef * (pa.ln() + 1.0)
+                        let taken = if a as u32 == actions[r] { w[r] / pa } else { 0.0 };
+                        taken + g[r * n + a] / pa - cfg.entropy_coef * (pa.ln() + 1.0)
                     })
                     .collect();
                 let k: Vec<f32> = (0..n).map(|a| -pi_avg[r * n + a] / p[a].max(1e-8)).collect();

@@ -332,7 +332,8 @@ pub fn run(plan: &LearnerPlan, stop: &AtomicBool) -> Result<Summary, LearnerErro
                 break;
             }
         }
-        if !training {
+        if !training && got {
+            // Collecting: credits for the drained leftovers, so no actor waits on them.
             let _ = credits_pub.send_copy(credits);
         }
         if training && batch.rollouts >= cfg.rollouts_per_update {
