@@ -320,8 +320,12 @@ fn a_killed_replay_server_resumes_with_nothing_acknowledged_lost() {
     assert_eq!(replay_stats(id).unwrap()["stored_total"].as_u64().unwrap(), log["stored_total"].as_u64().unwrap());
     unsafe { libc::kill(server.id() as i32, libc::SIGTERM) };
     server.wait().unwrap();
-    // The files open with any MCAP reader: check the framing of every segment.
-    for s in log["segments"].as_array().unwrap() {
+    // The resumed server deleted what held no live episode (or only added its own segment), and the
+    // files open with any MCAP reader: check the framing of every segment.
+    let after = episodes_json(&run_dir);
+    assert_eq!(after["stored_total"], log["stored_total"]);
+    assert!(after["segments"].as_array().unwrap().len() <= log["segments"].as_array().unwrap().len() + 1, "{}\n{}", after["segments"], log["segments"]);
+    for s in after["segments"].as_array().unwrap() {
         let bytes = std::fs::read(s["file"].as_str().unwrap()).unwrap();
         assert_eq!(&bytes[..8], b"\x89MCAP0\r\n");
     }
@@ -529,4 +533,205 @@ fn opr_keeps_earlier_targets_that_sequential_a3c_forgets() {
     assert!(summary["off_policy_updates"].as_u64().unwrap() > 100, "{summary}");
     assert_eq!(summary["stages_done"].as_u64(), Some(3));
     let _ = std::fs::remove_dir_all(&out_dir);
+}
+
+// ---- Nothing lost, part two: what a careful operator tries next. ----
+
+/// Waits for `child` to exit within `timeout` (killing it otherwise) and returns its output.
+fn finish_within(mut child: Child, timeout: Duration) -> Output {
+    let t0 = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if t0.elapsed() > timeout {
+            let _ = child.kill();
+            panic!("still running after {timeout:?}: {:?}", child.wait_with_output().map(|o| String::from_utf8_lossy(&o.stderr).to_string()));
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    child.wait_with_output().unwrap()
+}
+
+fn stderr_of(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stderr).to_string()
+}
+
+#[test]
+fn a_live_run_refuses_a_second_up_of_its_id_and_a_second_replay_server() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let run_dir = tmp.path().join("twice");
+    let first = spawn_up(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=1500000"]);
+    wait_until("the first run's replay server", Duration::from_secs(90), || replay_stats("twice").is_some());
+    let config_before = std::fs::read(run_dir.join("config.toml")).unwrap();
+
+    // The same folder: refused by the folder's lock, naming the live run's supervisor.
+    let again = opr().args(up_args(&run_dir, &[])).output().unwrap();
+    let err = stderr_of(&again);
+    assert!(!again.status.success() && err.contains("run \"twice\" (opr up) is already live") && err.contains(&format!("pid {}", first.id())), "{err}");
+    // Another folder, the same run id: refused by the run's live iceoryx2 nodes.
+    let elsewhere = opr().args(up_args(&tmp.path().join("elsewhere"), &["--run-id", "twice"])).output().unwrap();
+    let err = stderr_of(&elsewhere);
+    assert!(!elsewhere.status.success() && err.contains("run id \"twice\" is live") && err.contains("replay (pid"), "{err}");
+    // A second replay server on the run's episode log.
+    let replay = opr().arg("replay").arg(run_dir.join("config.toml")).arg("--resume").output().unwrap();
+    let err = stderr_of(&replay);
+    assert_eq!(replay.status.code(), Some(opr_proto::status::EXIT_PERMANENT), "{err}");
+    assert!(err.contains("the replay of run \"twice\" is already live"), "{err}");
+
+    assert_eq!(std::fs::read(run_dir.join("config.toml")).unwrap(), config_before, "the refused run rewrote the live run's config");
+    let s = summary_of(&finish(first));
+    assert_eq!(s["restarts"], 0, "the live run was disturbed: {s}");
+    assert!(s["env_steps"].as_u64().unwrap() >= 1_500_000, "{s}");
+    let log = episodes_json(&run_dir);
+    assert!(log["stored_total"].as_u64().unwrap() > 0 && log["stored_total"].as_u64() <= log["capacity"].as_u64(), "{log}");
+    // A dead run's folder is reused without complaint.
+    let out = opr().args(up_args(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=100000", "--set", "replay.persist=false"])).output().unwrap();
+    summary_of(&out);
+}
+
+#[test]
+fn shared_memory_links_are_never_followed_and_a_lone_stats_call_leaves_nothing() {
+    use std::os::unix::fs::PermissionsExt;
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let victim = tmp.path().join("someone-elses-file");
+    std::fs::write(&victim, b"keep me").unwrap();
+    std::fs::set_permissions(&victim, std::fs::Permissions::from_mode(0o644)).unwrap();
+    let id = format!("linked{}", std::process::id());
+    let link = std::path::PathBuf::from(format!("/dev/shm/{}zz", opr_proto::bus::run_prefix(&id)));
+    let dir_link = std::path::PathBuf::from(format!("/dev/shm/{}dir", opr_proto::bus::run_prefix(&id)));
+    std::os::unix::fs::symlink(&victim, &link).unwrap();
+    std::os::unix::fs::symlink(tmp.path(), &dir_link).unwrap();
+
+    let out = opr().args(["stats", "--run-id", &id, "--timeout-s", "0.3"]).output().unwrap();
+    assert!(!out.status.success() && stderr_of(&out).contains("no replay server answered"), "{}", stderr_of(&out));
+    let mode = std::fs::metadata(&victim).unwrap().permissions().mode() & 0o777;
+    assert_eq!(mode, 0o644, "the link's target was chmod'ed");
+    assert_eq!(std::fs::read(&victim).unwrap(), b"keep me");
+    assert!(std::fs::symlink_metadata(&link).is_ok() && victim.exists(), "links are not ours to remove");
+    // Nothing but the planted links is left of the run: no management segment.
+    let mut left = shm_files_of(&id);
+    left.sort();
+    assert_eq!(left, vec![format!("{}dir", opr_proto::bus::run_prefix(&id)), format!("{}zz", opr_proto::bus::run_prefix(&id))]);
+    let _ = std::fs::remove_file(&link);
+    let _ = std::fs::remove_file(&dir_link);
+}
+
+#[test]
+fn the_run_folder_is_the_one_named_owner_only_and_few_agents_train_at_full_speed() {
+    use std::os::unix::fs::PermissionsExt;
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let run_dir = tmp.path().join("bars-e2e.FDGc");
+    let t0 = Instant::now();
+    let out = opr()
+        .args(["up", "deploy/cartpole.toml", "--agents", "8", "--actor-procs", "2", "--quiet", "--set", "learner.solve_return=0", "--set", "learner.max_env_steps=200000", "--run-dir"])
+        .arg(&run_dir)
+        .output()
+        .unwrap();
+    let s = summary_of(&out);
+    // 8 agents with the shipped config (rollouts_per_update follows run.agents): no crawl.
+    assert!(s["env_steps"].as_u64().unwrap() >= 200_000, "{s}");
+    assert!(t0.elapsed() < Duration::from_secs(120), "8 agents took {:?} for 200 k steps", t0.elapsed());
+    assert_eq!(s["run_dir"].as_str().unwrap(), run_dir.display().to_string());
+    assert!(!tmp.path().join("bars-e2e_FDGc").exists());
+    let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+    assert_eq!(mode(&run_dir), 0o700);
+    for f in ["config.toml", "checkpoint.json", "metrics.csv", "summary.json", "logs/learner.log", "logs/replay.log"] {
+        assert_eq!(mode(&run_dir.join(f)) & 0o077, 0, "{f} is mode {:o}", mode(&run_dir.join(f)));
+    }
+    for seg in std::fs::read_dir(run_dir.join("episodes")).unwrap().flatten() {
+        assert_eq!(mode(&seg.path()) & 0o077, 0, "{:?}", seg.path());
+    }
+    // With --run-id as well, the folder is still the one named.
+    let named = tmp.path().join("named-folder");
+    let out = opr().args(up_args(&named, &["--run-id", "other-id", "--set", "learner.solve_return=0", "--set", "learner.max_env_steps=50000"])).output().unwrap();
+    let s = summary_of(&out);
+    assert_eq!(s["run_id"], "other-id");
+    assert!(named.join("summary.json").exists() && !tmp.path().join("other-id").exists());
+    // An explicit batch the agents can never fill is refused with the fix.
+    let out = opr().args(["up", "deploy/cartpole.toml", "--agents", "8", "--set", "learner.rollouts_per_update=32", "--run-dir"]).arg(tmp.path().join("crawl")).output().unwrap();
+    let err = stderr_of(&out);
+    assert!(!out.status.success() && err.contains("learner.rollouts_per_update") && err.contains("at most 16"), "{err}");
+}
+
+#[test]
+fn values_that_cannot_train_are_refused_naming_the_key() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    for (set, key) in [("learner.a2c.lr=nan", "learner.a2c.lr"), ("learner.a2c.lr=-1", "learner.a2c.lr"), ("learner.a2c.gamma=2", "learner.a2c.gamma"), ("run.hang_restart_s=-3", "run.hang_restart_s"), ("actor.max_wait_ms=0", "actor.max_wait_ms"), ("replay.segment_chunks=0", "replay.segment_chunks")] {
+        let out = opr().args(["up", "deploy/cartpole.toml", "--quiet", "--set", set]).output().unwrap();
+        let err = stderr_of(&out);
+        assert!(!out.status.success() && err.contains(key), "--set {set}: {err}");
+    }
+}
+
+/// An 8 MiB tmpfs mounted for the test, unmounted on drop (also when the test fails).
+struct SmallDisk(std::path::PathBuf);
+
+impl SmallDisk {
+    fn mount(at: &Path) -> Self {
+        std::fs::create_dir_all(at).unwrap();
+        let out = Command::new("mount").args(["-t", "tmpfs", "-o", "size=8m,mode=0700", "tmpfs"]).arg(at).output().expect("run mount");
+        assert!(
+            out.status.success(),
+            "this test needs root to mount an 8 MiB tmpfs (to fill a disk): mount failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        Self(at.to_path_buf())
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg("-l").arg(&self.0).status();
+    }
+}
+
+#[test]
+fn a_full_disk_stops_the_run_cleanly_with_the_cause() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let disk = SmallDisk::mount(&tmp.path().join("disk"));
+    // Leave about 1.5 MiB, so the episode log fills it within seconds.
+    std::fs::write(disk.0.join("ballast"), vec![7u8; 6 << 20 | 512 << 10]).unwrap();
+    let run_dir = disk.0.join("full");
+    let t0 = Instant::now();
+    let child = spawn_up(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=100000000", "--set", "replay.capacity=1000000"]);
+    let out = finish_within(child, Duration::from_secs(240));
+    let err = stderr_of(&out);
+    assert!(!out.status.success(), "a run on a full disk cannot succeed: {err}");
+    assert!(err.contains("No space left on device"), "the cause is not named: {err}");
+    assert!(err.contains("a restart cannot fix"), "{err}");
+    assert!(!err.contains("restarting"), "restart loop: {err}");
+    assert!(!err.contains("wrote no"), "{err}");
+    assert!(t0.elapsed() < Duration::from_secs(200));
+    assert!(pids_with(&run_dir, "").is_empty(), "processes left running");
+    assert!(shm_files_of("full").is_empty(), "shared memory left behind");
+    for seg in std::fs::read_dir(run_dir.join("episodes")).into_iter().flatten().flatten() {
+        assert!(seg.metadata().unwrap().len() > 0, "empty segment left: {:?}", seg.path());
+    }
+    for log in std::fs::read_dir(run_dir.join("logs")).unwrap().flatten() {
+        let text = std::fs::read_to_string(log.path()).unwrap_or_default();
+        assert!(!text.contains("panicked"), "{:?}: {text}", log.path());
+    }
+    drop(disk);
+}
+
+#[test]
+fn a_stopped_learner_is_reported_then_restarted() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let run_dir = tmp.path().join("hung");
+    let child = spawn_up(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=1500000", "--set", "run.heartbeat_warn_s=2", "--set", "run.hang_restart_s=6", "--set", "learner.checkpoint_every=20"]);
+    wait_until("the learner to train", Duration::from_secs(90), || {
+        std::fs::read_to_string(run_dir.join("checkpoint.json")).ok().and_then(|t| serde_json::from_str::<Value>(&t).ok()).is_some_and(|v| v["updates"].as_u64().unwrap_or(0) >= 40)
+    });
+    let victim = pids_with(&run_dir, " learner ")[0];
+    unsafe { libc::kill(victim, libc::SIGSTOP) };
+    wait_until("a new learner", Duration::from_secs(60), || pids_with(&run_dir, " learner ").iter().any(|&p| p != victim));
+    let out = finish_within(child, Duration::from_secs(240));
+    let err = stderr_of(&out);
+    assert!(err.contains(&format!("learner (pid {victim}) has sent no heartbeat")), "not reported: {err}");
+    assert!(err.contains("killed after") && err.contains("without a heartbeat"), "{err}");
+    let s = summary_of(&out);
+    assert!(s["restarts"].as_u64().unwrap() >= 1 && s["env_steps"].as_u64().unwrap() >= 1_500_000, "{s}");
 }

@@ -36,6 +36,22 @@ impl Default for ActorConfig {
     }
 }
 
+impl ActorConfig {
+    /// Checks every numeric key's range; the message names the key.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.t_max == 0 || self.t_max > 1000 {
+            return Err(format!("key `actor.t_max`: {} is outside 1..=1000", self.t_max));
+        }
+        if self.max_inflight == 0 || self.max_inflight > 64 {
+            return Err(format!("key `actor.max_inflight`: {} is outside 1..=64", self.max_inflight));
+        }
+        if self.max_wait_ms == 0 || self.max_wait_ms > 600_000 {
+            return Err(format!("key `actor.max_wait_ms`: {} is outside 1..=600000 (ms)", self.max_wait_ms));
+        }
+        Ok(())
+    }
+}
+
 /// Everything one actor process needs, resolved by the launcher.
 #[derive(Clone, Debug)]
 pub struct ActorPlan {

@@ -17,6 +17,8 @@ pub struct RunSection {
     pub id: String,
     /// Folder that holds run folders (`<runs_dir>/<id>/`).
     pub runs_dir: PathBuf,
+    /// The run folder itself, when the user named one (`opr up --run-dir`); empty: `<runs_dir>/<id>`.
+    pub dir: PathBuf,
     pub seed: u64,
     /// The simulator: `cartpole`.
     pub world: String,
@@ -24,13 +26,31 @@ pub struct RunSection {
     pub agents: usize,
     /// Actor processes the agents are packed into; 0 = one per core.
     pub actor_procs: usize,
-    /// Restarts of one actor process before the run gives up.
+    /// Restarts of one process (any role: actor, learner, replay server) before the run gives up.
     pub max_restarts: u32,
+    /// The supervisor reports a process that has sent no heartbeat (status) for this long.
+    pub heartbeat_warn_s: f64,
+    /// ... and kills and restarts it after this long (0: report only, never restart).
+    pub hang_restart_s: f64,
+    /// The run folder and every file in it readable by its owner only (mode 0700 / 0600).
+    pub owner_only: bool,
 }
 
 impl Default for RunSection {
     fn default() -> Self {
-        Self { id: String::new(), runs_dir: PathBuf::from("runs"), seed: 1, world: "cartpole".into(), agents: 32, actor_procs: 0, max_restarts: 20 }
+        Self {
+            id: String::new(),
+            runs_dir: PathBuf::from("runs"),
+            dir: PathBuf::new(),
+            seed: 1,
+            world: "cartpole".into(),
+            agents: 32,
+            actor_procs: 0,
+            max_restarts: 20,
+            heartbeat_warn_s: 5.0,
+            hang_restart_s: 60.0,
+            owner_only: true,
+        }
     }
 }
 
@@ -92,8 +112,17 @@ impl RunConfig {
             let key = e.path().to_string();
             anyhow::anyhow!("{origin}: key `{key}`: {}", e.inner().message().trim())
         })?;
+        let mut cfg = cfg;
+        cfg.resolve();
         cfg.validate().with_context(|| format!("{origin}: invalid value"))?;
         Ok(cfg)
+    }
+
+    /// Values derived from others, fixed once so every process of the run reads the same.
+    fn resolve(&mut self) {
+        if self.learner.rollouts_per_update == 0 {
+            self.learner.rollouts_per_update = self.run.agents;
+        }
     }
 
     fn validate(&self) -> Result<()> {
@@ -105,24 +134,30 @@ impl RunConfig {
         if !r.id.is_empty() && !r.id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_') {
             bail!("key `run.id`: {:?} may hold only letters, digits, '-' and '_'", r.id);
         }
-        if self.actor.t_max == 0 || self.actor.t_max > 1000 {
-            bail!("key `actor.t_max`: {} is outside 1..=1000", self.actor.t_max);
+        for (key, v) in [("run.heartbeat_warn_s", r.heartbeat_warn_s), ("run.hang_restart_s", r.hang_restart_s)] {
+            if !v.is_finite() || v < 0.0 {
+                bail!("key `{key}`: {v} is not a number of seconds ≥ 0");
+            }
         }
-        if self.actor.max_inflight == 0 {
-            bail!("key `actor.max_inflight`: must be at least 1");
+        if r.hang_restart_s > 0.0 && r.hang_restart_s < 1.0 {
+            bail!("key `run.hang_restart_s`: {} s is shorter than the 1 s between two heartbeats (0 turns restarts off)", r.hang_restart_s);
         }
-        if self.learner.rollouts_per_update == 0 {
-            bail!("key `learner.rollouts_per_update`: must be at least 1");
-        }
-        if self.learner.hidden == 0 {
-            bail!("key `learner.hidden`: must be at least 1");
-        }
-        if self.replay.capacity == 0 {
-            bail!("key `replay.capacity`: must be at least 1");
-        }
+        self.actor.validate().map_err(|e| anyhow::anyhow!(e))?;
         let spec = opr_actor::world::make_world(&r.world).expect("checked above").spec();
+        self.learner.validate_for_world(spec.num_targets).map_err(|e| anyhow::anyhow!(e))?;
+        self.replay.validate().map_err(|e| anyhow::anyhow!(e))?;
+        // Each actor process holds at most max_inflight chunks of its agents' rollouts in flight: a
+        // bigger batch is only ever filled by the actors' wait timeout (a crawl, not an error).
+        let in_flight = r.agents as u64 * self.actor.max_inflight;
+        if self.learner.rollouts_per_update as u64 > in_flight {
+            bail!(
+                "key `learner.rollouts_per_update`: {} rollouts per update, but {} agents × actor.max_inflight {} can only have {in_flight} in flight; leave it out (it defaults to run.agents) or set it to at most {in_flight}",
+                self.learner.rollouts_per_update,
+                r.agents,
+                self.actor.max_inflight
+            );
+        }
         let cur = &self.learner.curriculum;
-        cur.validate(spec.num_targets).map_err(|e| anyhow::anyhow!(e))?;
         if let Some(want) = cur.method.retention().filter(|_| cur.enabled()) {
             if self.replay.retention.name() != want {
                 bail!(
@@ -150,7 +185,11 @@ impl RunConfig {
     }
 
     pub fn run_dir(&self) -> PathBuf {
-        self.run.runs_dir.join(&self.run.id)
+        if self.run.dir.as_os_str().is_empty() {
+            self.run.runs_dir.join(&self.run.id)
+        } else {
+            self.run.dir.clone()
+        }
     }
 
     pub fn net(&self) -> opr_learner::net::NetConfig {

@@ -1,5 +1,6 @@
 //! `opr episodes RUN_DIR`: what a run's replay server stored, read from its MCAP episode log
 //! (works on a stopped or crashed run); `--export FILE.mcap` writes the live episodes compacted.
+//! Exits with 2 (after printing everything) when damage, not just a torn tail, lost records.
 
 use crate::config::RunConfig;
 use anyhow::{Context, Result};
@@ -34,8 +35,14 @@ pub fn run(a: EpisodesArgs) -> Result<ExitCode> {
     store.restore(&records).map_err(anyhow::Error::msg).with_context(|| format!("rebuilding from {}", dir.display()))?;
     let segments: Vec<_> = reports
         .iter()
-        .map(|r| json!({"file": r.path.display().to_string(), "records": r.records, "episodes": r.episodes, "torn_tail": r.torn_tail}))
+        .map(|r| json!({"file": r.path.display().to_string(), "records": r.records, "episodes": r.episodes, "torn_tail": r.torn_tail, "damaged": r.damaged, "indexed": r.indexed}))
         .collect();
+    let damaged: Vec<&persist::DamagedRegion> = reports.iter().flat_map(|r| &r.damaged).collect();
+    let losing: Vec<_> = damaged.iter().filter(|d| d.loses_records()).collect();
+    // Exact where every damaged chunk's index survived, else null (with the known part as a floor).
+    let total = |f: fn(&persist::DamagedRegion) -> Option<usize>| (losing.iter().filter_map(|d| f(d)).sum::<usize>(), losing.iter().all(|d| f(d).is_some()));
+    let (lost_episodes, episodes_exact) = total(|d| d.episodes_lost);
+    let (lost_records, records_exact) = total(|d| d.records_lost);
     let targets: Vec<_> = store
         .tables
         .iter()
@@ -43,7 +50,22 @@ pub fn run(a: EpisodesArgs) -> Result<ExitCode> {
         .filter(|(_, t)| t.seen)
         .map(|(i, t)| json!({"target": i, "stored": t.len(), "quota": t.quota, "bytes": t.bytes, "mean_return": t.mean_return(), "mean_length": t.mean_length(), "success_share": t.success_share(), "evictions": t.evictions}))
         .collect();
-    let mut out = json!({"run_dir": a.run_dir.display().to_string(), "retention": cfg.replay.retention.name(), "capacity": cfg.replay.capacity, "stored_total": store.len(), "segments": segments, "targets": targets});
+    let mut out = json!({
+        "run_dir": a.run_dir.display().to_string(),
+        "retention": cfg.replay.retention.name(),
+        "capacity": cfg.replay.capacity,
+        "stored_total": store.len(),
+        "segments": segments,
+        "targets": targets,
+        "damaged_chunks": losing.len(),
+        "damaged_regions": damaged.len(),
+        "lost_episodes": episodes_exact.then_some(lost_episodes),
+        "lost_episodes_at_least": lost_episodes,
+        "lost_records": records_exact.then_some(lost_records),
+        "lost_records_at_least": lost_records,
+        "torn_tails": reports.iter().filter(|r| r.torn_tail.is_some()).count(),
+    });
+    let code = if losing.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(2) };
     if a.all {
         let eps: Vec<_> = store
             .tables
@@ -59,12 +81,24 @@ pub fn run(a: EpisodesArgs) -> Result<ExitCode> {
     }
     if a.json {
         println!("{}", serde_json::to_string(&out)?);
-        return Ok(ExitCode::SUCCESS);
+        return Ok(code);
     }
     println!("{}: {} episodes stored ({} retention, capacity {})", a.run_dir.display(), store.len(), cfg.replay.retention.name(), cfg.replay.capacity);
     for s in &reports {
         let torn = s.torn_tail.as_deref().map(|t| format!(", torn tail skipped: {t}")).unwrap_or_default();
         println!("  {}: {} records, {} episodes{torn}", s.path.display(), s.records, s.episodes);
+        for d in &s.damaged {
+            println!("    {d}");
+        }
+    }
+    if !losing.is_empty() {
+        let floor = |exact: bool| if exact { "" } else { "at least " };
+        println!(
+            "DAMAGED LOG: {} chunk(s) unreadable, {}{lost_records} records and {}{lost_episodes} episodes lost (the rest was recovered)",
+            losing.len(),
+            floor(records_exact),
+            floor(episodes_exact)
+        );
     }
     println!("{:>6} {:>8} {:>8} {:>11} {:>11} {:>8}", "target", "stored", "quota", "mean ret", "mean len", "success");
     for (i, t) in store.tables.iter().enumerate().filter(|(_, t)| t.seen) {
@@ -78,5 +112,5 @@ pub fn run(a: EpisodesArgs) -> Result<ExitCode> {
     if let Some(x) = out.get("exported") {
         println!("exported {} episodes to {}", x["episodes"], x["file"]);
     }
-    Ok(ExitCode::SUCCESS)
+    Ok(code)
 }

@@ -124,7 +124,7 @@ pub fn run(a: FuzzArgs) -> Result<ExitCode> {
             let mut recs = Vec::new();
             let mut rep = opr_replay::persist::SegmentReport::default();
             opr_replay::persist::read_segment(b, &mut recs, &mut rep);
-            rep.torn_tail.is_none()
+            rep.torn_tail.is_none() && rep.damaged.is_empty()
         })),
     ];
     let mut out = serde_json::Map::new();

@@ -60,7 +60,8 @@ impl ConfigArgs {
         if let Some(s) = self.seed {
             overrides.push(format!("run.seed={s}"));
         }
-        RunConfig::load(file.as_deref(), &overrides)
+        // A process started with a bad config fails the same way every time: never restart it.
+        RunConfig::load(file.as_deref(), &overrides).map_err(|e| permanent_if(true, e))
     }
 }
 
@@ -170,8 +171,11 @@ fn run() -> Result<ExitCode> {
     match cli.cmd {
         Cmd::Up { cfg, agents, actor_procs, run_dir, quiet, resume } => {
             if let Some(dir) = resume {
-                let config = RunConfig::load(Some(&dir.join("config.toml")), &cfg.set)?;
-                anyhow::ensure!(config.run_dir() == dir || dir.ends_with(config.run_dir()), "{}/config.toml names run folder {}", dir.display(), config.run_dir().display());
+                // The folder named is the run folder, wherever it has moved since.
+                let dir = absolute(&dir)?;
+                let mut overrides = cfg.set.clone();
+                overrides.push(format!("run.dir={:?}", dir.display().to_string()));
+                let config = RunConfig::load(Some(&dir.join("config.toml")), &overrides)?;
                 let stop = install_stop();
                 let summary = launcher::up(&config, &stop, !quiet, true)?;
                 println!("{}", serde_json::to_string_pretty(&summary)?);
@@ -185,9 +189,11 @@ fn run() -> Result<ExitCode> {
                 extra.push(format!("run.actor_procs={p}"));
             }
             if let Some(dir) = &run_dir {
+                // The folder the user names is the run folder; the run id (the shared-memory
+                // namespace) follows from its name unless --run-id gives one.
+                let dir = absolute(dir)?;
                 let name = dir.file_name().context("--run-dir needs a folder name")?.to_string_lossy().to_string();
-                let parent = dir.parent().map(|p| p.to_path_buf()).unwrap_or_default();
-                extra.push(format!("run.runs_dir={:?}", parent.display().to_string()));
+                extra.push(format!("run.dir={:?}", dir.display().to_string()));
                 if cfg.run_id.is_none() {
                     extra.push(format!("run.id={:?}", sanitize(&name)));
                 }
@@ -204,6 +210,7 @@ fn run() -> Result<ExitCode> {
         Cmd::Replay { cfg, resume } => {
             let config = cfg.load(&[])?;
             need_run_id(&config)?;
+            let _claim = claim_role(&config, "replay")?;
             let stop = install_stop();
             let spec = opr_actor::world::make_world(&config.run.world).map_err(anyhow::Error::msg)?.spec();
             let plan = opr_replay::server::ReplayPlan {
@@ -215,18 +222,23 @@ fn run() -> Result<ExitCode> {
                 resume,
             };
             tracing::info!("replay server for run {} ({} retention, capacity {})", plan.run_id, plan.config.retention.name(), plan.config.capacity);
-            opr_replay::server::run(&plan, &stop)?;
+            let result = opr_replay::server::run(&plan, &stop);
+            leave_run(&config);
+            result.map_err(|e| permanent_if(e.is_permanent(), e.into()))?;
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Learner { cfg, resume } => {
             let config = cfg.load(&[])?;
             need_run_id(&config)?;
+            let _claim = claim_role(&config, "learner")?;
             let stop = install_stop();
             let run_dir = config.run_dir();
             std::fs::create_dir_all(&run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
             let plan = opr_learner::worker::LearnerPlan { run_id: config.run.id.clone(), run_dir, seed: config.run.seed, net: config.net(), config: config.learner.clone(), resume };
             tracing::info!("learner for run {}: {:?}", plan.run_id, plan.net);
-            let summary = opr_learner::worker::run(&plan, &stop)?;
+            let result = opr_learner::worker::run(&plan, &stop);
+            leave_run(&config);
+            let summary = result.map_err(|e| permanent_if(e.is_permanent(), e.into()))?;
             tracing::info!("learner done: {}", summary.stop_reason);
             Ok(ExitCode::SUCCESS)
         }
@@ -237,6 +249,7 @@ fn run() -> Result<ExitCode> {
             if index >= procs {
                 anyhow::bail!("--index {index}: the run has {procs} actor processes (0..{procs})");
             }
+            let _claim = claim_role(&config, &format!("actor-{index}"))?;
             let stop = install_stop();
             let plan = opr_actor::worker::ActorPlan {
                 run_id: config.run.id.clone(),
@@ -248,7 +261,9 @@ fn run() -> Result<ExitCode> {
                 config: config.actor.clone(),
             };
             tracing::info!("actor {index} of run {}: agents {:?}", plan.run_id, plan.agent_ids);
-            opr_actor::worker::run(&plan, &stop)?;
+            let result = opr_actor::worker::run(&plan, &stop);
+            leave_run(&config);
+            result?;
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Stats { run_id, runs_dir, json, watch, timeout_s } => {
@@ -289,6 +304,57 @@ fn run() -> Result<ExitCode> {
     }
 }
 
+/// An error a restart cannot fix: the process exits with [`EXIT_PERMANENT`] so its supervisor
+/// stops the run with this reason instead of restarting it.
+#[derive(Debug)]
+struct Permanent(anyhow::Error);
+
+impl std::fmt::Display for Permanent {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{:#}", self.0)
+    }
+}
+
+impl std::error::Error for Permanent {}
+
+fn permanent_if(permanent: bool, e: anyhow::Error) -> anyhow::Error {
+    if permanent {
+        anyhow::Error::new(Permanent(e))
+    } else {
+        e
+    }
+}
+
+/// This process's claim on its role in the run: the role's lock in the run folder (held until
+/// exit), and no live process of the run with that role. Refused claims are permanent errors.
+fn claim_role(cfg: &RunConfig, role: &str) -> Result<opr_proto::run_lock::RunLock> {
+    owner_only(cfg);
+    let what = format!("the {role} of run {:?}", cfg.run.id);
+    let lock = opr_proto::run_lock::RunLock::acquire(&cfg.run_dir().join("locks").join(format!("{role}.lock")), &what).map_err(|e| permanent_if(true, e.into()))?;
+    let live: Vec<String> = opr_proto::bus::live_nodes(&cfg.run.id)?.into_iter().filter(|n| n.name == role).map(|n| n.to_string()).collect();
+    if !live.is_empty() {
+        return Err(permanent_if(true, anyhow::anyhow!("{what} is already live: {} (started from another run folder?); stop it first", live.join(", "))));
+    }
+    Ok(lock)
+}
+
+/// Files this process creates in the run folder are its owner's only (`run.owner_only`).
+pub fn owner_only(cfg: &RunConfig) {
+    if cfg.run.owner_only {
+        // SAFETY: umask only changes this process's file-creation mask.
+        unsafe { libc::umask(0o077) };
+    }
+}
+
+/// A process leaving the run: the last one out removes the run's shared memory.
+fn leave_run(cfg: &RunConfig) {
+    opr_proto::bus::remove_run_files_if_unused(&cfg.run.id);
+}
+
+fn absolute(p: &std::path::Path) -> Result<PathBuf> {
+    std::path::absolute(p).with_context(|| format!("{}: cannot make the path absolute", p.display()))
+}
+
 fn sanitize(s: &str) -> String {
     s.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).collect()
 }
@@ -313,8 +379,14 @@ fn main() -> ExitCode {
     match run() {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("opr: error: {e:#}");
-            ExitCode::FAILURE
+            // Not eprintln!: it panics when stderr cannot be written (a log file on a full disk).
+            use std::io::Write;
+            let _ = writeln!(std::io::stderr(), "opr: error: {e:#}");
+            if e.downcast_ref::<Permanent>().is_some() {
+                ExitCode::from(opr_proto::status::EXIT_PERMANENT as u8)
+            } else {
+                ExitCode::FAILURE
+            }
         }
     }
 }

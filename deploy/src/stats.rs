@@ -10,11 +10,17 @@ use opr_replay::store::Retention;
 use serde_json::{json, Value};
 use std::time::{Duration, Instant};
 
-/// Asks the replay server of `run_id` for its stats and gathers the processes' status.
+/// Asks the replay server of `run_id` for its stats, which also list every process it hears on the
+/// status topic. Leaves nothing behind in shared memory when the run is not live.
 pub fn query(run_id: &str, timeout: Duration) -> Result<Value> {
+    let result = ask(run_id, timeout);
+    opr_proto::bus::remove_run_files_if_unused(run_id);
+    result
+}
+
+fn ask(run_id: &str, timeout: Duration) -> Result<Value> {
     let bus = Bus::open(run_id, &format!("stats-{}", std::process::id()))?;
     let client = bus.stats_client()?;
-    let status_sub = bus.status_subscriber()?;
     let wake = bus.notifier(topic::WAKE_REPLAY)?;
     let pending = client.send_copy(StatsRequest::new()).map_err(|e| anyhow::anyhow!("cannot send a stats request: {e:?}"))?;
     let _ = wake.notify();
@@ -26,22 +32,11 @@ pub fn query(run_id: &str, timeout: Duration) -> Result<Value> {
         if Instant::now() > deadline {
             bail!("no replay server answered for run {run_id:?} within {timeout:?}: is `opr up` (or `opr replay`) running with that run id?");
         }
-        std::thread::sleep(Duration::from_millis(2));
+        std::thread::sleep(Duration::from_micros(500));
     };
     reply.validate().map_err(|r| anyhow::anyhow!("stats reply rejected: {r}"))?;
-    // Every process publishes its status once a second; listen that long to hear from all.
-    let mut procs: Vec<ProcessStatus> = Vec::new();
-    let listen_until = Instant::now() + Duration::from_millis(1100);
-    while Instant::now() < listen_until {
-        while let Ok(Some(s)) = status_sub.receive() {
-            if s.validate().is_ok() {
-                procs.retain(|p| (p.role, p.index) != (s.role, s.index));
-                procs.push(*s);
-            }
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    procs.sort_by_key(|p| (p.role, p.index));
+    let mut procs: Vec<(ProcessStatus, u32)> = reply.process_list().filter(|(p, _)| p.validate().is_ok()).map(|(p, age)| (*p, age)).collect();
+    procs.sort_by_key(|(p, _)| (p.role, p.index, p.pid));
     Ok(to_json(run_id, &reply, &procs))
 }
 
@@ -49,7 +44,7 @@ fn rejects_json(counts: &RejectCounts) -> Value {
     Value::Object(RejectReason::ALL.iter().map(|r| (r.as_str().to_string(), json!(counts.get(*r)))).collect())
 }
 
-pub fn to_json(run_id: &str, r: &StatsReply, procs: &[ProcessStatus]) -> Value {
+pub fn to_json(run_id: &str, r: &StatsReply, procs: &[(ProcessStatus, u32)]) -> Value {
     let targets: Vec<Value> = r
         .targets
         .iter()
@@ -66,7 +61,7 @@ pub fn to_json(run_id: &str, r: &StatsReply, procs: &[ProcessStatus]) -> Value {
     let mut all = r.rejects();
     let processes: Vec<Value> = procs
         .iter()
-        .map(|p| {
+        .map(|(p, age_ms)| {
             let counts = RejectCounts(p.rejected);
             if p.role != Role::Replay as u32 {
                 all.add(&counts);
@@ -75,7 +70,7 @@ pub fn to_json(run_id: &str, r: &StatsReply, procs: &[ProcessStatus]) -> Value {
                 "role": Role::from_u32(p.role).map(Role::as_str).unwrap_or("?"), "index": p.index, "pid": p.pid,
                 "env_steps": p.env_steps, "updates": p.updates, "episodes": p.episodes, "frames_per_s": p.frames_per_s,
                 "mean_return": p.mean_return, "policy_lag": p.policy_lag, "rss_mb": p.rss_bytes as f64 / 1048576.0,
-                "rejected": rejects_json(&counts),
+                "rejected": rejects_json(&counts), "heartbeat_age_s": *age_ms as f64 / 1000.0,
             })
         })
         .collect();
@@ -140,11 +135,11 @@ pub fn render(v: &Value) -> String {
         .map(|(k, n)| format!("{k}={n}"))
         .collect();
     s += &format!("rejected messages: {}\n", if rejected.is_empty() { "none".to_string() } else { rejected.join(" ") });
-    s += "\nprocess     pid      steps    frames/s   rss MiB  rejected\n";
+    s += "\nprocess     pid      steps    frames/s   rss MiB  rejected  heard\n";
     for p in v["processes"].as_array().into_iter().flatten() {
         let name = if p["role"] == "actor" { format!("actor-{}", p["index"]) } else { p["role"].as_str().unwrap_or("?").to_string() };
         let rej: u64 = p["rejected"].as_object().into_iter().flatten().map(|(_, n)| n.as_u64().unwrap_or(0)).sum();
-        s += &format!("{name:<10} {:>6} {:>10} {:>11.0} {:>9.1} {:>9}\n", u(&p["pid"]), u(&p["env_steps"]), f(&p["frames_per_s"]), f(&p["rss_mb"]), rej);
+        s += &format!("{name:<10} {:>6} {:>10} {:>11.0} {:>9.1} {:>9} {:>5.1}s ago\n", u(&p["pid"]), u(&p["env_steps"]), f(&p["frames_per_s"]), f(&p["rss_mb"]), rej, f(&p["heartbeat_age_s"]));
     }
     s
 }

@@ -235,6 +235,13 @@ impl A2c {
 
     /// One gradient step on the batch (with an optional extra penalty). O(B·T) plus the network.
     pub fn update(&mut self, model: &Model, batch: &RolloutBatch, penalty: Option<Tensor>) -> Result<UpdateStats> {
+        let (loss, mut stats) = self.loss(model, batch)?;
+        stats.grad_norm = self.step(&loss, penalty)?;
+        Ok(stats)
+    }
+
+    /// The on-policy loss of the batch and its statistics (`grad_norm` 0: no step taken yet).
+    pub fn loss(&self, model: &Model, batch: &RolloutBatch) -> Result<(Tensor, UpdateStats)> {
         let (t_n, b_n) = (batch.steps, batch.rollouts);
         let dev = &model.device;
         let targets_rows: Vec<u32> = batch.targets.iter().flat_map(|&t| std::iter::repeat_n(t, t_n + 1)).collect();
@@ -265,16 +272,16 @@ impl A2c {
         let value_loss = ((returns_t - q_a)?.sqr()?.mean_all()? * 0.5)?;
         let loss = ((&policy_loss + (&value_loss * self.config.value_coef as f64)?)? - (&entropy * self.config.entropy_coef as f64)?)?;
 
-        let grad_norm = self.step(&loss, penalty)?;
-        Ok(UpdateStats {
+        let stats = UpdateStats {
             loss: loss.to_scalar()?,
             policy_loss: policy_loss.to_scalar()?,
             value_loss: value_loss.to_scalar()?,
             entropy: entropy.to_scalar()?,
             mean_rho: rho.iter().sum::<f32>() / n.max(1) as f32,
-            grad_norm,
+            grad_norm: 0.0,
             samples: n,
-        })
+        };
+        Ok((loss, stats))
     }
 }
 

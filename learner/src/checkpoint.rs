@@ -1,13 +1,23 @@
-//! Learner checkpoints: weights, Adam's moments and step, counters — written atomically.
+//! Learner checkpoints: every piece of learner state that influences future updates or reported
+//! counters, written atomically.
 //!
-//! Layout in the run folder: `ckpt-<updates>.safetensors` (tensors `w.<name>`, `m.<name>`,
-//! `v.<name>`) and `checkpoint.json`, which names the tensor file and holds the counters. Each file
-//! is written to a temporary name, fsynced and renamed; `checkpoint.json` is renamed last, so it
-//! always names a complete tensor file — a crash at any moment leaves the previous checkpoint intact.
+//! Layout in the run folder: `ckpt-<updates>.safetensors` and `checkpoint.json`, which names the
+//! tensor file and holds the rest ([`CheckpointMeta`]). Tensors:
+//!
+//! * `w.<var>`, `m.<var>`, `v.<var>` — weights and Adam's moments (its step count is `adam_t`);
+//! * `avg.<var>` — the trust region's average network (`average: true`);
+//! * `ewc.<k>.fisher.<var>`, `ewc.<k>.theta.<var>` — EWC anchor k < `ewc_anchors`.
+//!
+//! The learner's random state is not a tensor: each update's generator is derived from the run seed
+//! and the update counter (see [`crate::learner`]). Each file is written to a temporary name,
+//! fsynced and renamed; `checkpoint.json` is renamed last, so it always names a complete tensor
+//! file — a crash at any moment leaves the previous checkpoint intact.
 
 use crate::a2c::Adam;
-use crate::net::Model;
-use candle_core::Tensor;
+use crate::learner::Progress;
+use crate::metrics::EpisodeTracker;
+use crate::net::{Model, NetConfig};
+use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::io::Write;
@@ -17,20 +27,27 @@ use std::path::{Path, PathBuf};
 pub struct CheckpointMeta {
     /// The tensor file, relative to the run folder.
     pub tensors: String,
-    pub policy_version: u64,
-    pub env_steps: u64,
-    pub updates: u64,
+    /// Counters and the curriculum position (stored flat: `policy_version`, `updates`, `stage`, …).
+    #[serde(flatten)]
+    pub progress: Progress,
+    /// Episodes finished over the whole run.
     pub episodes: u64,
     pub adam_t: u64,
-    /// Curriculum position: the target being trained, its stage and the stage's env steps so far.
+    /// The target being trained (`order[stage]`).
     pub target: u32,
-    #[serde(default)]
-    pub stage: usize,
-    #[serde(default)]
-    pub stage_steps: u64,
     /// The network's architecture hash (a checkpoint of another architecture is refused).
     pub arch_hash: u32,
     pub wall_s: f64,
+    /// The tensor file holds the trust region's average network.
+    #[serde(default)]
+    pub average: bool,
+    /// EWC anchors in the tensor file.
+    #[serde(default)]
+    pub ewc_anchors: usize,
+    /// The episode window of the solve condition and the episodes in progress (None: written by
+    /// an older learner).
+    #[serde(default)]
+    pub tracker: Option<EpisodeTracker>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -45,6 +62,48 @@ pub enum CheckpointError {
     Mismatch { path: PathBuf, what: String },
 }
 
+impl CheckpointError {
+    /// The operating system's error underneath, if any.
+    pub fn io_error(&self) -> Option<&std::io::Error> {
+        match self {
+            Self::Io { err, .. } => Some(err),
+            Self::Tensors { err, .. } => crate::error::candle_io(err),
+            _ => None,
+        }
+    }
+}
+
+/// The tensors of a loaded checkpoint.
+pub struct CheckpointTensors {
+    pub path: PathBuf,
+    map: HashMap<String, Tensor>,
+}
+
+impl CheckpointTensors {
+    pub fn contains(&self, key: &str) -> bool {
+        self.map.contains_key(key)
+    }
+
+    /// The tensor `key`, which must have the shape `dims`.
+    pub fn get(&self, key: &str, dims: &[usize]) -> Result<Tensor, CheckpointError> {
+        let t = self.map.get(key).ok_or_else(|| self.mismatch(format!("no tensor `{key}`")))?;
+        if t.dims() != dims {
+            return Err(self.mismatch(format!("`{key}`: shape {:?}, expected {dims:?}", t.dims())));
+        }
+        Ok(t.clone())
+    }
+
+    pub fn mismatch(&self, what: String) -> CheckpointError {
+        CheckpointError::Mismatch { path: self.path.clone(), what }
+    }
+}
+
+fn sync_dir(dir: &Path) {
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+}
+
 fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
     let tmp = path.with_extension("tmp");
     let io = |err| CheckpointError::Io { path: path.to_path_buf(), err };
@@ -52,30 +111,35 @@ fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
     f.write_all(bytes).map_err(io)?;
     f.sync_all().map_err(io)?;
     std::fs::rename(&tmp, path).map_err(io)?;
-    if let Some(dir) = path.parent().and_then(|d| std::fs::File::open(d).ok()) {
-        let _ = dir.sync_all();
-    }
     Ok(())
 }
 
-/// Saves a checkpoint into `run_dir` and removes older tensor files.
-pub fn save(run_dir: &Path, model: &Model, adam: &Adam, mut meta: CheckpointMeta) -> Result<(), CheckpointError> {
-    let mut tensors: HashMap<String, Tensor> = HashMap::new();
+/// Weights and Adam's moments as named tensors (`w.`, `m.`, `v.` + variable name).
+pub fn adam_tensors(adam: &Adam) -> HashMap<String, Tensor> {
+    let mut tensors = HashMap::new();
     for (name, var, m, v) in &adam.state {
         tensors.insert(format!("w.{name}"), var.as_tensor().clone());
         tensors.insert(format!("m.{name}"), m.clone());
         tensors.insert(format!("v.{name}"), v.clone());
     }
-    debug_assert_eq!(adam.state.len(), model.sorted_vars().len());
-    meta.tensors = format!("ckpt-{:010}.safetensors", meta.updates);
+    tensors
+}
+
+/// Saves `tensors` and `meta` into `run_dir` and removes older tensor files.
+pub fn save(run_dir: &Path, tensors: &HashMap<String, Tensor>, mut meta: CheckpointMeta) -> Result<(), CheckpointError> {
+    meta.tensors = format!("ckpt-{:010}.safetensors", meta.progress.updates);
     let tensor_path = run_dir.join(&meta.tensors);
     let tmp = tensor_path.with_extension("tmp");
-    candle_core::safetensors::save(&tensors, &tmp).map_err(|err| CheckpointError::Tensors { path: tmp.clone(), err })?;
+    candle_core::safetensors::save(tensors, &tmp).map_err(|err| CheckpointError::Tensors { path: tmp.clone(), err })?;
     let io = |err| CheckpointError::Io { path: tensor_path.clone(), err };
     std::fs::File::open(&tmp).and_then(|f| f.sync_all()).map_err(io)?;
     std::fs::rename(&tmp, &tensor_path).map_err(io)?;
+    // The tensor file's name must be durable before a checkpoint.json that names it.
+    sync_dir(run_dir);
     let json_path = run_dir.join("checkpoint.json");
-    write_atomically(&json_path, &serde_json::to_vec_pretty(&meta).expect("meta serialises"))?;
+    let json = serde_json::to_vec_pretty(&meta).map_err(|err| CheckpointError::Json { path: json_path.clone(), err })?;
+    write_atomically(&json_path, &json)?;
+    sync_dir(run_dir);
     for e in std::fs::read_dir(run_dir).map_err(|err| CheckpointError::Io { path: run_dir.into(), err })?.flatten() {
         let name = e.file_name().to_string_lossy().to_string();
         if name.starts_with("ckpt-") && name != meta.tensors {
@@ -85,8 +149,9 @@ pub fn save(run_dir: &Path, model: &Model, adam: &Adam, mut meta: CheckpointMeta
     Ok(())
 }
 
-/// Reads `run_dir/checkpoint.json` (None when there is none) and loads it into `model` and `adam`.
-pub fn load(run_dir: &Path, model: &Model, adam: &mut Adam) -> Result<Option<CheckpointMeta>, CheckpointError> {
+/// Reads `run_dir/checkpoint.json` (None when there is none) and its tensor file, refusing a
+/// checkpoint of another architecture than `net`.
+pub fn read(run_dir: &Path, net: &NetConfig, device: &Device) -> Result<Option<(CheckpointMeta, CheckpointTensors)>, CheckpointError> {
     let json_path = run_dir.join("checkpoint.json");
     let text = match std::fs::read(&json_path) {
         Ok(t) => t,
@@ -94,21 +159,31 @@ pub fn load(run_dir: &Path, model: &Model, adam: &mut Adam) -> Result<Option<Che
         Err(err) => return Err(CheckpointError::Io { path: json_path, err }),
     };
     let meta: CheckpointMeta = serde_json::from_slice(&text).map_err(|err| CheckpointError::Json { path: json_path.clone(), err })?;
-    if meta.arch_hash != model.net.config.arch_hash() {
-        return Err(CheckpointError::Mismatch { path: json_path, what: format!("architecture {:#x}, this learner builds {:#x}", meta.arch_hash, model.net.config.arch_hash()) });
+    if meta.arch_hash != net.arch_hash() {
+        return Err(CheckpointError::Mismatch { path: json_path, what: format!("architecture {:#x}, this learner builds {:#x}", meta.arch_hash, net.arch_hash()) });
     }
-    let tensor_path = run_dir.join(&meta.tensors);
-    let tensors = candle_core::safetensors::load(&tensor_path, &model.device).map_err(|err| CheckpointError::Tensors { path: tensor_path.clone(), err })?;
-    let get = |k: String| tensors.get(&k).cloned().ok_or_else(|| CheckpointError::Mismatch { path: tensor_path.clone(), what: format!("no tensor {k}") });
+    let path = run_dir.join(&meta.tensors);
+    let map = candle_core::safetensors::load(&path, device).map_err(|err| CheckpointError::Tensors { path: path.clone(), err })?;
+    Ok(Some((meta, CheckpointTensors { path, map })))
+}
+
+/// Sets the weights and Adam's moments and step from `tensors`.
+pub fn restore_adam(tensors: &CheckpointTensors, adam: &mut Adam, adam_t: u64) -> Result<(), CheckpointError> {
     for (name, var, m, v) in &mut adam.state {
-        let w = get(format!("w.{name}"))?;
-        if w.dims() != var.dims() {
-            return Err(CheckpointError::Mismatch { path: tensor_path.clone(), what: format!("{name}: shape {:?}, expected {:?}", w.dims(), var.dims()) });
-        }
-        var.set(&w).map_err(|err| CheckpointError::Tensors { path: tensor_path.clone(), err })?;
-        *m = get(format!("m.{name}"))?;
-        *v = get(format!("v.{name}"))?;
+        let dims = var.dims().to_vec();
+        let w = tensors.get(&format!("w.{name}"), &dims)?;
+        var.set(&w).map_err(|err| CheckpointError::Tensors { path: tensors.path.clone(), err })?;
+        *m = tensors.get(&format!("m.{name}"), &dims)?;
+        *v = tensors.get(&format!("v.{name}"), &dims)?;
     }
-    adam.t = meta.adam_t;
+    adam.t = adam_t;
+    Ok(())
+}
+
+/// Loads the weights and Adam's state of `run_dir`'s checkpoint into `model` and `adam` (None when
+/// there is none). The rest of the learner's state: [`crate::learner::Learner::load_checkpoint`].
+pub fn load(run_dir: &Path, model: &Model, adam: &mut Adam) -> Result<Option<CheckpointMeta>, CheckpointError> {
+    let Some((meta, tensors)) = read(run_dir, &model.net.config, &model.device)? else { return Ok(None) };
+    restore_adam(&tensors, adam, meta.adam_t)?;
     Ok(Some(meta))
 }

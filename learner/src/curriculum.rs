@@ -143,8 +143,10 @@ impl CurriculumConfig {
         !self.targets.is_empty()
     }
 
-    /// Checks the section against the world's number of targets; the message names the key.
+    /// Checks the section against the world's number of targets and the range of every numeric
+    /// key (ACER's included); the message names the key.
     pub fn validate(&self, num_targets: usize) -> Result<(), String> {
+        use crate::config::{count, in_range, non_negative, Closed};
         if let Some(&t) = self.targets.iter().find(|&&t| t as usize >= num_targets.min(opr_proto::MAX_TARGETS)) {
             return Err(format!("key `learner.curriculum.targets`: target {t} does not exist (the world has {num_targets})"));
         }
@@ -155,16 +157,15 @@ impl CurriculumConfig {
         if self.enabled() && self.steps_per_target == 0 {
             return Err("key `learner.curriculum.steps_per_target`: must be at least 1".into());
         }
-        if !(0.0..=64.0).contains(&self.replay_ratio) {
-            return Err(format!("key `learner.curriculum.replay_ratio`: {} is outside 0..=64", self.replay_ratio));
-        }
-        if self.replay_batch == 0 || self.replay_batch > opr_proto::sample::SampleRequest::MAX_COUNT {
-            return Err(format!("key `learner.curriculum.replay_batch`: {} is outside 1..=4096", self.replay_batch));
-        }
-        if self.snapshots_per_target == 0 {
-            return Err("key `learner.curriculum.snapshots_per_target`: must be at least 1".into());
-        }
-        Ok(())
+        let d = Self::default();
+        in_range("learner.curriculum.replay_ratio", self.replay_ratio, Closed(0.0), Closed(64.0), d.replay_ratio)?;
+        count("learner.curriculum.replay_batch", self.replay_batch, 1, opr_proto::sample::SampleRequest::MAX_COUNT)?;
+        non_negative("learner.curriculum.collect_timeout_s", self.collect_timeout_s, d.collect_timeout_s)?;
+        count("learner.curriculum.snapshots_per_target", self.snapshots_per_target, 1, 1000)?;
+        non_negative("learner.curriculum.ewc_lambda", self.ewc_lambda, d.ewc_lambda)?;
+        in_range("learner.curriculum.ewc_gamma", self.ewc_gamma, Closed(0.0), Closed(1.0), d.ewc_gamma)?;
+        count("learner.curriculum.ewc_states", self.ewc_states, 1, 1 << 20)?;
+        crate::config::validate_acer(&self.acer)
     }
 }
 

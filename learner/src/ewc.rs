@@ -31,6 +31,35 @@ impl Ewc {
         self.anchors.len()
     }
 
+    /// The anchors as named tensors for a checkpoint: `ewc.<k>.fisher.<var>`, `ewc.<k>.theta.<var>`
+    /// (`var_names` in name order, as [`Model::sorted_vars`]).
+    pub fn to_tensors(&self, var_names: &[String]) -> Vec<(String, Tensor)> {
+        let mut out = Vec::new();
+        for (k, a) in self.anchors.iter().enumerate() {
+            for ((name, f), th) in var_names.iter().zip(&a.fisher).zip(&a.theta) {
+                out.push((format!("ewc.{k}.fisher.{name}"), f.clone()));
+                out.push((format!("ewc.{k}.theta.{name}"), th.clone()));
+            }
+        }
+        out
+    }
+
+    /// Replaces the anchors with `count` read by `get(key, variable name)` (keys as
+    /// [`Ewc::to_tensors`] writes them).
+    pub fn load_tensors<E>(&mut self, count: usize, var_names: &[String], mut get: impl FnMut(&str, &str) -> std::result::Result<Tensor, E>) -> std::result::Result<(), E> {
+        let mut anchors = Vec::with_capacity(count);
+        for k in 0..count {
+            let (mut fisher, mut theta) = (Vec::new(), Vec::new());
+            for name in var_names {
+                fisher.push(get(&format!("ewc.{k}.fisher.{name}"), name)?);
+                theta.push(get(&format!("ewc.{k}.theta.{name}"), name)?);
+            }
+            anchors.push(Anchor { fisher, theta });
+        }
+        self.anchors = anchors;
+        Ok(())
+    }
+
     /// Estimates the Fisher on `states` (decoded observations, one row each, with their targets)
     /// and adds it as an anchor at the current weights. Returns the mean Fisher value. O(states · net).
     pub fn consolidate(&mut self, model: &Model, obs: &[f32], targets: &[u32], rng: &mut impl Rng) -> Result<f64> {

@@ -3,14 +3,19 @@
 //! [`net::Model`] holds an [`net::ActorCritic`] (torso → policy and Q heads) and its variables;
 //! [`a2c::A2c`] is the on-policy update over a [`a2c::RolloutBatch`] decoded from trajectory chunks;
 //! [`acer`] is the off-policy half of OPR, [`ewc`] a baseline, [`curriculum`] the target schedule;
-//! [`worker`] is the process shell that receives chunks over iceoryx2, updates, publishes parameters
-//! and metrics, and decides when the run is done.
+//! [`learner::Learner`] is the core that holds all training state and [`checkpoint`] saves it;
+//! [`worker`] is the process shell that receives chunks over iceoryx2, hands them to the core,
+//! publishes parameters and metrics, and stops the run when the core says so.
 
 pub mod a2c;
 pub mod acer;
 pub mod checkpoint;
+pub mod config;
 pub mod curriculum;
+pub mod error;
 pub mod ewc;
+pub mod learner;
 pub mod metrics;
 pub mod net;
+pub mod snapshot;
 pub mod worker;

@@ -7,17 +7,38 @@ use std::path::Path;
 
 /// Follows every agent's episode across its chunks and keeps the last `window` finished episodes.
 /// An episode whose chunks were lost (a killed actor) is dropped, not counted with a wrong return.
-#[derive(Debug)]
+/// Checkpointed whole: a resumed run keeps its solve window and the episodes in progress (chunks
+/// trained on after the checkpoint are lost either way when the learner dies).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EpisodeTracker {
     window: usize,
-    running: HashMap<u32, (u32, f32, u32)>,
-    recent: VecDeque<(f32, u32, bool)>,
+    /// Per agent: (episode id, return so far, steps so far). Returns in f64: a sum of finite f32
+    /// rewards stays finite, so the checkpoint's JSON always holds a number.
+    running: HashMap<u32, (u32, f64, u32)>,
+    /// (return, length, success) of the last `window` finished episodes.
+    recent: VecDeque<(f64, u32, bool)>,
+    /// Episodes finished over the whole run (not reset with the window).
     pub episodes: u64,
 }
 
 impl EpisodeTracker {
     pub fn new(window: usize) -> Self {
         Self { window, running: HashMap::new(), recent: VecDeque::new(), episodes: 0 }
+    }
+
+    /// Forgets the window and the episodes in progress (a new curriculum target), keeping the count.
+    pub fn reset_window(&mut self) {
+        self.running.clear();
+        self.recent.clear();
+    }
+
+    /// The same episodes with another window length (a resumed run's config may change it).
+    pub fn with_window(mut self, window: usize) -> Self {
+        self.window = window;
+        while self.recent.len() > window {
+            self.recent.pop_front();
+        }
+        self
     }
 
     /// O(chunk steps).
@@ -31,7 +52,7 @@ impl EpisodeTracker {
                 if entry.0 != ep {
                     *entry = (ep, 0.0, 0);
                 }
-                entry.1 += v.rewards()[i];
+                entry.1 += v.rewards()[i] as f64;
                 entry.2 += 1;
                 let f = v.flags()[i];
                 if f & (FLAG_DONE | FLAG_TRUNCATED) != 0 {
@@ -54,7 +75,7 @@ impl EpisodeTracker {
     /// (mean return, mean length, success share) over the window; zeros before the first episode.
     pub fn means(&self) -> (f64, f64, f64) {
         let n = self.recent.len().max(1) as f64;
-        let (r, l, s) = self.recent.iter().fold((0.0, 0.0, 0.0), |acc, &(r, l, s)| (acc.0 + r as f64, acc.1 + l as f64, acc.2 + s as u8 as f64));
+        let (r, l, s) = self.recent.iter().fold((0.0, 0.0, 0.0), |acc, &(r, l, s)| (acc.0 + r, acc.1 + l as f64, acc.2 + s as u8 as f64));
         (r / n, l / n, s / n)
     }
 }
@@ -137,5 +158,29 @@ impl MetricsCsv {
 
     pub fn flush(&mut self) -> std::io::Result<()> {
         self.file.flush()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use opr_proto::traj::{Expect, ObsDtype, TrajKind, TrajShape, TrajWriter};
+
+    #[test]
+    fn a_new_target_resets_the_window_but_not_the_episode_count() {
+        let shape = TrajShape { agents: 1, steps: 3, obs_len: 1, obs_dtype: ObsDtype::F32, num_actions: 2 };
+        let mut buf = opr_proto::AlignedBuf::zeroed(shape.total_len());
+        let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Chunk, shape).unwrap();
+        for (t, (ep, flags)) in [(0, 0), (0, FLAG_DONE | FLAG_SUCCESS), (1, 0)].into_iter().enumerate() {
+            w.set_step(t, 0, ep, &[0.0f32], 0, 2.0, flags, &[0.5, 0.5], &[0.0, 0.0]);
+        }
+        w.set_bootstrap_obs(0, &[0.0f32]);
+        let mut tracker = EpisodeTracker::new(2);
+        tracker.observe(&TrajView::parse(buf.as_bytes(), &Expect::any()).unwrap());
+        assert_eq!((tracker.episodes, tracker.means()), (1, (4.0, 2.0, 1.0)));
+        let json = serde_json::to_string(&tracker).unwrap();
+        assert_eq!(serde_json::from_str::<EpisodeTracker>(&json).unwrap(), tracker);
+        tracker.reset_window();
+        assert_eq!((tracker.episodes, tracker.means(), tracker.full()), (1, (0.0, 0.0, 0.0), false));
     }
 }

@@ -1,48 +1,29 @@
-//! The learner process: receive chunks → update → publish parameters → metrics → stop condition.
+//! The learner process: the shell around [`Learner`] (DESIGN.md §7). It receives chunks over
+//! iceoryx2, hands full batches to the core, publishes parameters, moves the actors through the
+//! curriculum, writes metrics, snapshots and checkpoints, and stops the run when the core says so.
 
-use crate::a2c::{A2c, A2cConfig, RolloutBatch, UpdateStats};
-use crate::acer::StoredEpisodeBatch;
-use rand::{Rng, SeedableRng};
-use crate::metrics::{EpisodeTracker, MetricsCsv, MetricsRow};
-use crate::net::{Model, NetConfig};
+pub use crate::config::LearnerConfig;
+pub use crate::error::LearnerError;
+use crate::a2c::{RolloutBatch, UpdateStats};
+use crate::acer::{AcerStats, StoredEpisodeBatch};
+use crate::learner::{Finish, Learner, ReplaySource, StageEnd, StagePhase};
+use crate::metrics::{MetricsCsv, MetricsRow};
+use crate::net::NetConfig;
+pub use crate::snapshot::{load_snapshot, save_snapshot, SnapshotEntry};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::update_connections::UpdateConnections;
-use opr_proto::bus::{topic, wait_for, Bus, BytesPublisher};
+use opr_proto::bus::{topic, wait_for, Bus, BytesPublisher, BytesSubscriber, Ipc, SampleClient, StatsClient};
 use opr_proto::control::{Control, Credits, Phase};
 use opr_proto::params::{params_len, write_params};
 use opr_proto::status::{rss_bytes, ProcessStatus, Role};
 use opr_proto::traj::{Expect, TrajView};
 use opr_proto::RejectCounts;
 use serde::{Deserialize, Serialize};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
-
-/// The `[learner]` section of a run config.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct LearnerConfig {
-    /// Width of the network's torso layers.
-    pub hidden: usize,
-    /// Agent-rollouts (of t_max steps) per gradient step: 32 = one rollout of each of A3C's 32 agents.
-    pub rollouts_per_update: usize,
-    /// Stop after this many environment steps have been trained on.
-    pub max_env_steps: u64,
-    /// Stop early once the mean return over the last `solve_window` episodes reaches this (0: never).
-    pub solve_return: f64,
-    pub solve_window: usize,
-    /// Write a checkpoint every this many updates (and at stop); 0 = only at stop.
-    pub checkpoint_every: u64,
-    /// On-policy update hyperparameters.
-    pub a2c: A2cConfig,
-    /// Targets one after another, and the method that keeps the earlier ones.
-    pub curriculum: crate::curriculum::CurriculumConfig,
-}
-
-impl Default for LearnerConfig {
-    fn default() -> Self {
-        Self { hidden: 64, rollouts_per_update: 32, max_env_steps: 3_000_000, solve_return: 475.0, solve_window: 20, checkpoint_every: 200, a2c: A2cConfig::default(), curriculum: Default::default() }
-    }
-}
 
 /// Everything the learner process needs, resolved by the launcher.
 #[derive(Clone, Debug)]
@@ -77,435 +58,446 @@ pub struct Summary {
     pub off_policy_updates: u64,
 }
 
-#[derive(Debug, thiserror::Error)]
-pub enum LearnerError {
-    #[error(transparent)]
-    Bus(#[from] opr_proto::bus::BusError),
-    #[error("network: {0}")]
-    Candle(#[from] candle_core::Error),
-    #[error("{path}: {err}")]
-    Io { path: PathBuf, err: std::io::Error },
-    #[error("iceoryx2 {0}")]
-    Send(String),
-    #[error(transparent)]
-    Checkpoint(#[from] crate::checkpoint::CheckpointError),
-    #[error("snapshot {0}")]
-    Snapshot(String),
-}
-
-fn io(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> LearnerError + '_ {
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> LearnerError + '_ {
     move |err| LearnerError::Io { path: path.to_path_buf(), err }
 }
 
-fn publish_params(publisher: &BytesPublisher, version: u64, arch: u32, weights: &[f32]) -> Result<(), LearnerError> {
-    opr_proto::bus::send_in_place(publisher, params_len(weights.len()), |buf| {
-        write_params(buf, version, arch, weights);
-        Ok::<(), std::convert::Infallible>(())
-    })?
-    .map_err(|never| match never {})
+/// The replay server as the core's [`ReplaySource`].
+struct BusReplay {
+    samples: SampleClient,
+    stats: StatsClient,
+    wake: Notifier<Ipc>,
+    expect: Expect,
 }
 
-/// Where the learner is in the current target's stage.
-#[derive(Clone, Copy, Debug, PartialEq)]
-enum StagePhase {
-    Training,
-    /// Waiting for the replay server to have been offered `collect_episodes` of the target
-    /// (counted from `offered0`).
-    Collecting { since: Instant, offered0: u64, last_poll: Instant },
-}
-
-/// Samples `count` episodes of the targets in `mask` from the replay server (waits up to 1 s).
-fn sample_replay(client: &opr_proto::bus::SampleClient, wake: &iceoryx2::port::notifier::Notifier<iceoryx2::service::ipc::Service>, mask: u64, count: u32, seed: u64, expect: &Expect) -> Vec<StoredEpisodeBatch> {
-    let Ok(pending) = client.send_copy(opr_proto::sample::SampleRequest::new(mask, count, seed)) else { return Vec::new() };
-    let _ = wake.notify();
-    let deadline = Instant::now() + Duration::from_secs(1);
-    while Instant::now() < deadline {
-        match pending.receive() {
-            Ok(Some(r)) => {
-                return match opr_proto::sample::parse_reply(r.payload(), expect) {
-                    Ok((_, eps)) => eps.iter().filter(|e| e.shape.steps > 0).map(StoredEpisodeBatch::from_view).collect(),
-                    Err(e) => {
-                        tracing::warn!("sample reply rejected: {e}");
-                        Vec::new()
-                    }
-                };
-            }
-            Ok(None) => std::thread::sleep(Duration::from_micros(50)),
-            Err(e) => {
-                tracing::warn!("sample reply: {e:?}");
-                return Vec::new();
+impl ReplaySource for BusReplay {
+    /// Waits up to 1 s for the reply.
+    fn sample(&mut self, mask: u64, count: u32, seed: u64) -> Vec<StoredEpisodeBatch> {
+        let Ok(pending) = self.samples.send_copy(opr_proto::sample::SampleRequest::new(mask, count, seed)) else { return Vec::new() };
+        let _ = self.wake.notify();
+        let deadline = Instant::now() + Duration::from_secs(1);
+        while Instant::now() < deadline {
+            match pending.receive() {
+                Ok(Some(r)) => {
+                    return match opr_proto::sample::parse_reply(r.payload(), &self.expect) {
+                        Ok((_, eps)) => eps.iter().filter(|e| e.shape.steps > 0).map(StoredEpisodeBatch::from_view).collect(),
+                        Err(e) => {
+                            tracing::warn!("sample reply rejected: {e}");
+                            Vec::new()
+                        }
+                    };
+                }
+                Ok(None) => std::thread::sleep(Duration::from_micros(50)),
+                Err(e) => {
+                    tracing::warn!("sample reply: {e:?}");
+                    return Vec::new();
+                }
             }
         }
+        tracing::warn!("the replay server did not answer a sample request within 1 s");
+        Vec::new()
     }
-    tracing::warn!("the replay server did not answer a sample request within 1 s");
-    Vec::new()
-}
 
-/// Episodes offered to the replay server's table of `target` so far (None: no answer in 1 s).
-fn replay_offered(client: &opr_proto::bus::StatsClient, wake: &iceoryx2::port::notifier::Notifier<iceoryx2::service::ipc::Service>, target: u32) -> Option<u64> {
-    let pending = client.send_copy(opr_proto::stats::StatsRequest::new()).ok()?;
-    let _ = wake.notify();
-    let deadline = Instant::now() + Duration::from_secs(1);
-    while Instant::now() < deadline {
-        if let Ok(Some(r)) = pending.receive() {
-            let reply = *r.payload();
-            reply.validate().ok()?;
-            return reply.targets.get(target as usize).map(|t| t.offered);
+    /// None: no answer in 1 s.
+    fn offered(&mut self, target: u32) -> Option<u64> {
+        let pending = self.stats.send_copy(opr_proto::stats::StatsRequest::new()).ok()?;
+        let _ = self.wake.notify();
+        let deadline = Instant::now() + Duration::from_secs(1);
+        while Instant::now() < deadline {
+            if let Ok(Some(r)) = pending.receive() {
+                let reply = *r.payload();
+                reply.validate().ok()?;
+                return reply.targets.get(target as usize).map(|t| t.offered);
+            }
+            std::thread::sleep(Duration::from_micros(200));
         }
-        std::thread::sleep(Duration::from_micros(200));
+        None
     }
-    None
 }
 
-/// Writes the weights as `snapshots/stage-SS-KK.safetensors` and appends a line to
-/// `snapshots/index.jsonl` (what the experiment evaluates).
-fn save_snapshot(run_dir: &std::path::Path, model: &Model, entry: &SnapshotEntry) -> Result<(), LearnerError> {
-    let dir = run_dir.join("snapshots");
-    std::fs::create_dir_all(&dir).map_err(io(&dir))?;
-    let path = dir.join(&entry.file);
-    let flat = model.flat_params()?;
-    let n = flat.len();
-    let t = candle_core::Tensor::from_vec(flat, n, &model.device)?;
-    let map: std::collections::HashMap<String, candle_core::Tensor> = [("flat".to_string(), t)].into();
-    candle_core::safetensors::save(&map, &path)?;
-    let index = dir.join("index.jsonl");
-    let mut f = std::fs::OpenOptions::new().create(true).append(true).open(&index).map_err(io(&index))?;
-    use std::io::Write;
-    writeln!(f, "{}", serde_json::to_string(entry).expect("entry serialises")).map_err(io(&index))?;
-    Ok(())
+/// The learner's output ports on the bus.
+struct Ports {
+    wake: Listener<Ipc>,
+    wake_actors: Notifier<Ipc>,
+    params: BytesPublisher,
+    control: Publisher<Ipc, Control, ()>,
+    credits_pub: Publisher<Ipc, Credits, ()>,
+    status_pub: Publisher<Ipc, ProcessStatus, ()>,
+    credits: Credits,
+    control_seq: u64,
+    arch: u32,
 }
 
-/// One line of `snapshots/index.jsonl`.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct SnapshotEntry {
-    /// Curriculum stage (index into the target order) and its target.
-    pub stage: usize,
-    pub target: u32,
-    /// 1..=snapshots_per_target within the stage; the last is the end of the stage.
-    pub point: u32,
-    pub env_steps: u64,
-    pub stage_steps: u64,
-    pub file: String,
+impl Ports {
+    fn command(&mut self, phase: Phase, target: u32, store: bool) {
+        self.control_seq += 1;
+        let _ = self.control.send_copy(Control::new(phase, target, self.control_seq).with_store(store));
+        let _ = self.wake_actors.notify();
+    }
+
+    fn publish(&self, version: u64, weights: &[f32]) -> Result<(), LearnerError> {
+        opr_proto::bus::send_in_place(&self.params, params_len(weights.len()), |buf| {
+            write_params(buf, version, self.arch, weights);
+            Ok::<(), std::convert::Infallible>(())
+        })?
+        .map_err(|never| match never {})
+    }
+
+    fn send_credits(&self) {
+        let _ = self.credits_pub.send_copy(self.credits);
+    }
+
+    /// A history-1 topic hands its latest sample to a late subscriber only when the publisher
+    /// looks at its connections: do so while idle, so a (re)started actor gets parameters.
+    fn idle(&self, training: bool) {
+        let _ = self.params.update_connections();
+        let _ = self.control.update_connections();
+        let _ = self.credits_pub.update_connections();
+        wait_for(&self.wake, Duration::from_millis(if training { 10 } else { 2 }));
+    }
 }
 
-/// Loads a snapshot's weights into `model`.
-pub fn load_snapshot(path: &std::path::Path, model: &Model) -> Result<(), LearnerError> {
-    let map = candle_core::safetensors::load(path, &model.device)?;
-    let flat = map.get("flat").ok_or_else(|| LearnerError::Snapshot(format!("{}: no tensor `flat` (not a learner snapshot)", path.display())))?;
-    model.load_flat(&flat.to_vec1::<f32>()?)?;
-    Ok(())
+/// A collection phase in progress.
+struct Collection {
+    since: Instant,
+    last_poll: Instant,
+    /// Episodes of the target offered before the collection (lowered if the replay server restarted).
+    offered0: u64,
+}
+
+/// The process loop's state around the core.
+struct Shell<'p> {
+    plan: &'p LearnerPlan,
+    learner: Learner,
+    traj: BytesSubscriber,
+    ports: Ports,
+    replay: BusReplay,
+    csv: MetricsCsv,
+    metrics_path: PathBuf,
+    expect: Expect,
+    batch: RolloutBatch,
+    rejects: RejectCounts,
+    last: UpdateStats,
+    last_acer: AcerStats,
+    status: ProcessStatus,
+    start: Instant,
+    wall_before: f64,
+    tick: Instant,
+    tick_steps: u64,
+    collection: Option<Collection>,
+    finish: Option<Finish>,
 }
 
 /// Runs until the stop condition (budget, solved, or the curriculum's last stage) or until `stop`
-/// is set. Returns the summary.
+/// is set. Returns the summary; a non-finite loss or weight stops the run with
+/// [`LearnerError::NonFinite`] after writing the summary (the last checkpoint stays as it was).
 pub fn run(plan: &LearnerPlan, stop: &AtomicBool) -> Result<Summary, LearnerError> {
-    let cfg = &plan.config;
-    let cur = &cfg.curriculum;
-    let curriculum = cur.enabled();
-    let order: Vec<u32> = if curriculum { cur.targets.clone() } else { vec![0] };
-    let bus = Bus::open(&plan.run_id, "learner")?;
-    bus.cleanup_dead_nodes();
-    let traj = bus.traj_subscriber()?;
-    let wake = bus.listener(topic::WAKE_LEARNER)?;
-    let wake_actors = bus.notifier(topic::WAKE_ACTORS)?;
-    let wake_replay = bus.notifier(topic::WAKE_REPLAY)?;
-    let sample_client = bus.sample_client()?;
-    let stats_client = bus.stats_client()?;
-    let model = Model::new(plan.net, plan.seed)?;
-    let arch = plan.net.arch_hash();
-    let params = bus.params_publisher(params_len(model.num_params()))?;
-    let control = bus.control_publisher()?;
-    let credits_pub = bus.credits_publisher()?;
-    let mut credits = Credits::new(std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(1) ^ std::process::id() as u64);
-    let _ = credits_pub.send_copy(credits);
-    let status_pub = bus.status_publisher()?;
-    let mut a2c = A2c::new(&model, cfg.a2c)?;
-    let mut rng = rand::rngs::StdRng::seed_from_u64(plan.seed ^ 0x1ea2_4e2);
-    let mut ewc = cur.method.ewc_online().map(|online| crate::ewc::Ewc::new(cur.ewc_lambda, online.then_some(cur.ewc_gamma)));
+    let mut shell = Shell::open(plan)?;
+    shell.begin()?;
+    let result = shell.run_loop(stop);
+    shell.end(result)
+}
 
-    let metrics_path = plan.run_dir.join("metrics.csv");
-    let mut csv = MetricsCsv::open(&metrics_path).map_err(io(&metrics_path))?;
-    let mut version = 0u64;
-    let (mut env_steps, mut updates, mut episodes_before, mut wall_before) = (0u64, 0u64, 0u64, 0.0f64);
-    let (mut stage, mut stage_steps) = (0usize, 0u64);
-    if plan.resume {
-        match crate::checkpoint::load(&plan.run_dir, &model, &mut a2c.opt)? {
-            Some(m) => {
-                let weights_l1: f64 = model.flat_params()?.iter().map(|w| w.abs() as f64).sum();
-                tracing::info!("resumed from {}: version {}, {} env steps, {} updates, weights L1 {weights_l1:.6}, stage {} ({} steps in)", m.tensors, m.policy_version, m.env_steps, m.updates, m.stage, m.stage_steps);
-                (version, env_steps, updates, episodes_before, wall_before) = (m.policy_version, m.env_steps, m.updates, m.episodes, m.wall_s);
-                (stage, stage_steps) = (m.stage.min(order.len() - 1), m.stage_steps);
-                if ewc.is_some() && stage > 0 {
-                    tracing::warn!("--resume: EWC anchors of earlier targets are not in checkpoints; the penalty restarts empty");
-                }
+impl<'p> Shell<'p> {
+    fn open(plan: &'p LearnerPlan) -> Result<Self, LearnerError> {
+        let mut learner = Learner::new(plan.net, plan.config.clone(), plan.seed)?;
+        let bus = Bus::open(&plan.run_id, "learner")?;
+        bus.cleanup_dead_nodes();
+        let traj = bus.traj_subscriber()?;
+        let expect = Expect { obs_len: Some(plan.net.obs_len), num_actions: Some(plan.net.num_actions), num_targets: Some(plan.net.num_targets), skip_obs_scan: false };
+        let replay = BusReplay { samples: bus.sample_client()?, stats: bus.stats_client()?, wake: bus.notifier(topic::WAKE_REPLAY)?, expect };
+        let session = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(1) ^ std::process::id() as u64;
+        let ports = Ports {
+            wake: bus.listener(topic::WAKE_LEARNER)?,
+            wake_actors: bus.notifier(topic::WAKE_ACTORS)?,
+            params: bus.params_publisher(params_len(learner.model().num_params()))?,
+            control: bus.control_publisher()?,
+            credits_pub: bus.credits_publisher()?,
+            status_pub: bus.status_publisher()?,
+            credits: Credits::new(session),
+            control_seq: 1,
+            arch: plan.net.arch_hash(),
+        };
+        ports.send_credits();
+        let metrics_path = plan.run_dir.join("metrics.csv");
+        let csv = MetricsCsv::open(&metrics_path).map_err(io(&metrics_path))?;
+        let wall_before = if plan.resume { resume(&mut learner, &plan.run_dir)? } else { 0.0 };
+        let now = Instant::now();
+        Ok(Self {
+            plan,
+            learner,
+            traj,
+            ports,
+            replay,
+            csv,
+            metrics_path,
+            expect,
+            batch: RolloutBatch::default(),
+            rejects: RejectCounts::default(),
+            last: UpdateStats::default(),
+            last_acer: AcerStats::default(),
+            status: ProcessStatus::new(Role::Learner, 0),
+            start: now,
+            wall_before,
+            tick: now,
+            tick_steps: 0,
+            collection: None,
+            finish: None,
+        })
+    }
+
+    fn store_in_training(&self) -> bool {
+        let cur = &self.plan.config.curriculum;
+        !cur.enabled() || cur.method.stores_during_training(cur.online)
+    }
+
+    fn wall_s(&self) -> f64 {
+        self.wall_before + self.start.elapsed().as_secs_f64()
+    }
+
+    /// Publishes the starting weights and sends the actors to the phase the learner is in.
+    fn begin(&mut self) -> Result<(), LearnerError> {
+        self.ports.publish(self.learner.progress().policy_version, &self.learner.model().flat_params()?)?;
+        let target = self.learner.target();
+        match self.learner.progress().phase {
+            StagePhase::Training => self.ports.command(Phase::Train, target, self.store_in_training()),
+            StagePhase::Collecting { .. } => {
+                tracing::info!("resuming the collection of target {target}");
+                self.ports.command(Phase::Collect, target, true);
             }
-            None => tracing::warn!("--resume: no checkpoint in {}; starting fresh", plan.run_dir.display()),
+            StagePhase::Finished => {}
         }
+        self.finish = self.learner.finished();
+        Ok(())
     }
-    publish_params(&params, version, arch, &model.flat_params()?)?;
-    // ACER's trust region: an average network that follows the weights slowly.
-    let average = if cur.acer.trust_region { Some(Model::new(plan.net, plan.seed)?) } else { None };
-    if let Some(avg) = &average {
-        avg.load_flat(&model.flat_params()?)?;
-    }
-    let follow = |avg: &Option<Model>, model: &Model| -> Result<(), LearnerError> {
-        if let Some(avg) = avg {
-            let a = cur.acer.trust_alpha;
-            let blended: Vec<f32> = avg.flat_params()?.iter().zip(model.flat_params()?).map(|(x, y)| a * x + (1.0 - a) * y).collect();
-            avg.load_flat(&blended)?;
+
+    fn run_loop(&mut self, stop: &AtomicBool) -> Result<(), LearnerError> {
+        while !stop.load(Ordering::Relaxed) && self.finish.is_none() {
+            let training = self.learner.training();
+            let got = self.receive_chunks();
+            if !training && got {
+                // Collecting: credits for the drained leftovers, so no actor waits on them.
+                self.ports.send_credits();
+            }
+            if training && self.batch.rollouts >= self.plan.config.rollouts_per_update {
+                self.update()?;
+            } else if !got {
+                self.ports.idle(training);
+            }
+            self.poll_collection()?;
+            self.finish = self.learner.finished();
+            self.report()?;
         }
         Ok(())
-    };
-    let mut control_seq = 1u64;
-    let store_in_training = !curriculum || cur.method.stores_during_training(cur.online);
-    let mut command = |phase: Phase, target: u32, store: bool| {
-        control_seq += 1;
-        let _ = control.send_copy(Control::new(phase, target, control_seq).with_store(store));
-        let _ = wake_actors.notify();
-    };
-    command(Phase::Train, order[stage], store_in_training);
-    let mut phase = StagePhase::Training;
+    }
 
-    let expect = Expect { obs_len: Some(plan.net.obs_len), num_actions: Some(plan.net.num_actions), num_targets: Some(plan.net.num_targets), skip_obs_scan: false };
-    let mut rejects = RejectCounts::default();
-    let mut tracker = EpisodeTracker::new(cfg.solve_window.max(1));
-    let mut batch = RolloutBatch::default();
-    let mut last = UpdateStats::default();
-    let mut last_acer = crate::acer::AcerStats::default();
-    let mut off_updates = 0u64;
-    let (mut lag_sum, mut lag_n) = (0.0f64, 0u64);
-    let mut batch_lag = 0.0;
-    let start = Instant::now();
-    let checkpoint = |model: &Model, a2c: &A2c, version, env_steps, updates, episodes, wall_s, stage, stage_steps| {
-        let meta = crate::checkpoint::CheckpointMeta {
-            tensors: String::new(),
-            policy_version: version,
-            env_steps,
-            updates,
-            episodes,
-            adam_t: a2c.opt.t,
-            target: order[stage],
-            stage,
-            stage_steps,
-            arch_hash: arch,
-            wall_s,
-        };
-        crate::checkpoint::save(&plan.run_dir, model, &a2c.opt, meta)
-    };
-    let snapshot_every = (cur.steps_per_target / cur.snapshots_per_target as u64).max(1);
-    let mut next_snapshot = if curriculum { (stage_steps / snapshot_every + 1) * snapshot_every } else { u64::MAX };
-    let (mut tick, mut tick_steps) = (Instant::now(), 0u64);
-    let mut status = ProcessStatus::new(Role::Learner, 0);
-    let mut stop_reason = String::from("stopped by signal");
-    let mut solved = false;
-    let mut stages_done = stage;
-    let mut finished = false;
-
-    while !stop.load(Ordering::Relaxed) && !finished {
+    /// Drains the trajectory topic until a batch is full. Returns whether anything arrived.
+    fn receive_chunks(&mut self) -> bool {
+        let Self { traj, learner, batch, rejects, ports, expect, plan, .. } = self;
         let mut got = false;
-        let training = phase == StagePhase::Training;
         while let Ok(Some(sample)) = traj.receive() {
             got = true;
-            match TrajView::parse(sample.payload(), &expect) {
+            match TrajView::parse(sample.payload(), expect) {
                 Ok(view) => {
-                    if let Some(c) = credits.consumed.get_mut(view.header.actor_id as usize) {
+                    if let Some(c) = ports.credits.consumed.get_mut(view.header.actor_id as usize) {
                         *c += 1;
                     }
-                    // Chunks of a finished target (still in flight at the switch) are not trained on.
-                    if !training || view.header.target_id != order[stage] {
+                    if !learner.accepts(view.header.target_id) {
                         continue;
                     }
-                    tracker.observe(&view);
+                    learner.observe_episodes(&view);
                     if let Err(e) = batch.push_chunk(&view) {
                         rejects.count(opr_proto::RejectReason::BadShape);
                         tracing::warn!("chunk refused: {e}");
-                        continue;
                     }
-                    batch_lag += (version - view.header.policy_version.min(version)) as f64 * view.shape.agents as f64;
                 }
                 Err(r) => {
                     rejects.count(r.reason);
                     tracing::warn!("trajectory chunk rejected: {r}");
                 }
             }
-            if batch.rollouts >= cfg.rollouts_per_update {
+            if batch.rollouts >= plan.config.rollouts_per_update {
                 break;
             }
         }
-        if !training && got {
-            // Collecting: credits for the drained leftovers, so no actor waits on them.
-            let _ = credits_pub.send_copy(credits);
-        }
-        if training && batch.rollouts >= cfg.rollouts_per_update {
-            let penalty = match &ewc {
-                Some(e) => e.penalty(&model)?,
-                None => None,
-            };
-            last = a2c.update(&model, &batch, penalty)?;
-            follow(&average, &model)?;
-            // OPR's off-policy half: k ~ Poisson(r) ACER updates on replayed episodes.
-            let mask = if curriculum { cur.method.replay_mask(&order, stage) } else { 0 };
-            if mask != 0 {
-                for _ in 0..crate::acer::poisson(&mut rng, cur.replay_ratio) {
-                    let eps = sample_replay(&sample_client, &wake_replay, mask, cur.replay_batch, rng.random(), &expect);
-                    if eps.is_empty() {
-                        break;
-                    }
-                    last_acer = a2c.off_policy_update(&model, &eps, &cur.acer, None, average.as_ref())?;
-                    follow(&average, &model)?;
-                    off_updates += 1;
-                }
-            }
-            let n = batch.samples() as u64;
-            env_steps += n;
-            stage_steps += n;
-            tick_steps += n;
-            lag_sum += batch_lag / batch.rollouts as f64;
-            lag_n += 1;
-            updates += 1;
-            version += 1;
-            publish_params(&params, version, arch, &model.flat_params()?)?;
-            let _ = credits_pub.send_copy(credits);
-            if cfg.checkpoint_every > 0 && updates % cfg.checkpoint_every == 0 {
-                checkpoint(&model, &a2c, version, env_steps, updates, episodes_before + tracker.episodes, wall_before + start.elapsed().as_secs_f64(), stage, stage_steps)?;
-            }
-            let _ = wake_actors.notify();
-            if curriculum && stage_steps >= next_snapshot.min(cur.steps_per_target) {
-                let point = (stage_steps.min(cur.steps_per_target) / snapshot_every).clamp(1, cur.snapshots_per_target as u64) as u32;
-                let file = format!("stage-{stage:02}-{point:02}.safetensors");
-                save_snapshot(&plan.run_dir, &model, &SnapshotEntry { stage, target: order[stage], point, env_steps, stage_steps, file })?;
-                next_snapshot += snapshot_every;
-            }
-            if curriculum && stage_steps >= cur.steps_per_target {
-                // The target's budget is spent: consolidate (EWC), then collect or move on.
-                if let Some(e) = ewc.as_mut() {
-                    let (rows, o) = (batch.obs.len() / plan.net.obs_len, plan.net.obs_len);
-                    let take = cur.ewc_states.clamp(1, rows);
-                    let picked: Vec<usize> = (0..take).map(|k| k * rows / take).collect();
-                    let obs: Vec<f32> = picked.iter().flat_map(|&r| batch.obs[r * o..(r + 1) * o].iter().copied()).collect();
-                    let mean_f = e.consolidate(&model, &obs, &vec![order[stage]; take], &mut rng)?;
-                    tracing::info!("EWC: Fisher of target {} on {take} states, mean {mean_f:.3e}", order[stage]);
-                }
-                if cur.method.collects(cur.online) {
-                    let offered0 = replay_offered(&stats_client, &wake_replay, order[stage]).unwrap_or(0);
-                    command(Phase::Collect, order[stage], true);
-                    phase = StagePhase::Collecting { since: Instant::now(), offered0, last_poll: Instant::now() };
-                    tracing::info!("target {} trained ({stage_steps} steps); collecting {} episodes", order[stage], cur.collect_episodes);
-                } else {
-                    phase = StagePhase::Collecting { since: Instant::now(), offered0: 0, last_poll: Instant::now() };
-                }
-            }
-            batch.clear();
-            batch_lag = 0.0;
-        } else if !got {
-            // A history-1 topic hands its latest sample to a late subscriber only when the publisher
-            // looks at its connections: do so while idle, so a (re)started actor gets parameters.
-            let _ = params.update_connections();
-            let _ = control.update_connections();
-            let _ = credits_pub.update_connections();
-            wait_for(&wake, Duration::from_millis(if training { 10 } else { 2 }));
-        }
+        got
+    }
 
-        if let StagePhase::Collecting { since, offered0, last_poll } = phase {
-            let done = if !cur.method.collects(cur.online) {
-                true
-            } else if last_poll.elapsed() >= Duration::from_millis(50) {
-                phase = StagePhase::Collecting { since, offered0, last_poll: Instant::now() };
-                let offered = replay_offered(&stats_client, &wake_replay, order[stage]).unwrap_or(offered0);
-                let timed_out = since.elapsed().as_secs_f64() >= cur.collect_timeout_s;
-                if timed_out {
-                    tracing::warn!("collection of target {} timed out after {:.0} s with {} episodes", order[stage], cur.collect_timeout_s, offered - offered0);
-                }
-                offered - offered0 >= cur.collect_episodes || timed_out
-            } else {
-                false
-            };
-            if done {
-                stages_done = stage + 1;
-                if stage + 1 == order.len() {
-                    stop_reason = format!("curriculum of {} targets done", order.len());
-                    finished = true;
-                } else {
-                    stage += 1;
-                    stage_steps = 0;
-                    next_snapshot = snapshot_every;
-                    tracker = EpisodeTracker::new(cfg.solve_window.max(1));
-                    command(Phase::Train, order[stage], store_in_training);
-                    phase = StagePhase::Training;
-                    tracing::info!("stage {stage}: training target {}", order[stage]);
-                }
-            }
+    fn update(&mut self) -> Result<(), LearnerError> {
+        let out = self.learner.on_policy_update(&self.batch, &mut self.replay)?;
+        self.last = out.stats;
+        if let Some(a) = out.acer {
+            self.last_acer = a;
         }
+        self.tick_steps += self.batch.samples() as u64;
+        let (version, updates) = (self.learner.progress().policy_version, self.learner.progress().updates);
+        self.ports.publish(version, &out.weights)?;
+        self.ports.send_credits();
+        let every = self.plan.config.checkpoint_every;
+        if every > 0 && updates % every == 0 {
+            self.learner.save_checkpoint(&self.plan.run_dir, self.wall_s())?;
+        }
+        let _ = self.ports.wake_actors.notify();
+        if let Some(entry) = &out.snapshot {
+            save_snapshot(&self.plan.run_dir, self.learner.model(), entry)?;
+        }
+        if let Some(end) = out.stage_end {
+            self.stage_end(end);
+        }
+        self.batch.clear();
+        Ok(())
+    }
 
-        let (mean_return, mean_length, success) = tracker.means();
-        if !curriculum {
-            if cfg.solve_return > 0.0 && tracker.full() && mean_return >= cfg.solve_return {
-                solved = true;
-                stop_reason = format!("solved: mean return {mean_return:.1} over the last {} episodes", cfg.solve_window);
-            } else if env_steps >= cfg.max_env_steps {
-                stop_reason = format!("step budget of {} env steps spent", cfg.max_env_steps);
+    fn stage_end(&mut self, end: StageEnd) {
+        self.collection = None;
+        match end {
+            StageEnd::Collect { target } => {
+                self.ports.command(Phase::Collect, target, true);
+                let p = self.learner.progress();
+                tracing::info!("target {target} trained ({} steps); collecting {} episodes", p.stage_steps, self.plan.config.curriculum.collect_episodes);
             }
-            finished = solved || env_steps >= cfg.max_env_steps;
-        }
-        if tick.elapsed() >= Duration::from_secs(1) || finished {
-            let fps = tick_steps as f64 / tick.elapsed().as_secs_f64();
-            tick = Instant::now();
-            tick_steps = 0;
-            let row = MetricsRow {
-                wall_s: wall_before + start.elapsed().as_secs_f64(),
-                env_steps,
-                updates,
-                frames_per_s: fps,
-                policy_lag: if lag_n > 0 { lag_sum / lag_n as f64 } else { 0.0 },
-                update: last,
-                episodes: episodes_before + tracker.episodes,
-                mean_return,
-                mean_length,
-                success,
-                target: order[stage],
-                stage: stage as u32,
-                collecting: !matches!(phase, StagePhase::Training) as u32,
-                off_updates,
-                acer: last_acer,
-            };
-            csv.append(&row).and_then(|_| csv.flush()).map_err(io(&metrics_path))?;
-            status.env_steps = env_steps;
-            status.updates = updates;
-            status.episodes = episodes_before + tracker.episodes;
-            status.policy_version = version;
-            status.frames_per_s = fps;
-            status.mean_return = mean_return;
-            status.mean_length = mean_length;
-            status.policy_lag = row.policy_lag;
-            status.rss_bytes = rss_bytes();
-            status.rejected = rejects.0;
-            status.finished = finished as u32;
-            let _ = status_pub.send_copy(status);
+            StageEnd::Train { stage, target } => {
+                self.ports.command(Phase::Train, target, self.store_in_training());
+                tracing::info!("stage {stage}: training target {target}");
+            }
+            StageEnd::Done => {}
         }
     }
-    checkpoint(&model, &a2c, version, env_steps, updates, episodes_before + tracker.episodes, wall_before + start.elapsed().as_secs_f64(), stage, stage_steps)?;
-    // Tell the actors to stop either way: a stopped learner has no use for their chunks.
-    command(Phase::Stop, order[stage], false);
-    let (mean_return, mean_length, success) = tracker.means();
-    let wall_s = wall_before + start.elapsed().as_secs_f64();
-    let summary = Summary {
-        run_id: plan.run_id.clone(),
-        solved,
-        mean_return_last20: mean_return,
-        mean_length_last20: mean_length,
-        success_last20: success,
-        env_steps,
-        updates,
-        episodes: episodes_before + tracker.episodes,
-        wall_s,
-        frames_per_s: env_steps as f64 / wall_s.max(1e-9),
-        mean_policy_lag: if lag_n > 0 { lag_sum / lag_n as f64 } else { 0.0 },
-        rejected: rejects.total(),
-        stop_reason,
-        stages_done,
-        off_policy_updates: off_updates,
+
+    /// While collecting: ends the stage once the replay server has been offered enough episodes
+    /// of the target (or the collection timed out). Polls every 50 ms.
+    fn poll_collection(&mut self) -> Result<(), LearnerError> {
+        let StagePhase::Collecting { offered0 } = self.learner.progress().phase else { return Ok(()) };
+        let now = Instant::now();
+        let c = self.collection.get_or_insert(Collection { since: now, last_poll: now, offered0 });
+        if c.last_poll.elapsed() < Duration::from_millis(50) {
+            return Ok(());
+        }
+        c.last_poll = now;
+        let cur = &self.plan.config.curriculum;
+        let target = self.learner.target();
+        let offered = self.replay.offered(target).unwrap_or(c.offered0);
+        c.offered0 = c.offered0.min(offered);
+        let timed_out = c.since.elapsed().as_secs_f64() >= cur.collect_timeout_s;
+        if timed_out {
+            tracing::warn!("collection of target {target} timed out after {:.0} s with {} episodes", cur.collect_timeout_s, offered - c.offered0);
+        }
+        if offered - c.offered0 >= cur.collect_episodes || timed_out {
+            let end = self.learner.end_of_stage()?;
+            self.stage_end(end);
+        }
+        Ok(())
+    }
+
+    /// A metrics row and a status message, once a second and when the run is finished.
+    fn report(&mut self) -> Result<(), LearnerError> {
+        if self.tick.elapsed() < Duration::from_secs(1) && self.finish.is_none() {
+            return Ok(());
+        }
+        let fps = self.tick_steps as f64 / self.tick.elapsed().as_secs_f64();
+        (self.tick, self.tick_steps) = (Instant::now(), 0);
+        let (l, p) = (&self.learner, self.learner.progress());
+        let (mean_return, mean_length, success) = l.tracker().means();
+        let row = MetricsRow {
+            wall_s: self.wall_s(),
+            env_steps: p.env_steps,
+            updates: p.updates,
+            frames_per_s: fps,
+            policy_lag: p.mean_policy_lag(),
+            update: self.last,
+            episodes: l.tracker().episodes,
+            mean_return,
+            mean_length,
+            success,
+            target: l.target(),
+            stage: p.stage as u32,
+            collecting: !l.training() as u32,
+            off_updates: p.off_policy_updates,
+            acer: self.last_acer,
+        };
+        self.csv.append(&row).and_then(|_| self.csv.flush()).map_err(io(&self.metrics_path))?;
+        let s = &mut self.status;
+        (s.env_steps, s.updates, s.episodes, s.policy_version) = (p.env_steps, p.updates, row.episodes, p.policy_version);
+        (s.frames_per_s, s.mean_return, s.mean_length, s.policy_lag) = (fps, mean_return, mean_length, row.policy_lag);
+        s.rss_bytes = rss_bytes();
+        s.rejected = self.rejects.0;
+        s.finished = self.finish.is_some() as u32;
+        let _ = self.ports.status_pub.send_copy(*s);
+        Ok(())
+    }
+
+    /// The last checkpoint (unless training went non-finite), Stop to the actors, `summary.json`.
+    fn end(mut self, result: Result<(), LearnerError>) -> Result<Summary, LearnerError> {
+        let non_finite = match result {
+            Ok(()) => None,
+            Err(LearnerError::NonFinite(what)) => Some(what),
+            Err(e) => return Err(e),
+        };
+        if non_finite.is_none() {
+            self.learner.save_checkpoint(&self.plan.run_dir, self.wall_s())?;
+        }
+        // Tell the actors to stop either way: a stopped learner has no use for their chunks.
+        self.ports.command(Phase::Stop, self.learner.target(), false);
+        let reason = match (&non_finite, &self.finish) {
+            (Some(what), _) => what.clone(),
+            (None, Some(f)) => f.reason.clone(),
+            (None, None) => "stopped by signal".to_string(),
+        };
+        let summary = self.summary(reason);
+        let path = self.plan.run_dir.join("summary.json");
+        let json = serde_json::to_string_pretty(&summary).map_err(|e| LearnerError::Io { path: path.clone(), err: e.into() })?;
+        std::fs::write(&path, json).map_err(io(&path))?;
+        match non_finite {
+            Some(what) => {
+                tracing::error!("stopping the run: {what}");
+                Err(LearnerError::NonFinite(what))
+            }
+            None => Ok(summary),
+        }
+    }
+
+    fn summary(&self, stop_reason: String) -> Summary {
+        let (l, p) = (&self.learner, self.learner.progress());
+        let (mean_return, mean_length, success) = l.tracker().means();
+        let wall_s = self.wall_s();
+        Summary {
+            run_id: self.plan.run_id.clone(),
+            solved: self.finish.as_ref().is_some_and(|f| f.solved),
+            mean_return_last20: mean_return,
+            mean_length_last20: mean_length,
+            success_last20: success,
+            env_steps: p.env_steps,
+            updates: p.updates,
+            episodes: l.tracker().episodes,
+            wall_s,
+            frames_per_s: p.env_steps as f64 / wall_s.max(1e-9),
+            mean_policy_lag: p.mean_policy_lag(),
+            rejected: self.rejects.total(),
+            stop_reason,
+            stages_done: l.stages_done(),
+            off_policy_updates: p.off_policy_updates,
+        }
+    }
+}
+
+/// Loads the run folder's checkpoint into `learner`; returns the training time it had run.
+fn resume(learner: &mut Learner, run_dir: &Path) -> Result<f64, LearnerError> {
+    let Some(m) = learner.load_checkpoint(run_dir)? else {
+        tracing::warn!("--resume: no checkpoint in {}; starting fresh", run_dir.display());
+        return Ok(0.0);
     };
-    let path = plan.run_dir.join("summary.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&summary).expect("summary serialises")).map_err(io(&path))?;
-    Ok(summary)
+    let weights_l1: f64 = learner.model().flat_params()?.iter().map(|w| w.abs() as f64).sum();
+    let p = &m.progress;
+    tracing::info!(
+        "resumed from {}: version {}, {} env steps, {} updates, weights L1 {weights_l1:.6}, stage {} ({} steps in), {:?}, {} EWC anchors",
+        m.tensors,
+        p.policy_version,
+        p.env_steps,
+        p.updates,
+        p.stage,
+        p.stage_steps,
+        p.phase,
+        m.ewc_anchors
+    );
+    Ok(m.wall_s)
 }

@@ -14,6 +14,7 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::{client::Client, server::Server};
+use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 use std::time::Duration;
 
@@ -27,6 +28,8 @@ pub type StatsServer = Server<Ipc, StatsRequest, (), StatsReply, ()>;
 
 /// The most processes of one run that can hold a port on one service (actors, restarts, tools).
 const MAX_PORTS: usize = 256;
+/// Status samples a subscriber holds between two reads.
+const STATUS_BUFFER: usize = 64;
 
 #[derive(Debug, thiserror::Error)]
 pub enum BusError {
@@ -76,14 +79,7 @@ impl Bus {
     /// Creates this process's node in the run's namespace. Signal handling stays with the process
     /// (iceoryx2's own is disabled) so every binary handles Ctrl-C and SIGTERM the same way.
     pub fn open(run_id: &str, node_name: &str) -> Result<Self, BusError> {
-        if run_id.is_empty() || !run_id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_') || run_id.len() > 64 {
-            return Err(BusError::BadRunId(run_id.to_string()));
-        }
-        // iceoryx2 warns on stderr about resources another process already cleaned up; keep its
-        // log to errors unless IOX2_LOG_LEVEL says otherwise.
-        set_log_level_from_env_or(LogLevel::Error);
-        let mut config = Config::default();
-        config.global.prefix = FileName::new(run_prefix(run_id).as_bytes()).map_err(|_| BusError::BadRunId(run_id.to_string()))?;
+        let config = run_config(run_id)?;
         let name = NodeName::new(node_name).map_err(ice("node name"))?;
         let node = NodeBuilder::new()
             .name(&name)
@@ -209,11 +205,26 @@ impl Bus {
     pub fn credits_subscriber(&self) -> Result<Subscriber<Ipc, Credits, ()>, BusError> {
         self.latest_typed::<Credits>(topic::CREDITS)?.subscriber_builder().buffer_size(1).history_request(1).create().map_err(ice("create subscriber"))
     }
+    /// Status is a heartbeat from every process: a buffer of one would let two processes that
+    /// publish between two reads hide each other, so it holds [`STATUS_BUFFER`].
+    fn status_service(&self) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, ProcessStatus, ()>, BusError> {
+        self.node
+            .service_builder(&Self::name(topic::STATUS)?)
+            .publish_subscribe::<ProcessStatus>()
+            .enable_safe_overflow(true)
+            .subscriber_max_buffer_size(STATUS_BUFFER)
+            .history_size(1)
+            .max_publishers(MAX_PORTS)
+            .max_subscribers(MAX_PORTS)
+            .max_nodes(MAX_PORTS)
+            .open_or_create()
+            .map_err(ice("open status topic"))
+    }
     pub fn status_publisher(&self) -> Result<Publisher<Ipc, ProcessStatus, ()>, BusError> {
-        self.latest_typed::<ProcessStatus>(topic::STATUS)?.publisher_builder().create().map_err(ice("create publisher"))
+        self.status_service()?.publisher_builder().create().map_err(ice("create publisher"))
     }
     pub fn status_subscriber(&self) -> Result<Subscriber<Ipc, ProcessStatus, ()>, BusError> {
-        self.latest_typed::<ProcessStatus>(topic::STATUS)?.subscriber_builder().buffer_size(1).history_request(1).create().map_err(ice("create subscriber"))
+        self.status_service()?.subscriber_builder().buffer_size(STATUS_BUFFER).history_request(1).create().map_err(ice("create subscriber"))
     }
 
     fn sample_service(&self) -> Result<iceoryx2::service::port_factory::request_response::PortFactory<Ipc, SampleRequest, (), [u8], ()>, BusError> {
@@ -305,41 +316,105 @@ pub fn wait_for(listener: &Listener<Ipc>, timeout: Duration) -> bool {
     listener.timed_wait(|_| {}, timeout).is_ok_and(|n| n > 0)
 }
 
+/// The iceoryx2 config of a run: every file under the run's prefix.
+fn run_config(run_id: &str) -> Result<Config, BusError> {
+    if run_id.is_empty() || !run_id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_') || run_id.len() > 64 {
+        return Err(BusError::BadRunId(run_id.to_string()));
+    }
+    // iceoryx2 warns on stderr about resources another process already cleaned up; keep its
+    // log to errors unless IOX2_LOG_LEVEL says otherwise.
+    set_log_level_from_env_or(LogLevel::Error);
+    let mut config = Config::default();
+    config.global.prefix = FileName::new(run_prefix(run_id).as_bytes()).map_err(|_| BusError::BadRunId(run_id.to_string()))?;
+    Ok(config)
+}
+
+/// A live process of a run, as iceoryx2's node registry knows it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct LiveNode {
+    pub name: String,
+    pub pid: u32,
+}
+
+impl std::fmt::Display for LiveNode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} (pid {})", self.name, self.pid)
+    }
+}
+
+/// The run's nodes whose processes are alive, this process's own excluded.
+pub fn live_nodes(run_id: &str) -> Result<Vec<LiveNode>, BusError> {
+    let config = run_config(run_id)?;
+    let own = std::process::id();
+    let mut out = Vec::new();
+    Node::<Ipc>::list(&config, |state| {
+        if let NodeState::Alive(view) = state {
+            if let Some(d) = view.details() {
+                let pid = d.process_id().value() as u32;
+                if pid != own {
+                    out.push(LiveNode { name: d.name().to_string(), pid });
+                }
+            }
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(ice("list nodes"))?;
+    Ok(out)
+}
+
+/// Removes what a process left in shared memory once no process of the run is alive any more (a
+/// standalone `opr replay` or `opr stats` that was the run's only process).
+pub fn remove_run_files_if_unused(run_id: &str) -> usize {
+    match live_nodes(run_id) {
+        Ok(live) if live.is_empty() => remove_run_files(run_id),
+        _ => 0,
+    }
+}
+
+/// The run's shared-memory files in `dir` that are regular files of this user, never through a
+/// link: another user may plant `opr_<run>_x -> /some/file` in the world-writable /dev/shm.
+fn own_run_files(dir: &std::path::Path, prefix: &str) -> Vec<std::path::PathBuf> {
+    use std::os::unix::fs::MetadataExt;
+    let uid = unsafe { libc::geteuid() };
+    let Ok(entries) = std::fs::read_dir(dir) else { return Vec::new() };
+    entries
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(prefix))
+        // DirEntry::metadata does not follow links.
+        .filter(|e| e.metadata().is_ok_and(|m| m.file_type().is_file() && m.uid() == uid))
+        .map(|e| e.path())
+        .collect()
+}
+
 /// Makes every shared-memory file of the run readable and writable by its owner only. iceoryx2
 /// creates its data segments so already; its global management segment it creates world-writable.
+/// The file is opened without following links and changed through that descriptor, so a link
+/// swapped in after the listing is never followed either.
 pub fn restrict_run_files(run_id: &str) {
-    use std::os::unix::fs::PermissionsExt;
-    let prefix = run_prefix(run_id);
-    let Ok(entries) = std::fs::read_dir("/dev/shm") else { return };
-    for e in entries.flatten() {
-        if !e.file_name().to_string_lossy().starts_with(&prefix) {
-            continue;
-        }
-        if let Ok(meta) = e.metadata() {
-            let mode = meta.permissions().mode();
-            if mode & 0o077 != 0 {
-                let _ = std::fs::set_permissions(e.path(), std::fs::Permissions::from_mode(mode & 0o700));
-            }
+    use std::os::unix::fs::{MetadataExt, OpenOptionsExt, PermissionsExt};
+    let uid = unsafe { libc::geteuid() };
+    for path in own_run_files(std::path::Path::new("/dev/shm"), &run_prefix(run_id)) {
+        let Ok(file) = std::fs::OpenOptions::new().read(true).custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK).open(&path) else { continue };
+        let Ok(meta) = file.metadata() else { continue };
+        let mode = meta.permissions().mode();
+        if meta.file_type().is_file() && meta.uid() == uid && mode & 0o077 != 0 {
+            let _ = file.set_permissions(std::fs::Permissions::from_mode(mode & 0o700));
         }
     }
 }
 
-/// Deletes every file a run left in shared memory and in iceoryx2's directory. Call only when no
+/// Deletes every file a run left in shared memory and in iceoryx2's directory (regular files of
+/// this user only; links are not followed, neither as files nor as folders). Call only when no
 /// process of the run is alive. Returns how many files were removed.
 pub fn remove_run_files(run_id: &str) -> usize {
     let prefix = run_prefix(run_id);
     let mut removed = 0;
     let mut stack = vec![std::path::PathBuf::from("/dev/shm"), std::path::PathBuf::from("/tmp/iceoryx2")];
     while let Some(dir) = stack.pop() {
-        let Ok(entries) = std::fs::read_dir(&dir) else { continue };
-        for e in entries.flatten() {
-            let path = e.path();
-            if path.is_dir() {
-                stack.push(path);
-            } else if e.file_name().to_string_lossy().starts_with(&prefix) && std::fs::remove_file(&path).is_ok() {
-                removed += 1;
-            }
+        if let Ok(entries) = std::fs::read_dir(&dir) {
+            stack.extend(entries.flatten().filter(|e| e.file_type().is_ok_and(|t| t.is_dir())).map(|e| e.path()));
         }
+        removed += own_run_files(&dir, &prefix).iter().filter(|p| std::fs::remove_file(p).is_ok()).count();
     }
     removed
 }

@@ -36,6 +36,7 @@ pub mod control;
 pub mod header;
 pub mod params;
 pub mod reject;
+pub mod run_lock;
 pub mod sample;
 pub mod stats;
 pub mod status;

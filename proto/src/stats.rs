@@ -2,6 +2,7 @@
 
 use crate::header::check_magic_version;
 use crate::reject::{Reject, RejectCounts};
+use crate::status::ProcessStatus;
 use crate::{LAYOUT_VERSION, MAGIC, MAX_TARGETS};
 use iceoryx2::prelude::ZeroCopySend;
 
@@ -71,7 +72,16 @@ pub struct StatsReply {
     pub uptime_s: f64,
     pub targets: [TargetStats; MAX_TARGETS],
     pub rejected: [u64; crate::RejectReason::COUNT],
+    /// The latest status of every process the replay server heard on the status topic (so
+    /// `opr stats` answers at once instead of listening for a second), with its age.
+    pub num_processes: u32,
+    pub _pad2: u32,
+    pub processes: [ProcessStatus; MAX_PROCESSES],
+    pub heartbeat_age_ms: [u32; MAX_PROCESSES],
 }
+
+/// Processes a stats reply lists.
+pub const MAX_PROCESSES: usize = 64;
 
 impl StatsReply {
     pub fn empty() -> Self {
@@ -93,7 +103,17 @@ impl StatsReply {
             uptime_s: 0.0,
             targets: [TargetStats::default(); MAX_TARGETS],
             rejected: [0; crate::RejectReason::COUNT],
+            num_processes: 0,
+            _pad2: 0,
+            processes: [ProcessStatus::unused(); MAX_PROCESSES],
+            heartbeat_age_ms: [0; MAX_PROCESSES],
         }
+    }
+
+    /// The listed processes (at most [`MAX_PROCESSES`]) with their heartbeats' age in ms.
+    pub fn process_list(&self) -> impl Iterator<Item = (&ProcessStatus, u32)> {
+        let n = (self.num_processes as usize).min(MAX_PROCESSES);
+        self.processes[..n].iter().zip(self.heartbeat_age_ms[..n].iter().copied())
     }
 
     pub fn validate(&self) -> Result<(), Reject> {

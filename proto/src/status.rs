@@ -5,6 +5,11 @@ use crate::reject::{Reject, RejectReason};
 use crate::{LAYOUT_VERSION, MAGIC};
 use iceoryx2::prelude::ZeroCopySend;
 
+/// Exit code of a process that stopped for a reason a restart cannot fix (a bad config, a full
+/// disk, another live run holding its lock, non-finite weights): the supervisor then stops the run
+/// with that reason instead of restarting the process.
+pub const EXIT_PERMANENT: i32 = 3;
+
 #[repr(u32)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Role {
@@ -82,6 +87,11 @@ impl ProcessStatus {
             _pad2: 0,
             rejected: [0; RejectReason::COUNT],
         }
+    }
+
+    /// An unused slot of a fixed table (magic 0: never valid).
+    pub fn unused() -> Self {
+        Self { magic: 0, pid: 0, ..Self::new(Role::Replay, 0) }
     }
 
     pub fn validate(&self) -> Result<Role, Reject> {

@@ -4,11 +4,11 @@
 //! status. Actors publish into a 64-deep lossless buffer and never wait for an answer, so answering a
 //! request never stalls them; the loop waits on the replay wake-up event when idle.
 
-use crate::persist::{EpisodeLog, SegmentTracker};
-use crate::store::{EpisodeStore, Retention, StoreEvent};
+use crate::log_thread::{open_log, LogWriter};
+use crate::store::{EpisodeStore, Retention};
 use opr_proto::bus::{topic, wait_for, Bus};
 use opr_proto::sample::{write_reply_header, REPLY_START, STATUS_EMPTY, STATUS_OK, STATUS_REJECTED};
-use opr_proto::stats::{StatsReply, TargetStats};
+use opr_proto::stats::{StatsReply, TargetStats, MAX_PROCESSES};
 use opr_proto::status::{rss_bytes, ProcessStatus, Role};
 use opr_proto::traj::{Expect, TrajView};
 use opr_proto::{RejectCounts, MAX_TARGETS};
@@ -33,6 +33,30 @@ pub struct ReplayConfig {
 impl Default for ReplayConfig {
     fn default() -> Self {
         Self { capacity: 50_000, retention: Retention::Optimal, persist: true, segment_chunks: 4096 }
+    }
+}
+
+impl ReplayConfig {
+    /// The largest budget accepted: far more episodes than memory holds; a larger number is a typo.
+    pub const MAX_CAPACITY: usize = 100_000_000;
+    /// The writer keeps an index entry (≈ 100 bytes) per chunk of the open segment in memory.
+    pub const MAX_SEGMENT_CHUNKS: u64 = 1_000_000;
+
+    /// Checks every numeric key's range; the message names the key.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.capacity == 0 {
+            return Err("key `replay.capacity`: must be at least 1".into());
+        }
+        if self.capacity > Self::MAX_CAPACITY {
+            return Err(format!("key `replay.capacity`: {} is more than the {} episodes allowed", self.capacity, Self::MAX_CAPACITY));
+        }
+        if self.segment_chunks == 0 {
+            return Err("key `replay.segment_chunks`: must be at least 1".into());
+        }
+        if self.segment_chunks > Self::MAX_SEGMENT_CHUNKS {
+            return Err(format!("key `replay.segment_chunks`: {} is more than the {} chunks a segment may have (the writer indexes each in memory)", self.segment_chunks, Self::MAX_SEGMENT_CHUNKS));
+        }
+        Ok(())
     }
 }
 
@@ -61,119 +85,11 @@ pub enum ReplayError {
     Resume(String),
 }
 
-/// The episode log on its own thread: the server hands it each batch of store events (with the
-/// stored episodes' bytes) and goes on serving; the thread appends, commits (fsync) and then counts
-/// the batch's episodes as acknowledged. A full queue (4 batches) makes the server wait for the disk.
-struct LogWriter {
-    tx: Option<std::sync::mpsc::SyncSender<Vec<(StoreEvent, Option<Vec<u8>>)>>>,
-    thread: Option<std::thread::JoinHandle<Result<(), crate::persist::PersistError>>>,
-    acknowledged: std::sync::Arc<std::sync::atomic::AtomicU64>,
-}
-
-impl LogWriter {
-    fn start(mut log: EpisodeLog, dir: std::path::PathBuf, segment_chunks: u64) -> Self {
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<(StoreEvent, Option<Vec<u8>>)>>(4);
-        let acknowledged = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
-        let ack = acknowledged.clone();
-        let thread = std::thread::Builder::new()
-            .name("episode-log".into())
-            .spawn(move || {
-                let mut earlier_segments = 0;
-                let mut tracker = SegmentTracker::default();
-                // Segments of earlier server runs: their liveness is unknown here, so they stay.
-                for old in crate::persist::segments(&dir).into_iter().filter(|p| p != log.path()) {
-                    tracker.open_segment(old);
-                    tracker.note(&StoreEvent::Stored { seq: u64::MAX, key: (0, 0), target: 0 });
-                }
-                tracker.open_segment(log.path().to_path_buf());
-                for batch in rx {
-                    for (event, bytes) in &batch {
-                        log.append(event, bytes.as_deref())?;
-                        tracker.note(event);
-                    }
-                    log.commit()?;
-                    ack.store(earlier_segments + log.committed_episodes, Ordering::Release);
-                    if log.chunks >= segment_chunks.max(1) {
-                        earlier_segments += log.committed_episodes;
-                        log.finish()?;
-                        log = EpisodeLog::create(&dir)?;
-                        tracker.open_segment(log.path().to_path_buf());
-                        // Every segment starts with the targets, so older ones can go.
-                        for t in tracker.targets.clone() {
-                            log.append(&StoreEvent::TargetAdded(t), None)?;
-                        }
-                        log.commit()?;
-                        for path in tracker.collectable() {
-                            if let Err(e) = std::fs::remove_file(&path) {
-                                tracing::warn!("{}: cannot remove a collected segment: {e}", path.display());
-                            }
-                        }
-                    }
-                }
-                log.finish()
-            })
-            .expect("spawn the episode-log thread");
-        Self { tx: Some(tx), thread: Some(thread), acknowledged }
+impl ReplayError {
+    /// The disk is full, over quota or read-only: restarting the server cannot help.
+    pub fn is_permanent(&self) -> bool {
+        matches!(self, Self::Persist(e) if e.is_permanent())
     }
-
-    /// Queues the store's new events. Fails when the log thread stopped on an error.
-    fn submit(&mut self, store: &mut EpisodeStore) -> Result<(), ReplayError> {
-        let events = store.take_journal();
-        if events.is_empty() {
-            return Ok(());
-        }
-        let batch: Vec<(StoreEvent, Option<Vec<u8>>)> = events
-            .into_iter()
-            .filter_map(|e| match e {
-                // An episode stored and evicted within one batch has no bytes left: log the eviction only.
-                StoreEvent::Stored { seq, target, .. } => store.episode_bytes(target, seq).map(|b| (e, Some(b.to_vec()))),
-                _ => Some((e, None)),
-            })
-            .collect();
-        if self.tx.as_ref().is_some_and(|tx| tx.send(batch).is_ok()) {
-            return Ok(());
-        }
-        self.finish().and(Err(ReplayError::Resume("the episode log thread stopped".into())))
-    }
-
-    fn acknowledged(&self) -> u64 {
-        self.acknowledged.load(Ordering::Acquire)
-    }
-
-    /// Commits what is queued, writes the footer, and returns the thread's error if it had one.
-    fn finish(&mut self) -> Result<(), ReplayError> {
-        self.tx.take();
-        match self.thread.take().map(|t| t.join()) {
-            Some(Ok(r)) => r.map_err(ReplayError::from),
-            Some(Err(_)) => Err(ReplayError::Resume("the episode log thread panicked".into())),
-            None => Ok(()),
-        }
-    }
-}
-
-/// Opens the episode log: rebuilds `store` from it when resuming, refuses to mix runs otherwise.
-fn open_log(plan: &ReplayPlan, store: &mut EpisodeStore) -> Result<Option<LogWriter>, ReplayError> {
-    if !plan.config.persist {
-        return Ok(None);
-    }
-    let existing = crate::persist::segments(&plan.episodes_dir);
-    if plan.resume {
-        let (records, reports) = crate::persist::recover(&plan.episodes_dir)?;
-        store.restore(&records).map_err(ReplayError::Resume)?;
-        for r in &reports {
-            match &r.torn_tail {
-                Some(t) => tracing::warn!("{}: {} records, torn tail skipped ({t})", r.path.display(), r.records),
-                None => tracing::info!("{}: {} records", r.path.display(), r.records),
-            }
-        }
-        tracing::info!("resumed {} stored episodes over {} targets from {} segment(s)", store.len(), store.targets_seen(), reports.len());
-    } else if !existing.is_empty() {
-        return Err(ReplayError::Resume(format!(
-            "{} already holds an episode log; resume it (`opr replay --resume`, `opr up --resume`) or start a new run",
-            plan.episodes_dir.display()
-        )));
-    }
-    Ok(Some(LogWriter::start(EpisodeLog::create(&plan.episodes_dir)?, plan.episodes_dir.clone(), plan.config.segment_chunks)))
 }
 
 /// Counters and rates for stats.
@@ -261,6 +177,35 @@ impl Rates {
     }
 }
 
+/// The latest status of each process of the run (by pid) and when it arrived, for stats replies.
+#[derive(Default)]
+struct ProcessTable(Vec<(ProcessStatus, Instant)>);
+
+impl ProcessTable {
+    /// Processes silent this long are dropped from the table (they exited or were restarted).
+    const FORGET_AFTER: Duration = Duration::from_secs(120);
+
+    fn heard(&mut self, s: &ProcessStatus) {
+        if s.validate().is_err() {
+            return;
+        }
+        self.0.retain(|(p, at)| p.pid != s.pid && at.elapsed() < Self::FORGET_AFTER);
+        self.0.push((*s, Instant::now()));
+        if self.0.len() > MAX_PROCESSES {
+            self.0.sort_by_key(|(_, at)| std::cmp::Reverse(*at));
+            self.0.truncate(MAX_PROCESSES);
+        }
+    }
+
+    fn fill(&self, reply: &mut StatsReply) {
+        reply.num_processes = self.0.len().min(MAX_PROCESSES) as u32;
+        for (i, (s, at)) in self.0.iter().take(MAX_PROCESSES).enumerate() {
+            reply.processes[i] = *s;
+            reply.heartbeat_age_ms[i] = at.elapsed().as_millis().min(u32::MAX as u128) as u32;
+        }
+    }
+}
+
 /// Runs the server until `stop` is set.
 pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
     let bus = Bus::open(&plan.run_id, "replay")?;
@@ -269,6 +214,8 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
     let sample_server = bus.sample_server()?;
     let stats_server = bus.stats_server()?;
     let status_pub = bus.status_publisher()?;
+    let status_sub = bus.status_subscriber()?;
+    let mut processes = ProcessTable::default();
     let wake = bus.listener(topic::WAKE_REPLAY)?;
     let wake_clients = bus.notifier(topic::WAKE_CLIENTS)?;
     let mut store = EpisodeStore::new(plan.config.retention, plan.config.capacity, plan.seed);
@@ -300,6 +247,9 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
                     tracing::warn!("episode rejected: {r}");
                 }
             }
+        }
+        while let Ok(Some(s)) = status_sub.receive() {
+            processes.heard(&s);
         }
         let mut answered = false;
         match log.as_mut() {
@@ -361,6 +311,7 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
             rates.roll();
             let mut reply = stats_reply(&store, &rates.view(), &rejects);
             reply.acknowledged_total = acknowledged;
+            processes.fill(&mut reply);
             if let Err(e) = request.send_copy(reply) {
                 tracing::warn!("stats reply not delivered: {e:?}");
             }

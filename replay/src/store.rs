@@ -349,10 +349,14 @@ impl EpisodeStore {
                     if let Some(t) = self.tables.get_mut(*target as usize) {
                         t.remove_seq(*seq);
                     }
+                    self.seq = self.seq.max(*seq);
                 }
             }
         }
         self.journal.clear();
+        // An eviction lost with a damaged chunk would leave its table over quota for good: shrink
+        // now, and keep those evictions in the journal so the log records them.
+        self.rebalance();
         Ok(())
     }
 
@@ -492,6 +496,26 @@ mod tests {
             first_kept += s.tables[0].iter_best_first().any(|e| e.episode_return == 0.0) as u32;
         }
         assert!((20..=60).contains(&first_kept), "{first_kept}");
+    }
+
+    #[test]
+    fn a_log_that_lost_an_eviction_rebuilds_a_store_within_quota_and_logs_the_eviction() {
+        use crate::persist::LogRecord;
+        let mut s = EpisodeStore::new(Retention::Fifo, 2, 0);
+        let mut records = vec![LogRecord::Target(0)];
+        for i in 0..3 {
+            offer(&mut s, 0, i as f32, 3, true);
+            for e in s.take_journal() {
+                if let StoreEvent::Stored { seq, key, target } = e {
+                    records.push(LogRecord::Episode { seq, key, bytes: s.episode_bytes(target, seq).unwrap().to_vec() });
+                }
+                // The eviction records are "lost" (a damaged chunk): not pushed.
+            }
+        }
+        let mut r = EpisodeStore::new(Retention::Fifo, 2, 0);
+        r.restore(&records).unwrap();
+        assert_eq!(r.tables[0].len(), 2, "over quota after restore");
+        assert_eq!(r.take_journal(), vec![StoreEvent::Evicted { seq: 1, target: 0 }]);
     }
 
     #[test]

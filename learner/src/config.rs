@@ -1,0 +1,226 @@
+//! The `[learner]` section of a run config and the range check of every numeric key in it.
+//!
+//! Messages name the key and a value that works (the default), e.g.
+//! "key `learner.a2c.lr`: NaN is not a number; use e.g. 0.004".
+
+use crate::a2c::A2cConfig;
+use crate::acer::AcerConfig;
+use crate::curriculum::CurriculumConfig;
+use serde::{Deserialize, Serialize};
+
+/// The `[learner]` section of a run config.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerConfig {
+    /// Width of the network's torso layers.
+    pub hidden: usize,
+    /// Agent-rollouts (of t_max steps) per gradient step: 32 = one rollout of each of A3C's 32 agents.
+    /// 0 (the default) means `run.agents`: the launcher resolves it to the agent count before any
+    /// process reads the config, so the learner never sees 0.
+    pub rollouts_per_update: usize,
+    /// Stop after this many environment steps have been trained on.
+    pub max_env_steps: u64,
+    /// Stop early once the mean return over the last `solve_window` episodes reaches this (0: never).
+    pub solve_return: f64,
+    pub solve_window: usize,
+    /// Write a checkpoint every this many updates (and at stop); 0 = only at stop.
+    pub checkpoint_every: u64,
+    /// On-policy update hyperparameters.
+    pub a2c: A2cConfig,
+    /// Targets one after another, and the method that keeps the earlier ones.
+    pub curriculum: CurriculumConfig,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self { hidden: 64, rollouts_per_update: 0, max_env_steps: 3_000_000, solve_return: 475.0, solve_window: 20, checkpoint_every: 200, a2c: A2cConfig::default(), curriculum: Default::default() }
+    }
+}
+
+/// Widest torso accepted: two hidden × hidden layers of 16384 are already 1 GiB of f32.
+pub const MAX_HIDDEN: usize = 16_384;
+/// Largest Adam learning rate accepted: a step of more than 1 per weight diverges on these networks.
+pub const MAX_LR: f64 = 1.0;
+
+impl LearnerConfig {
+    /// Checks the range of every numeric key (curriculum targets only against the protocol's
+    /// limit; [`LearnerConfig::validate_for_world`] also checks them against the world's targets).
+    pub fn validate(&self) -> Result<(), String> {
+        let d = Self::default();
+        count("learner.hidden", self.hidden, 1, MAX_HIDDEN)?;
+        count("learner.max_env_steps", self.max_env_steps, 1, u64::MAX)?;
+        finite("learner.solve_return", self.solve_return, d.solve_return)?;
+        count("learner.solve_window", self.solve_window, 1, 1_000_000)?;
+        validate_a2c(&self.a2c)?;
+        self.curriculum.validate(opr_proto::MAX_TARGETS)
+    }
+
+    /// [`LearnerConfig::validate`], and every curriculum target exists in a world of `num_targets`.
+    pub fn validate_for_world(&self, num_targets: usize) -> Result<(), String> {
+        self.validate()?;
+        self.curriculum.validate(num_targets)
+    }
+}
+
+fn validate_a2c(c: &A2cConfig) -> Result<(), String> {
+    let d = A2cConfig::default();
+    in_range("learner.a2c.lr", c.lr, Open(0.0), Closed(MAX_LR), d.lr)?;
+    in_range("learner.a2c.gamma", c.gamma, Open(0.0), Closed(1.0), d.gamma)?;
+    non_negative("learner.a2c.entropy_coef", c.entropy_coef, d.entropy_coef)?;
+    non_negative("learner.a2c.value_coef", c.value_coef, d.value_coef)?;
+    positive("learner.a2c.max_grad_norm", c.max_grad_norm, d.max_grad_norm)
+}
+
+/// The `[learner.curriculum.acer]` keys.
+pub(crate) fn validate_acer(c: &AcerConfig) -> Result<(), String> {
+    let d = AcerConfig::default();
+    let key = |k: &str| format!("learner.curriculum.acer.{k}");
+    in_range(&key("gamma"), c.gamma, Open(0.0), Closed(1.0), d.gamma)?;
+    positive(&key("truncation"), c.truncation, d.truncation)?;
+    non_negative(&key("entropy_coef"), c.entropy_coef, d.entropy_coef)?;
+    non_negative(&key("q_coef"), c.q_coef, d.q_coef)?;
+    non_negative(&key("kl_coef"), c.kl_coef, d.kl_coef)?;
+    non_negative(&key("value_clone_coef"), c.value_clone_coef, d.value_clone_coef)?;
+    positive(&key("trust_delta"), c.trust_delta, d.trust_delta)?;
+    in_range(&key("trust_alpha"), c.trust_alpha, Closed(0.0), Closed(1.0), d.trust_alpha)
+}
+
+/// One end of an accepted range.
+#[derive(Clone, Copy)]
+pub(crate) enum End {
+    Open(f64),
+    Closed(f64),
+}
+pub(crate) use End::{Closed, Open};
+
+/// `value` is a number within (or at, for `Closed`) `lo` and `hi`.
+pub(crate) fn in_range<T: Number>(key: &str, value: T, lo: End, hi: End, example: T) -> Result<(), String> {
+    finite(key, value, example)?;
+    let value_f64: f64 = value.into();
+    let above = match lo {
+        Open(l) => value_f64 > l,
+        Closed(l) => value_f64 >= l,
+    };
+    let below = match hi {
+        Open(h) => value_f64 < h,
+        Closed(h) => value_f64 <= h,
+    };
+    if above && below {
+        return Ok(());
+    }
+    let (l, lb) = match lo {
+        Open(l) => (l, '('),
+        Closed(l) => (l, '['),
+    };
+    let (h, hb) = match hi {
+        Open(h) => (h, ')'),
+        Closed(h) => (h, ']'),
+    };
+    let range = if h == f64::INFINITY { format!("{lb}{l}, ∞)") } else { format!("{lb}{l}, {h}{hb}") };
+    Err(format!("key `{key}`: {value} is outside {range}; use e.g. {example}"))
+}
+
+/// f32 or f64 (printed as written, so an f32 0.99 reads 0.99).
+pub(crate) trait Number: Copy + Into<f64> + std::fmt::Display {}
+impl Number for f32 {}
+impl Number for f64 {}
+
+pub(crate) fn finite<T: Number>(key: &str, value: T, example: T) -> Result<(), String> {
+    let v: f64 = value.into();
+    if v.is_nan() {
+        return Err(format!("key `{key}`: NaN is not a number; use e.g. {example}"));
+    }
+    if !v.is_finite() {
+        return Err(format!("key `{key}`: {value} is not finite; use e.g. {example}"));
+    }
+    Ok(())
+}
+
+pub(crate) fn positive<T: Number>(key: &str, value: T, example: T) -> Result<(), String> {
+    in_range(key, value, Open(0.0), Open(f64::INFINITY), example)
+}
+
+pub(crate) fn non_negative<T: Number>(key: &str, value: T, example: T) -> Result<(), String> {
+    in_range(key, value, Closed(0.0), Open(f64::INFINITY), example)
+}
+
+/// An integer key within `lo..=hi`.
+pub(crate) fn count<T: PartialOrd + std::fmt::Display + Copy>(key: &str, value: T, lo: T, hi: T) -> Result<(), String> {
+    if value < lo {
+        return Err(format!("key `{key}`: must be at least {lo}"));
+    }
+    if value > hi {
+        return Err(format!("key `{key}`: {value} is more than {hi}"));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn err(edit: impl FnOnce(&mut LearnerConfig)) -> String {
+        let mut c = LearnerConfig::default();
+        edit(&mut c);
+        c.validate().expect_err("an invalid value passes")
+    }
+
+    #[test]
+    fn the_defaults_pass_and_rollouts_per_update_0_means_the_agent_count() {
+        let c = LearnerConfig::default();
+        assert_eq!(c.rollouts_per_update, 0);
+        c.validate().unwrap();
+        LearnerConfig { curriculum: CurriculumConfig { targets: vec![0, 3], ..Default::default() }, ..c }.validate_for_world(4).unwrap();
+    }
+
+    #[test]
+    fn values_that_cannot_train_are_refused_naming_the_key() {
+        assert_eq!(err(|c| c.a2c.lr = f64::NAN), "key `learner.a2c.lr`: NaN is not a number; use e.g. 0.004");
+        assert!(err(|c| c.a2c.lr = -1.0).starts_with("key `learner.a2c.lr`: -1 is outside (0, 1]"));
+        assert!(err(|c| c.a2c.lr = 0.0).contains("learner.a2c.lr"));
+        assert!(err(|c| c.a2c.lr = 2.0).contains("learner.a2c.lr"));
+        assert!(err(|c| c.a2c.gamma = 2.0).starts_with("key `learner.a2c.gamma`: 2 is outside (0, 1]"));
+        assert!(err(|c| c.a2c.gamma = 0.0).contains("learner.a2c.gamma"));
+        type Edit = Box<dyn FnOnce(&mut LearnerConfig)>;
+        let cases: Vec<(&str, Edit)> = vec![
+            ("learner.hidden", Box::new(|c| c.hidden = 0)),
+            ("learner.hidden", Box::new(|c| c.hidden = MAX_HIDDEN + 1)),
+            ("learner.max_env_steps", Box::new(|c| c.max_env_steps = 0)),
+            ("learner.solve_return", Box::new(|c| c.solve_return = f64::INFINITY)),
+            ("learner.solve_window", Box::new(|c| c.solve_window = 0)),
+            ("learner.a2c.entropy_coef", Box::new(|c| c.a2c.entropy_coef = -0.1)),
+            ("learner.a2c.value_coef", Box::new(|c| c.a2c.value_coef = f32::NAN)),
+            ("learner.a2c.max_grad_norm", Box::new(|c| c.a2c.max_grad_norm = 0.0)),
+            ("learner.curriculum.replay_ratio", Box::new(|c| c.curriculum.replay_ratio = f64::NAN)),
+            ("learner.curriculum.replay_ratio", Box::new(|c| c.curriculum.replay_ratio = -1.0)),
+            ("learner.curriculum.collect_timeout_s", Box::new(|c| c.curriculum.collect_timeout_s = -1.0)),
+            ("learner.curriculum.ewc_lambda", Box::new(|c| c.curriculum.ewc_lambda = f64::NEG_INFINITY)),
+            ("learner.curriculum.ewc_gamma", Box::new(|c| c.curriculum.ewc_gamma = 1.5)),
+            ("learner.curriculum.ewc_states", Box::new(|c| c.curriculum.ewc_states = 0)),
+            ("learner.curriculum.snapshots_per_target", Box::new(|c| c.curriculum.snapshots_per_target = 0)),
+            ("learner.curriculum.replay_batch", Box::new(|c| c.curriculum.replay_batch = 0)),
+            ("learner.curriculum.acer.gamma", Box::new(|c| c.curriculum.acer.gamma = 1.01)),
+            ("learner.curriculum.acer.truncation", Box::new(|c| c.curriculum.acer.truncation = 0.0)),
+            ("learner.curriculum.acer.q_coef", Box::new(|c| c.curriculum.acer.q_coef = -1.0)),
+            ("learner.curriculum.acer.kl_coef", Box::new(|c| c.curriculum.acer.kl_coef = f32::NAN)),
+            ("learner.curriculum.acer.value_clone_coef", Box::new(|c| c.curriculum.acer.value_clone_coef = f32::INFINITY)),
+            ("learner.curriculum.acer.entropy_coef", Box::new(|c| c.curriculum.acer.entropy_coef = -1.0)),
+            ("learner.curriculum.acer.trust_delta", Box::new(|c| c.curriculum.acer.trust_delta = 0.0)),
+            ("learner.curriculum.acer.trust_alpha", Box::new(|c| c.curriculum.acer.trust_alpha = 1.5)),
+        ];
+        for (key, edit) in cases {
+            let e = err(edit);
+            assert!(e.starts_with(&format!("key `{key}`: ")), "{key}: {e}");
+            assert!(e.contains("use e.g.") || e.contains("at least") || e.contains("more than") || e.contains("outside"), "{key}: {e}");
+        }
+    }
+
+    #[test]
+    fn curriculum_targets_are_checked_against_the_world() {
+        let c = LearnerConfig { curriculum: CurriculumConfig { targets: vec![0, 5], ..Default::default() }, ..Default::default() };
+        c.validate().unwrap();
+        assert!(c.validate_for_world(4).unwrap_err().contains("learner.curriculum.targets"));
+        let enabled_without_budget = LearnerConfig { curriculum: CurriculumConfig { targets: vec![0], steps_per_target: 0, ..Default::default() }, ..Default::default() };
+        assert!(enabled_without_budget.validate().unwrap_err().contains("learner.curriculum.steps_per_target"));
+    }
+}

@@ -1,0 +1,569 @@
+//! The learner's core (DESIGN.md §7): network, optimiser, the trust region's average network, EWC,
+//! the curriculum position, the episode window and the counters — everything an update depends on,
+//! and no bus. The process shell ([`crate::worker`]) moves messages between the bus and this core;
+//! tests drive it directly with an in-memory [`ReplaySource`].
+//!
+//! Random state: each on-policy update draws its Poisson count of off-policy updates, the replay
+//! sample seeds and EWC's action samples from a generator seeded by (run seed, update number). The
+//! update counter is in every checkpoint, so a resumed run continues the same stream exactly with
+//! no generator to serialise (rand's `StdRng` has no stable serialised form).
+
+use crate::a2c::{A2c, Adam, RolloutBatch, UpdateStats};
+use crate::acer::{AcerStats, StoredEpisodeBatch};
+use crate::checkpoint::{self, CheckpointMeta, CheckpointTensors};
+use crate::config::LearnerConfig;
+use crate::error::LearnerError;
+use crate::ewc::Ewc;
+use crate::metrics::EpisodeTracker;
+use crate::net::{Model, NetConfig};
+use crate::snapshot::SnapshotEntry;
+use opr_proto::traj::TrajView;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Where off-policy updates get their episodes: the replay server in the process, a list in tests.
+pub trait ReplaySource {
+    /// Up to `count` stored episodes of the targets in `mask` (a bit per target id), drawn with
+    /// `seed`; empty when there are none or the store does not answer.
+    fn sample(&mut self, mask: u64, count: u32, seed: u64) -> Vec<StoredEpisodeBatch>;
+    /// Episodes offered to the store's table of `target` so far (None: unknown).
+    fn offered(&mut self, _target: u32) -> Option<u64> {
+        None
+    }
+}
+
+/// Where the learner is in the current target's stage.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StagePhase {
+    #[default]
+    Training,
+    /// The target's budget is spent (EWC has consolidated it); the actors run the trained policy
+    /// until the replay server has been offered `collect_episodes` more of it than `offered0`.
+    Collecting { offered0: u64 },
+    /// The curriculum's last stage is done.
+    Finished,
+}
+
+/// Counters and the curriculum position (checkpointed).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Progress {
+    pub policy_version: u64,
+    pub env_steps: u64,
+    pub updates: u64,
+    #[serde(default)]
+    pub off_policy_updates: u64,
+    #[serde(default)]
+    pub stage: usize,
+    /// On-policy env steps of the current stage.
+    #[serde(default)]
+    pub stage_steps: u64,
+    #[serde(default)]
+    pub phase: StagePhase,
+    /// Σ over updates of the batch's mean policy lag, and the number of updates summed.
+    #[serde(default)]
+    pub lag_sum: f64,
+    #[serde(default)]
+    pub lag_n: u64,
+}
+
+impl Progress {
+    pub fn mean_policy_lag(&self) -> f64 {
+        if self.lag_n > 0 {
+            self.lag_sum / self.lag_n as f64
+        } else {
+            0.0
+        }
+    }
+}
+
+/// What the shell does when a stage's budget is spent or its collection is over.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StageEnd {
+    /// Collect episodes of `target` with the trained policy, then call [`Learner::end_of_stage`].
+    Collect { target: u32 },
+    /// Train the target of the next stage.
+    Train { stage: usize, target: u32 },
+    /// The curriculum is done.
+    Done,
+}
+
+/// The result of one on-policy update (and the off-policy updates after it).
+#[derive(Clone, Debug)]
+pub struct UpdateOutcome {
+    pub stats: UpdateStats,
+    /// The last off-policy update's losses, if there was one.
+    pub acer: Option<AcerStats>,
+    pub off_policy_updates: u32,
+    /// The weights after the updates, all finite: what the shell publishes.
+    pub weights: Vec<f32>,
+    /// A snapshot point this update reached (the shell writes the file).
+    pub snapshot: Option<SnapshotEntry>,
+    /// This update spent the stage's budget.
+    pub stage_end: Option<StageEnd>,
+}
+
+/// Why the run is over.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Finish {
+    pub reason: String,
+    pub solved: bool,
+}
+
+pub struct Learner {
+    net: NetConfig,
+    config: LearnerConfig,
+    seed: u64,
+    order: Vec<u32>,
+    model: Model,
+    a2c: A2c,
+    /// ACER's trust region: an average network that follows the weights slowly.
+    average: Option<Model>,
+    ewc: Option<Ewc>,
+    tracker: EpisodeTracker,
+    progress: Progress,
+}
+
+const RNG_SALT: u64 = 0x01ea_24e2;
+
+fn splitmix64(mut x: u64) -> u64 {
+    x = x.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    x = (x ^ (x >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    x ^ (x >> 31)
+}
+
+impl Learner {
+    /// A fresh learner (weights from `seed`). Refuses a config [`LearnerConfig::validate`] refuses
+    /// and an unresolved `rollouts_per_update` of 0.
+    pub fn new(net: NetConfig, config: LearnerConfig, seed: u64) -> Result<Self, LearnerError> {
+        config.validate().map_err(LearnerError::Config)?;
+        if config.rollouts_per_update == 0 {
+            return Err(LearnerError::Config("key `learner.rollouts_per_update`: 0 (= run.agents) must be resolved to the agent count by the launcher".into()));
+        }
+        let cur = &config.curriculum;
+        let order = if cur.enabled() { cur.targets.clone() } else { vec![0] };
+        let model = Model::new(net, seed)?;
+        let a2c = A2c::new(&model, config.a2c)?;
+        // Same seed, same weights: the average starts at the network.
+        let average = if cur.acer.trust_region { Some(Model::new(net, seed)?) } else { None };
+        let ewc = cur.method.ewc_online().map(|online| Ewc::new(cur.ewc_lambda, online.then_some(cur.ewc_gamma)));
+        let tracker = EpisodeTracker::new(config.solve_window.max(1));
+        Ok(Self { net, config, seed, order, model, a2c, average, ewc, tracker, progress: Progress::default() })
+    }
+
+    pub fn config(&self) -> &LearnerConfig {
+        &self.config
+    }
+    pub fn net(&self) -> &NetConfig {
+        &self.net
+    }
+    pub fn model(&self) -> &Model {
+        &self.model
+    }
+    pub fn adam(&self) -> &Adam {
+        &self.a2c.opt
+    }
+    pub fn average(&self) -> Option<&Model> {
+        self.average.as_ref()
+    }
+    pub fn ewc_anchors(&self) -> usize {
+        self.ewc.as_ref().map_or(0, Ewc::anchors)
+    }
+    pub fn progress(&self) -> &Progress {
+        &self.progress
+    }
+    pub fn tracker(&self) -> &EpisodeTracker {
+        &self.tracker
+    }
+    /// Target ids in training order (`[0]` without a curriculum).
+    pub fn order(&self) -> &[u32] {
+        &self.order
+    }
+    /// The target of the current stage.
+    pub fn target(&self) -> u32 {
+        self.order[self.progress.stage]
+    }
+    pub fn training(&self) -> bool {
+        self.progress.phase == StagePhase::Training
+    }
+    fn curriculum(&self) -> bool {
+        self.config.curriculum.enabled()
+    }
+    /// Stages finished (trained, collected, snapshotted).
+    pub fn stages_done(&self) -> usize {
+        self.progress.stage + (self.progress.phase == StagePhase::Finished) as usize
+    }
+
+    /// EWC's penalty at the current weights (None: no EWC or no anchor yet).
+    pub fn ewc_penalty(&self) -> Result<Option<f32>, LearnerError> {
+        let Some(ewc) = &self.ewc else { return Ok(None) };
+        Ok(ewc.penalty(&self.model)?.map(|p| p.to_scalar::<f32>()).transpose()?)
+    }
+
+    /// Whether a chunk of `target` is trained on now (chunks of a finished target still in flight
+    /// at the switch, or sent while collecting, are not).
+    pub fn accepts(&self, target: u32) -> bool {
+        self.training() && target == self.target()
+    }
+
+    /// Follows the episodes of a chunk that [`Learner::accepts`] (for the solve condition and metrics).
+    pub fn observe_episodes(&mut self, view: &TrajView) {
+        self.tracker.observe(view);
+    }
+
+    /// One on-policy update on `batch`, then k ~ Poisson(r) off-policy updates on episodes from
+    /// `replay`; at the end of the stage's budget EWC consolidates and the stage moves on (or
+    /// collects). A non-finite loss or weight fails with [`LearnerError::NonFinite`] before the
+    /// counters move.
+    pub fn on_policy_update(&mut self, batch: &RolloutBatch, replay: &mut dyn ReplaySource) -> Result<UpdateOutcome, LearnerError> {
+        if !self.training() {
+            return Err(LearnerError::Usage(format!("on_policy_update while {:?}", self.progress.phase)));
+        }
+        if batch.samples() == 0 {
+            return Err(LearnerError::Usage("on_policy_update on an empty batch".into()));
+        }
+        let update = self.progress.updates + 1;
+        let mut rng = StdRng::seed_from_u64(splitmix64(self.seed ^ RNG_SALT) ^ splitmix64(update));
+        let stats = self.on_policy_step(batch, update)?;
+        let (acer, off_policy_updates) = self.off_policy_steps(&mut rng, replay, update)?;
+        let weights = self.model.flat_params()?;
+        self.check_weights(&weights, update)?;
+        let steps_before = self.progress.stage_steps;
+        self.count(batch);
+        let snapshot = self.snapshot_due(steps_before);
+        let stage_end = if self.budget_spent() { Some(self.finish_training(batch, &mut rng, replay)?) } else { None };
+        Ok(UpdateOutcome { stats, acer, off_policy_updates, weights, snapshot, stage_end })
+    }
+
+    /// After the collection of a trained target: on to the next stage, or done.
+    pub fn end_of_stage(&mut self) -> Result<StageEnd, LearnerError> {
+        match self.progress.phase {
+            StagePhase::Collecting { .. } => Ok(self.advance()),
+            other => Err(LearnerError::Usage(format!("end_of_stage while {other:?}"))),
+        }
+    }
+
+    /// The stop condition: the curriculum's last stage done, or (without a curriculum) solved or
+    /// the step budget spent.
+    pub fn finished(&self) -> Option<Finish> {
+        if self.curriculum() {
+            let done = self.progress.phase == StagePhase::Finished;
+            return done.then(|| Finish { reason: format!("curriculum of {} targets done", self.order.len()), solved: false });
+        }
+        let cfg = &self.config;
+        let (mean_return, _, _) = self.tracker.means();
+        if cfg.solve_return > 0.0 && self.tracker.full() && mean_return >= cfg.solve_return {
+            let reason = format!("solved: mean return {mean_return:.1} over the last {} episodes", cfg.solve_window);
+            return Some(Finish { reason, solved: true });
+        }
+        (self.progress.env_steps >= cfg.max_env_steps).then(|| Finish { reason: format!("step budget of {} env steps spent", cfg.max_env_steps), solved: false })
+    }
+
+    fn on_policy_step(&mut self, batch: &RolloutBatch, update: u64) -> Result<UpdateStats, LearnerError> {
+        let penalty = match &self.ewc {
+            Some(e) => e.penalty(&self.model)?,
+            None => None,
+        };
+        if let Some(p) = &penalty {
+            self.check_finite("EWC penalty", p.to_scalar::<f32>()?, update)?;
+        }
+        let (loss, mut stats) = self.a2c.loss(&self.model, batch)?;
+        self.check_finite("on-policy loss", stats.loss, update)?;
+        stats.grad_norm = self.a2c.step(&loss, penalty)?;
+        self.follow_average()?;
+        Ok(stats)
+    }
+
+    /// OPR's off-policy half on episodes of the targets the method replays.
+    fn off_policy_steps(&mut self, rng: &mut StdRng, replay: &mut dyn ReplaySource, update: u64) -> Result<(Option<AcerStats>, u32), LearnerError> {
+        let cur = &self.config.curriculum;
+        let mask = if cur.enabled() { cur.method.replay_mask(&self.order, self.progress.stage) } else { 0 };
+        let (mut last, mut done) = (None, 0u32);
+        if mask == 0 {
+            return Ok((last, done));
+        }
+        for _ in 0..crate::acer::poisson(rng, cur.replay_ratio) {
+            let eps = replay.sample(mask, cur.replay_batch, rng.random());
+            if eps.is_empty() {
+                break;
+            }
+            let (loss, stats) = crate::acer::acer_loss(&self.model, &eps, &cur.acer, self.average.as_ref())?;
+            self.check_finite("off-policy loss", stats.loss, update)?;
+            self.a2c.step(&loss, None)?;
+            self.follow_average()?;
+            self.progress.off_policy_updates += 1;
+            (last, done) = (Some(stats), done + 1);
+        }
+        Ok((last, done))
+    }
+
+    /// θ_avg ← α·θ_avg + (1 − α)·θ.
+    fn follow_average(&self) -> Result<(), LearnerError> {
+        if let Some(avg) = &self.average {
+            let a = self.config.curriculum.acer.trust_alpha;
+            let blended: Vec<f32> = avg.flat_params()?.iter().zip(self.model.flat_params()?).map(|(x, y)| a * x + (1.0 - a) * y).collect();
+            avg.load_flat(&blended)?;
+        }
+        Ok(())
+    }
+
+    fn check_finite(&self, what: &str, value: f32, update: u64) -> Result<(), LearnerError> {
+        if value.is_finite() {
+            return Ok(());
+        }
+        Err(LearnerError::NonFinite(format!(
+            "non-finite {what} ({value}) at update {update}: not published or checkpointed; lower learner.a2c.lr (now {}) or check the config",
+            self.config.a2c.lr
+        )))
+    }
+
+    fn check_weights(&self, weights: &[f32], update: u64) -> Result<(), LearnerError> {
+        let Some(i) = weights.iter().position(|w| !w.is_finite()) else { return Ok(()) };
+        let mut at = 0;
+        let name = self.model.sorted_vars().into_iter().find(|(_, v)| {
+            at += v.elem_count();
+            i < at
+        });
+        let name = name.map_or_else(String::new, |(n, _)| n);
+        self.check_finite(&format!("weights (`{name}`)"), weights[i], update)
+    }
+
+    fn count(&mut self, batch: &RolloutBatch) {
+        let p = &mut self.progress;
+        let lag: f64 = batch.policy_versions.iter().map(|&v| (p.policy_version - v.min(p.policy_version)) as f64).sum();
+        p.lag_sum += lag / batch.rollouts as f64;
+        p.lag_n += 1;
+        let n = batch.samples() as u64;
+        p.env_steps += n;
+        p.stage_steps += n;
+        p.updates += 1;
+        p.policy_version += 1;
+    }
+
+    /// Snapshot point k of K falls at k/K of the stage's budget (K: `snapshots_per_target`).
+    fn snapshot_point(&self, stage_steps: u64) -> u32 {
+        let cur = &self.config.curriculum;
+        (stage_steps.min(cur.steps_per_target) as u128 * cur.snapshots_per_target as u128 / cur.steps_per_target.max(1) as u128) as u32
+    }
+
+    fn snapshot_due(&self, steps_before: u64) -> Option<SnapshotEntry> {
+        if !self.curriculum() {
+            return None;
+        }
+        let (p, point) = (&self.progress, self.snapshot_point(self.progress.stage_steps));
+        (point > self.snapshot_point(steps_before)).then(|| SnapshotEntry {
+            stage: p.stage,
+            target: self.target(),
+            point,
+            env_steps: p.env_steps,
+            stage_steps: p.stage_steps,
+            file: SnapshotEntry::file_name(p.stage, point),
+        })
+    }
+
+    fn budget_spent(&self) -> bool {
+        self.curriculum() && self.progress.stage_steps >= self.config.curriculum.steps_per_target
+    }
+
+    /// The target's budget is spent: consolidate (EWC), then collect or move on.
+    fn finish_training(&mut self, batch: &RolloutBatch, rng: &mut StdRng, replay: &mut dyn ReplaySource) -> Result<StageEnd, LearnerError> {
+        self.consolidate(batch, rng)?;
+        let cur = &self.config.curriculum;
+        if !cur.method.collects(cur.online) {
+            return Ok(self.advance());
+        }
+        let target = self.target();
+        let offered0 = replay.offered(target).unwrap_or(0);
+        self.progress.phase = StagePhase::Collecting { offered0 };
+        Ok(StageEnd::Collect { target })
+    }
+
+    /// EWC's anchor of the finished target, on `ewc_states` states of its last batch.
+    fn consolidate(&mut self, batch: &RolloutBatch, rng: &mut StdRng) -> Result<(), LearnerError> {
+        let target = self.target();
+        let Some(ewc) = self.ewc.as_mut() else { return Ok(()) };
+        let o = self.net.obs_len;
+        let rows = batch.obs.len() / o;
+        let take = self.config.curriculum.ewc_states.clamp(1, rows.max(1));
+        let obs: Vec<f32> = (0..take).map(|k| k * rows / take).flat_map(|r| batch.obs[r * o..(r + 1) * o].iter().copied()).collect();
+        let mean_f = ewc.consolidate(&self.model, &obs, &vec![target; take], rng)?;
+        tracing::info!("EWC: Fisher of target {target} on {take} states, mean {mean_f:.3e}");
+        Ok(())
+    }
+
+    fn advance(&mut self) -> StageEnd {
+        let p = &mut self.progress;
+        if p.stage + 1 >= self.order.len() {
+            p.phase = StagePhase::Finished;
+            return StageEnd::Done;
+        }
+        p.stage += 1;
+        p.stage_steps = 0;
+        p.phase = StagePhase::Training;
+        self.tracker.reset_window();
+        StageEnd::Train { stage: p.stage, target: self.order[p.stage] }
+    }
+
+    fn var_names(&self) -> Vec<String> {
+        self.model.sorted_vars().into_iter().map(|(n, _)| n).collect()
+    }
+
+    /// Writes everything that influences later updates and counters (see [`crate::checkpoint`]);
+    /// `wall_s`: the run's training time so far.
+    pub fn save_checkpoint(&self, run_dir: &Path, wall_s: f64) -> Result<(), LearnerError> {
+        let mut tensors = checkpoint::adam_tensors(&self.a2c.opt);
+        if let Some(avg) = &self.average {
+            tensors.extend(avg.sorted_vars().into_iter().map(|(name, v)| (format!("avg.{name}"), v.as_tensor().clone())));
+        }
+        if let Some(ewc) = &self.ewc {
+            tensors.extend(ewc.to_tensors(&self.var_names()));
+        }
+        let meta = CheckpointMeta {
+            tensors: String::new(),
+            progress: self.progress.clone(),
+            episodes: self.tracker.episodes,
+            adam_t: self.a2c.opt.t,
+            target: self.target(),
+            arch_hash: self.net.arch_hash(),
+            wall_s,
+            average: self.average.is_some(),
+            ewc_anchors: self.ewc_anchors(),
+            tracker: Some(self.tracker.clone()),
+        };
+        Ok(checkpoint::save(run_dir, &tensors, meta)?)
+    }
+
+    /// Continues from `run_dir`'s checkpoint (None: there is none; nothing changes). A learner
+    /// built with the same net, config and seed then updates exactly as the one that wrote it.
+    pub fn load_checkpoint(&mut self, run_dir: &Path) -> Result<Option<CheckpointMeta>, LearnerError> {
+        let Some((meta, tensors)) = checkpoint::read(run_dir, &self.net, &self.model.device)? else { return Ok(None) };
+        if meta.progress.stage >= self.order.len() {
+            let what = format!("stage {}, but the curriculum has {} targets", meta.progress.stage, self.order.len());
+            return Err(checkpoint::CheckpointError::Mismatch { path: run_dir.join("checkpoint.json"), what }.into());
+        }
+        let ewc = self.loaded_ewc(&tensors, &meta)?;
+        checkpoint::restore_adam(&tensors, &mut self.a2c.opt, meta.adam_t)?;
+        self.restore_average(&tensors, &meta)?;
+        self.ewc = ewc;
+        self.progress = meta.progress.clone();
+        let window = self.config.solve_window.max(1);
+        self.tracker = match &meta.tracker {
+            Some(t) => t.clone().with_window(window),
+            None => {
+                let mut fresh = EpisodeTracker::new(window);
+                fresh.episodes = meta.episodes;
+                fresh
+            }
+        };
+        if meta.target != self.target() {
+            tracing::warn!("the checkpoint trained target {} at stage {}; this config's stage {} is target {}", meta.target, meta.progress.stage, meta.progress.stage, self.target());
+        }
+        Ok(Some(meta))
+    }
+
+    /// Consolidations behind a checkpoint at `p`: one per stage whose budget was spent.
+    fn anchors_needed(&self, p: &Progress) -> usize {
+        let consolidated = if self.curriculum() { p.stage + (p.phase != StagePhase::Training) as usize } else { 0 };
+        match self.ewc.as_ref().and_then(|e| e.online_gamma) {
+            Some(_) => consolidated.min(1),
+            None => consolidated,
+        }
+    }
+
+    fn loaded_ewc(&self, tensors: &CheckpointTensors, meta: &CheckpointMeta) -> Result<Option<Ewc>, LearnerError> {
+        let Some(fresh) = &self.ewc else { return Ok(None) };
+        let need = self.anchors_needed(&meta.progress);
+        if meta.ewc_anchors != need {
+            let method = self.config.curriculum.method.name();
+            return Err(tensors
+                .mismatch(format!(
+                    "{} EWC anchors, but method {method} at stage {} ({:?}) needs {need}: the checkpoint was written by an older learner or with another method, and resuming would restart the penalty; start the run afresh or resume with the method that wrote it",
+                    meta.ewc_anchors, meta.progress.stage, meta.progress.phase
+                ))
+                .into());
+        }
+        let mut ewc = Ewc::new(fresh.lambda, fresh.online_gamma);
+        let dims: std::collections::HashMap<String, Vec<usize>> = self.model.sorted_vars().into_iter().map(|(n, v)| (n, v.dims().to_vec())).collect();
+        ewc.load_tensors(need, &self.var_names(), |key, var| tensors.get(key, &dims[var]))?;
+        Ok(Some(ewc))
+    }
+
+    fn restore_average(&self, tensors: &CheckpointTensors, meta: &CheckpointMeta) -> Result<(), LearnerError> {
+        let Some(avg) = &self.average else { return Ok(()) };
+        if !meta.average {
+            tracing::warn!("{}: no average network (written without acer.trust_region); it restarts at the weights", tensors.path.display());
+            avg.load_flat(&self.model.flat_params()?)?;
+            return Ok(());
+        }
+        for (name, var) in avg.sorted_vars() {
+            let t = tensors.get(&format!("avg.{name}"), var.dims())?;
+            var.set(&t).map_err(|err| checkpoint::CheckpointError::Tensors { path: tensors.path.clone(), err })?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::curriculum::{CurriculumConfig, Method};
+
+    struct NoReplay;
+    impl ReplaySource for NoReplay {
+        fn sample(&mut self, _: u64, _: u32, _: u64) -> Vec<StoredEpisodeBatch> {
+            Vec::new()
+        }
+    }
+
+    /// 2 rollouts × 4 steps of target `target`.
+    fn batch(target: u32) -> RolloutBatch {
+        RolloutBatch {
+            steps: 4,
+            obs_len: 2,
+            rollouts: 2,
+            obs: (0..20).map(|i| (i as f32 * 0.3).sin()).collect(),
+            targets: vec![target; 2],
+            actions: vec![0, 1, 1, 0, 1, 1, 0, 0],
+            rewards: vec![0.0, 0.5, -0.1, 1.0, 0.0, 0.0, 0.2, 0.3],
+            flags: vec![0; 8],
+            mu_taken: vec![0.5; 8],
+            policy_versions: vec![0; 2],
+        }
+    }
+
+    fn learner(snapshots_per_target: u32) -> Learner {
+        let curriculum = CurriculumConfig { targets: vec![1, 0], steps_per_target: 24, snapshots_per_target, method: Method::None, ..Default::default() };
+        let config = LearnerConfig { rollouts_per_update: 2, curriculum, ..Default::default() };
+        Learner::new(NetConfig::mlp(2, 2, 2, 4), config, 3).unwrap()
+    }
+
+    #[test]
+    fn snapshots_fall_at_fractions_of_the_budget_and_the_last_at_its_end() {
+        let mut l = learner(4);
+        let mut points = Vec::new();
+        for _ in 0..3 {
+            let out = l.on_policy_update(&batch(l.target()), &mut NoReplay).unwrap();
+            points.push(out.snapshot.map(|s| (s.stage, s.target, s.point, s.stage_steps, s.file)));
+        }
+        // Budget 24 in four points (6, 12, 18, 24) and 8 steps per update: the third update crosses two.
+        assert_eq!(points[0], Some((0, 1, 1, 8, "stage-00-01.safetensors".to_string())));
+        assert_eq!(points[1].as_ref().map(|p| p.2), Some(2));
+        assert_eq!(points[2].as_ref().map(|p| (p.2, p.3)), Some((4, 24)));
+        assert_eq!((l.progress().stage, l.target(), l.progress().stage_steps), (1, 0, 0), "method none moves on without collecting");
+    }
+
+    #[test]
+    fn non_finite_weights_name_their_variable_and_update() {
+        let l = learner(1);
+        let mut w = l.model().flat_params().unwrap();
+        let last = w.len() - 1;
+        w[last] = f32::NAN;
+        let msg = l.check_weights(&w, 7).unwrap_err().to_string();
+        // The last variable in name order is the second torso layer's weight matrix.
+        assert!(msg.starts_with("non-finite weights (`torso.fc2.weight`) (NaN) at update 7"), "{msg}");
+        assert!(l.check_weights(&l.model().flat_params().unwrap(), 7).is_ok());
+    }
+}

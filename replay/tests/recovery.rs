@@ -1,0 +1,301 @@
+//! Recovery of real episode-log segments after damage: a corrupt byte or 16 flipped bytes at
+//! random offsets cost only the chunk they hit, the report names it and counts what it held, and a
+//! cut-off file is a torn tail and nothing else.
+
+use opr_proto::traj::{ObsDtype, TrajKind, TrajShape, TrajWriter};
+use opr_proto::AlignedBuf;
+use opr_replay::persist::{read_segment, recover, EpisodeLog, LogRecord, SegmentReport};
+use opr_replay::store::StoreEvent;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use std::ops::Range;
+use std::path::Path;
+
+/// One commit's bytes in the file (its chunk record and the MessageIndex records after it) and the
+/// records it holds.
+struct Chunk {
+    bytes: Range<usize>,
+    /// The chunk record alone (without the index after it); empty for the file's start.
+    record: Range<usize>,
+    records: Vec<LogRecord>,
+}
+
+struct Segment {
+    file: Vec<u8>,
+    chunks: Vec<Chunk>,
+}
+
+fn episode(rng: &mut StdRng, target: u32) -> Vec<u8> {
+    let steps = rng.random_range(5..40);
+    let shape = TrajShape { agents: 1, steps, obs_len: 24, obs_dtype: ObsDtype::U8, num_actions: 3 };
+    let mut buf = AlignedBuf::zeroed(shape.total_len());
+    let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Episode, shape).unwrap();
+    w.set_meta(target, 0, 0);
+    w.set_episode_summary(steps as f32, steps as f32, true);
+    let mut obs = [0u8; 24];
+    for t in 0..steps {
+        // Random observations, so the chunks do not compress to nothing.
+        rng.fill(&mut obs[..]);
+        w.set_step(t, 0, 1, &obs, (t % 3) as u8, 1.0, 0, &[0.2, 0.3, 0.5], &[0.0, 0.0, 0.0]);
+    }
+    w.set_bootstrap_obs(0, &obs);
+    buf.as_bytes().to_vec()
+}
+
+fn file_len(path: &Path) -> usize {
+    std::fs::metadata(path).unwrap().len() as usize
+}
+
+/// Writes a segment of `chunks` commits: targets, then episodes with evictions among them.
+fn write_segment(dir: &Path, chunks: usize, finished: bool, seed: u64) -> Segment {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let path = dir.join(format!("segment-{seed:04}.mcap"));
+    let mut log = EpisodeLog::create_file(&path).unwrap();
+    // The file's start: magic, header and the chunk of schemas and channels.
+    let mut out = vec![Chunk { bytes: 0..file_len(&path), record: 0..0, records: Vec::new() }];
+    let mut seq = 0u64;
+    for c in 0..chunks {
+        let start = file_len(&path);
+        let mut records = Vec::new();
+        if c == 0 {
+            for t in [2, 0, 1] {
+                log.append(&StoreEvent::TargetAdded(t), None).unwrap();
+                records.push(LogRecord::Target(t));
+            }
+        }
+        for _ in 0..rng.random_range(1..6) {
+            seq += 1;
+            let target = rng.random_range(0..3);
+            let bytes = episode(&mut rng, target);
+            let key = (rng.random(), seq);
+            log.append(&StoreEvent::Stored { seq, key, target }, Some(&bytes)).unwrap();
+            records.push(LogRecord::Episode { seq, key, bytes });
+            if seq > 4 && rng.random_bool(0.4) {
+                log.append(&StoreEvent::Evicted { seq: seq - 4, target }, None).unwrap();
+                records.push(LogRecord::Eviction { seq: seq - 4, target });
+            }
+        }
+        log.commit().unwrap();
+        out.push(Chunk { bytes: start..file_len(&path), record: 0..0, records });
+    }
+    if finished {
+        log.finish().unwrap();
+    } else {
+        drop(log); // a killed server: no summary (the writer's drop would write one; undo it)
+        let end = out.last().unwrap().bytes.end;
+        let f = std::fs::OpenOptions::new().write(true).open(&path).unwrap();
+        f.set_len(end as u64).unwrap();
+    }
+    let file = std::fs::read(&path).unwrap();
+    for c in &mut out[1..] {
+        assert_eq!(file[c.bytes.start], 0x06, "a commit starts with its chunk");
+        let len = u64::from_le_bytes(file[c.bytes.start + 1..c.bytes.start + 9].try_into().unwrap()) as usize;
+        c.record = c.bytes.start..c.bytes.start + 9 + len;
+    }
+    Segment { file, chunks: out }
+}
+
+fn read(buf: &[u8]) -> (Vec<LogRecord>, SegmentReport) {
+    let mut records = Vec::new();
+    let mut report = SegmentReport::default();
+    read_segment(buf, &mut records, &mut report);
+    (records, report)
+}
+
+fn episodes_in(records: &[LogRecord]) -> usize {
+    records.iter().filter(|r| matches!(r, LogRecord::Episode { .. })).count()
+}
+
+/// Which chunks came back: the recovered records must be whole chunks, in order.
+fn present_chunks(seg: &Segment, records: &[LogRecord], what: &str) -> Vec<bool> {
+    let mut at = 0;
+    let present: Vec<bool> = seg
+        .chunks
+        .iter()
+        .map(|c| {
+            let whole = !c.records.is_empty() && records[at..].starts_with(&c.records);
+            if whole {
+                at += c.records.len();
+            }
+            whole || c.records.is_empty()
+        })
+        .collect();
+    assert_eq!(at, records.len(), "{what}: the recovered records are not whole chunks in their order");
+    present
+}
+
+/// Damages `damage` of the segment with `corrupt` and checks what recovery makes of it.
+fn check_damage(seg: &Segment, damage: Range<usize>, corrupt: impl Fn(&mut [u8]), what: &str) {
+    let mut buf = seg.file.clone();
+    corrupt(&mut buf[damage.clone()]);
+    let (records, report) = read(&buf);
+    assert_eq!(report.records, records.len(), "{what}");
+    assert_eq!(report.episodes, episodes_in(&records), "{what}");
+    let present = present_chunks(seg, &records, what);
+    let overlaps = |a: &Range<usize>, b: &Range<usize>| a.start < b.end && b.start < a.end;
+    let missing: Vec<usize> = (0..seg.chunks.len()).filter(|&i| !present[i]).collect();
+    for &i in &missing {
+        let c = &seg.chunks[i];
+        assert!(overlaps(&c.bytes, &damage), "{what}: chunk {i} ({:?}) lost though the damage is at {damage:?}; {report:?}", c.bytes);
+        // Named by the report: a damaged region over it, or the torn tail when it is the last chunk
+        // (a length that now runs past the end of the file, with no chunk after it, reads as a tear).
+        let named = report.damaged.iter().any(|d| d.loses_records() && overlaps(&(d.offset as usize..(d.offset + d.len) as usize), &c.record));
+        let torn_last = report.torn_tail.is_some() && (i..seg.chunks.len()).all(|j| !present[j]);
+        assert!(named || torn_last, "{what}: chunk {i} ({:?}) lost but not reported: {:?}", c.bytes, report);
+    }
+    // Where the report gives a count, it is the count of what was lost there.
+    for d in &report.damaged {
+        let region = d.offset as usize..(d.offset + d.len) as usize;
+        let lost: Vec<&Chunk> = missing.iter().map(|&i| &seg.chunks[i]).filter(|c| overlaps(&c.record, &region)).collect();
+        if let Some(n) = d.records_lost {
+            assert_eq!(n, lost.iter().map(|c| c.records.len()).sum::<usize>(), "{what}: {d}");
+        }
+        if let Some(n) = d.episodes_lost {
+            assert_eq!(n, lost.iter().map(|c| episodes_in(&c.records)).sum::<usize>(), "{what}: {d}");
+        }
+    }
+    if !missing.is_empty() && report.torn_tail.is_none() {
+        assert!(report.lost_records(), "{what}: records lost, none reported: {report:?}");
+    }
+}
+
+fn damage_trials(finished: bool, seed: u64) {
+    let dir = tempfile::tempdir().unwrap();
+    let seg = write_segment(dir.path(), 120, finished, seed);
+    assert!(seg.file.len() > 200_000, "{} bytes", seg.file.len());
+    // Intact, it reads whole, and a finished file is read along its index.
+    let (records, report) = read(&seg.file);
+    assert!(present_chunks(&seg, &records, "intact").iter().all(|&p| p));
+    assert_eq!((report.torn_tail.as_deref(), report.damaged.len(), report.indexed), (None, 0, finished), "{report:?}");
+    let mut rng = StdRng::seed_from_u64(seed ^ 0xdead);
+    for trial in 0..200 {
+        let at = rng.random_range(0..seg.file.len());
+        let x: u8 = rng.random_range(1..=255);
+        check_damage(&seg, at..at + 1, |b| b[0] ^= x, &format!("finished {finished}, trial {trial}: byte {at} ^= {x:#04x}"));
+        let at = rng.random_range(0..seg.file.len());
+        let flipped = at..(at + 16).min(seg.file.len());
+        check_damage(&seg, flipped.clone(), |b| b.iter_mut().for_each(|v| *v ^= 0xff), &format!("finished {finished}, trial {trial}: bytes {flipped:?} flipped"));
+    }
+}
+
+#[test]
+fn damage_in_an_unfinished_segment_costs_only_the_chunk_it_hits() {
+    damage_trials(false, 7);
+}
+
+#[test]
+fn damage_in_a_finished_segment_costs_only_the_chunk_it_hits() {
+    damage_trials(true, 8);
+}
+
+#[test]
+fn a_lost_first_chunk_keeps_the_rest_readable_though_it_held_the_channels() {
+    for finished in [false, true] {
+        let dir = tempfile::tempdir().unwrap();
+        let seg = write_segment(dir.path(), 20, finished, 3);
+        // The first chunk (schemas and channels) ends where the first commit starts; hit its middle.
+        let first = seg.chunks[1].bytes.start;
+        let mut buf = seg.file.clone();
+        for b in &mut buf[first - 40..first - 30] {
+            *b ^= 0x55;
+        }
+        let (records, report) = read(&buf);
+        assert!(present_chunks(&seg, &records, "first chunk lost").iter().all(|&p| p), "{report:?}");
+        assert_eq!(report.damaged.len(), 1, "{report:?}");
+        assert_eq!(report.damaged[0].records_lost, Some(0), "it held no log records: {report:?}");
+    }
+}
+
+#[test]
+fn sixteen_flipped_bytes_in_the_middle_lose_one_chunk_and_say_how_many_episodes() {
+    let dir = tempfile::tempdir().unwrap();
+    let seg = write_segment(dir.path(), 200, false, 11);
+    let mid = seg.file.len() / 2;
+    let hit = seg.chunks.iter().position(|c| c.bytes.contains(&mid)).unwrap();
+    // Inside that chunk's compressed data, away from its header and index.
+    let at = (seg.chunks[hit].bytes.start + seg.chunks[hit].bytes.end) / 2 - 8;
+    let mut buf = seg.file.clone();
+    buf[at..at + 16].iter_mut().for_each(|b| *b ^= 0xff);
+    let (records, report) = read(&buf);
+    let present = present_chunks(&seg, &records, "middle");
+    assert_eq!(present.iter().filter(|&&p| !p).count(), 1);
+    assert!(!present[hit]);
+    assert_eq!(report.torn_tail, None);
+    assert_eq!(report.damaged.len(), 1, "{report:?}");
+    let d = &report.damaged[0];
+    assert_eq!(d.records_lost, Some(seg.chunks[hit].records.len()));
+    assert_eq!(d.episodes_lost, Some(episodes_in(&seg.chunks[hit].records)));
+    assert_eq!(d.offset as usize, seg.chunks[hit].bytes.start);
+    assert!(d.error.contains("CRC") || d.error.contains("decompress"), "{d}");
+}
+
+#[test]
+fn a_cut_off_segment_is_a_torn_tail_and_nothing_else() {
+    for finished in [false, true] {
+        let dir = tempfile::tempdir().unwrap();
+        let seg = write_segment(dir.path(), 60, finished, 5);
+        let mut rng = StdRng::seed_from_u64(99);
+        for trial in 0..100 {
+            let cut = rng.random_range(0..seg.file.len());
+            let what = format!("finished {finished}, trial {trial}: cut at {cut}");
+            let (records, report) = read(&seg.file[..cut]);
+            assert!(report.damaged.is_empty(), "{what}: {report:?}");
+            let present = present_chunks(&seg, &records, &what);
+            for (c, p) in seg.chunks.iter().zip(&present) {
+                if c.bytes.end <= cut {
+                    assert!(p, "{what}: chunk {:?} lies before the cut", c.bytes);
+                }
+                if c.bytes.start >= cut && !c.records.is_empty() {
+                    assert!(!p, "{what}: chunk {:?} lies after the cut", c.bytes);
+                }
+            }
+            // Only a cut exactly between two records leaves no tear (then it read every chunk begun).
+            if report.torn_tail.is_none() {
+                assert!(seg.chunks.iter().zip(&present).all(|(c, &p)| p || c.bytes.start >= cut), "{what}: {report:?}");
+            }
+        }
+        // A cut inside a chunk's record always tears.
+        let c = &seg.chunks[10].bytes;
+        let (_, report) = read(&seg.file[..c.start + 20]);
+        assert!(report.torn_tail.is_some() && report.damaged.is_empty(), "{report:?}");
+    }
+}
+
+#[test]
+fn recover_keeps_going_after_a_damaged_segment_and_says_which_records_came_from_where() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = write_segment(dir.path(), 10, true, 1);
+    let b = write_segment(dir.path(), 10, false, 2);
+    // Damage a's fourth commit.
+    let hit = &a.chunks[4].bytes;
+    let mut buf = a.file.clone();
+    buf[(hit.start + hit.end) / 2] ^= 0x10;
+    std::fs::write(dir.path().join("segment-0001.mcap"), &buf).unwrap();
+    let (records, reports) = recover(dir.path()).unwrap();
+    assert_eq!(reports.len(), 2);
+    assert!(reports[0].lost_records() && !reports[1].lost_records());
+    let a_records: Vec<LogRecord> = a.chunks.iter().enumerate().filter(|(i, _)| *i != 4).flat_map(|(_, c)| c.records.clone()).collect();
+    let b_records: Vec<LogRecord> = b.chunks.iter().flat_map(|c| c.records.clone()).collect();
+    assert_eq!(records[reports[0].record_range()], a_records[..]);
+    assert_eq!(records[reports[1].record_range()], b_records[..]);
+    assert_eq!(reports[0].damaged[0].records_lost, Some(a.chunks[4].records.len()));
+}
+
+#[test]
+fn garbage_and_tiny_files_do_not_panic() {
+    let mut rng = StdRng::seed_from_u64(4);
+    for len in [0usize, 1, 7, 8, 9, 30, 1000, 100_000] {
+        let mut buf = vec![0u8; len];
+        rng.fill(&mut buf[..]);
+        let (records, report) = read(&buf);
+        assert!(records.is_empty());
+        assert!(len == 0 || report.torn_tail.is_some() || !report.damaged.is_empty(), "{len}: {report:?}");
+        // With the magic in front, still nothing to read and nothing invented.
+        if len >= 8 {
+            buf[..8].copy_from_slice(b"\x89MCAP0\r\n");
+            let (records, _) = read(&buf);
+            assert!(records.is_empty());
+        }
+    }
+    assert_eq!(read(b"").1.torn_tail.as_deref(), Some("the file is empty"));
+}
