@@ -320,6 +320,24 @@ fn a_killed_replay_server_resumes_with_nothing_acknowledged_lost() {
     assert_eq!(replay_stats(id).unwrap()["stored_total"].as_u64().unwrap(), log["stored_total"].as_u64().unwrap());
     unsafe { libc::kill(server.id() as i32, libc::SIGTERM) };
     server.wait().unwrap();
+    // 16 bytes flipped in the middle of a segment: only the chunk hit is lost, `opr episodes` says
+    // how much and exits 2.
+    let damaged = runs.join("damaged");
+    std::fs::create_dir_all(damaged.join("episodes")).unwrap();
+    std::fs::copy(run_dir.join("config.toml"), damaged.join("config.toml")).unwrap();
+    let segs = opr_replay::persist::segments(&run_dir.join("episodes"));
+    let biggest = segs.iter().max_by_key(|p| std::fs::metadata(p).unwrap().len()).unwrap();
+    let mut bytes = std::fs::read(biggest).unwrap();
+    let mid = bytes.len() / 2;
+    for b in &mut bytes[mid..mid + 16] {
+        *b ^= 0xff;
+    }
+    std::fs::write(damaged.join("episodes/segment-0001.mcap"), &bytes).unwrap();
+    let out = opr().arg("episodes").arg(&damaged).arg("--json").output().unwrap();
+    assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["damaged_chunks"], 1, "{v}");
+    assert!(v["segments"][0]["episodes"].as_u64().unwrap() > 0, "the chunks after the damage were read: {v}");
     // The resumed server deleted what held no live episode (or only added its own segment), and the
     // files open with any MCAP reader: check the framing of every segment.
     let after = episodes_json(&run_dir);
