@@ -334,9 +334,12 @@ fn a_killed_replay_server_resumes_with_nothing_acknowledged_lost() {
     }
     std::fs::write(damaged.join("episodes/segment-0001.mcap"), &bytes).unwrap();
     let out = opr().arg("episodes").arg(&damaged).arg("--json").output().unwrap();
-    assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(v["damaged_chunks"], 1, "{v}");
+    // The flip lands in a chunk or in an index: either way it is reported, and the exit code says
+    // whether records were lost.
+    assert!(v["damaged_regions"].as_u64().unwrap() >= 1, "{v}");
+    let lost = v["damaged_chunks"].as_u64().unwrap() > 0;
+    assert_eq!(out.status.code(), Some(if lost { 2 } else { 0 }), "{v}");
     assert!(v["segments"][0]["episodes"].as_u64().unwrap() > 0, "the chunks after the damage were read: {v}");
     // The resumed server deleted what held no live episode (or only added its own segment), and the
     // files open with any MCAP reader: check the framing of every segment.
@@ -588,7 +591,7 @@ fn a_live_run_refuses_a_second_up_of_its_id_and_a_second_replay_server() {
     // Another folder, the same run id: refused by the run's live iceoryx2 nodes.
     let elsewhere = opr().args(up_args(&tmp.path().join("elsewhere"), &["--run-id", "twice"])).output().unwrap();
     let err = stderr_of(&elsewhere);
-    assert!(!elsewhere.status.success() && err.contains("run id \"twice\" is live") && err.contains("replay (pid"), "{err}");
+    assert!(!elsewhere.status.success() && err.contains("run \"twice\" (opr up) is already live") && err.contains(&format!("pid {}", first.id())), "{err}");
     // A second replay server on the run's episode log.
     let replay = opr().arg("replay").arg(run_dir.join("config.toml")).arg("--resume").output().unwrap();
     let err = stderr_of(&replay);
@@ -601,9 +604,18 @@ fn a_live_run_refuses_a_second_up_of_its_id_and_a_second_replay_server() {
     assert!(s["env_steps"].as_u64().unwrap() >= 1_500_000, "{s}");
     let log = episodes_json(&run_dir);
     assert!(log["stored_total"].as_u64().unwrap() > 0 && log["stored_total"].as_u64() <= log["capacity"].as_u64(), "{log}");
-    // A dead run's folder is reused without complaint.
-    let out = opr().args(up_args(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=100000", "--set", "replay.persist=false"])).output().unwrap();
-    summary_of(&out);
+    // A finished run's folder is not overwritten by a fresh run: it is continued with --resume.
+    let out = opr().args(up_args(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=100000"])).output().unwrap();
+    let err = stderr_of(&out);
+    assert!(!out.status.success() && err.contains("already holds a run") && err.contains("--resume"), "{err}");
+    let not_a_run = tmp.path().join("notes");
+    std::fs::create_dir_all(&not_a_run).unwrap();
+    std::fs::write(not_a_run.join("metrics.csv"), "mine").unwrap();
+    let out = opr().args(up_args(&not_a_run, &[])).output().unwrap();
+    assert!(!out.status.success() && stderr_of(&out).contains("not empty"), "{}", stderr_of(&out));
+    assert_eq!(std::fs::read_to_string(not_a_run.join("metrics.csv")).unwrap(), "mine");
+    // Nothing of the id is left on the host once the runs are over.
+    assert!(shm_files_of("twice").is_empty() && !Path::new("/dev/shm/opr-lock-twice-run").exists());
 }
 
 #[test]

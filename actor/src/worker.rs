@@ -129,6 +129,11 @@ impl Inflight {
     fn count(&self) -> u64 {
         self.sent.saturating_sub(self.consumed)
     }
+    /// After waiting `max_wait_ms` in vain: the chunks not consumed yet are written off (lost with
+    /// a restarted learner or a broken link), so one loss does not slow every later chunk.
+    fn write_off(&mut self) {
+        self.sent = self.sent.min(self.consumed);
+    }
 }
 
 /// Runs until the learner says stop or `stop` is set.
@@ -162,7 +167,24 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
     let mut scratch = opr_proto::AlignedBuf::zeroed(shape.total_len());
     let (mut episodes_sent, mut tick, mut tick_steps, mut last_return) = (0u64, Instant::now(), 0u64, 0.0f64);
 
+    // Once a second, wherever the loop is (also while it waits for parameters or credits): the
+    // supervisor reads a silent process as hung.
+    let mut heartbeat = |pool: &AgentPool, version: u64, rejects: &RejectCounts, episodes_sent: u64, last_return: f64, tick_steps: &mut u64| {
+        if tick.elapsed() >= Duration::from_secs(1) {
+            status.env_steps = pool.env_steps;
+            status.episodes = episodes_sent;
+            status.policy_version = version;
+            status.frames_per_s = *tick_steps as f64 / tick.elapsed().as_secs_f64();
+            status.mean_return = last_return;
+            status.rss_bytes = rss_bytes();
+            status.rejected = rejects.0;
+            let _ = status_pub.send_copy(status);
+            tick = Instant::now();
+            *tick_steps = 0;
+        }
+    };
     while !stop.load(Ordering::Relaxed) {
+        heartbeat(&pool, policy.version, &rejects, episodes_sent, last_return, &mut tick_steps);
         while let Ok(Some(c)) = control.receive() {
             match c.validate(spec.num_targets) {
                 Ok(p) => {
@@ -204,8 +226,13 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
                     Err(r) => rejects.count(r.reason),
                 }
             }
+            heartbeat(&pool, policy.version, &rejects, episodes_sent, last_return, &mut tick_steps);
             let ready = loaded && inflight.count() < cfg.max_inflight;
-            if ready || stop.load(Ordering::Relaxed) || (loaded && waited.elapsed() >= Duration::from_millis(cfg.max_wait_ms)) {
+            if ready || stop.load(Ordering::Relaxed) {
+                break;
+            }
+            if loaded && waited.elapsed() >= Duration::from_millis(cfg.max_wait_ms) {
+                inflight.write_off();
                 break;
             }
             wait_for(&wake, Duration::from_millis(20));
@@ -229,18 +256,6 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
             let _ = wake_replay.notify();
         }
 
-        if tick.elapsed() >= Duration::from_secs(1) {
-            status.env_steps = pool.env_steps;
-            status.episodes = episodes_sent;
-            status.policy_version = policy.version;
-            status.frames_per_s = tick_steps as f64 / tick.elapsed().as_secs_f64();
-            status.mean_return = last_return;
-            status.rss_bytes = rss_bytes();
-            status.rejected = rejects.0;
-            let _ = status_pub.send_copy(status);
-            tick = Instant::now();
-            tick_steps = 0;
-        }
     }
     Ok(())
 }

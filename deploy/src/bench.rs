@@ -283,7 +283,7 @@ fn bench_e2e(set: &[String]) -> Result<Value> {
     overrides.extend_from_slice(set);
     let cfg = RunConfig::load(None, &overrides)?;
     let stop = AtomicBool::new(false);
-    let summary = crate::launcher::up(&cfg, &stop, false, false)?;
+    let summary = crate::launcher::up(&cfg, crate::launcher::HostRole::Main, &stop, false, false)?;
     let _ = std::fs::remove_dir_all(&dir);
     Ok(json!({
         "frames_per_s": summary["frames_per_s"],

@@ -9,6 +9,12 @@ use opr_replay::server::ReplayConfig;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
+/// Actor processes one host can run (their run-wide indices are host × this + local).
+pub const MAX_PER_HOST: usize = opr_bridge::config::MAX_ACTOR_PROCS_PER_HOST;
+
+/// The most agents of one run (agent ids index fixed tables; 4096 is 128 × A3C's 32).
+pub const MAX_AGENTS: usize = 4096;
+
 /// The `[run]` section.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -61,6 +67,8 @@ pub struct RunConfig {
     pub actor: ActorConfig,
     pub learner: LearnerConfig,
     pub replay: ReplayConfig,
+    /// Several hosts (see opr-bridge); empty: one host, no socket opened.
+    pub cluster: opr_bridge::ClusterConfig,
 }
 
 /// Parses `key=value` (value as a TOML literal; a bare word is taken as a string).
@@ -120,12 +128,19 @@ impl RunConfig {
 
     /// Values derived from others, fixed once so every process of the run reads the same.
     fn resolve(&mut self) {
+        if self.cluster.enabled() {
+            self.run.agents = self.cluster.total_agents();
+        }
         if self.learner.rollouts_per_update == 0 {
             self.learner.rollouts_per_update = self.run.agents;
         }
     }
 
     fn validate(&self) -> Result<()> {
+        self.cluster.validate().map_err(|e| anyhow::anyhow!(e))?;
+        if self.cluster.hosts.len() > opr_proto::control::MAX_ACTOR_PROCS / MAX_PER_HOST {
+            bail!("key `cluster.hosts`: at most {} hosts", opr_proto::control::MAX_ACTOR_PROCS / MAX_PER_HOST);
+        }
         let r = &self.run;
         if r.agents == 0 {
             bail!("key `run.agents`: must be at least 1");
@@ -133,6 +148,15 @@ impl RunConfig {
         opr_actor::world::make_world(&r.world).map_err(|e| anyhow::anyhow!("key `run.world`: {e}"))?;
         if !r.id.is_empty() && !r.id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_') {
             bail!("key `run.id`: {:?} may hold only letters, digits, '-' and '_'", r.id);
+        }
+        if r.agents > MAX_AGENTS {
+            bail!("key `run.agents`: {} is more than {MAX_AGENTS}", r.agents);
+        }
+        if r.actor_procs > MAX_PER_HOST {
+            bail!("key `run.actor_procs`: {} is more than {MAX_PER_HOST} per host", r.actor_procs);
+        }
+        if !(r.heartbeat_warn_s >= 1.0) {
+            bail!("key `run.heartbeat_warn_s`: {} s is shorter than the 1 s between two heartbeats", r.heartbeat_warn_s);
         }
         for (key, v) in [("run.heartbeat_warn_s", r.heartbeat_warn_s), ("run.hang_restart_s", r.hang_restart_s)] {
             if !v.is_finite() || v < 0.0 {
@@ -170,17 +194,35 @@ impl RunConfig {
         Ok(())
     }
 
-    /// Actor processes for this machine: `actor_procs`, or one per core, never more than agents.
-    pub fn actor_procs(&self) -> usize {
-        let p = if self.run.actor_procs > 0 { self.run.actor_procs } else { std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) };
-        p.clamp(1, self.run.agents)
+    /// This host's position in the cluster (0 without one) and its agents (run-wide ids start,
+    /// count).
+    pub fn this_host(&self) -> (usize, usize, usize) {
+        match self.cluster.host_index() {
+            Some(h) if self.cluster.enabled() => (h, self.cluster.first_agent(h), self.cluster.hosts[h].agents),
+            _ => (0, 0, self.run.agents),
+        }
     }
 
-    /// The run-wide agent ids of actor process `index` (contiguous blocks, sizes differ by at most 1).
+    /// Actor processes on this host: `actor_procs`, or one per core, never more than its agents.
+    pub fn actor_procs(&self) -> usize {
+        let (_, _, agents) = self.this_host();
+        let p = if self.run.actor_procs > 0 { self.run.actor_procs } else { std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) };
+        p.clamp(agents.min(1), agents.min(MAX_PER_HOST))
+    }
+
+    /// The run-wide index of this host's actor process `local` (unique across hosts: it is the
+    /// actor id in chunks and credits).
+    pub fn actor_index(&self, local: usize) -> usize {
+        self.this_host().0 * MAX_PER_HOST + local
+    }
+
+    /// The run-wide agent ids of actor process `index` of this host (contiguous blocks, sizes differ
+    /// by at most 1).
     pub fn agents_of(&self, index: usize) -> Vec<u32> {
-        let (n, p) = (self.run.agents, self.actor_procs());
-        let start = index * n / p;
-        let end = (index + 1) * n / p;
+        let (_, first, n) = self.this_host();
+        let (p, local) = (self.actor_procs(), index % MAX_PER_HOST);
+        let start = first + local * n / p;
+        let end = first + (local + 1) * n / p;
         (start as u32..end as u32).collect()
     }
 

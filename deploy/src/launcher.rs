@@ -4,13 +4,13 @@
 use crate::config::RunConfig;
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use opr_proto::bus::{remove_run_files, Bus};
+use opr_proto::bus::Bus;
 use opr_proto::status::{ProcessStatus, Role};
 use std::collections::HashMap;
 use std::io::{BufRead, BufReader, IsTerminal, Write};
 use std::process::ChildStderr;
 use std::sync::{Arc, Mutex};
-use std::os::unix::process::ExitStatusExt;
+use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -74,11 +74,26 @@ fn spawn(run_dir: &Path, role: Role, index: usize, resume: bool) -> Result<(Chil
     let name = proc_name(role, index);
     let log_path = run_dir.join("logs").join(format!("{name}.log"));
     let log = std::fs::OpenOptions::new().create(true).append(true).open(&log_path).with_context(|| format!("cannot open {}", log_path.display()))?;
-    let mut cmd = Command::new(std::env::current_exe().context("cannot find the opr executable")?);
-    cmd.arg(role.as_str()).arg(&config);
+    // The running binary itself, even when the file was replaced (a rebuild) since it started.
+    let exe = if Path::new("/proc/self/exe").exists() { PathBuf::from("/proc/self/exe") } else { std::env::current_exe().context("cannot find the opr executable")? };
+    let mut cmd = Command::new(exe);
+    cmd.arg0("opr").arg(role.as_str()).arg(&config);
+    let supervisor = std::process::id() as i32;
+    // SAFETY: only async-signal-safe calls between fork and exec. A child outlives no supervisor
+    // (SIGKILL included): it gets SIGTERM and stops cleanly; checked again in case the supervisor
+    // died before the prctl.
+    unsafe {
+        cmd.pre_exec(move || {
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            if libc::getppid() != supervisor {
+                libc::_exit(1);
+            }
+            Ok(())
+        });
+    }
     if role == Role::Actor {
         cmd.arg("--index").arg(index.to_string());
-    } else if resume {
+    } else if resume && matches!(role, Role::Replay | Role::Learner) {
         cmd.arg("--resume");
     }
     // Small networks: one thread per process beats a thread pool fighting the other processes.
@@ -113,6 +128,7 @@ fn watch_heartbeat(p: &mut Proc, heard: &HashMap<u32, Instant>, run: &crate::con
 fn proc_name(role: Role, index: usize) -> String {
     match role {
         Role::Actor => format!("actor-{index}"),
+        Role::Bridge => "bridge".to_string(),
         r => r.as_str().to_string(),
     }
 }
@@ -192,32 +208,101 @@ pub fn prepare_run_dir(cfg: &RunConfig) -> Result<PathBuf> {
     Ok(dir)
 }
 
-/// Claims the run for this supervisor: its folder's lock, held for the run's life, and no live
-/// process of the run id anywhere (a run of the same id from another folder). Only then may a dead
-/// run's leftovers be removed.
-fn claim_run(cfg: &RunConfig) -> Result<opr_proto::run_lock::RunLock> {
+/// Claims the run for this supervisor: the run id's host-wide lock and its folder's lock, both held
+/// for the run's life, and no live process of the run id (processes started by hand). Only then
+/// may a dead run's leftovers be removed. A fresh run needs a new or empty folder.
+fn claim_run(cfg: &RunConfig, resume: bool) -> Result<[opr_proto::run_lock::RunLock; 2]> {
     let run_id = &cfg.run.id;
+    let dir = cfg.run_dir();
     crate::owner_only(cfg);
-    let lock = opr_proto::run_lock::RunLock::acquire(&cfg.run_dir().join("locks/run.lock"), &format!("run {run_id:?} (opr up)"))?;
-    let live = opr_proto::bus::live_nodes(run_id)?;
+    // A live run first (its message says so), then whether the folder may take a new one.
+    let host = opr_proto::run_lock::host_lock(run_id, "run").map_err(|e| anyhow::anyhow!("{e}: an `opr up` of run id {run_id:?} (from this or another run folder) is live; stop it, or give this run another --run-id"))?;
+    check_owner(&dir)?;
+    let folder = opr_proto::run_lock::RunLock::acquire(&dir.join("locks/run.lock"), &format!("run {run_id:?} (opr up)"))?;
+    check_folder(&dir, resume)?;
+    // A process of the run; tools that only look (`opr stats`) are no owners.
+    let live: Vec<_> = opr_proto::bus::live_nodes(run_id)?.into_iter().filter(|n| !n.name.starts_with("stats-")).collect();
     if !live.is_empty() {
         let who: Vec<String> = live.iter().map(ToString::to_string).collect();
         bail!(
-            "run id {run_id:?} is live: {} use its shared memory (an `opr up` of another run folder, or processes started by hand); stop them, or give this run another --run-id",
+            "run id {run_id:?} is live: {} use its shared memory (processes started by hand, or left by a killed `opr up`); stop them, or give this run another --run-id",
             who.join(", ")
         );
     }
-    Ok(lock)
+    Ok([host, folder])
 }
 
-/// Runs the whole service until the learner finishes or `stop` is set. Returns the summary JSON.
-pub fn up(cfg: &RunConfig, stop: &AtomicBool, progress: bool, resume: bool) -> Result<serde_json::Value> {
-    let _lock = claim_run(cfg)?;
+/// The run folder, when it exists, is a folder of this user (nothing is written into another's).
+fn check_owner(dir: &Path) -> Result<()> {
+    use std::os::unix::fs::MetadataExt;
+    let Ok(meta) = std::fs::metadata(dir) else { return Ok(()) };
+    // SAFETY: geteuid has no preconditions.
+    if !meta.is_dir() || meta.uid() != unsafe { libc::geteuid() } {
+        bail!("{} is not a folder of yours: choose another --run-dir", dir.display());
+    }
+    Ok(())
+}
+
+/// A fresh run starts in a new or empty folder of this user (a `locks/` folder left by a refused
+/// start aside); a run folder that exists is continued with `--resume` only.
+fn check_folder(dir: &Path, resume: bool) -> Result<()> {
+    if resume {
+        return Ok(());
+    }
+    let entries: Vec<String> = std::fs::read_dir(dir).with_context(|| format!("cannot read {}", dir.display()))?.flatten().map(|e| e.file_name().to_string_lossy().to_string()).filter(|n| n != "locks").collect();
+    if entries.is_empty() {
+        return Ok(());
+    }
+    if entries.iter().any(|n| n == "config.toml") {
+        bail!("{} already holds a run: continue it with `opr up --resume {}`, or start a new one in another --run-dir", dir.display(), dir.display());
+    }
+    bail!("{} is not empty and holds no run ({}, …): a new run needs a new or empty folder", dir.display(), entries[0])
+}
+
+/// What this host runs of a run of several hosts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum HostRole {
+    /// Replay server, learner, this host's actors (and its bridge, with a cluster).
+    Main,
+    /// This host's actors and its bridge.
+    Actors,
+}
+
+/// Checks that the run config and the role fit together on this build.
+fn check_role(cfg: &RunConfig, role: HostRole) -> Result<()> {
+    let c = &cfg.cluster;
+    if !c.enabled() {
+        anyhow::ensure!(role == HostRole::Main, "--role actors needs a [cluster] section listing the hosts (see README, Several hosts)");
+        return Ok(());
+    }
+    anyhow::ensure!(crate::bridge::BUILT, "{}", crate::bridge::NOT_BUILT);
+    let main = cfg.this_host().0 == 0;
+    if main != (role == HostRole::Main) {
+        bail!(
+            "host {:?} is {} of cluster.hosts, so it runs --role {}: the first host is the main one",
+            c.host,
+            if main { "the first" } else { "not the first" },
+            if main { "main" } else { "actors" }
+        );
+    }
+    Ok(())
+}
+
+/// Runs this host's part of the run until the learner finishes (main) or the actors stop (actor
+/// host), or `stop` is set. Returns the summary JSON.
+pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, resume: bool) -> Result<serde_json::Value> {
+    check_role(cfg, role)?;
+    let _locks = claim_run(cfg, resume)?;
     let run_dir = prepare_run_dir(cfg)?;
     let run_id = cfg.run.id.clone();
-    // Files of a dead earlier run with this id (a killed supervisor) would confuse the new one.
-    remove_run_files(&run_id);
+    // Files of a dead earlier run with this id (a killed supervisor) would confuse the new one; but
+    // not while a looking tool (`opr stats --watch`) holds some of them open: then the processes'
+    // own cleanup of dead nodes takes care of what the dead run left.
+    opr_proto::bus::remove_run_files_if_unused(&run_id);
     let actor_procs = cfg.actor_procs();
+    if resume && !cfg.replay.persist && role == HostRole::Main {
+        eprintln!("opr: warning: replay.persist = false in this run's config: the replay server resumes empty (a resumed curriculum has no stored episodes of earlier targets)");
+    }
     eprintln!(
         "opr: run {run_id}: {} agents of {} in {actor_procs} actor process(es), run folder {}",
         cfg.run.agents,
@@ -231,10 +316,15 @@ pub fn up(cfg: &RunConfig, stop: &AtomicBool, progress: bool, resume: bool) -> R
         procs.push(Proc { name: proc_name(role, index), role, index, child, stderr, restarts: 0, peak_rss_kb: 0, started: Instant::now(), silent_reported: false, killed_because: None });
         Ok(())
     };
-    start(Role::Replay, 0)?;
-    start(Role::Learner, 0)?;
+    if role == HostRole::Main {
+        start(Role::Replay, 0)?;
+        start(Role::Learner, 0)?;
+    }
     for i in 0..actor_procs {
-        start(Role::Actor, i)?;
+        start(Role::Actor, cfg.actor_index(i))?;
+    }
+    if cfg.cluster.enabled() {
+        start(Role::Bridge, 0)?;
     }
 
     let bus = Bus::open(&run_id, "supervisor")?;
@@ -252,7 +342,9 @@ pub fn up(cfg: &RunConfig, stop: &AtomicBool, progress: bool, resume: bool) -> R
 
     'run: while !stop.load(Ordering::Relaxed) {
         while let Ok(Some(s)) = status_sub.receive() {
-            if s.validate().is_ok() {
+            // Statuses of other hosts' processes (carried here by the bridge, which stamps their
+            // host) are not ours to watch.
+            if s.validate().is_ok() && s.host == 0 {
                 latest.insert((s.role, s.index), *s);
                 heard.insert(s.pid, Instant::now());
             }
@@ -286,6 +378,13 @@ pub fn up(cfg: &RunConfig, stop: &AtomicBool, progress: bool, resume: bool) -> R
             if p.role == Role::Learner && status.success() {
                 break 'run;
             }
+            // An actor host is done once its actors stopped on the learner's word.
+            if role == HostRole::Actors && p.role == Role::Actor && status.success() {
+                if procs.iter_mut().filter(|q| q.role == Role::Actor).all(|q| matches!(q.child.try_wait(), Ok(Some(s)) if s.success())) {
+                    break 'run;
+                }
+                continue;
+            }
             if status.code() == Some(opr_proto::status::EXIT_PERMANENT) {
                 let cause = p.stderr.cause().unwrap_or_else(|| format!("see {}", run_dir.join("logs").join(format!("{}.log", p.name)).display()));
                 outcome = Err(anyhow::anyhow!("{} stopped for a reason a restart cannot fix: {cause}", p.name));
@@ -295,6 +394,9 @@ pub fn up(cfg: &RunConfig, stop: &AtomicBool, progress: bool, resume: bool) -> R
             if p.restarts >= cfg.run.max_restarts {
                 outcome = Err(anyhow::anyhow!("{} failed {} times (last: {why}); giving up, see its log", p.name, p.restarts + 1));
                 break 'run;
+            }
+            if p.role == Role::Replay && !cfg.replay.persist {
+                bar.suspend(|| eprintln!("opr: replay.persist = false: the restarted replay server starts empty (its stored episodes are lost)"));
             }
             let delay = Duration::from_millis(100 * (1 << p.restarts.min(5)));
             bar.suspend(|| eprintln!("opr: {} exited ({why}); restarting in {delay:?} (restart #{})", p.name, p.restarts + 1));
@@ -318,9 +420,16 @@ pub fn up(cfg: &RunConfig, stop: &AtomicBool, progress: bool, resume: bool) -> R
     terminate(&mut procs, Duration::from_secs(5));
     drop(status_sub);
     drop(bus);
-    let removed = remove_run_files(&run_id);
+    // Not unconditionally: a process of the run started by hand may still use them.
+    let removed = opr_proto::bus::remove_run_files_if_unused(&run_id);
     tracing::debug!("removed {removed} shared-memory files of run {run_id}");
     outcome?;
+    if role == HostRole::Actors {
+        let steps: u64 = latest.values().filter(|s| s.role == Role::Actor as u32).map(|s| s.env_steps).sum();
+        let summary = serde_json::json!({"run_id": run_id, "host": cfg.cluster.host, "role": "actors", "env_steps": steps, "restarts": total_restarts, "actor_procs": actor_procs, "run_dir": run_dir.display().to_string()});
+        std::fs::write(run_dir.join("summary.json"), serde_json::to_string_pretty(&summary)?)?;
+        return Ok(summary);
+    }
 
     let summary_path = run_dir.join("summary.json");
     let text = std::fs::read_to_string(&summary_path).with_context(|| format!("the learner wrote no {}", summary_path.display()))?;

@@ -1,6 +1,7 @@
 //! `opr` — launch, run and inspect OPR training services.
 
 mod bench;
+mod bridge;
 mod config;
 mod episodes;
 mod experiment;
@@ -84,8 +85,23 @@ enum Cmd {
         #[arg(long)]
         quiet: bool,
         /// Continue the run in this folder: its config, replay contents and learner checkpoint.
-        #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "run_dir"])]
+        #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "run_dir", "run_id", "seed"])]
         resume: Option<PathBuf>,
+        /// Several hosts (a `[cluster]` config): `main` runs replay, learner, this host's actors and
+        /// its bridge (the first of cluster.hosts); `actors` runs this host's actors and bridge.
+        #[arg(long, value_enum, default_value = "main")]
+        role: launcher::HostRole,
+        /// Which host of cluster.hosts this is (sets cluster.host).
+        #[arg(long, value_name = "NAME")]
+        host: Option<String>,
+        /// A zenoh endpoint of another host to connect to, e.g. tcp/10.0.0.1:7447 (repeatable).
+        #[arg(long, value_name = "ENDPOINT")]
+        connect: Vec<String>,
+    },
+    /// Run this host's bridge alone: the run's topics between this host and the others, over zenoh.
+    Bridge {
+        #[command(flatten)]
+        cfg: ConfigArgs,
     },
     /// Run the replay server alone.
     Replay {
@@ -125,10 +141,10 @@ enum Cmd {
         #[arg(long)]
         json: bool,
         /// Refresh every SECONDS until Ctrl-C.
-        #[arg(long, value_name = "SECONDS")]
+        #[arg(long, value_name = "SECONDS", value_parser = seconds)]
         watch: Option<f64>,
         /// How long to wait for the server's answer.
-        #[arg(long, default_value_t = 3.0)]
+        #[arg(long, default_value_t = 3.0, value_parser = seconds)]
         timeout_s: f64,
     },
     /// Run a sweep of curriculum runs (methods × memory sizes × seeds), evaluate them greedily and
@@ -142,6 +158,9 @@ enum Cmd {
     Render(render::RenderArgs),
     #[command(hide = true)]
     BenchPeer(bench::PeerArgs),
+    /// Test tools for a cluster: a hostile host's junk, a delaying TCP relay.
+    #[command(hide = true)]
+    ClusterTool(bridge::ToolArgs),
 }
 
 fn install_stop() -> Arc<AtomicBool> {
@@ -169,15 +188,23 @@ fn run() -> Result<ExitCode> {
     let cli = Cli::parse();
     init_logging();
     match cli.cmd {
-        Cmd::Up { cfg, agents, actor_procs, run_dir, quiet, resume } => {
+        Cmd::Up { cfg, agents, actor_procs, run_dir, quiet, resume, role, host, connect } => {
+            let mut cfg = cfg;
+            if let Some(h) = &host {
+                cfg.set.push(format!("cluster.host={h:?}"));
+            }
+            let cluster_args = |c: &mut RunConfig| {
+                c.cluster.connect.extend(connect.iter().cloned());
+            };
             if let Some(dir) = resume {
                 // The folder named is the run folder, wherever it has moved since.
                 let dir = absolute(&dir)?;
                 let mut overrides = cfg.set.clone();
                 overrides.push(format!("run.dir={:?}", dir.display().to_string()));
-                let config = RunConfig::load(Some(&dir.join("config.toml")), &overrides)?;
+                let mut config = RunConfig::load(Some(&dir.join("config.toml")), &overrides)?;
+                cluster_args(&mut config);
                 let stop = install_stop();
-                let summary = launcher::up(&config, &stop, !quiet, true)?;
+                let summary = launcher::up(&config, role, &stop, !quiet, true)?;
                 println!("{}", serde_json::to_string_pretty(&summary)?);
                 return Ok(ExitCode::SUCCESS);
             }
@@ -199,11 +226,13 @@ fn run() -> Result<ExitCode> {
                 }
             }
             let mut config = cfg.load(&extra)?;
+            cluster_args(&mut config);
             if config.run.id.is_empty() {
+                anyhow::ensure!(!config.cluster.enabled(), "a run of several hosts needs one run id on every host: give --run-id ID");
                 config.run.id = format!("{}-{}", config.run.world, timestamp());
             }
             let stop = install_stop();
-            let summary = launcher::up(&config, &stop, !quiet, false)?;
+            let summary = launcher::up(&config, role, &stop, !quiet, false)?;
             println!("{}", serde_json::to_string_pretty(&summary)?);
             Ok(ExitCode::SUCCESS)
         }
@@ -234,6 +263,9 @@ fn run() -> Result<ExitCode> {
             let stop = install_stop();
             let run_dir = config.run_dir();
             std::fs::create_dir_all(&run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
+            if !resume && run_dir.join("checkpoint.json").exists() {
+                return Err(permanent_if(true, anyhow::anyhow!("{} holds a learner checkpoint: continue it with --resume, or start the run in a new folder", run_dir.display())));
+            }
             let plan = opr_learner::worker::LearnerPlan { run_id: config.run.id.clone(), run_dir, seed: config.run.seed, net: config.net(), config: config.learner.clone(), resume };
             tracing::info!("learner for run {}: {:?}", plan.run_id, plan.net);
             let result = opr_learner::worker::run(&plan, &stop);
@@ -246,8 +278,9 @@ fn run() -> Result<ExitCode> {
             let config = cfg.load(&[])?;
             need_run_id(&config)?;
             let procs = config.actor_procs();
-            if index >= procs {
-                anyhow::bail!("--index {index}: the run has {procs} actor processes (0..{procs})");
+            let first = config.actor_index(0);
+            if !(first..first + procs).contains(&index) {
+                anyhow::bail!("--index {index}: this host runs actor processes {first}..{} (run.actor_procs, cluster.hosts)", first + procs);
             }
             let _claim = claim_role(&config, &format!("actor-{index}"))?;
             let stop = install_stop();
@@ -292,6 +325,16 @@ fn run() -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        Cmd::Bridge { cfg } => {
+            let config = cfg.load(&[])?;
+            need_run_id(&config)?;
+            let _claim = claim_role(&config, "bridge")?;
+            let stop = install_stop();
+            let result = bridge::run(&config, &stop);
+            leave_run(&config);
+            result?;
+            Ok(ExitCode::SUCCESS)
+        }
         Cmd::Episodes(args) => episodes::run(args),
         Cmd::Fuzz(args) => fuzz::run(args),
         Cmd::Experiment(args) => experiment::run(args).map(|()| ExitCode::SUCCESS),
@@ -301,6 +344,7 @@ fn run() -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Cmd::BenchPeer(args) => bench::peer(args),
+        Cmd::ClusterTool(args) => bridge::tool(args),
     }
 }
 
@@ -327,15 +371,17 @@ fn permanent_if(permanent: bool, e: anyhow::Error) -> anyhow::Error {
 
 /// This process's claim on its role in the run: the role's lock in the run folder (held until
 /// exit), and no live process of the run with that role. Refused claims are permanent errors.
-fn claim_role(cfg: &RunConfig, role: &str) -> Result<opr_proto::run_lock::RunLock> {
+fn claim_role(cfg: &RunConfig, role: &str) -> Result<[opr_proto::run_lock::RunLock; 2]> {
     owner_only(cfg);
     let what = format!("the {role} of run {:?}", cfg.run.id);
-    let lock = opr_proto::run_lock::RunLock::acquire(&cfg.run_dir().join("locks").join(format!("{role}.lock")), &what).map_err(|e| permanent_if(true, e.into()))?;
+    // Host-wide first (the shared memory is per host), then the folder's (its files are per folder).
+    let host = opr_proto::run_lock::host_lock(&cfg.run.id, role).map_err(|e| permanent_if(true, e.into()))?;
+    let folder = opr_proto::run_lock::RunLock::acquire(&cfg.run_dir().join("locks").join(format!("{role}.lock")), &what).map_err(|e| permanent_if(true, e.into()))?;
     let live: Vec<String> = opr_proto::bus::live_nodes(&cfg.run.id)?.into_iter().filter(|n| n.name == role).map(|n| n.to_string()).collect();
     if !live.is_empty() {
         return Err(permanent_if(true, anyhow::anyhow!("{what} is already live: {} (started from another run folder?); stop it first", live.join(", "))));
     }
-    Ok(lock)
+    Ok([host, folder])
 }
 
 /// Files this process creates in the run folder are its owner's only (`run.owner_only`).
@@ -349,6 +395,15 @@ pub fn owner_only(cfg: &RunConfig) {
 /// A process leaving the run: the last one out removes the run's shared memory.
 fn leave_run(cfg: &RunConfig) {
     opr_proto::bus::remove_run_files_if_unused(&cfg.run.id);
+}
+
+/// A number of seconds a `Duration` can hold (clap value parser).
+fn seconds(s: &str) -> std::result::Result<f64, String> {
+    let v: f64 = s.parse().map_err(|_| format!("{s:?} is not a number of seconds"))?;
+    if !(0.0..=86_400.0).contains(&v) {
+        return Err(format!("{s} is outside 0..=86400 seconds"));
+    }
+    Ok(v)
 }
 
 fn absolute(p: &std::path::Path) -> Result<PathBuf> {

@@ -37,6 +37,8 @@ pub enum BusError {
     BadRunId(String),
     #[error("iceoryx2 {what}: {detail}")]
     Iceoryx { what: &'static str, detail: String },
+    #[error("{path} belongs to uid {uid}, not to you: another user runs this run id or planted the file; choose another run id, or have it removed")]
+    ForeignFile { path: String, uid: u32 },
 }
 
 fn ice<E: core::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> BusError {
@@ -80,6 +82,7 @@ impl Bus {
     /// (iceoryx2's own is disabled) so every binary handles Ctrl-C and SIGTERM the same way.
     pub fn open(run_id: &str, node_name: &str) -> Result<Self, BusError> {
         let config = run_config(run_id)?;
+        refuse_foreign_files(run_id)?;
         let name = NodeName::new(node_name).map_err(ice("node name"))?;
         let node = NodeBuilder::new()
             .name(&name)
@@ -380,10 +383,27 @@ fn own_run_files(dir: &std::path::Path, prefix: &str) -> Vec<std::path::PathBuf>
     entries
         .flatten()
         .filter(|e| e.file_name().to_string_lossy().starts_with(prefix))
-        // DirEntry::metadata does not follow links.
-        .filter(|e| e.metadata().is_ok_and(|m| m.file_type().is_file() && m.uid() == uid))
+        // DirEntry::metadata does not follow links. iceoryx2's event sockets are files of ours too.
+        .filter(|e| e.metadata().is_ok_and(|m| (m.file_type().is_file() || std::os::unix::fs::FileTypeExt::is_socket(&m.file_type())) && m.uid() == uid))
         .map(|e| e.path())
         .collect()
+}
+
+/// A file of the run's prefix in /dev/shm that another user owns would be used (or make iceoryx2
+/// fail obscurely): refuse the run instead, naming it.
+fn refuse_foreign_files(run_id: &str) -> Result<(), BusError> {
+    use std::os::unix::fs::MetadataExt;
+    let prefix = run_prefix(run_id);
+    let uid = unsafe { libc::geteuid() };
+    let Ok(entries) = std::fs::read_dir("/dev/shm") else { return Ok(()) };
+    for e in entries.flatten().filter(|e| e.file_name().to_string_lossy().starts_with(&prefix)) {
+        if let Ok(m) = e.metadata() {
+            if m.uid() != uid {
+                return Err(BusError::ForeignFile { path: e.path().display().to_string(), uid: m.uid() });
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Makes every shared-memory file of the run readable and writable by its owner only. iceoryx2

@@ -35,6 +35,7 @@ pub mod bus;
 pub mod control;
 pub mod header;
 pub mod params;
+pub mod plain;
 pub mod reject;
 pub mod run_lock;
 pub mod sample;

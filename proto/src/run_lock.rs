@@ -17,37 +17,81 @@ pub enum LockError {
     Io { path: PathBuf, err: std::io::Error },
 }
 
-/// Held until dropped (or the process dies). The file stays; only the lock matters.
+/// Held until dropped (or the process dies).
 #[derive(Debug)]
 pub struct RunLock {
     _file: File,
     pub path: PathBuf,
+    /// Remove the file when released (host-wide locks in /dev/shm: nothing left behind).
+    remove: bool,
 }
 
 impl RunLock {
-    /// Takes the lock at `path` (created owner-only, parents too) without waiting. `what` names the
-    /// holder in the message another process gets, e.g. "run X (opr up)".
+    /// Takes the lock at `path` (created owner-only, parents too) without waiting; the file stays
+    /// when released. `what` names the holder in the message another process gets, e.g.
+    /// "run X (opr up)".
     pub fn acquire(path: &Path, what: &str) -> Result<Self, LockError> {
+        Self::take(path, what, false)
+    }
+
+    /// The same, and the file is removed when released. Safe against the unlink race: a lock taken
+    /// on a file that was unlinked meanwhile is dropped and taken again on the current file.
+    pub fn acquire_removable(path: &Path, what: &str) -> Result<Self, LockError> {
+        Self::take(path, what, true)
+    }
+
+    fn take(path: &Path, what: &str, remove: bool) -> Result<Self, LockError> {
+        use std::os::unix::fs::MetadataExt;
         let io = |err| LockError::Io { path: path.to_path_buf(), err };
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).map_err(io)?;
         }
-        let mut file = std::fs::OpenOptions::new().read(true).write(true).create(true).truncate(false).mode(0o600).custom_flags(libc::O_NOFOLLOW).open(path).map_err(io)?;
-        // SAFETY: flock on a descriptor this function owns.
-        if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
-            let err = std::io::Error::last_os_error();
-            if err.raw_os_error() != Some(libc::EWOULDBLOCK) {
-                return Err(io(err));
+        loop {
+            let mut file = std::fs::OpenOptions::new().read(true).write(true).create(true).truncate(false).mode(0o600).custom_flags(libc::O_NOFOLLOW).open(path).map_err(io)?;
+            let meta = file.metadata().map_err(io)?;
+            // SAFETY: geteuid has no preconditions.
+            if meta.uid() != unsafe { libc::geteuid() } || !meta.file_type().is_file() {
+                return Err(io(std::io::Error::other(format!("the lock file belongs to uid {} or is not a regular file; remove it", meta.uid()))));
             }
-            let mut holder = String::new();
-            let _ = file.read_to_string(&mut holder);
-            let holder = if holder.trim().is_empty() { "holder unknown".to_string() } else { holder.trim().to_string() };
-            return Err(LockError::Held { what: what.to_string(), holder, path: path.to_path_buf() });
+            // SAFETY: flock on a descriptor this function owns.
+            if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+                let err = std::io::Error::last_os_error();
+                if err.raw_os_error() != Some(libc::EWOULDBLOCK) {
+                    return Err(io(err));
+                }
+                let mut holder = String::new();
+                let _ = file.read_to_string(&mut holder);
+                let holder = if holder.trim().is_empty() { "holder unknown".to_string() } else { holder.trim().to_string() };
+                return Err(LockError::Held { what: what.to_string(), holder, path: path.to_path_buf() });
+            }
+            // The holder before us may have removed the file after we opened it: then ours is a
+            // lock on nothing, and the path may already name a newer file.
+            let current = std::fs::symlink_metadata(path).ok();
+            if current.is_none_or(|c| (c.dev(), c.ino()) != (meta.dev(), meta.ino())) {
+                continue;
+            }
+            let since = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+            file.set_len(0).and_then(|_| file.rewind()).and_then(|_| write!(file, "pid {}, since unix time {since}", std::process::id())).map_err(io)?;
+            return Ok(Self { _file: file, path: path.to_path_buf(), remove });
         }
-        let since = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
-        file.set_len(0).and_then(|_| file.rewind()).and_then(|_| write!(file, "pid {}, since unix time {since}", std::process::id())).map_err(io)?;
-        Ok(Self { _file: file, path: path.to_path_buf() })
     }
+}
+
+impl Drop for RunLock {
+    fn drop(&mut self) {
+        // Unlinked while still held, so nobody can lock this inode after us and believe it current.
+        if self.remove {
+            let _ = std::fs::remove_file(&self.path);
+        }
+    }
+}
+
+/// The host-wide lock of run `run_id`'s `role` ("run" for the supervisor), in /dev/shm where every
+/// process of the host meets (and where a private /dev/shm makes a simulated host).
+pub fn host_lock(run_id: &str, role: &str) -> Result<RunLock, LockError> {
+    let path = PathBuf::from(format!("/dev/shm/opr-lock-{run_id}-{role}"));
+    let what = if role == "run" { format!("run {run_id:?} (opr up)") } else { format!("the {role} of run {run_id:?}") };
+    RunLock::acquire_removable(&path, &what)
 }
 
 #[cfg(test)]
@@ -63,6 +107,13 @@ mod tests {
         assert!(e.contains("run t is already live") && e.contains(&format!("pid {}", std::process::id())), "{e}");
         drop(first);
         RunLock::acquire(&path, "run t").unwrap();
+        // A removable lock leaves nothing, and the next holder gets a fresh file.
+        let gone = dir.join("gone.lock");
+        let held = RunLock::acquire_removable(&gone, "x").unwrap();
+        assert!(RunLock::acquire_removable(&gone, "x").is_err());
+        drop(held);
+        assert!(!gone.exists());
+        RunLock::acquire_removable(&gone, "x").unwrap();
         let _ = std::fs::remove_dir_all(dir);
     }
 }

@@ -16,6 +16,7 @@ pub enum Role {
     Replay = 0,
     Learner = 1,
     Actor = 2,
+    Bridge = 3,
 }
 
 impl Role {
@@ -24,6 +25,7 @@ impl Role {
             0 => Self::Replay,
             1 => Self::Learner,
             2 => Self::Actor,
+            3 => Self::Bridge,
             _ => return None,
         })
     }
@@ -32,6 +34,7 @@ impl Role {
             Self::Replay => "replay",
             Self::Learner => "learner",
             Self::Actor => "actor",
+            Self::Bridge => "bridge",
         }
     }
 }
@@ -59,7 +62,9 @@ pub struct ProcessStatus {
     pub policy_lag: f64,
     pub rss_bytes: u64,
     pub current_target: u32,
-    pub _pad2: u32,
+    /// The process's host: its index in `cluster.hosts` (0, the main host, without a cluster),
+    /// stamped by the bridge that carries the status off its host.
+    pub host: u32,
     /// Messages this process refused, per [`RejectReason`].
     pub rejected: [u64; RejectReason::COUNT],
 }
@@ -84,7 +89,7 @@ impl ProcessStatus {
             policy_lag: 0.0,
             rss_bytes: 0,
             current_target: 0,
-            _pad2: 0,
+            host: 0,
             rejected: [0; RejectReason::COUNT],
         }
     }

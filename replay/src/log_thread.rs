@@ -133,7 +133,7 @@ pub(crate) fn open_log(plan: &ReplayPlan, store: &mut EpisodeStore) -> Result<Op
     let tracker = if plan.resume {
         resume(&plan.episodes_dir, store)?
     } else if !crate::persist::segments(&plan.episodes_dir).is_empty() {
-        return Err(ReplayError::Resume(format!(
+        return Err(ReplayError::LogExists(format!(
             "{} already holds an episode log; resume it (`opr replay --resume`, `opr up --resume`) or start a new run",
             plan.episodes_dir.display()
         )));

@@ -106,7 +106,15 @@ fn now_ns() -> u64 {
 /// Segment files of a run's episode folder, in order.
 pub fn segments(dir: &Path) -> Vec<PathBuf> {
     let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map(|d| d.flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|e| e == "mcap") && p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("segment-"))).collect())
+        .map(|d| {
+            d.flatten()
+                // Regular files only (DirEntry::file_type does not follow links): a FIFO would hang
+                // recovery and a link to a device would read without end.
+                .filter(|e| e.file_type().is_ok_and(|t| t.is_file()))
+                .map(|e| e.path())
+                .filter(|p| p.extension().is_some_and(|e| e == "mcap") && p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("segment-")))
+                .collect()
+        })
         .unwrap_or_default();
     // By number: segment-10000 comes after segment-9999.
     v.sort_by_key(|p| (p.file_stem().and_then(|s| s.to_str()).and_then(|s| s.strip_prefix("segment-")).and_then(|n| n.parse::<u64>().ok()).unwrap_or(u64::MAX), p.clone()));
@@ -123,7 +131,8 @@ impl EpisodeLog {
             .filter_map(|p| p.file_stem()?.to_str()?.strip_prefix("segment-")?.parse::<u64>().ok())
             .max()
             .unwrap_or(0);
-        Self::create_file(&dir.join(format!("segment-{:04}.mcap", last + 1)))
+        let next = last.checked_add(1).ok_or_else(|| PersistError::Io { path: dir.into(), err: std::io::Error::other("segment numbers are used up (a segment-18446744073709551615.mcap is there)") })?;
+        Self::create_file(&dir.join(format!("segment-{next:04}.mcap")))
     }
 
     /// Opens a new log file at `path` (which must not exist). On failure nothing is left behind:

@@ -83,12 +83,15 @@ pub enum ReplayError {
     Persist(#[from] crate::persist::PersistError),
     #[error("{0}")]
     Resume(String),
+    /// A fresh server on a folder that already holds an episode log: refused every time.
+    #[error("{0}")]
+    LogExists(String),
 }
 
 impl ReplayError {
     /// The disk is full, over quota or read-only: restarting the server cannot help.
     pub fn is_permanent(&self) -> bool {
-        matches!(self, Self::Persist(e) if e.is_permanent())
+        matches!(self, Self::Persist(e) if e.is_permanent()) || matches!(self, Self::LogExists(_))
     }
 }
 
@@ -189,7 +192,7 @@ impl ProcessTable {
         if s.validate().is_err() {
             return;
         }
-        self.0.retain(|(p, at)| p.pid != s.pid && at.elapsed() < Self::FORGET_AFTER);
+        self.0.retain(|(p, at)| (p.host, p.pid) != (s.host, s.pid) && at.elapsed() < Self::FORGET_AFTER);
         self.0.push((*s, Instant::now()));
         if self.0.len() > MAX_PROCESSES {
             self.0.sort_by_key(|(_, at)| std::cmp::Reverse(*at));

@@ -342,6 +342,10 @@ impl EpisodeStore {
                     let view = TrajView::parse(buf.as_bytes(), &opr_proto::traj::Expect::any()).map_err(|e| format!("logged episode {seq}: {e}"))?;
                     let ep = StoredEpisode::from_view(&view, *seq);
                     self.add_target(ep.target).map_err(|e| e.to_string())?;
+                    // A segment copied beside itself logs every episode twice: keep one.
+                    if self.tables[ep.target as usize].get_seq(*seq).is_some() {
+                        continue;
+                    }
                     self.tables[ep.target as usize].insert(*key, ep);
                     self.seq = self.seq.max(*seq);
                 }

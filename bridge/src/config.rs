@@ -1,0 +1,126 @@
+//! The `[cluster]` section of a run config: which hosts take part, how many agents each runs, and
+//! how their bridges reach each other (zenoh mode, endpoints, TLS, authentication, access control).
+//! One file serves every host; each host says which one it is (`cluster.host`, `opr up --host`).
+
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+
+/// zenoh's session mode.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    #[default]
+    Peer,
+    Client,
+    Router,
+}
+
+impl Mode {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Peer => "peer",
+            Self::Client => "client",
+            Self::Router => "router",
+        }
+    }
+}
+
+/// One host of the cluster. Agents are numbered across hosts in list order.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HostEntry {
+    pub name: String,
+    /// Agents this host's actor processes run.
+    pub agents: usize,
+}
+
+/// The most actor processes one host runs: a process's run-wide index is host × this + local.
+pub const MAX_ACTOR_PROCS_PER_HOST: usize = 32;
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClusterConfig {
+    /// This host's name (one of `hosts`); usually given per machine with `opr up --host NAME`.
+    pub host: String,
+    /// Every host, the main one (learner and replay server) first.
+    pub hosts: Vec<HostEntry>,
+    pub mode: Mode,
+    /// zenoh endpoints this host listens on, e.g. `tcp/10.0.0.1:7447` or `tls/10.0.0.1:7447`.
+    pub listen: Vec<String>,
+    /// zenoh endpoints this host connects to (`opr up --connect` adds one).
+    pub connect: Vec<String>,
+    /// TLS (for `tls/` endpoints): the CA that signs every host's certificate, this host's
+    /// certificate and key, and whether the listening side demands a client certificate too.
+    pub tls_ca: PathBuf,
+    pub tls_cert: PathBuf,
+    pub tls_key: PathBuf,
+    pub tls_mutual: bool,
+    /// zenoh user/password authentication: this host's credentials, and (listening side) the
+    /// dictionary file of `user:password` lines it accepts.
+    pub user: String,
+    pub password: String,
+    pub user_dictionary: PathBuf,
+    /// zenoh access control: a JSON5 file holding zenoh's `access_control` object.
+    pub access_control: PathBuf,
+}
+
+impl ClusterConfig {
+    pub fn enabled(&self) -> bool {
+        !self.hosts.is_empty()
+    }
+
+    /// This host's position in `hosts`.
+    pub fn host_index(&self) -> Option<usize> {
+        self.hosts.iter().position(|h| h.name == self.host)
+    }
+
+    /// Agents of all hosts.
+    pub fn total_agents(&self) -> usize {
+        self.hosts.iter().map(|h| h.agents).sum()
+    }
+
+    /// The first run-wide agent id of host `index`.
+    pub fn first_agent(&self, index: usize) -> usize {
+        self.hosts[..index].iter().map(|h| h.agents).sum()
+    }
+
+    /// Checks names, agent counts and that TLS settings come together; the message names the key.
+    pub fn validate(&self) -> Result<(), String> {
+        if !self.enabled() {
+            return Ok(());
+        }
+        let mut seen = std::collections::HashSet::new();
+        for h in &self.hosts {
+            if h.name.is_empty() || !h.name.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_') {
+                return Err(format!("key `cluster.hosts`: host name {:?} may hold only letters, digits, '-' and '_'", h.name));
+            }
+            if !seen.insert(&h.name) {
+                return Err(format!("key `cluster.hosts`: host {:?} appears twice", h.name));
+            }
+        }
+        if self.host_index().is_none() {
+            let names: Vec<&str> = self.hosts.iter().map(|h| h.name.as_str()).collect();
+            return Err(format!("key `cluster.host`: {:?} is not one of cluster.hosts {names:?}; say which host this is with `opr up --host NAME`", self.host));
+        }
+        if self.total_agents() == 0 {
+            return Err("key `cluster.hosts`: no host runs any agent".into());
+        }
+        let tls = [&self.tls_ca, &self.tls_cert, &self.tls_key].iter().filter(|p| !p.as_os_str().is_empty()).count();
+        if tls != 0 && tls != 3 {
+            return Err("keys `cluster.tls_ca`, `cluster.tls_cert`, `cluster.tls_key`: give all three (or none)".into());
+        }
+        let tls_endpoints = self.listen.iter().chain(&self.connect).any(|e| e.starts_with("tls/"));
+        if tls_endpoints && tls == 0 {
+            return Err("key `cluster.listen`/`cluster.connect`: tls/ endpoints need cluster.tls_ca, tls_cert and tls_key".into());
+        }
+        if self.password.is_empty() != self.user.is_empty() {
+            return Err("keys `cluster.user` and `cluster.password`: give both (or neither)".into());
+        }
+        for e in self.listen.iter().chain(&self.connect) {
+            if !(e.starts_with("tcp/") || e.starts_with("tls/")) {
+                return Err(format!("key `cluster.listen`/`cluster.connect`: endpoint {e:?} is not tcp/HOST:PORT or tls/HOST:PORT"));
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,85 @@
+//! `opr bridge`: this host's bridge process (opr-bridge over zenoh), when built with the `cluster`
+//! feature; a clear error naming the feature otherwise.
+
+use crate::config::RunConfig;
+use anyhow::Result;
+use std::sync::atomic::AtomicBool;
+
+#[cfg(feature = "cluster")]
+pub fn run(cfg: &RunConfig, stop: &AtomicBool) -> Result<()> {
+    use opr_bridge::bridge::{BridgePlan, Side};
+    anyhow::ensure!(cfg.cluster.enabled(), "opr bridge needs a [cluster] section in the run config");
+    let spec = opr_actor::world::make_world(&cfg.run.world).map_err(anyhow::Error::msg)?.spec();
+    let side = if cfg.this_host().0 == 0 { Side::Main } else { Side::Actors };
+    let expect = opr_proto::traj::Expect { obs_len: Some(spec.obs_len), num_actions: Some(spec.num_actions), num_targets: Some(spec.num_targets), skip_obs_scan: false };
+    let plan = BridgePlan { run_id: cfg.run.id.clone(), cluster: cfg.cluster.clone(), side, expect, num_targets: spec.num_targets };
+    tracing::info!("bridge of host {} for run {}", cfg.cluster.host, cfg.run.id);
+    opr_bridge::bridge::run(&plan, stop)?;
+    Ok(())
+}
+
+#[cfg(not(feature = "cluster"))]
+pub fn run(_cfg: &RunConfig, _stop: &AtomicBool) -> Result<()> {
+    anyhow::bail!("{}", NOT_BUILT)
+}
+
+/// Why a cluster config cannot run on this build.
+pub const NOT_BUILT: &str = "this opr was built without the `cluster` feature (zenoh): rebuild with `cargo build --release -p opr --features cluster`";
+
+/// Whether this build can bridge hosts.
+pub const BUILT: bool = cfg!(feature = "cluster");
+
+#[derive(clap::Args)]
+pub struct ToolArgs {
+    #[command(subcommand)]
+    tool: Tool,
+}
+
+#[derive(clap::Subcommand)]
+enum Tool {
+    /// Join the cluster of CONFIG as host --host and publish malformed trajectories on the run's keys.
+    Junk {
+        config: std::path::PathBuf,
+        #[arg(long)]
+        run_id: String,
+        #[arg(long)]
+        host: String,
+        #[arg(long)]
+        connect: Vec<String>,
+        #[arg(long, default_value_t = 10)]
+        rounds: usize,
+    },
+    /// Relay TCP from --listen to --to, adding --delay-ms each way, for --seconds.
+    Relay {
+        #[arg(long)]
+        listen: String,
+        #[arg(long)]
+        to: String,
+        #[arg(long)]
+        delay_ms: u64,
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
+    },
+}
+
+#[cfg(feature = "cluster")]
+pub fn tool(args: ToolArgs) -> Result<std::process::ExitCode> {
+    match args.tool {
+        Tool::Junk { config, run_id, host, connect, rounds } => {
+            let mut cfg = RunConfig::load(Some(&config), &[format!("run.id={run_id:?}"), format!("cluster.host={host:?}")])?;
+            // It only connects: the file's listen endpoints are another host's.
+            cfg.cluster.listen.clear();
+            cfg.cluster.connect.extend(connect);
+            let spec = opr_actor::world::make_world(&cfg.run.world).map_err(anyhow::Error::msg)?.spec();
+            let n = opr_bridge::tools::publish_junk(&cfg.cluster, &run_id, spec.obs_len, spec.num_actions, rounds)?;
+            println!("{n}");
+        }
+        Tool::Relay { listen, to, delay_ms, seconds } => opr_bridge::tools::delay_relay(&listen, &to, std::time::Duration::from_millis(delay_ms), seconds)?,
+    }
+    Ok(std::process::ExitCode::SUCCESS)
+}
+
+#[cfg(not(feature = "cluster"))]
+pub fn tool(_args: ToolArgs) -> Result<std::process::ExitCode> {
+    anyhow::bail!("{}", NOT_BUILT)
+}
