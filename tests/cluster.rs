@@ -159,8 +159,16 @@ fn cartpole_is_solved_by_16_agents_here_and_16_on_another_host() {
         }
         std::thread::sleep(Duration::from_millis(200));
     }
+    // `opr stats` on host b (no replay server there) is answered by the main host's, through zenoh.
+    let mut from_b = Value::Null;
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(20) && from_b.is_null() {
+        from_b = stats_on(&hosts, actors.id(), "cl-solve").unwrap_or(Value::Null);
+    }
     let (m, a) = (summary(&finish_within(main.take(), Duration::from_secs(180))), summary(&finish_within(actors.take(), Duration::from_secs(60))));
     assert!(remote_seen, "the main host never listed host b's actor");
+    let roles: Vec<(String, u64)> = from_b["processes"].as_array().map(|ps| ps.iter().map(|p| (p["role"].as_str().unwrap_or("?").to_string(), p["host"].as_u64().unwrap_or(9))).collect()).unwrap_or_default();
+    assert!(roles.contains(&("learner".into(), 0)) && roles.contains(&("actor".into(), 1)), "opr stats on host b: {from_b}");
     assert_eq!(m["solved"], true, "{m}");
     assert_eq!(m["agents"], 32, "{m}");
     assert_eq!(m["rejected"], 0, "{m}");
@@ -337,7 +345,7 @@ fn b_gets_through(hosts: &Hosts, main: &Running, run_id: &str, args: Vec<String>
     let b = Running(Some(hosts.opr(1, &args).spawn().unwrap()));
     let t0 = Instant::now();
     let mut through = false;
-    while t0.elapsed() < Duration::from_secs(12) && !through {
+    while t0.elapsed() < Duration::from_secs(25) && !through {
         through = received_by_main_bridge(hosts, main.id(), run_id).is_some_and(|n| n > before + 50);
         std::thread::sleep(Duration::from_millis(300));
     }

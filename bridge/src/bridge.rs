@@ -5,6 +5,7 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use opr_proto::bus::{send_in_place, topic, wait_for, Bus, BytesPublisher};
 use opr_proto::control::{Control, Credits};
 use opr_proto::plain::Plain;
+use opr_proto::stats::{StatsReply, StatsRequest};
 use opr_proto::status::{rss_bytes, ProcessStatus, Role};
 use opr_proto::traj::{Expect, TrajKind, TrajView};
 use opr_proto::{RejectCounts, RejectReason};
@@ -203,7 +204,15 @@ fn main_side(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &Atom
     let put = |topic: &str, cc: CongestionControl| session.declare_publisher(key(run, topic)).congestion_control(cc).wait().map_err(z);
     let (z_params, z_control, z_credits) = (put("params", CongestionControl::Drop)?, put("control", CongestionControl::Block)?, put("credits", CongestionControl::Block)?);
     let mut last_control: Option<Control> = None;
+    // Other hosts' `opr stats`: their bridges ask here, this host's replay server answers.
+    let z_stats = session.declare_queryable(key(run, "stats")).wait().map_err(z)?;
+    let stats_client = bus.stats_client()?;
     while !stop.load(Ordering::Relaxed) {
+        while let Ok(Some(query)) = z_stats.try_recv() {
+            if let Some(reply) = local_stats(&stats_client, &wake_replay) {
+                let _ = query.reply(query.key_expr().clone(), reply.as_bytes().to_vec()).wait();
+            }
+        }
         let mut rejects = RejectCounts::default();
         let mut t = Traffic::default();
         let mut busy = false;
@@ -262,6 +271,27 @@ fn main_side(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &Atom
     Ok(())
 }
 
+/// The local replay server's stats (None when it does not answer within a second).
+fn local_stats(client: &opr_proto::bus::StatsClient, wake: &iceoryx2::port::notifier::Notifier<opr_proto::bus::Ipc>) -> Option<StatsReply> {
+    let pending = client.send_copy(StatsRequest::new()).ok()?;
+    let _ = wake.notify();
+    let deadline = Instant::now() + Duration::from_secs(1);
+    while Instant::now() < deadline {
+        if let Ok(Some(r)) = pending.receive() {
+            return Some(*r.payload());
+        }
+        std::thread::sleep(Duration::from_micros(200));
+    }
+    None
+}
+
+/// This host's `opr stats`, answered by the main host's replay server (a zenoh query).
+fn remote_stats(session: &zenoh::Session, run: &str) -> Option<StatsReply> {
+    let replies = session.get(key(run, "stats")).timeout(Duration::from_secs(2)).wait().ok()?;
+    let sample = replies.recv().ok()?.into_result().ok()?;
+    StatsReply::from_bytes(&sample.payload().to_bytes()).filter(|r| r.validate().is_ok())
+}
+
 fn actor_side(plan: &BridgePlan, host_index: u32, bus: &Bus, session: &zenoh::Session, stop: &AtomicBool, tick: &mut Tick) -> Result<(), BridgeError> {
     let run = plan.run_id.as_str();
     let z_params = session.declare_subscriber(key(run, "params")).wait().map_err(z)?;
@@ -277,7 +307,16 @@ fn actor_side(plan: &BridgePlan, host_index: u32, bus: &Bus, session: &zenoh::Se
     let wake = bus.listener(topic::WAKE_LEARNER)?;
     let put = |topic: &str, cc: CongestionControl| session.declare_publisher(key(run, topic)).congestion_control(cc).wait().map_err(z);
     let (z_traj, z_episodes, z_status) = (put("traj", CongestionControl::Block)?, put("episodes", CongestionControl::Block)?, put("status", CongestionControl::Drop)?);
+    // There is no replay server here: `opr stats` on this host is answered from the main host's.
+    let stats_server = bus.stats_server()?;
     while !stop.load(Ordering::Relaxed) {
+        while let Ok(Some(request)) = stats_server.receive() {
+            if request.payload().validate().is_ok() {
+                if let Some(reply) = remote_stats(session, run) {
+                    let _ = request.send_copy(reply);
+                }
+            }
+        }
         let mut rejects = RejectCounts::default();
         let mut t = Traffic::default();
         let mut busy = false;

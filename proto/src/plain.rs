@@ -22,6 +22,8 @@ pub unsafe trait Plain: Copy + 'static {
 unsafe impl Plain for crate::control::Control {}
 unsafe impl Plain for crate::control::Credits {}
 unsafe impl Plain for crate::status::ProcessStatus {}
+// SAFETY: repr(C), integers and floats, padding spelled out (`_pad`, `_pad2`), 8-byte multiple.
+unsafe impl Plain for crate::stats::StatsReply {}
 
 #[cfg(test)]
 mod tests {
