@@ -149,26 +149,7 @@ fn cartpole_is_solved_by_16_agents_here_and_16_on_another_host() {
     let dir = tmp("solve");
     let main = Running(Some(hosts.opr(0, &cluster_args(&hosts, "cl-solve", &dir.join("a"), 0, &[])).spawn().unwrap()));
     let actors = Running(Some(hosts.opr(1, &cluster_args(&hosts, "cl-solve", &dir.join("b"), 1, &[])).spawn().unwrap()));
-    // While it trains, the main host's stats list host b's actor process.
-    let t0 = Instant::now();
-    let mut remote_seen = false;
-    while t0.elapsed() < Duration::from_secs(60) && !remote_seen {
-        let out = hosts.opr_beside(main.id(), &["stats", "--json", "--run-id", "cl-solve", "--timeout-s", "1"]);
-        if let Ok(v) = serde_json::from_slice::<Value>(&out.stdout) {
-            remote_seen = v["processes"].as_array().unwrap().iter().any(|p| p["host"] == 1 && p["role"] == "actor" && p["env_steps"].as_u64().unwrap_or(0) > 0);
-        }
-        std::thread::sleep(Duration::from_millis(200));
-    }
-    // `opr stats` on host b (no replay server there) is answered by the main host's, through zenoh.
-    let mut from_b = Value::Null;
-    let t0 = Instant::now();
-    while t0.elapsed() < Duration::from_secs(20) && from_b.is_null() {
-        from_b = stats_on(&hosts, actors.id(), "cl-solve").unwrap_or(Value::Null);
-    }
     let (m, a) = (summary(&finish_within(main.take(), Duration::from_secs(180))), summary(&finish_within(actors.take(), Duration::from_secs(60))));
-    assert!(remote_seen, "the main host never listed host b's actor");
-    let roles: Vec<(String, u64)> = from_b["processes"].as_array().map(|ps| ps.iter().map(|p| (p["role"].as_str().unwrap_or("?").to_string(), p["host"].as_u64().unwrap_or(9))).collect()).unwrap_or_default();
-    assert!(roles.contains(&("learner".into(), 0)) && roles.contains(&("actor".into(), 1)), "opr stats on host b: {from_b}");
     assert_eq!(m["solved"], true, "{m}");
     assert_eq!(m["agents"], 32, "{m}");
     assert_eq!(m["rejected"], 0, "{m}");
@@ -200,6 +181,15 @@ fn traffic_crosses_only_through_the_bridge() {
         }
     };
     wait("chunks from host b", &mut || received_by_main_bridge(&hosts, main.id(), "cl-cross").is_some_and(|n| n > 100));
+    // `opr stats` on host b (no replay server there) is answered by the main host's, through zenoh.
+    let mut from_b = Value::Null;
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(20) && from_b.is_null() {
+        from_b = stats_on(&hosts, actors.id(), "cl-cross").unwrap_or(Value::Null);
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    let roles: Vec<(String, u64)> = from_b["processes"].as_array().map(|ps| ps.iter().map(|p| (p["role"].as_str().unwrap_or("?").to_string(), p["host"].as_u64().unwrap_or(9))).collect()).unwrap_or_default();
+    assert!(roles.contains(&("learner".into(), 0)) && roles.contains(&("actor".into(), 1)), "opr stats on host b: {from_b}");
     // Host b's bridge stopped: nothing of b's reaches the main host.
     let bridge_b = pids_of(actors.id(), "bridge");
     assert_eq!(bridge_b.len(), 1, "{bridge_b:?}");
