@@ -109,17 +109,13 @@ pub fn run(plan: &BridgePlan, stop: &AtomicBool) -> Result<(), BridgeError> {
     let _token = session.liveliness().declare_token(key(run, &format!("hosts/{}", plan.cluster.host))).wait().map_err(z)?;
     let hosts = session.liveliness().declare_subscriber(key(run, "hosts/*")).history(true).wait().map_err(z)?;
     tracing::info!("bridge of host {} ({:?} side) for run {run}: zenoh {}", plan.cluster.host, plan.side, session.zid());
-    let status_pub = bus.status_publisher()?;
-    let mut status = ProcessStatus::new(Role::Bridge, 0);
-    let mut rejects = RejectCounts::default();
-    let mut traffic = Traffic::default();
+    let mut heartbeat = BridgeStatus { publisher: bus.status_publisher()?, status: ProcessStatus::new(Role::Bridge, 0), rejects: RejectCounts::default(), traffic: Traffic::default(), since: Instant::now() };
     let mut present: std::collections::BTreeSet<String> = Default::default();
-    let mut tick = Instant::now();
-    let mut each_pass = |busy, rejects_now: &RejectCounts, t| {
+    let mut each_pass = |rejects_now: &RejectCounts, t: Traffic| {
         while let Ok(Some(s)) = hosts.try_recv() {
             note_host(&mut present, &s);
         }
-        status_tick(&mut tick, &mut status, &status_pub, &mut rejects, rejects_now, &mut traffic, t, busy)
+        heartbeat.fold(rejects_now, t);
     };
     let result = match plan.side {
         Side::Main => main_side(plan, &bus, &session, stop, &mut each_pass),
@@ -145,26 +141,38 @@ fn note_host(present: &mut std::collections::BTreeSet<String>, s: &zenoh::sample
     }
 }
 
-/// Folds the loop's counts into the status once a second and publishes it.
-#[allow(clippy::too_many_arguments)]
-fn status_tick(tick: &mut Instant, status: &mut ProcessStatus, publisher: &iceoryx2::port::publisher::Publisher<opr_proto::bus::Ipc, ProcessStatus, ()>, rejects: &mut RejectCounts, new: &RejectCounts, traffic: &mut Traffic, t: Traffic, _busy: bool) {
-    rejects.add(new);
-    traffic.sent += t.sent;
-    traffic.received += t.received;
-    traffic.bytes += t.bytes;
-    if tick.elapsed() >= Duration::from_secs(1) {
-        status.updates = traffic.sent;
-        status.episodes = traffic.received;
-        status.frames_per_s = traffic.bytes as f64 / tick.elapsed().as_secs_f64();
-        traffic.bytes = 0;
-        status.rss_bytes = rss_bytes();
-        status.rejected = rejects.0;
-        let _ = publisher.send_copy(*status);
-        *tick = Instant::now();
+/// The bridge's own status: what crossed and what was rejected, published once a second.
+struct BridgeStatus {
+    publisher: iceoryx2::port::publisher::Publisher<opr_proto::bus::Ipc, ProcessStatus, ()>,
+    status: ProcessStatus,
+    rejects: RejectCounts,
+    traffic: Traffic,
+    since: Instant,
+}
+
+impl BridgeStatus {
+    /// Adds one pass's counts; publishes when a second has gone by.
+    fn fold(&mut self, rejects: &RejectCounts, t: Traffic) {
+        self.rejects.add(rejects);
+        self.traffic.sent += t.sent;
+        self.traffic.received += t.received;
+        self.traffic.bytes += t.bytes;
+        if self.since.elapsed() >= Duration::from_secs(1) {
+            let s = &mut self.status;
+            s.updates = self.traffic.sent;
+            s.episodes = self.traffic.received;
+            s.frames_per_s = self.traffic.bytes as f64 / self.since.elapsed().as_secs_f64();
+            s.rss_bytes = rss_bytes();
+            s.rejected = self.rejects.0;
+            let _ = self.publisher.send_copy(*s);
+            self.traffic.bytes = 0;
+            self.since = Instant::now();
+        }
     }
 }
 
-type Tick<'a> = dyn FnMut(bool, &RejectCounts, Traffic) + 'a;
+/// Called once per pass of a side's loop with that pass's rejections and traffic.
+type Tick<'a> = dyn FnMut(&RejectCounts, Traffic) + 'a;
 
 /// Copies `bytes` into a loan of `publisher` and sends it only if it parses as a trajectory of
 /// `kind` (validated in place, in the aligned loan).
@@ -259,7 +267,7 @@ fn main_side(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &Atom
             z_credits.put(c.payload().as_bytes().to_vec()).wait().map_err(z)?;
             t.sent += 1;
         }
-        tick(busy, &rejects, t);
+        tick(&rejects, t);
         if !busy {
             wait_for(&wake, Duration::from_millis(1));
         }
@@ -377,7 +385,7 @@ fn actor_side(plan: &BridgePlan, host_index: u32, bus: &Bus, session: &zenoh::Se
             p.host = host_index;
             z_status.put(p.as_bytes().to_vec()).wait().map_err(z)?;
         }
-        tick(busy, &rejects, t);
+        tick(&rejects, t);
         if !busy {
             // A history-1 topic hands its latest to a late subscriber only when the publisher looks
             // at its connections: a (re)started actor gets the parameters.
