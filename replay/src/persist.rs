@@ -465,6 +465,8 @@ fn header_ok(body: &[u8]) -> bool {
 }
 
 struct ChunkHead<'a> {
+    /// The first and last log time of the chunk's messages ((0, 0) when it has none).
+    message_times: (u64, u64),
     uncompressed_size: u64,
     uncompressed_crc: u32,
     compression: &'a [u8],
@@ -482,7 +484,8 @@ impl<'a> ChunkHead<'a> {
         if data.len() as u64 != compressed {
             return Err("chunk record length differs from its header".into());
         }
-        Ok(Self { uncompressed_size: u64_at(body, 16).ok_or_else(bad)?, uncompressed_crc: u32_at(body, 24).ok_or_else(bad)?, compression, data })
+        let message_times = (u64_at(body, 0).ok_or_else(bad)?, u64_at(body, 8).ok_or_else(bad)?);
+        Ok(Self { message_times, uncompressed_size: u64_at(body, 16).ok_or_else(bad)?, uncompressed_crc: u32_at(body, 24).ok_or_else(bad)?, compression, data })
     }
 }
 
@@ -684,15 +687,40 @@ struct Reader<'a> {
     regions: Vec<Region>,
     /// A lost chunk (index into `regions`) whose MessageIndex records are being counted.
     pending: Option<usize>,
+    /// The messages of the chunk just read, to check the MessageIndex records after it against.
+    last_chunk: Option<ChunkMessages>,
     saw_message_index: bool,
     torn: Option<String>,
+}
+
+/// Where each message of a chunk starts in its decompressed records, its channel and log time.
+#[derive(Default)]
+struct ChunkMessages {
+    at: HashMap<u64, (u16, u64)>,
+    per_channel: HashMap<u16, usize>,
+    times: Option<(u64, u64)>,
+}
+
+impl ChunkMessages {
+    fn add(&mut self, offset: usize, channel: u16, log_time: u64) {
+        self.at.insert(offset as u64, (channel, log_time));
+        *self.per_channel.entry(channel).or_default() += 1;
+        self.times = Some(self.times.map_or((log_time, log_time), |(a, b)| (a.min(log_time), b.max(log_time))));
+    }
+
+    /// Whether a MessageIndex body lists exactly this chunk's messages of its channel.
+    fn indexed_by(&self, body: &[u8], channel: u16, n: usize) -> bool {
+        let entry = |i: usize| Some((u64_at(body, 6 + 16 * i)?, u64_at(body, 14 + 16 * i)?));
+        self.per_channel.get(&channel).copied().unwrap_or(0) == n
+            && (0..n).all(|i| entry(i).is_some_and(|(time, offset)| self.at.get(&offset) == Some(&(channel, time))))
+    }
 }
 
 impl<'a> Reader<'a> {
     fn new(buf: &'a [u8], summary: Option<Summary>) -> Self {
         let topics = summary.as_ref().map(|s| s.channels.clone()).unwrap_or_default();
         let end = summary.as_ref().map_or(buf.len(), |s| s.start);
-        Self { buf, end, summary, topics, chunks_read: HashSet::new(), regions: Vec::new(), pending: None, saw_message_index: false, torn: None }
+        Self { buf, end, summary, topics, chunks_read: HashSet::new(), regions: Vec::new(), pending: None, last_chunk: None, saw_message_index: false, torn: None }
     }
 
     fn walk(&mut self, records: &mut Vec<LogRecord>, report: &mut SegmentReport) {
@@ -728,6 +756,11 @@ impl<'a> Reader<'a> {
             op::MESSAGE_INDEX => {
                 let (channel, n) = message_index(body).ok_or("a MessageIndex record does not parse")?;
                 self.saw_message_index = true;
+                // An index that points elsewhere than its chunk's messages misleads any reader
+                // that seeks by it, though no record is lost.
+                if self.last_chunk.as_ref().is_some_and(|c| !c.indexed_by(body, channel, n)) {
+                    self.damage_without_loss(at, at + 9 + body.len(), format!("the MessageIndex record of channel {channel} does not match its chunk"));
+                }
                 if let Some(Region { lost: Lost::Known(counts), .. }) = self.pending.and_then(|i| self.regions.get_mut(i)) {
                     *counts.entry(channel).or_default() += n;
                 }
@@ -735,9 +768,14 @@ impl<'a> Reader<'a> {
             }
             op::CHUNK => {
                 self.settle_pending(true);
+                self.last_chunk = None;
                 let plain = decode_chunk(body)?;
                 let mut chunk = Vec::new();
-                self.chunk_records(&plain, &mut chunk)?;
+                let messages = self.chunk_records(&plain, &mut chunk)?;
+                if ChunkHead::parse(body).map(|h| h.message_times).ok() != Some(messages.times.unwrap_or((0, 0))) {
+                    self.damage_without_loss(at, at + 9 + 16, "the chunk header's time range does not match its messages".into());
+                }
+                self.last_chunk = Some(messages);
                 report.records += chunk.len();
                 report.episodes += chunk.iter().filter(|r| matches!(r, LogRecord::Episode { .. })).count();
                 records.extend(chunk);
@@ -747,15 +785,26 @@ impl<'a> Reader<'a> {
             op::HEADER if at == MAGIC.len() => header_ok(body).then_some(false).ok_or_else(|| "the Header record does not parse".into()),
             op::DATA_END => {
                 self.settle_pending(true);
-                (body.len() == 4).then_some(true).ok_or_else(|| "the DataEnd record does not parse".into())
+                let crc = u32_at(body, 0).filter(|_| body.len() == 4).ok_or("the DataEnd record does not parse")?;
+                // Damage the checks above cannot see (in a Header's strings, say) still shows here.
+                if crc != 0 && self.regions.is_empty() && crc32fast::hash(&self.buf[..at]) != crc {
+                    self.damage_without_loss(0, at, "the data section CRC does not match, though every chunk checked out".into());
+                }
+                Ok(true)
             }
             other => Err(format!("unexpected record (opcode {other:#04x}) in the data section")),
         }
     }
 
-    /// The records of a decompressed chunk; all or nothing.
-    fn chunk_records(&mut self, plain: &[u8], out: &mut Vec<LogRecord>) -> Result<(), String> {
+    /// Damage at `at..end` that cost no record.
+    fn damage_without_loss(&mut self, at: usize, end: usize, error: String) {
+        self.regions.push(Region { offset: at, end, error, lost: Lost::Known(BTreeMap::new()) });
+    }
+
+    /// The records of a decompressed chunk (all or nothing) and where its messages are.
+    fn chunk_records(&mut self, plain: &[u8], out: &mut Vec<LogRecord>) -> Result<ChunkMessages, String> {
         use mcap::records::Record;
+        let mut messages = ChunkMessages::default();
         let mut at = 0;
         while at < plain.len() {
             let (opcode, body) = frame(plain, at, plain.len()).ok_or("a record runs past the end of its chunk")?;
@@ -764,12 +813,15 @@ impl<'a> Reader<'a> {
                     self.topics.insert(c.id, c.topic);
                 }
                 Record::Schema { .. } => {}
-                Record::Message { header, data } => out.push(self.message(header.channel_id, &data)?),
+                Record::Message { header, data } => {
+                    messages.add(at, header.channel_id, header.log_time);
+                    out.push(self.message(header.channel_id, &data)?);
+                }
                 _ => return Err(format!("unexpected record (opcode {opcode:#04x}) in a chunk")),
             }
             at = body.end;
         }
-        Ok(())
+        Ok(messages)
     }
 
     fn topic(&self, channel: u16) -> Option<&str> {
@@ -821,6 +873,7 @@ impl<'a> Reader<'a> {
 
     /// The record at `at` failed: notes the damage (or the torn tail) and returns where to go on.
     fn damaged(&mut self, at: usize, fault: Fault) -> usize {
+        self.last_chunk = None;
         let buf = self.buf;
         let opcode = buf[at];
         let (cut, error) = match fault {

@@ -23,6 +23,7 @@ struct Chunk {
 struct Segment {
     file: Vec<u8>,
     chunks: Vec<Chunk>,
+    finished: bool,
 }
 
 fn episode(rng: &mut StdRng, target: u32) -> Vec<u8> {
@@ -92,7 +93,7 @@ fn write_segment(dir: &Path, chunks: usize, finished: bool, seed: u64) -> Segmen
         let len = u64::from_le_bytes(file[c.bytes.start + 1..c.bytes.start + 9].try_into().unwrap()) as usize;
         c.record = c.bytes.start..c.bytes.start + 9 + len;
     }
-    Segment { file, chunks: out }
+    Segment { file, chunks: out, finished }
 }
 
 fn read(buf: &[u8]) -> (Vec<LogRecord>, SegmentReport) {
@@ -157,6 +158,11 @@ fn check_damage(seg: &Segment, damage: Range<usize>, corrupt: impl Fn(&mut [u8])
     if !missing.is_empty() && report.torn_tail.is_none() {
         assert!(report.lost_records(), "{what}: records lost, none reported: {report:?}");
     }
+    // No damage goes unreported, though it cost nothing (an index entry, a chunk's time range),
+    // but in the Header's strings of a file without the data section CRC a finished one ends with.
+    let header_len = u64::from_le_bytes(seg.file[9..17].try_into().unwrap()) as usize;
+    let unprotected = !seg.finished && damage.start >= 8 && damage.end <= 17 + header_len;
+    assert!(!report.damaged.is_empty() || report.torn_tail.is_some() || unprotected, "{what}: the damage is not reported: {report:?}");
 }
 
 fn damage_trials(finished: bool, seed: u64) {
