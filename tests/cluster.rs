@@ -3,6 +3,7 @@
 //! nothing reaches another host except through the bridges' zenoh sessions. Needs root (CI runs as
 //! root); without it the tests fail saying so.
 
+use opr_bridge::netns::Hosts;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
@@ -11,67 +12,24 @@ use std::time::{Duration, Instant};
 
 static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
 
-fn run(cmd: &str, args: &[&str]) {
-    let out = Command::new(cmd).args(args).output().unwrap_or_else(|e| panic!("cannot run {cmd}: {e}"));
-    assert!(out.status.success(), "`{cmd} {}` failed (these tests need root for network namespaces): {}", args.join(" "), String::from_utf8_lossy(&out.stderr));
+/// `opr ARGS` on simulated host `host`, its stderr in a file named after the namespace.
+fn opr_on(hosts: &Hosts, host: usize, args: &[String]) -> Command {
+    let mut c = hosts.command(host, Path::new(env!("CARGO_BIN_EXE_opr")));
+    c.args(args)
+        .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
+        .env("OPR_LOG", "info")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::from(stderr_file(&format!("{}-{host}", hosts.ns(host)))));
+    c
 }
 
-/// Two simulated hosts, `a` (main) at 10.78.<k>.1 and `b` at 10.78.<k>.2, removed on drop.
-struct Hosts {
-    ns: [String; 2],
-    subnet: u32,
+/// `opr ARGS` inside the namespaces of the running process `pid` (e.g. `opr stats` on that host).
+fn opr_beside(pid: u32, args: &[&str]) -> Output {
+    Hosts::beside(pid, Path::new(env!("CARGO_BIN_EXE_opr"))).args(args).output().unwrap()
 }
 
-impl Hosts {
-    fn new(tag: &str) -> Self {
-        let subnet = std::process::id() % 200 + 20;
-        let ns = [format!("opr-{tag}-a-{}", std::process::id()), format!("opr-{tag}-b-{}", std::process::id())];
-        let veth = [format!("va{}", std::process::id() % 100_000), format!("vb{}", std::process::id() % 100_000)];
-        let hosts = Self { ns: ns.clone(), subnet };
-        for n in &ns {
-            run("ip", &["netns", "add", n]);
-            run("ip", &["-n", n, "link", "set", "lo", "up"]);
-        }
-        run("ip", &["link", "add", &veth[0], "type", "veth", "peer", "name", &veth[1]]);
-        for i in 0..2 {
-            run("ip", &["link", "set", &veth[i], "netns", &ns[i]]);
-            run("ip", &["-n", &ns[i], "addr", "add", &format!("{}/24", hosts.addr(i)), "dev", &veth[i]]);
-            run("ip", &["-n", &ns[i], "link", "set", &veth[i], "up"]);
-        }
-        hosts
-    }
-
-    fn addr(&self, host: usize) -> String {
-        format!("10.78.{}.{}", self.subnet, host + 1)
-    }
-
-    /// `opr ARGS` on host `host`, in its own network and mount namespaces.
-    fn opr(&self, host: usize, args: &[String]) -> Command {
-        let mut c = Command::new("ip");
-        c.args(["netns", "exec", &self.ns[host], "unshare", "-m", "--propagation", "private", "sh", "-c"])
-            .arg("mount -t tmpfs tmpfs /dev/shm && mkdir -p /tmp/iceoryx2 && mount -t tmpfs tmpfs /tmp/iceoryx2 && exec \"$@\"")
-            .arg("host")
-            .arg(env!("CARGO_BIN_EXE_opr"))
-            .args(args)
-            .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
-            .env("OPR_LOG", "info")
-            .stdout(Stdio::piped())
-            .stderr(Stdio::from(stderr_file(&format!("{}-{host}", self.ns[host]))));
-        c
-    }
-
-    /// `opr ARGS` inside the namespaces of the running process `pid` (e.g. `opr stats` on that host).
-    fn opr_beside(&self, pid: u32, args: &[&str]) -> Output {
-        Command::new("nsenter").args(["-t", &pid.to_string(), "-m", "-n", "--"]).arg(env!("CARGO_BIN_EXE_opr")).args(args).output().unwrap()
-    }
-}
-
-impl Drop for Hosts {
-    fn drop(&mut self) {
-        for n in &self.ns {
-            let _ = Command::new("ip").args(["netns", "del", n]).status();
-        }
-    }
+fn new_hosts(tag: &str) -> Hosts {
+    Hosts::new(tag).unwrap_or_else(|e| panic!("{e}"))
 }
 
 /// The shared run config of the two hosts: 16 agents each.
@@ -145,22 +103,25 @@ fn tmp(name: &str) -> PathBuf {
 #[test]
 fn cartpole_is_solved_by_16_agents_here_and_16_on_another_host() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let hosts = Hosts::new("solve");
+    let hosts = new_hosts("solve");
     let dir = tmp("solve");
-    let main = Running(Some(hosts.opr(0, &cluster_args(&hosts, "cl-solve", &dir.join("a"), 0, &[])).spawn().unwrap()));
-    let actors = Running(Some(hosts.opr(1, &cluster_args(&hosts, "cl-solve", &dir.join("b"), 1, &[])).spawn().unwrap()));
+    let main = Running(Some(opr_on(&hosts, 0, &cluster_args(&hosts, "cl-solve", &dir.join("a"), 0, &[])).spawn().unwrap()));
+    let actors = Running(Some(opr_on(&hosts, 1, &cluster_args(&hosts, "cl-solve", &dir.join("b"), 1, &[])).spawn().unwrap()));
     let (m, a) = (summary(&finish_within(main.take(), Duration::from_secs(180))), summary(&finish_within(actors.take(), Duration::from_secs(60))));
     assert_eq!(m["solved"], true, "{m}");
     assert_eq!(m["agents"], 32, "{m}");
     assert_eq!(m["rejected"], 0, "{m}");
+    // Policy lag per host: both hosts' rollouts trained the learner.
+    let lag = &m["policy_lag_by_host"];
+    assert!(lag["a"].as_f64().is_some() && lag["b"].as_f64().is_some(), "{m}");
     // Host b's actors stopped on the learner's word and made steps: their chunks crossed.
     assert!(a["env_steps"].as_u64().unwrap() > 0, "{a}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// What the main host's bridge has received from the network so far (its status counts it).
-fn received_by_main_bridge(hosts: &Hosts, main_pid: u32, run_id: &str) -> Option<u64> {
-    let out = hosts.opr_beside(main_pid, &["stats", "--json", "--run-id", run_id, "--timeout-s", "1"]);
+fn received_by_main_bridge(main_pid: u32, run_id: &str) -> Option<u64> {
+    let out = opr_beside(main_pid, &["stats", "--json", "--run-id", run_id, "--timeout-s", "1"]);
     let v: Value = serde_json::from_slice(&out.stdout).ok()?;
     v["processes"].as_array()?.iter().find(|p| p["role"] == "bridge" && p["host"] == 0).and_then(|p| p["episodes"].as_u64())
 }
@@ -168,11 +129,11 @@ fn received_by_main_bridge(hosts: &Hosts, main_pid: u32, run_id: &str) -> Option
 #[test]
 fn traffic_crosses_only_through_the_bridge() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let hosts = Hosts::new("cross");
+    let hosts = new_hosts("cross");
     let dir = tmp("cross");
     let budget = ["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=200000000", "--set", "run.hang_restart_s=0"];
-    let main = Running(Some(hosts.opr(0, &cluster_args(&hosts, "cl-cross", &dir.join("a"), 0, &budget)).spawn().unwrap()));
-    let actors = Running(Some(hosts.opr(1, &cluster_args(&hosts, "cl-cross", &dir.join("b"), 1, &budget)).spawn().unwrap()));
+    let main = Running(Some(opr_on(&hosts, 0, &cluster_args(&hosts, "cl-cross", &dir.join("a"), 0, &budget)).spawn().unwrap()));
+    let actors = Running(Some(opr_on(&hosts, 1, &cluster_args(&hosts, "cl-cross", &dir.join("b"), 1, &budget)).spawn().unwrap()));
     let wait = |what: &str, f: &mut dyn FnMut() -> bool| {
         let t0 = Instant::now();
         while !f() {
@@ -180,12 +141,12 @@ fn traffic_crosses_only_through_the_bridge() {
             std::thread::sleep(Duration::from_millis(200));
         }
     };
-    wait("chunks from host b", &mut || received_by_main_bridge(&hosts, main.id(), "cl-cross").is_some_and(|n| n > 100));
+    wait_for_chunks_from_b(&main, "cl-cross");
     // `opr stats` on host b (no replay server there) is answered by the main host's, through zenoh.
     let mut from_b = Value::Null;
     let t0 = Instant::now();
     while t0.elapsed() < Duration::from_secs(20) && from_b.is_null() {
-        from_b = stats_on(&hosts, actors.id(), "cl-cross").unwrap_or(Value::Null);
+        from_b = stats_on(actors.id(), "cl-cross").unwrap_or(Value::Null);
         std::thread::sleep(Duration::from_millis(300));
     }
     let roles: Vec<(String, u64)> = from_b["processes"].as_array().map(|ps| ps.iter().map(|p| (p["role"].as_str().unwrap_or("?").to_string(), p["host"].as_u64().unwrap_or(9))).collect()).unwrap_or_default();
@@ -195,17 +156,59 @@ fn traffic_crosses_only_through_the_bridge() {
     assert_eq!(bridge_b.len(), 1, "{bridge_b:?}");
     unsafe { libc::kill(bridge_b[0], libc::SIGSTOP) };
     std::thread::sleep(Duration::from_millis(1500));
-    let before = received_by_main_bridge(&hosts, main.id(), "cl-cross").unwrap();
+    let before = received_by_main_bridge(main.id(), "cl-cross").unwrap();
     std::thread::sleep(Duration::from_secs(3));
-    let during = received_by_main_bridge(&hosts, main.id(), "cl-cross").unwrap();
+    let during = received_by_main_bridge(main.id(), "cl-cross").unwrap();
     assert!(during <= before + 2, "traffic reached the main host without host b's bridge: {before} → {during}");
     // Back: host b's chunks flow again.
     unsafe { libc::kill(bridge_b[0], libc::SIGCONT) };
-    wait("chunks again after the bridge resumed", &mut || received_by_main_bridge(&hosts, main.id(), "cl-cross").is_some_and(|n| n > during + 100));
+    wait("chunks again after the bridge resumed", &mut || received_by_main_bridge(main.id(), "cl-cross").is_some_and(|n| n > during + 100));
     unsafe { libc::kill(main.id() as i32, libc::SIGINT) };
     let _ = finish_within(main.take(), Duration::from_secs(60));
     let b = finish_within(actors.take(), Duration::from_secs(60));
     assert!(b.status.success(), "host b ends when the main host stops the run: {}", String::from_utf8_lossy(&b.stderr));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Host `host`'s row in the main host's `opr stats --json` hosts table.
+fn host_row(main_pid: u32, run_id: &str, host: u64) -> Option<Value> {
+    stats_on(main_pid, run_id)?["hosts"].as_array()?.iter().find(|h| h["host"] == host).cloned()
+}
+
+fn learner_updates(main_pid: u32, run_id: &str) -> Option<u64> {
+    stats_on(main_pid, run_id)?["processes"].as_array()?.iter().find(|p| p["role"] == "learner").and_then(|p| p["updates"].as_u64())
+}
+
+#[test]
+fn a_lost_host_is_reported_gone_the_run_goes_on_and_its_actors_resume_when_it_returns() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let hosts = new_hosts("lost");
+    let dir = tmp("lost");
+    let budget = ["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=200000000", "--set", "run.hang_restart_s=0"];
+    let main = Running(Some(opr_on(&hosts, 0, &cluster_args(&hosts, "cl-lost", &dir.join("a"), 0, &budget)).spawn().unwrap()));
+    let b = Running(Some(opr_on(&hosts, 1, &cluster_args(&hosts, "cl-lost", &dir.join("b"), 1, &budget)).spawn().unwrap()));
+    wait_for_chunks_from_b(&main, "cl-lost");
+    let row = host_row(main.id(), "cl-lost", 1).unwrap();
+    assert!(row["present"] == true && row["joins"] == 1 && row["leaves"] == 0, "{row}");
+    // Host b goes away at once (its `opr up` killed; its bridge and actors follow it).
+    drop(b);
+    wait_for("host b to be reported gone", Duration::from_secs(40), &mut || host_row(main.id(), "cl-lost", 1).is_some_and(|r| r["present"] == false && r["leaves"] == 1));
+    // The learner trains on the main host's agents meanwhile.
+    let u0 = learner_updates(main.id(), "cl-lost").unwrap();
+    wait_for("learner updates without host b", Duration::from_secs(30), &mut || learner_updates(main.id(), "cl-lost").is_some_and(|u| u > u0 + 20));
+    // It comes back (a fresh run folder on that host): it joins again and its chunks flow.
+    let before = received_by_main_bridge(main.id(), "cl-lost").unwrap();
+    let b = Running(Some(opr_on(&hosts, 1, &cluster_args(&hosts, "cl-lost", &dir.join("b2"), 1, &budget)).spawn().unwrap()));
+    wait_for("host b's chunks after it returned", Duration::from_secs(60), &mut || received_by_main_bridge(main.id(), "cl-lost").is_some_and(|n| n > before + 100));
+    let row = host_row(main.id(), "cl-lost", 1).unwrap();
+    assert!(row["present"] == true && row["joins"] == 2 && row["leaves"] == 1, "{row}");
+    unsafe { libc::kill(main.id() as i32, libc::SIGINT) };
+    let out = finish_within(main.take(), Duration::from_secs(60));
+    // Stopped by Ctrl-C, the main host still leaves its (partial) summary, lag per host included.
+    let m: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("a/summary.json")).unwrap()).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stderr)));
+    let lag = &m["policy_lag_by_host"];
+    assert!(lag["a"].as_f64().is_some() && lag["b"].as_f64().is_some(), "{m}");
+    assert!(finish_within(b.take(), Duration::from_secs(60)).status.success());
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -224,12 +227,32 @@ fn pids_of(parent: u32, needle: &str) -> Vec<i32> {
     out
 }
 
-fn stats_on(hosts: &Hosts, pid: u32, run_id: &str) -> Option<Value> {
-    let out = hosts.opr_beside(pid, &["stats", "--json", "--run-id", run_id, "--timeout-s", "1"]);
+fn stats_on(pid: u32, run_id: &str) -> Option<Value> {
+    let out = opr_beside(pid, &["stats", "--json", "--run-id", run_id, "--timeout-s", "1"]);
     if !out.status.success() {
         eprintln!("opr stats on pid {pid}: {}", String::from_utf8_lossy(&out.stderr));
     }
     serde_json::from_slice(&out.stdout).ok()
+}
+
+/// Waits for host b's first chunks at the main host; on a timeout, says what every process of both
+/// hosts reports (the bridges' counts show which way nothing went).
+fn wait_for_chunks_from_b(main: &Running, run_id: &str) {
+    let t0 = Instant::now();
+    let mut last = Value::Null;
+    loop {
+        if let Some(v) = stats_on(main.id(), run_id) {
+            let from_b = v["processes"].as_array().into_iter().flatten().find(|p| p["role"] == "bridge" && p["host"] == 0).and_then(|p| p["episodes"].as_u64());
+            if from_b.is_some_and(|n| n > 100) {
+                return;
+            }
+            last = v;
+        }
+        if t0.elapsed() > Duration::from_secs(60) {
+            panic!("timed out waiting for chunks from host b; the main host's last stats: {:#}", last["processes"]);
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
 }
 
 fn wait_for(what: &str, timeout: Duration, f: &mut dyn FnMut() -> bool) {
@@ -243,20 +266,20 @@ fn wait_for(what: &str, timeout: Duration, f: &mut dyn FnMut() -> bool) {
 #[test]
 fn a_remote_host_sending_malformed_chunks_is_rejected_counted_and_training_goes_on() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let hosts = Hosts::new("junk");
+    let hosts = new_hosts("junk");
     let dir = tmp("junk");
     let budget = ["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=2500000"];
-    let main = Running(Some(hosts.opr(0, &cluster_args(&hosts, "cl-junk", &dir.join("a"), 0, &budget)).spawn().unwrap()));
-    let actors = Running(Some(hosts.opr(1, &cluster_args(&hosts, "cl-junk", &dir.join("b"), 1, &budget)).spawn().unwrap()));
-    wait_for("chunks from host b", Duration::from_secs(60), &mut || received_by_main_bridge(&hosts, main.id(), "cl-junk").is_some_and(|n| n > 100));
+    let main = Running(Some(opr_on(&hosts, 0, &cluster_args(&hosts, "cl-junk", &dir.join("a"), 0, &budget)).spawn().unwrap()));
+    let actors = Running(Some(opr_on(&hosts, 1, &cluster_args(&hosts, "cl-junk", &dir.join("b"), 1, &budget)).spawn().unwrap()));
+    wait_for_chunks_from_b(&main, "cl-junk");
     let config = dir.join("a/config.toml").display().to_string();
     let endpoint = format!("tcp/{}:7447", hosts.addr(0));
     let args: Vec<String> = ["cluster-tool", "junk", &config, "--run-id", "cl-junk", "--host", "b", "--connect", &endpoint, "--rounds", "10"].iter().map(|s| s.to_string()).collect();
-    let junk = hosts.opr(1, &args).output().unwrap();
+    let junk = opr_on(&hosts, 1, &args).output().unwrap();
     assert!(junk.status.success(), "{}", String::from_utf8_lossy(&junk.stderr));
     let mut v = Value::Null;
     wait_for("the rejections to show", Duration::from_secs(30), &mut || {
-        v = stats_on(&hosts, main.id(), "cl-junk").unwrap_or(Value::Null);
+        v = stats_on(main.id(), "cl-junk").unwrap_or(Value::Null);
         v["processes"].as_array().into_iter().flatten().any(|p| p["role"] == "bridge" && p["host"] == 0 && p["rejected"].as_object().is_some_and(|r| r.values().map(|n| n.as_u64().unwrap_or(0)).sum::<u64>() >= 40))
     });
     let r = &v["rejected_all_processes"];
@@ -270,22 +293,22 @@ fn a_remote_host_sending_malformed_chunks_is_rejected_counted_and_training_goes_
 #[test]
 fn a_link_limited_to_100_mbit_and_cut_for_5_s_the_run_goes_on_and_nothing_acknowledged_is_lost() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let hosts = Hosts::new("link");
+    let hosts = new_hosts("link");
     let dir = tmp("link");
     let budget = ["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=8000000", "--set", "run.hang_restart_s=0"];
-    let main = Running(Some(hosts.opr(0, &cluster_args(&hosts, "cl-link", &dir.join("a"), 0, &budget)).spawn().unwrap()));
-    let actors = Running(Some(hosts.opr(1, &cluster_args(&hosts, "cl-link", &dir.join("b"), 1, &budget)).spawn().unwrap()));
+    let main = Running(Some(opr_on(&hosts, 0, &cluster_args(&hosts, "cl-link", &dir.join("a"), 0, &budget)).spawn().unwrap()));
+    let actors = Running(Some(opr_on(&hosts, 1, &cluster_args(&hosts, "cl-link", &dir.join("b"), 1, &budget)).spawn().unwrap()));
     // 100 Mbit/s on b's side of the link (a burst above veth's 64 KiB GSO packets, which tbf would drop).
-    let veth_b = format!("vb{}", std::process::id() % 100_000);
-    run("ip", &["netns", "exec", &hosts.ns[1], "tc", "qdisc", "add", "dev", &veth_b, "root", "tbf", "rate", "100mbit", "burst", "512kb", "latency", "400ms"]);
-    wait_for("chunks from host b", Duration::from_secs(60), &mut || received_by_main_bridge(&hosts, main.id(), "cl-link").is_some_and(|n| n > 100));
-    let acked_before = stats_on(&hosts, main.id(), "cl-link").unwrap()["acknowledged_total"].as_u64().unwrap();
-    run("ip", &["-n", &hosts.ns[1], "link", "set", &veth_b, "down"]);
+    let veth_b = hosts.veth(1).to_string();
+    hosts.tc(1, &["qdisc", "add", "dev", &veth_b, "root", "tbf", "rate", "100mbit", "burst", "512kb", "latency", "400ms"]).unwrap();
+    wait_for_chunks_from_b(&main, "cl-link");
+    let acked_before = stats_on(main.id(), "cl-link").unwrap()["acknowledged_total"].as_u64().unwrap();
+    hosts.ip(1, &["link", "set", &veth_b, "down"]).unwrap();
     std::thread::sleep(Duration::from_secs(5));
-    run("ip", &["-n", &hosts.ns[1], "link", "set", &veth_b, "up"]);
-    let after_cut = received_by_main_bridge(&hosts, main.id(), "cl-link").unwrap();
-    wait_for("host b's chunks after the cut", Duration::from_secs(60), &mut || received_by_main_bridge(&hosts, main.id(), "cl-link").is_some_and(|n| n > after_cut + 100));
-    let v = stats_on(&hosts, main.id(), "cl-link").unwrap();
+    hosts.ip(1, &["link", "set", &veth_b, "up"]).unwrap();
+    let after_cut = received_by_main_bridge(main.id(), "cl-link").unwrap();
+    wait_for("host b's chunks after the cut", Duration::from_secs(60), &mut || received_by_main_bridge(main.id(), "cl-link").is_some_and(|n| n > after_cut + 100));
+    let v = stats_on(main.id(), "cl-link").unwrap();
     assert!(v["acknowledged_total"].as_u64().unwrap() >= acked_before, "{v}");
     let m = summary(&finish_within(main.take(), Duration::from_secs(240)));
     assert!(m["env_steps"].as_u64().unwrap() >= 8_000_000, "{m}");
@@ -296,6 +319,37 @@ fn a_link_limited_to_100_mbit_and_cut_for_5_s_the_run_goes_on_and_nothing_acknow
     let log: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(log["damaged_chunks"], 0, "{log}");
     eprintln!("100 Mbit/s link cut for 5 s: mean policy lag {} over {} env steps, {:.0} frames/s", m["mean_policy_lag"], m["env_steps"], m["frames_per_s"].as_f64().unwrap());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_link_with_50_ms_of_latency_each_way_the_run_goes_on_and_host_b_lags_more() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let hosts = new_hosts("delay");
+    let dir = tmp("delay");
+    let budget = ["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=4000000", "--set", "run.hang_restart_s=0"];
+    let main = Running(Some(opr_on(&hosts, 0, &cluster_args(&hosts, "cl-delay", &dir.join("a"), 0, &budget)).spawn().unwrap()));
+    // Host b reaches the main host only through a relay on b that holds every byte 50 ms each way
+    // (this kernel has no netem).
+    let relay_args: Vec<String> = ["cluster-tool", "relay", "--listen", "127.0.0.1:7500", "--to", &format!("{}:7447", hosts.addr(0)), "--delay-ms", "50", "--seconds", "300"].iter().map(|s| s.to_string()).collect();
+    let relay = Running(Some(opr_on(&hosts, 1, &relay_args).spawn().unwrap()));
+    let b_args: Vec<String> = cluster_args(&hosts, "cl-delay", &dir.join("b"), 1, &budget).into_iter().map(|a| if a.starts_with("tcp/") { "tcp/127.0.0.1:7500".into() } else { a }).collect();
+    assert!(b_args.iter().any(|a| a == "tcp/127.0.0.1:7500"), "{b_args:?}");
+    // The relay binds before b connects (b retries its connect endpoint anyway).
+    std::thread::sleep(Duration::from_millis(500));
+    let actors = Running(Some(opr_on(&hosts, 1, &b_args).spawn().unwrap()));
+    wait_for("chunks from host b through the delaying relay", Duration::from_secs(90), &mut || received_by_main_bridge(main.id(), "cl-delay").is_some_and(|n| n > 100));
+    let m = summary(&finish_within(main.take(), Duration::from_secs(240)));
+    assert!(m["env_steps"].as_u64().unwrap() >= 4_000_000, "{m}");
+    assert!(finish_within(actors.take(), Duration::from_secs(60)).status.success());
+    drop(relay);
+    let lag = &m["policy_lag_by_host"];
+    let (a, b) = (lag["a"].as_f64().unwrap(), lag["b"].as_f64().unwrap());
+    assert!(b > a, "100 ms of round trip shows in host b's policy lag: {lag}");
+    let out = Command::new(env!("CARGO_BIN_EXE_opr")).arg("episodes").arg(dir.join("a")).arg("--json").output().unwrap();
+    let log: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(out.status.success() && log["damaged_chunks"] == 0, "{log}");
+    eprintln!("50 ms each way: policy lag a {a:.2}, b {b:.2} updates; {:.0} frames/s", m["frames_per_s"].as_f64().unwrap());
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -331,12 +385,12 @@ fn secured_args(hosts: &Hosts, run_id: &str, run_dir: &Path, host: usize, scheme
 
 /// Host b runs for a few seconds: did any of its chunks reach the main host?
 fn b_gets_through(hosts: &Hosts, main: &Running, run_id: &str, args: Vec<String>) -> bool {
-    let before = received_by_main_bridge(hosts, main.id(), run_id).unwrap_or(0);
-    let b = Running(Some(hosts.opr(1, &args).spawn().unwrap()));
+    let before = received_by_main_bridge(main.id(), run_id).unwrap_or(0);
+    let b = Running(Some(opr_on(&hosts, 1, &args).spawn().unwrap()));
     let t0 = Instant::now();
     let mut through = false;
     while t0.elapsed() < Duration::from_secs(25) && !through {
-        through = received_by_main_bridge(hosts, main.id(), run_id).is_some_and(|n| n > before + 50);
+        through = received_by_main_bridge(main.id(), run_id).is_some_and(|n| n > before + 50);
         std::thread::sleep(Duration::from_millis(300));
     }
     drop(b);
@@ -346,7 +400,7 @@ fn b_gets_through(hosts: &Hosts, main: &Running, run_id: &str, args: Vec<String>
 #[test]
 fn a_host_with_a_certificate_of_another_ca_is_refused() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let hosts = Hosts::new("tls");
+    let hosts = new_hosts("tls");
     let dir = tmp("tls");
     let certs = dir.join("certs");
     make_certs(&certs, &hosts);
@@ -354,8 +408,8 @@ fn a_host_with_a_certificate_of_another_ca_is_refused() {
         let p = |f: String| format!("{:?}", certs.join(f).display().to_string());
         vec![format!("cluster.tls_ca={}", p(format!("{ca}.pem"))), format!("cluster.tls_cert={}", p(format!("{name}.pem"))), format!("cluster.tls_key={}", p(format!("{name}.key"))), "cluster.tls_mutual=true".into()]
     };
-    let main = Running(Some(hosts.opr(0, &secured_args(&hosts, "cl-tls", &dir.join("a"), 0, "tls", &tls("ca1", "a"))).spawn().unwrap()));
-    wait_for("the main host", Duration::from_secs(60), &mut || received_by_main_bridge(&hosts, main.id(), "cl-tls").is_some());
+    let main = Running(Some(opr_on(&hosts, 0, &secured_args(&hosts, "cl-tls", &dir.join("a"), 0, "tls", &tls("ca1", "a"))).spawn().unwrap()));
+    wait_for("the main host", Duration::from_secs(60), &mut || received_by_main_bridge(main.id(), "cl-tls").is_some());
     assert!(!b_gets_through(&hosts, &main, "cl-tls", secured_args(&hosts, "cl-tls", &dir.join("evil"), 1, "tls", &tls("ca2", "evil"))), "a host with another CA's certificate got through");
     assert!(b_gets_through(&hosts, &main, "cl-tls", secured_args(&hosts, "cl-tls", &dir.join("b"), 1, "tls", &tls("ca1", "b"))), "the host with a certificate of the cluster's CA did not get through");
     drop(main);
@@ -365,7 +419,7 @@ fn a_host_with_a_certificate_of_another_ca_is_refused() {
 #[test]
 fn a_host_outside_the_access_control_list_cannot_publish() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let hosts = Hosts::new("acl");
+    let hosts = new_hosts("acl");
     let dir = tmp("acl");
     std::fs::create_dir_all(&dir).unwrap();
     // Both users can log in; only b may publish or subscribe on the run's keys.
@@ -383,8 +437,8 @@ fn a_host_outside_the_access_control_list_cannot_publish() {
     .unwrap();
     let q = |p: &Path| format!("{:?}", p.display().to_string());
     let main_sets = vec![format!("cluster.user_dictionary={}", q(&users)), format!("cluster.access_control={}", q(&acl))];
-    let main = Running(Some(hosts.opr(0, &secured_args(&hosts, "cl-acl", &dir.join("a"), 0, "tcp", &main_sets)).spawn().unwrap()));
-    wait_for("the main host", Duration::from_secs(60), &mut || received_by_main_bridge(&hosts, main.id(), "cl-acl").is_some());
+    let main = Running(Some(opr_on(&hosts, 0, &secured_args(&hosts, "cl-acl", &dir.join("a"), 0, "tcp", &main_sets)).spawn().unwrap()));
+    wait_for("the main host", Duration::from_secs(60), &mut || received_by_main_bridge(main.id(), "cl-acl").is_some());
     let login = |user: &str| vec![format!("cluster.user={user:?}"), format!("cluster.password=\"secret-{user}\"")];
     assert!(!b_gets_through(&hosts, &main, "cl-acl", secured_args(&hosts, "cl-acl", &dir.join("c"), 1, "tcp", &login("c"))), "a user outside the ACL published");
     assert!(b_gets_through(&hosts, &main, "cl-acl", secured_args(&hosts, "cl-acl", &dir.join("b"), 1, "tcp", &login("b"))), "the user in the ACL could not publish");

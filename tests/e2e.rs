@@ -531,7 +531,8 @@ fn opr_keeps_earlier_targets_that_sequential_a3c_forgets() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "opr experiment failed: {}\n{stdout}\n{}", out.status, String::from_utf8_lossy(&out.stderr));
     let matrix = std::fs::read_to_string(out_dir.join("matrix.csv")).unwrap();
-    // Final AS per method: the stage-end rows of the last stage.
+    // Final AS per method, averaged over the sweep's seeds: the stage-end rows of the last stage.
+    let seeds = [1, 2, 3];
     let final_as = |method: &str| {
         let rows: Vec<f64> = matrix
             .lines()
@@ -540,19 +541,32 @@ fn opr_keeps_earlier_targets_that_sequential_a3c_forgets() {
             .filter(|f| f[0] == method && f[3] == "2" && f[12] == "1")
             .map(|f| f[9].parse::<f64>().unwrap())
             .collect();
-        assert_eq!(rows.len(), 3, "{method}: three targets evaluated after the last stage\n{matrix}");
-        rows.iter().sum::<f64>() / 3.0
+        assert_eq!(rows.len(), 3 * seeds.len(), "{method}: three targets evaluated after the last stage of each seed\n{matrix}");
+        rows.iter().sum::<f64>() / rows.len() as f64
     };
     let (none, opr_as) = (final_as("none"), final_as("opr"));
-    // A small margin over "beats": one seed, asynchronous actors (measured: 0.660 vs 0.000, 0.320 vs 0.067).
-    assert!(opr_as > none + 0.05, "final AS: OPR {opr_as:.3} vs no replay {none:.3}\n{stdout}");
+    // One seed alone is not enough: in 300 k steps a target is learned in some runs and not in
+    // others (one run of 1 seed measured OPR 0.293 against 0.333, because OPR missed the last target
+    // that no replay happened to learn); over three seeds, measured 0.518 against 0.109.
+    assert!(opr_as > none + 0.05, "final AS over seeds {seeds:?}: OPR {opr_as:.3} vs no replay {none:.3}\n{stdout}");
     for f in ["table.md", "as.png", "curves-none-s1.png", "curves-opr-m2000-s1.png"] {
         assert!(std::fs::metadata(out_dir.join(f)).map(|m| m.len() > 0).unwrap_or(false), "{f} missing");
     }
-    // The OPR run collected and replayed: its replay table holds episodes of the earlier targets.
-    let summary: Value = serde_json::from_str(&std::fs::read_to_string(out_dir.join("runs/opr-m2000-s1/summary.json")).unwrap()).unwrap();
-    assert!(summary["off_policy_updates"].as_u64().unwrap() > 100, "{summary}");
-    assert_eq!(summary["stages_done"].as_u64(), Some(3));
+    // Every OPR run that learned a target before the last stage replayed it (the replay server keeps
+    // successful episodes only: a run that never succeeded has nothing to replay), and one did.
+    let learned_early = |seed: u32| {
+        matrix.lines().skip(1).map(|l| l.split(',').collect::<Vec<_>>()).any(|f| f[0] == "opr" && f[2] == seed.to_string() && f[3] != "2" && f[12] == "1" && f[4] == f[7] && f[9].parse::<f64>().unwrap() >= 0.5)
+    };
+    let mut replayed = 0;
+    for seed in seeds {
+        let summary: Value = serde_json::from_str(&std::fs::read_to_string(out_dir.join(format!("runs/opr-m2000-s{seed}/summary.json"))).unwrap()).unwrap();
+        assert_eq!(summary["stages_done"].as_u64(), Some(3), "{summary}");
+        if learned_early(seed) {
+            assert!(summary["off_policy_updates"].as_u64().unwrap() > 100, "seed {seed} learned a target but did not replay it: {summary}");
+            replayed += 1;
+        }
+    }
+    assert!(replayed > 0, "no OPR seed learned a target before the last stage\n{matrix}");
     let _ = std::fs::remove_dir_all(&out_dir);
 }
 

@@ -9,7 +9,8 @@ use opr_proto::stats::{StatsReply, StatsRequest};
 use opr_proto::status::{rss_bytes, ProcessStatus, Role};
 use opr_proto::traj::{Expect, TrajKind, TrajView};
 use opr_proto::{RejectCounts, RejectReason};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::time::{Duration, Instant};
 use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
@@ -91,15 +92,67 @@ pub(crate) fn key(run: &str, topic: &str) -> String {
     format!("opr/{run}/{topic}")
 }
 
-/// Counts of what crossed, for the log and the bridge's status.
+/// Counts of what crossed, shared by the bridge's two threads.
 #[derive(Default)]
 struct Traffic {
-    sent: u64,
-    received: u64,
-    bytes: u64,
+    sent: AtomicU64,
+    received: AtomicU64,
+    bytes: AtomicU64,
 }
 
-/// Runs the bridge until `stop` is set.
+impl Traffic {
+    fn sent(&self, bytes: usize) {
+        self.sent.fetch_add(1, Ordering::Relaxed);
+        self.bytes.fetch_add(bytes as u64, Ordering::Relaxed);
+    }
+    fn received(&self, bytes: usize) {
+        self.received.fetch_add(1, Ordering::Relaxed);
+        self.bytes.fetch_add(bytes as u64, Ordering::Relaxed);
+    }
+}
+
+/// What zenoh delivered, in the order it arrived: samples of the topics this side subscribes to
+/// and (main side) other hosts' stats queries. Subscriber callbacks push into one bounded channel,
+/// so the inbound thread sleeps until something arrives, and a full channel stalls zenoh's
+/// receiving side (back-pressure to the sender) rather than dropping.
+enum Inbound {
+    Sample(&'static str, zenoh::bytes::ZBytes),
+    Stats(zenoh::query::Query),
+}
+
+const INBOUND_QUEUE: usize = 256;
+
+/// Subscribes to the run's `topic` with a callback that queues each sample on `tx`.
+fn subscribe(session: &zenoh::Session, run: &str, topic: &'static str, tx: &SyncSender<Inbound>) -> Result<zenoh::pubsub::Subscriber<()>, BridgeError> {
+    let tx = tx.clone();
+    session
+        .declare_subscriber(key(run, topic))
+        .callback(move |s| {
+            let _ = tx.send(Inbound::Sample(topic, s.payload().clone()));
+        })
+        .wait()
+        .map_err(z)
+}
+
+/// The next queued arrivals: waits up to 100 ms for the first (so the loop still sees `stop` and
+/// its once-a-second status), then takes what else is queued, at most a queue's worth.
+fn arrivals(rx: &Receiver<Inbound>) -> impl Iterator<Item = Inbound> + '_ {
+    rx.recv_timeout(Duration::from_millis(100)).ok().into_iter().chain(std::iter::from_fn(|| rx.try_recv().ok()).take(INBOUND_QUEUE))
+}
+
+/// Held by each of the bridge's threads: however one ends (done, failed, panicked), the other
+/// sees `stop` and ends too.
+struct StopBothOnExit<'a>(&'a AtomicBool);
+
+impl Drop for StopBothOnExit<'_> {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
+}
+
+/// Runs the bridge until `stop` is set: one thread carries what comes in from zenoh onto this
+/// host's topics (validated), another what this host publishes out to zenoh, each woken by its
+/// own source.
 pub fn run(plan: &BridgePlan, stop: &AtomicBool) -> Result<(), BridgeError> {
     let host_index = plan.cluster.host_index().ok_or_else(|| BridgeError::Config(format!("host {:?} is not in cluster.hosts", plan.cluster.host)))? as u32;
     let bus = Bus::open(&plan.run_id, &format!("bridge-{}", plan.cluster.host))?;
@@ -109,35 +162,53 @@ pub fn run(plan: &BridgePlan, stop: &AtomicBool) -> Result<(), BridgeError> {
     let _token = session.liveliness().declare_token(key(run, &format!("hosts/{}", plan.cluster.host))).wait().map_err(z)?;
     let hosts = session.liveliness().declare_subscriber(key(run, "hosts/*")).history(true).wait().map_err(z)?;
     tracing::info!("bridge of host {} ({:?} side) for run {run}: zenoh {}", plan.cluster.host, plan.side, session.zid());
-    let mut heartbeat = BridgeStatus { publisher: bus.status_publisher()?, status: ProcessStatus::new(Role::Bridge, 0), rejects: RejectCounts::default(), traffic: Traffic::default(), since: Instant::now() };
+    let traffic = Traffic::default();
+    let mut heartbeat = BridgeStatus { publisher: bus.status_publisher()?, status: ProcessStatus::new(Role::Bridge, 0), rejects: RejectCounts::default(), bytes_before: 0, since: Instant::now() };
     let mut present: std::collections::BTreeSet<String> = Default::default();
-    let mut each_pass = |rejects_now: &RejectCounts, t: Traffic| {
+    let mut each_pass = |rejects_now: &RejectCounts| {
         while let Ok(Some(s)) = hosts.try_recv() {
-            note_host(&mut present, &s);
+            if let Some((name, joined)) = note_host(&mut present, &s) {
+                heartbeat.count_host(&plan.cluster, &name, joined);
+            }
         }
-        heartbeat.fold(rejects_now, t);
+        heartbeat.fold(rejects_now, &traffic);
     };
-    let result = match plan.side {
-        Side::Main => main_side(plan, &bus, &session, stop, &mut each_pass),
-        Side::Actors => actor_side(plan, host_index, &bus, &session, stop, &mut each_pass),
-    };
+    let result = std::thread::scope(|scope| {
+        let outbound = scope.spawn(|| {
+            let _stop = StopBothOnExit(stop);
+            match plan.side {
+                Side::Main => main_outbound(plan, &session, stop, &traffic),
+                Side::Actors => actor_outbound(plan, host_index, &session, stop, &traffic),
+            }
+        });
+        let inbound = {
+            let _stop = StopBothOnExit(stop);
+            match plan.side {
+                Side::Main => main_inbound(plan, &bus, &session, stop, &traffic, &mut each_pass),
+                Side::Actors => actor_inbound(plan, &bus, &session, stop, &traffic, &mut each_pass),
+            }
+        };
+        let outbound = outbound.join().unwrap_or_else(|_| Err(BridgeError::Zenoh("the outbound thread panicked".into())));
+        inbound.and(outbound)
+    });
     let _ = session.close().wait();
     result
 }
 
-fn note_host(present: &mut std::collections::BTreeSet<String>, s: &zenoh::sample::Sample) {
+/// Notes a liveliness change; returns the host and whether it joined (true) or left (false), when
+/// that changed whether it is present.
+fn note_host(present: &mut std::collections::BTreeSet<String>, s: &zenoh::sample::Sample) -> Option<(String, bool)> {
     let name = s.key_expr().as_str().rsplit('/').next().unwrap_or("?").to_string();
     match s.kind() {
-        SampleKind::Put => {
-            if present.insert(name.clone()) {
-                tracing::info!("host {name} joined");
-            }
+        SampleKind::Put if present.insert(name.clone()) => {
+            tracing::info!("host {name} joined");
+            Some((name, true))
         }
-        SampleKind::Delete => {
-            if present.remove(&name) {
-                tracing::warn!("host {name} left");
-            }
+        SampleKind::Delete if present.remove(&name) => {
+            tracing::warn!("host {name} left");
+            Some((name, false))
         }
+        _ => None,
     }
 }
 
@@ -146,39 +217,52 @@ struct BridgeStatus {
     publisher: iceoryx2::port::publisher::Publisher<opr_proto::bus::Ipc, ProcessStatus, ()>,
     status: ProcessStatus,
     rejects: RejectCounts,
-    traffic: Traffic,
+    bytes_before: u64,
     since: Instant,
 }
 
 impl BridgeStatus {
-    /// Adds one pass's counts; publishes when a second has gone by.
-    fn fold(&mut self, rejects: &RejectCounts, t: Traffic) {
+    /// Counts a join or leave of the host `name` (one outside `cluster.hosts` is only logged).
+    fn count_host(&mut self, cluster: &ClusterConfig, name: &str, joined: bool) {
+        let Some(i) = cluster.hosts.iter().position(|h| h.name == name).filter(|&i| i < opr_proto::status::MAX_HOSTS) else {
+            tracing::warn!("a host named {name:?}, not one of cluster.hosts, announced itself");
+            return;
+        };
+        let n = if joined { &mut self.status.host_joins[i] } else { &mut self.status.host_leaves[i] };
+        *n = n.saturating_add(1);
+    }
+
+    /// Adds one pass's rejections; publishes when a second has gone by.
+    fn fold(&mut self, rejects: &RejectCounts, traffic: &Traffic) {
         self.rejects.add(rejects);
-        self.traffic.sent += t.sent;
-        self.traffic.received += t.received;
-        self.traffic.bytes += t.bytes;
         if self.since.elapsed() >= Duration::from_secs(1) {
+            let bytes = traffic.bytes.load(Ordering::Relaxed);
             let s = &mut self.status;
-            s.updates = self.traffic.sent;
-            s.episodes = self.traffic.received;
-            s.frames_per_s = self.traffic.bytes as f64 / self.since.elapsed().as_secs_f64();
+            s.updates = traffic.sent.load(Ordering::Relaxed);
+            s.episodes = traffic.received.load(Ordering::Relaxed);
+            s.frames_per_s = (bytes - self.bytes_before) as f64 / self.since.elapsed().as_secs_f64();
             s.rss_bytes = rss_bytes();
             s.rejected = self.rejects.0;
             let _ = self.publisher.send_copy(*s);
-            self.traffic.bytes = 0;
+            self.bytes_before = bytes;
             self.since = Instant::now();
         }
     }
 }
 
-/// Called once per pass of a side's loop with that pass's rejections and traffic.
-type Tick<'a> = dyn FnMut(&RejectCounts, Traffic) + 'a;
+/// Called once per pass of the inbound loop with that pass's rejections.
+type Tick<'a> = dyn FnMut(&RejectCounts) + 'a;
 
-/// Copies `bytes` into a loan of `publisher` and sends it only if it parses as a trajectory of
-/// `kind` (validated in place, in the aligned loan).
-fn republish_traj(publisher: &BytesPublisher, bytes: &[u8], expect: &Expect, kind: TrajKind, rejects: &mut RejectCounts) -> Result<bool, BridgeError> {
-    let sent = send_in_place(publisher, bytes.len(), |buf| {
-        buf.copy_from_slice(bytes);
+/// Copies `payload` (the slices zenoh reassembled it in, without joining them first) into a loan
+/// of `publisher` and sends it only if it parses as a trajectory of `kind` (validated in place, in
+/// the aligned loan).
+fn republish_traj(publisher: &BytesPublisher, payload: &zenoh::bytes::ZBytes, expect: &Expect, kind: TrajKind, rejects: &mut RejectCounts) -> Result<bool, BridgeError> {
+    let sent = send_in_place(publisher, payload.len(), |buf| {
+        let mut at = 0;
+        for slice in payload.slices() {
+            buf[at..at + slice.len()].copy_from_slice(slice);
+            at += slice.len();
+        }
         match TrajView::parse(buf, expect) {
             Ok(v) if v.kind == kind => Ok(()),
             Ok(_) => Err(RejectReason::BadKind),
@@ -195,16 +279,70 @@ fn republish_traj(publisher: &BytesPublisher, bytes: &[u8], expect: &Expect, kin
     }
 }
 
-fn main_side(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &AtomicBool, tick: &mut Tick) -> Result<(), BridgeError> {
+/// Main host, inbound: other hosts' chunks, episodes and status, validated onto this host's topics;
+/// their stats queries, answered by this host's replay server.
+fn main_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &AtomicBool, traffic: &Traffic, tick: &mut Tick) -> Result<(), BridgeError> {
     let run = plan.run_id.as_str();
-    let z_traj = session.declare_subscriber(key(run, "traj")).wait().map_err(z)?;
-    let z_episodes = session.declare_subscriber(key(run, "episodes")).wait().map_err(z)?;
-    let z_status = session.declare_subscriber(key(run, "status")).wait().map_err(z)?;
+    let (tx, rx) = sync_channel(INBOUND_QUEUE);
+    let _subscribers = [subscribe(session, run, "traj", &tx)?, subscribe(session, run, "episodes", &tx)?, subscribe(session, run, "status", &tx)?];
+    let stats_tx = tx.clone();
+    let _stats = session
+        .declare_queryable(key(run, "stats"))
+        .callback(move |q| {
+            let _ = stats_tx.send(Inbound::Stats(q));
+        })
+        .wait()
+        .map_err(z)?;
+    drop(tx);
     let traj = bus.traj_publisher(64 << 10)?;
     let episodes = bus.episode_publisher(64 << 10)?;
     let status = bus.status_publisher()?;
     let wake_learner = bus.notifier(topic::WAKE_LEARNER)?;
     let wake_replay = bus.notifier(topic::WAKE_REPLAY)?;
+    let stats_client = bus.stats_client()?;
+    let episode_expect = Expect { obs_len: None, num_actions: None, ..plan.expect };
+    while !stop.load(Ordering::Relaxed) {
+        let mut rejects = RejectCounts::default();
+        let (mut chunks, mut stored) = (0, 0);
+        for arrival in arrivals(&rx) {
+            match arrival {
+                Inbound::Sample(topic, payload) => {
+                    traffic.received(payload.len());
+                    match topic {
+                        "traj" => chunks += republish_traj(&traj, &payload, &plan.expect, TrajKind::Chunk, &mut rejects)? as usize,
+                        "episodes" => stored += republish_traj(&episodes, &payload, &episode_expect, TrajKind::Episode, &mut rejects)? as usize,
+                        _ => match ProcessStatus::from_bytes(&payload.to_bytes()).filter(|p| p.validate().is_ok()) {
+                            Some(p) => {
+                                let _ = status.send_copy(p);
+                            }
+                            None => rejects.count(RejectReason::BadLength),
+                        },
+                    }
+                }
+                Inbound::Stats(query) => {
+                    if let Some(reply) = local_stats(&stats_client, &wake_replay) {
+                        let _ = query.reply(query.key_expr().clone(), reply.as_bytes().to_vec()).wait();
+                    }
+                }
+            }
+        }
+        // One wake-up per batch: the learner and the replay server drain their topics when woken.
+        if chunks > 0 {
+            let _ = wake_learner.notify();
+        }
+        if stored > 0 {
+            let _ = wake_replay.notify();
+        }
+        tick(&rejects);
+    }
+    Ok(())
+}
+
+/// Main host, outbound: params (latest wins), control and credits to every other host, as the
+/// learner publishes them (it wakes this thread). When the run ends, a final Stop.
+fn main_outbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool, traffic: &Traffic) -> Result<(), BridgeError> {
+    let run = plan.run_id.as_str();
+    let bus = Bus::open(run, &format!("bridge-{}-out", plan.cluster.host))?;
     let params = bus.params_subscriber()?;
     let control = bus.control_subscriber()?;
     let credits = bus.credits_subscriber()?;
@@ -212,64 +350,24 @@ fn main_side(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &Atom
     let put = |topic: &str, cc: CongestionControl| session.declare_publisher(key(run, topic)).congestion_control(cc).wait().map_err(z);
     let (z_params, z_control, z_credits) = (put("params", CongestionControl::Drop)?, put("control", CongestionControl::Block)?, put("credits", CongestionControl::Block)?);
     let mut last_control: Option<Control> = None;
-    // Other hosts' `opr stats`: their bridges ask here, this host's replay server answers.
-    let z_stats = session.declare_queryable(key(run, "stats")).wait().map_err(z)?;
-    let stats_client = bus.stats_client()?;
     while !stop.load(Ordering::Relaxed) {
-        while let Ok(Some(query)) = z_stats.try_recv() {
-            if let Some(reply) = local_stats(&stats_client, &wake_replay) {
-                let _ = query.reply(query.key_expr().clone(), reply.as_bytes().to_vec()).wait();
-            }
-        }
-        let mut rejects = RejectCounts::default();
-        let mut t = Traffic::default();
         let mut busy = false;
-        for _ in 0..64 {
-            let Ok(Some(s)) = z_traj.try_recv() else { break };
-            let bytes = s.payload().to_bytes();
-            t.received += 1;
-            t.bytes += bytes.len() as u64;
-            busy = true;
-            if republish_traj(&traj, &bytes, &plan.expect, TrajKind::Chunk, &mut rejects)? {
-                let _ = wake_learner.notify();
-            }
-        }
-        for _ in 0..64 {
-            let Ok(Some(s)) = z_episodes.try_recv() else { break };
-            let bytes = s.payload().to_bytes();
-            t.received += 1;
-            busy = true;
-            if republish_traj(&episodes, &bytes, &Expect { obs_len: None, num_actions: None, ..plan.expect }, TrajKind::Episode, &mut rejects)? {
-                let _ = wake_replay.notify();
-            }
-        }
-        while let Ok(Some(s)) = z_status.try_recv() {
-            match ProcessStatus::from_bytes(&s.payload().to_bytes()).filter(|p| p.validate().is_ok()) {
-                Some(p) => {
-                    let _ = status.send_copy(p);
-                }
-                None => rejects.count(RejectReason::BadLength),
-            }
-        }
-        // Outgoing: the latest of each, as the learner publishes them.
         while let Ok(Some(p)) = params.receive() {
             z_params.put(p.payload().to_vec()).wait().map_err(z)?;
-            t.sent += 1;
-            t.bytes += p.payload().len() as u64;
+            traffic.sent(p.payload().len());
             busy = true;
         }
         while let Ok(Some(c)) = control.receive() {
             z_control.put(c.payload().as_bytes().to_vec()).wait().map_err(z)?;
             last_control = Some(*c.payload());
-            t.sent += 1;
+            traffic.sent(std::mem::size_of::<Control>());
         }
         while let Ok(Some(c)) = credits.receive() {
             z_credits.put(c.payload().as_bytes().to_vec()).wait().map_err(z)?;
-            t.sent += 1;
+            traffic.sent(std::mem::size_of::<Credits>());
         }
-        tick(&rejects, t);
         if !busy {
-            wait_for(&wake, Duration::from_millis(1));
+            wait_for(&wake, Duration::from_millis(5));
         }
     }
     // The main host's bridge goes when the run does (the learner finished, or Ctrl-C): tell the
@@ -300,22 +398,83 @@ fn remote_stats(session: &zenoh::Session, run: &str) -> Option<StatsReply> {
     StatsReply::from_bytes(&sample.payload().to_bytes()).filter(|r| r.validate().is_ok())
 }
 
-fn actor_side(plan: &BridgePlan, host_index: u32, bus: &Bus, session: &zenoh::Session, stop: &AtomicBool, tick: &mut Tick) -> Result<(), BridgeError> {
+/// Actor host, inbound: params, control and credits from the main host, validated onto this
+/// host's topics (actors woken).
+fn actor_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &AtomicBool, traffic: &Traffic, tick: &mut Tick) -> Result<(), BridgeError> {
     let run = plan.run_id.as_str();
-    let z_params = session.declare_subscriber(key(run, "params")).wait().map_err(z)?;
-    let z_control = session.declare_subscriber(key(run, "control")).wait().map_err(z)?;
-    let z_credits = session.declare_subscriber(key(run, "credits")).wait().map_err(z)?;
+    let (tx, rx) = sync_channel(INBOUND_QUEUE);
+    let _subscribers = [subscribe(session, run, "params", &tx)?, subscribe(session, run, "control", &tx)?, subscribe(session, run, "credits", &tx)?];
+    drop(tx);
     let params = bus.params_publisher(64 << 10)?;
     let control = bus.control_publisher()?;
     let credits = bus.credits_publisher()?;
     let wake_actors = bus.notifier(topic::WAKE_ACTORS)?;
+    let mut looked = Instant::now();
+    while !stop.load(Ordering::Relaxed) {
+        let mut rejects = RejectCounts::default();
+        let mut delivered = false;
+        for arrival in arrivals(&rx) {
+            let Inbound::Sample(topic, payload) = arrival else { continue };
+            let bytes = payload.to_bytes();
+            traffic.received(bytes.len());
+            let outcome = match topic {
+                "params" => send_in_place(&params, bytes.len(), |buf| {
+                    buf.copy_from_slice(&bytes);
+                    opr_proto::params::ParamsView::parse(buf, None).map(|_| ()).map_err(|r| r.reason)
+                })?,
+                "control" => match Control::from_bytes(&bytes).map(|c| (c, c.validate(plan.num_targets))) {
+                    Some((c, Ok(_))) => {
+                        let _ = control.send_copy(c);
+                        Ok(())
+                    }
+                    Some((_, Err(r))) => Err(r.reason),
+                    None => Err(RejectReason::BadLength),
+                },
+                _ => match Credits::from_bytes(&bytes).map(|c| (c, c.validate())) {
+                    Some((c, Ok(()))) => {
+                        let _ = credits.send_copy(c);
+                        Ok(())
+                    }
+                    Some((_, Err(r))) => Err(r.reason),
+                    None => Err(RejectReason::BadLength),
+                },
+            };
+            match outcome {
+                Ok(()) => delivered = true,
+                Err(reason) => rejects.count(reason),
+            }
+        }
+        if delivered {
+            let _ = wake_actors.notify();
+        }
+        // A history-1 topic hands its latest to a late subscriber only when the publisher looks at
+        // its connections: a (re)started actor gets the parameters, control and credits. At least
+        // every 100 ms, busy or not (params may arrive on every pass).
+        if !delivered || looked.elapsed() >= Duration::from_millis(100) {
+            let _ = params.update_connections();
+            let _ = control.update_connections();
+            let _ = credits.update_connections();
+            looked = Instant::now();
+        }
+        tick(&rejects);
+    }
+    Ok(())
+}
+
+/// Actor host, outbound: every chunk and episode, reliably and in order (back-pressure), and each
+/// process's status stamped with this host's index. Actors wake this thread as they send chunks.
+/// This host's `opr stats` is answered here too, from the main host's replay server (a zenoh query,
+/// whose reply must not wait behind the inbound thread's queue).
+fn actor_outbound(plan: &BridgePlan, host_index: u32, session: &zenoh::Session, stop: &AtomicBool, traffic: &Traffic) -> Result<(), BridgeError> {
+    let run = plan.run_id.as_str();
+    let bus = Bus::open(run, &format!("bridge-{}-out", plan.cluster.host))?;
     let traj = bus.traj_subscriber()?;
     let episodes = bus.episode_subscriber()?;
     let status = bus.status_subscriber()?;
     let wake = bus.listener(topic::WAKE_LEARNER)?;
     let put = |topic: &str, cc: CongestionControl| session.declare_publisher(key(run, topic)).congestion_control(cc).wait().map_err(z);
     let (z_traj, z_episodes, z_status) = (put("traj", CongestionControl::Block)?, put("episodes", CongestionControl::Block)?, put("status", CongestionControl::Drop)?);
-    // There is no replay server here: `opr stats` on this host is answered from the main host's.
+    // There is no replay server here.
     let stats_server = bus.stats_server()?;
     while !stop.load(Ordering::Relaxed) {
         while let Ok(Some(request)) = stats_server.receive() {
@@ -325,59 +484,17 @@ fn actor_side(plan: &BridgePlan, host_index: u32, bus: &Bus, session: &zenoh::Se
                 }
             }
         }
-        let mut rejects = RejectCounts::default();
-        let mut t = Traffic::default();
         let mut busy = false;
-        while let Ok(Some(s)) = z_params.try_recv() {
-            let bytes = s.payload().to_bytes();
-            t.received += 1;
-            t.bytes += bytes.len() as u64;
-            busy = true;
-            let sent = send_in_place(&params, bytes.len(), |buf| {
-                buf.copy_from_slice(&bytes);
-                opr_proto::params::ParamsView::parse(buf, None).map(|_| ()).map_err(|r| r.reason)
-            })?;
-            match sent {
-                Ok(()) => {
-                    let _ = wake_actors.notify();
-                }
-                Err(reason) => rejects.count(reason),
-            }
-        }
-        while let Ok(Some(s)) = z_control.try_recv() {
-            busy = true;
-            match Control::from_bytes(&s.payload().to_bytes()).map(|c| (c, c.validate(plan.num_targets))) {
-                Some((c, Ok(_))) => {
-                    let _ = control.send_copy(c);
-                    let _ = wake_actors.notify();
-                }
-                Some((_, Err(r))) => rejects.count(r.reason),
-                None => rejects.count(RejectReason::BadLength),
-            }
-        }
-        while let Ok(Some(s)) = z_credits.try_recv() {
-            busy = true;
-            match Credits::from_bytes(&s.payload().to_bytes()).map(|c| (c, c.validate())) {
-                Some((c, Ok(()))) => {
-                    let _ = credits.send_copy(c);
-                    let _ = wake_actors.notify();
-                }
-                Some((_, Err(r))) => rejects.count(r.reason),
-                None => rejects.count(RejectReason::BadLength),
-            }
-        }
-        // Outgoing: every chunk and episode, reliably, in order; status once a second per process.
         for _ in 0..64 {
             let Ok(Some(s)) = traj.receive() else { break };
             z_traj.put(s.payload().to_vec()).wait().map_err(z)?;
-            t.sent += 1;
-            t.bytes += s.payload().len() as u64;
+            traffic.sent(s.payload().len());
             busy = true;
         }
         for _ in 0..64 {
             let Ok(Some(s)) = episodes.receive() else { break };
             z_episodes.put(s.payload().to_vec()).wait().map_err(z)?;
-            t.sent += 1;
+            traffic.sent(s.payload().len());
             busy = true;
         }
         while let Ok(Some(s)) = status.receive() {
@@ -385,14 +502,9 @@ fn actor_side(plan: &BridgePlan, host_index: u32, bus: &Bus, session: &zenoh::Se
             p.host = host_index;
             z_status.put(p.as_bytes().to_vec()).wait().map_err(z)?;
         }
-        tick(&rejects, t);
         if !busy {
-            // A history-1 topic hands its latest to a late subscriber only when the publisher looks
-            // at its connections: a (re)started actor gets the parameters.
-            let _ = params.update_connections();
-            let _ = control.update_connections();
-            let _ = credits.update_connections();
-            wait_for(&wake, Duration::from_millis(1));
+            // Episodes of a collection come without a chunk to wake us: look again soon.
+            wait_for(&wake, Duration::from_millis(5));
         }
     }
     Ok(())

@@ -35,7 +35,7 @@ pub struct HostEntry {
 }
 
 /// The most actor processes one host runs: a process's run-wide index is host × this + local.
-pub const MAX_ACTOR_PROCS_PER_HOST: usize = 32;
+pub const MAX_ACTOR_PROCS_PER_HOST: usize = opr_proto::status::ACTOR_PROCS_PER_HOST as usize;
 
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]

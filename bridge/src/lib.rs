@@ -17,6 +17,8 @@
 //! `opr/<run>/hosts/<name>`.
 
 pub mod config;
+pub mod measure;
+pub mod netns;
 #[cfg(feature = "zenoh")]
 pub mod bridge;
 #[cfg(feature = "zenoh")]

@@ -4,6 +4,7 @@
 
 use crate::bridge::{key, zenoh_config, BridgeError};
 use crate::config::ClusterConfig;
+use crate::measure::Received;
 use opr_proto::traj::{ObsDtype, TrajKind, TrajShape, TrajWriter};
 use opr_proto::AlignedBuf;
 use std::io::{Read, Write};
@@ -104,4 +105,44 @@ fn pipe_delayed(mut from: TcpStream, into: TcpStream, delay: Duration) {
     }
     drop(tx);
     let _ = writer.join();
+}
+
+fn bench_key(run_id: &str) -> String {
+    key(run_id, "bench/raw")
+}
+
+/// Raw zenoh's side of `opr bench cluster`: subscribes on the run's bench key with the session the
+/// cluster config gives and counts `count` messages (the baseline the bridge is compared with).
+pub fn raw_receive(cluster: &ClusterConfig, run_id: &str, count: u64) -> Result<Received, BridgeError> {
+    let session = zenoh::open(zenoh_config(cluster)?).wait().map_err(crate::bridge::z)?;
+    let sub = session.declare_subscriber(bench_key(run_id)).wait().map_err(crate::bridge::z)?;
+    let got = Received::measure(count, Duration::from_secs(30), || match sub.recv_timeout(Duration::from_millis(100)) {
+        Ok(Some(s)) => Ok(Some(s.payload().len())),
+        Ok(None) => Ok(None),
+        Err(e) => Err(e.to_string()),
+    });
+    let _ = session.close().wait();
+    got.map_err(BridgeError::Zenoh)
+}
+
+/// Puts `size`-byte messages on the run's bench key as fast as zenoh takes them (reliable,
+/// back-pressure, as the bridge sends chunks), until `stop` is set.
+pub fn raw_send(cluster: &ClusterConfig, run_id: &str, size: usize, stop: &std::sync::atomic::AtomicBool) -> Result<u64, BridgeError> {
+    let session = zenoh::open(zenoh_config(cluster)?).wait().map_err(crate::bridge::z)?;
+    let publisher = session.declare_publisher(bench_key(run_id)).congestion_control(CongestionControl::Block).wait().map_err(crate::bridge::z)?;
+    let payload = vec![7u8; size];
+    let mut sent = 0u64;
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        // No subscriber yet: wait for one rather than spin on the CPU the receiver needs.
+        if !publisher.matching_status().wait().map_err(crate::bridge::z)?.matching() {
+            std::thread::sleep(Duration::from_millis(10));
+            continue;
+        }
+        for _ in 0..64 {
+            publisher.put(payload.clone()).wait().map_err(crate::bridge::z)?;
+            sent += 1;
+        }
+    }
+    let _ = session.close().wait();
+    Ok(sent)
 }

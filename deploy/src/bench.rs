@@ -25,6 +25,9 @@ pub enum Which {
     Replay,
     /// Steps per second on one core of every world (random actions, resets included).
     Worlds,
+    /// Two simulated hosts (network namespaces, needs root and the `cluster` feature): chunks
+    /// through the bridges against raw zenoh, and CartPole frames/s with half the agents remote.
+    Cluster,
 }
 
 #[derive(Args)]
@@ -51,6 +54,11 @@ pub enum PeerMode {
     Insert,
     /// Request samples from the replay server.
     Sample,
+    /// Publish CartPole-shaped chunks of about --size bytes on the trajectory topic until killed
+    /// (`opr bench cluster`: what an actor host's bridge carries).
+    ChunkSource,
+    /// Count --count chunks on the trajectory topic and print what arrived as JSON (`opr bench cluster`).
+    ChunkSink,
 }
 
 #[derive(Args)]
@@ -68,6 +76,18 @@ pub struct PeerArgs {
     /// Recv: each chunk carries its send time (CLOCK_MONOTONIC ns) as policy version; acknowledge each.
     #[arg(long)]
     latency: bool,
+    /// Chunk-source: message size in bytes.
+    #[arg(long, default_value_t = 4096)]
+    size: usize,
+}
+
+/// A CartPole chunk (4 f32 observations, 2 actions, 20 steps) with as many agents as fit in
+/// `size` bytes (at least one): what the bridge validates against a CartPole run.
+pub fn cartpole_chunk_shape(size: usize) -> TrajShape {
+    let shape = |agents| TrajShape { agents, steps: 20, obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2 };
+    let per_agent = shape(2).total_len() - shape(1).total_len();
+    let agents = 1 + size.saturating_sub(shape(1).total_len()) / per_agent.max(1);
+    (1..=agents).rev().map(shape).find(|s| s.total_len() <= size).unwrap_or(shape(1))
 }
 
 const OBJNAV_OBS: usize = 32 * 12 * 2;
@@ -404,6 +424,7 @@ pub fn run(args: BenchArgs) -> Result<ExitCode> {
         Which::E2e => bench_e2e(&args.set)?,
         Which::Replay => bench_replay(args.seconds, &args.set)?,
         Which::Worlds => bench_worlds(args.seconds)?,
+        Which::Cluster => crate::bench_cluster::run(args.seconds)?,
     };
     if args.json {
         println!("{}", serde_json::to_string(&v)?);
@@ -482,6 +503,55 @@ pub fn peer(args: PeerArgs) -> Result<ExitCode> {
                 }
             }
             let _ = wake.notify();
+        }
+        PeerMode::ChunkSource => {
+            let publisher = bus.traj_publisher(args.size)?;
+            // Wakes the bridge after each chunk, as an actor does.
+            let wake = bus.notifier(topic::WAKE_LEARNER)?;
+            // One chunk written once and copied into every loan, as the raw zenoh sender copies a
+            // prepared payload: the benchmark measures the carrying, not the writing.
+            let shape = cartpole_chunk_shape(args.size);
+            let mut chunk = opr_proto::AlignedBuf::zeroed(shape.total_len());
+            let ids: Vec<u32> = (0..shape.agents as u32).collect();
+            let obs = [0.1f32; 4];
+            let mut w = TrajWriter::new(chunk.as_mut_bytes(), TrajKind::Chunk, shape).expect("shape fits");
+            w.set_meta(0, 0, 0);
+            w.set_agent_ids(&ids);
+            for t in 0..shape.steps {
+                for a in 0..shape.agents {
+                    w.set_step(t, a, 1, &obs, (t % 2) as u8, 1.0, 0, &[0.5, 0.5], &[0.0, 0.0]);
+                }
+            }
+            for a in 0..shape.agents {
+                w.set_bootstrap_obs(a, &obs);
+            }
+            loop {
+                let mut sample = publisher.loan_slice_uninit(shape.total_len()).map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
+                // SAFETY: u8 has no invalid values, and every byte is copied in before the send.
+                let buf = unsafe { &mut *(sample.payload_mut() as *mut [core::mem::MaybeUninit<u8>] as *mut [u8]) };
+                buf.copy_from_slice(chunk.as_bytes());
+                // No subscriber (the bridge) yet: wait for one instead of spinning.
+                if unsafe { sample.assume_init() }.send().map_err(|e| anyhow::anyhow!("send: {e:?}"))? == 0 {
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+                let _ = wake.notify();
+            }
+        }
+        PeerMode::ChunkSink => {
+            let sub = bus.traj_subscriber()?;
+            let mut rejected = 0u64;
+            let got = opr_bridge::measure::Received::measure(args.count, Duration::from_secs(30), || {
+                let Some(s) = sub.receive().map_err(|e| format!("receive: {e:?}"))? else {
+                    std::thread::sleep(Duration::from_micros(20));
+                    return Ok(None);
+                };
+                if TrajView::parse(s.payload(), &Expect::any()).is_err() {
+                    rejected += 1;
+                }
+                Ok(Some(s.payload().len()))
+            })
+            .map_err(anyhow::Error::msg)?;
+            println!("{}", json!({"messages": got.messages, "bytes": got.bytes, "seconds": got.seconds, "rejected": rejected}));
         }
         PeerMode::Sample => {
             let client = bus.sample_client()?;

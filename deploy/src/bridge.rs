@@ -49,6 +49,32 @@ enum Tool {
         #[arg(long, default_value_t = 10)]
         rounds: usize,
     },
+    /// Raw zenoh baseline of `opr bench cluster`: subscribe with CONFIG's session as --host, listening
+    /// on --listen, and print what --count messages took (JSON).
+    RawRecv {
+        config: std::path::PathBuf,
+        #[arg(long)]
+        run_id: String,
+        #[arg(long)]
+        host: String,
+        #[arg(long)]
+        listen: Vec<String>,
+        #[arg(long)]
+        count: u64,
+    },
+    /// Raw zenoh baseline of `opr bench cluster`: put --size-byte messages as fast as zenoh takes
+    /// them (reliable, back-pressure) until killed.
+    RawSend {
+        config: std::path::PathBuf,
+        #[arg(long)]
+        run_id: String,
+        #[arg(long)]
+        host: String,
+        #[arg(long)]
+        connect: Vec<String>,
+        #[arg(long)]
+        size: usize,
+    },
     /// Relay TCP from --listen to --to, adding --delay-ms each way, for --seconds.
     Relay {
         #[arg(long)]
@@ -73,6 +99,17 @@ pub fn tool(args: ToolArgs) -> Result<std::process::ExitCode> {
             let spec = opr_actor::world::make_world(&cfg.run.world).map_err(anyhow::Error::msg)?.spec();
             let n = opr_bridge::tools::publish_junk(&cfg.cluster, &run_id, spec.obs_len, spec.num_actions, rounds)?;
             println!("{n}");
+        }
+        Tool::RawRecv { config, run_id, host, listen, count } => {
+            let mut cfg = RunConfig::load(Some(&config), &[format!("run.id={run_id:?}"), format!("cluster.host={host:?}")])?;
+            cfg.cluster.listen = listen;
+            let got = opr_bridge::tools::raw_receive(&cfg.cluster, &run_id, count)?;
+            println!("{}", serde_json::to_string(&got)?);
+        }
+        Tool::RawSend { config, run_id, host, connect, size } => {
+            let mut cfg = RunConfig::load(Some(&config), &[format!("run.id={run_id:?}"), format!("cluster.host={host:?}")])?;
+            cfg.cluster.connect = connect;
+            opr_bridge::tools::raw_send(&cfg.cluster, &run_id, size, &AtomicBool::new(false))?;
         }
         Tool::Relay { listen, to, delay_ms, seconds } => opr_bridge::tools::delay_relay(&listen, &to, std::time::Duration::from_millis(delay_ms), seconds)?,
     }

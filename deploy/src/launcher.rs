@@ -442,9 +442,21 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
     summary["agents"] = serde_json::json!(cfg.run.agents);
     summary["actor_procs"] = serde_json::json!(actor_procs);
     summary["run_dir"] = serde_json::json!(run_dir.display().to_string());
+    name_hosts(&mut summary["policy_lag_by_host"], cfg);
     std::fs::write(&summary_path, serde_json::to_string_pretty(&summary)?)?;
     if stop.load(Ordering::Relaxed) {
         bail!("stopped by Ctrl-C; partial summary in {}", summary_path.display());
     }
     Ok(summary)
+}
+
+/// The learner's per-host figures are keyed by host index: key them by the hosts' names (`main`
+/// on a single host).
+fn name_hosts(by_index: &mut serde_json::Value, cfg: &RunConfig) {
+    let Some(map) = by_index.as_object() else { return };
+    let name = |i: &str| -> String {
+        let i: usize = i.parse().unwrap_or(usize::MAX);
+        cfg.cluster.hosts.get(i).map_or_else(|| if i == 0 { "main".to_string() } else { format!("host{i}") }, |h| h.name.clone())
+    };
+    *by_index = serde_json::Value::Object(map.iter().map(|(k, v)| (name(k), v.clone())).collect());
 }

@@ -1,6 +1,7 @@
 //! `opr` — launch, run and inspect OPR training services.
 
 mod bench;
+mod bench_cluster;
 mod bridge;
 mod config;
 mod episodes;

@@ -93,7 +93,36 @@ pub fn to_json(run_id: &str, r: &StatsReply, procs: &[(ProcessStatus, u32)]) -> 
         "rejected_all_processes": rejects_json(&all),
         "rejected_total": all.total(),
         "processes": processes,
+        "hosts": hosts_json(procs),
     })
+}
+
+/// Hosts of the run: those with processes in the table and those the main host's bridge saw join
+/// (by index in `cluster.hosts`; 0 is the main host). Present: by the bridge's liveliness count
+/// where there is a bridge, else while a process of it was heard in the last 5 s.
+fn hosts_json(procs: &[(ProcessStatus, u32)]) -> Value {
+    use opr_proto::status::MAX_HOSTS;
+    let bridge = procs.iter().find(|(p, _)| p.role == Role::Bridge as u32 && p.host == 0).map(|(p, _)| p);
+    let hosts: std::collections::BTreeSet<usize> = procs
+        .iter()
+        .map(|(p, _)| p.host as usize)
+        .filter(|&h| h < MAX_HOSTS)
+        .chain(bridge.into_iter().flat_map(|b| (0..MAX_HOSTS).filter(|&h| b.host_joins[h] > 0)))
+        .collect();
+    let rows: Vec<Value> = hosts
+        .into_iter()
+        .map(|h| {
+            let ages: Vec<u32> = procs.iter().filter(|(p, _)| p.host as usize == h).map(|(_, age)| *age).collect();
+            let heard = ages.iter().min().map(|&a| a as f64 / 1000.0);
+            let present = match bridge {
+                Some(b) => b.host_joins[h] > b.host_leaves[h],
+                None => heard.is_some_and(|s| s < 5.0),
+            };
+            let (joins, leaves) = bridge.map_or((Value::Null, Value::Null), |b| (json!(b.host_joins[h]), json!(b.host_leaves[h])));
+            json!({"host": h, "present": present, "processes": ages.len(), "heard_s_ago": heard, "joins": joins, "leaves": leaves})
+        })
+        .collect();
+    Value::Array(rows)
 }
 
 /// The human-readable table.
@@ -135,6 +164,13 @@ pub fn render(v: &Value) -> String {
         .map(|(k, n)| format!("{k}={n}"))
         .collect();
     s += &format!("rejected messages: {}\n", if rejected.is_empty() { "none".to_string() } else { rejected.join(" ") });
+    if v["hosts"].as_array().is_some_and(|h| h.len() > 1 || h.iter().any(|h| !h["joins"].is_null())) {
+        s += "\nhost  present  processes  joined  left\n";
+        for h in v["hosts"].as_array().into_iter().flatten() {
+            let yes = if h["present"] == true { "yes" } else { "no" };
+            s += &format!("{:>4}  {yes:>7}  {:>9}  {:>6}  {:>4}\n", u(&h["host"]), u(&h["processes"]), u(&h["joins"]), u(&h["leaves"]));
+        }
+    }
     s += "\nprocess     pid      steps    frames/s   rss MiB  rejected  heard\n";
     for p in v["processes"].as_array().into_iter().flatten() {
         let name = if p["role"] == "actor" { format!("actor-{}", p["index"]) } else { p["role"].as_str().unwrap_or("?").to_string() };

@@ -46,6 +46,8 @@ pub struct RolloutBatch {
     /// μ(a_t|s_t) of the action taken.
     pub mu_taken: Vec<f32>,
     pub policy_versions: Vec<u64>,
+    /// The host each rollout came from (its index in `cluster.hosts`; 0 on one host).
+    pub hosts: Vec<u32>,
 }
 
 impl RolloutBatch {
@@ -59,6 +61,7 @@ impl RolloutBatch {
         self.actions.clear();
         self.flags.clear();
         self.policy_versions.clear();
+        self.hosts.clear();
     }
 
     /// Appends every agent of a validated chunk. Chunks of another length than the first start a
@@ -92,6 +95,7 @@ impl RolloutBatch {
             }
             self.targets.push(v.header.target_id);
             self.policy_versions.push(v.header.policy_version);
+            self.hosts.push(v.header.actor_id / opr_proto::status::ACTOR_PROCS_PER_HOST);
         }
         self.rollouts += a_n;
         Ok(())

@@ -67,6 +67,10 @@ pub struct Progress {
     pub lag_sum: f64,
     #[serde(default)]
     pub lag_n: u64,
+    /// Per host (index in `cluster.hosts`): Σ policy lag over its rollouts, and their number. A list,
+    /// not a map: the checkpoint is JSON, whose object keys are strings.
+    #[serde(default)]
+    pub lag_by_host: Vec<(u32, f64, u64)>,
 }
 
 impl Progress {
@@ -76,6 +80,12 @@ impl Progress {
         } else {
             0.0
         }
+    }
+
+    /// Mean policy lag (updates) of each host's rollouts: the network's share of staleness shows
+    /// as the difference between hosts.
+    pub fn policy_lag_by_host(&self) -> std::collections::BTreeMap<u32, f64> {
+        self.lag_by_host.iter().map(|&(h, sum, n)| (h, sum / n.max(1) as f64)).collect()
     }
 }
 
@@ -333,7 +343,15 @@ impl Learner {
 
     fn count(&mut self, batch: &RolloutBatch) {
         let p = &mut self.progress;
-        let lag: f64 = batch.policy_versions.iter().map(|&v| (p.policy_version - v.min(p.policy_version)) as f64).sum();
+        let mut lag = 0.0;
+        for (&v, &host) in batch.policy_versions.iter().zip(&batch.hosts) {
+            let l = (p.policy_version - v.min(p.policy_version)) as f64;
+            lag += l;
+            match p.lag_by_host.iter_mut().find(|e| e.0 == host) {
+                Some(e) => (e.1, e.2) = (e.1 + l, e.2 + 1),
+                None => p.lag_by_host.push((host, l, 1)),
+            }
+        }
         p.lag_sum += lag / batch.rollouts as f64;
         p.lag_n += 1;
         let n = batch.samples() as u64;
@@ -531,6 +549,7 @@ mod tests {
             flags: vec![0; 8],
             mu_taken: vec![0.5; 8],
             policy_versions: vec![0; 2],
+            hosts: vec![0; 2],
         }
     }
 

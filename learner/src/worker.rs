@@ -51,6 +51,10 @@ pub struct Summary {
     pub wall_s: f64,
     pub frames_per_s: f64,
     pub mean_policy_lag: f64,
+    /// Mean policy lag of each host's rollouts, keyed by host index (`opr up` renames the keys to
+    /// the hosts' names).
+    #[serde(default)]
+    pub policy_lag_by_host: std::collections::BTreeMap<String, f64>,
     pub rejected: u64,
     pub stop_reason: String,
     /// Curriculum stages finished (targets trained, collected and snapshotted).
@@ -472,6 +476,7 @@ impl<'p> Shell<'p> {
             wall_s,
             frames_per_s: p.env_steps as f64 / wall_s.max(1e-9),
             mean_policy_lag: p.mean_policy_lag(),
+            policy_lag_by_host: p.policy_lag_by_host().into_iter().map(|(h, lag)| (h.to_string(), lag)).collect(),
             rejected: self.rejects.total(),
             stop_reason,
             stages_done: l.stages_done(),

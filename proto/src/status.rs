@@ -10,6 +10,13 @@ use iceoryx2::prelude::ZeroCopySend;
 /// with that reason instead of restarting the process.
 pub const EXIT_PERMANENT: i32 = 3;
 
+/// The most actor processes one host runs: an actor process's run-wide index (the `actor_id` of its
+/// chunks) is host × this + its index on the host, so a chunk says which host it came from.
+pub const ACTOR_PROCS_PER_HOST: u32 = 32;
+
+/// The most hosts a run spans (every actor process index fits under `MAX_ACTOR_PROCS`).
+pub const MAX_HOSTS: usize = crate::control::MAX_ACTOR_PROCS / ACTOR_PROCS_PER_HOST as usize;
+
 #[repr(u32)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Role {
@@ -67,6 +74,10 @@ pub struct ProcessStatus {
     pub host: u32,
     /// Messages this process refused, per [`RejectReason`].
     pub rejected: [u64; RejectReason::COUNT],
+    /// The main host's bridge: how often each host (by index) joined and left the run, as zenoh's
+    /// liveliness tokens say (a host is present while it joined more often than it left).
+    pub host_joins: [u32; MAX_HOSTS],
+    pub host_leaves: [u32; MAX_HOSTS],
 }
 
 impl ProcessStatus {
@@ -91,6 +102,8 @@ impl ProcessStatus {
             current_target: 0,
             host: 0,
             rejected: [0; RejectReason::COUNT],
+            host_joins: [0; MAX_HOSTS],
+            host_leaves: [0; MAX_HOSTS],
         }
     }
 
