@@ -52,11 +52,8 @@ enum Tool {
     /// Raw zenoh baseline of `opr bench cluster`: subscribe with CONFIG's session as --host, listening
     /// on --listen, and print what --count messages took (JSON).
     RawRecv {
-        config: std::path::PathBuf,
-        #[arg(long)]
-        run_id: String,
-        #[arg(long)]
-        host: String,
+        #[command(flatten)]
+        session: RawSession,
         #[arg(long)]
         listen: Vec<String>,
         #[arg(long)]
@@ -65,11 +62,8 @@ enum Tool {
     /// Raw zenoh baseline of `opr bench cluster`: put --size-byte messages as fast as zenoh takes
     /// them (reliable, back-pressure) until killed.
     RawSend {
-        config: std::path::PathBuf,
-        #[arg(long)]
-        run_id: String,
-        #[arg(long)]
-        host: String,
+        #[command(flatten)]
+        session: RawSession,
         #[arg(long)]
         connect: Vec<String>,
         #[arg(long)]
@@ -88,6 +82,23 @@ enum Tool {
     },
 }
 
+/// The zenoh session a raw benchmark tool opens: CONFIG's cluster section, as host --host of run --run-id.
+#[derive(clap::Args)]
+struct RawSession {
+    config: std::path::PathBuf,
+    #[arg(long)]
+    run_id: String,
+    #[arg(long)]
+    host: String,
+}
+
+#[cfg(feature = "cluster")]
+impl RawSession {
+    fn cluster(&self) -> Result<opr_bridge::ClusterConfig> {
+        Ok(RunConfig::load(Some(&self.config), &[format!("run.id={:?}", self.run_id), format!("cluster.host={:?}", self.host)])?.cluster)
+    }
+}
+
 #[cfg(feature = "cluster")]
 pub fn tool(args: ToolArgs) -> Result<std::process::ExitCode> {
     match args.tool {
@@ -100,16 +111,14 @@ pub fn tool(args: ToolArgs) -> Result<std::process::ExitCode> {
             let n = opr_bridge::tools::publish_junk(&cfg.cluster, &run_id, spec.obs_len, spec.num_actions, rounds)?;
             println!("{n}");
         }
-        Tool::RawRecv { config, run_id, host, listen, count } => {
-            let mut cfg = RunConfig::load(Some(&config), &[format!("run.id={run_id:?}"), format!("cluster.host={host:?}")])?;
-            cfg.cluster.listen = listen;
-            let got = opr_bridge::tools::raw_receive(&cfg.cluster, &run_id, count)?;
+        Tool::RawRecv { session, listen, count } => {
+            let cluster = opr_bridge::ClusterConfig { listen, ..session.cluster()? };
+            let got = opr_bridge::tools::raw_receive(&cluster, &session.run_id, count)?;
             println!("{}", serde_json::to_string(&got)?);
         }
-        Tool::RawSend { config, run_id, host, connect, size } => {
-            let mut cfg = RunConfig::load(Some(&config), &[format!("run.id={run_id:?}"), format!("cluster.host={host:?}")])?;
-            cfg.cluster.connect = connect;
-            opr_bridge::tools::raw_send(&cfg.cluster, &run_id, size, &AtomicBool::new(false))?;
+        Tool::RawSend { session, connect, size } => {
+            let cluster = opr_bridge::ClusterConfig { connect, ..session.cluster()? };
+            opr_bridge::tools::raw_send(&cluster, &session.run_id, size, &AtomicBool::new(false))?;
         }
         Tool::Relay { listen, to, delay_ms, seconds } => opr_bridge::tools::delay_relay(&listen, &to, std::time::Duration::from_millis(delay_ms), seconds)?,
     }

@@ -2,7 +2,7 @@
 //! process of the run reports on the status topic.
 
 use anyhow::{bail, Context, Result};
-use opr_proto::bus::{topic, Bus};
+use opr_proto::bus::Bus;
 use opr_proto::stats::{StatsReply, StatsRequest};
 use opr_proto::status::{ProcessStatus, Role};
 use opr_proto::{RejectCounts, RejectReason};
@@ -14,14 +14,16 @@ use std::time::{Duration, Instant};
 /// status topic. Leaves nothing behind in shared memory when the run is not live.
 pub fn query(run_id: &str, timeout: Duration) -> Result<Value> {
     let result = ask(run_id, timeout);
+    // The node's own management file stays once the node is gone; a run that holds its locks is
+    // left alone (it may be creating its files right now).
     opr_proto::bus::remove_run_files_if_unused(run_id);
     result
 }
 
 fn ask(run_id: &str, timeout: Duration) -> Result<Value> {
     let bus = Bus::open(run_id, &format!("stats-{}", std::process::id()))?;
-    let client = bus.stats_client()?;
-    let wake = bus.notifier(topic::WAKE_REPLAY)?;
+    // Only what a replay server made: nothing is created here, so nothing is left behind.
+    let (client, wake) = bus.existing_stats_client().map_err(|e| anyhow::anyhow!("no replay server answered for run {run_id:?}: none is up ({e}); is `opr up` (or `opr replay`) running with that run id?"))?;
     let pending = client.send_copy(StatsRequest::new()).map_err(|e| anyhow::anyhow!("cannot send a stats request: {e:?}"))?;
     let _ = wake.notify();
     let deadline = Instant::now() + timeout;

@@ -258,39 +258,51 @@ impl Bus {
             .map_err(ice("create sample server"))
     }
 
-    fn stats_service(&self) -> Result<iceoryx2::service::port_factory::request_response::PortFactory<Ipc, StatsRequest, (), StatsReply, ()>, BusError> {
-        self.node
+    /// The stats service; `create`: make it if it does not exist yet (else only open it).
+    fn stats_service(&self, create: bool) -> Result<iceoryx2::service::port_factory::request_response::PortFactory<Ipc, StatsRequest, (), StatsReply, ()>, BusError> {
+        let builder = self
+            .node
             .service_builder(&Self::name(topic::STATS)?)
             .request_response::<StatsRequest, StatsReply>()
             .max_active_requests_per_client(2)
             .max_servers(2)
             .max_clients(64)
-            .max_nodes(MAX_PORTS)
-            .open_or_create()
-            .map_err(ice("open stats service"))
+            .max_nodes(MAX_PORTS);
+        if create {
+            builder.open_or_create().map_err(ice("open stats service"))
+        } else {
+            builder.open().map_err(ice("open stats service"))
+        }
     }
     pub fn stats_client(&self) -> Result<StatsClient, BusError> {
-        self.stats_service()?.client_builder().create().map_err(ice("create stats client"))
+        self.stats_service(true)?.client_builder().create().map_err(ice("create stats client"))
+    }
+    /// A stats client and the replay server's wake-up, only if a replay server made them: a caller
+    /// outside the run (`opr stats`) creates nothing in shared memory, so it leaves nothing behind
+    /// and never has to remove files a run that is just starting might be creating.
+    pub fn existing_stats_client(&self) -> Result<(StatsClient, Notifier<Ipc>), BusError> {
+        let (service, wake) = (self.stats_service(false)?, self.event(topic::WAKE_REPLAY, false)?);
+        let client = service.client_builder().create().map_err(ice("create stats client"))?;
+        Ok((client, wake.notifier_builder().create().map_err(ice("create notifier"))?))
     }
     pub fn stats_server(&self) -> Result<StatsServer, BusError> {
-        self.stats_service()?.server_builder().create().map_err(ice("create stats server"))
+        self.stats_service(true)?.server_builder().create().map_err(ice("create stats server"))
     }
 
-    fn event(&self, topic: &str) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, BusError> {
-        self.node
-            .service_builder(&Self::name(topic)?)
-            .event()
-            .max_notifiers(MAX_PORTS)
-            .max_listeners(MAX_PORTS)
-            .max_nodes(MAX_PORTS)
-            .open_or_create()
-            .map_err(ice("open event"))
+    /// An event service; `create`: make it if it does not exist yet (else only open it).
+    fn event(&self, topic: &str, create: bool) -> Result<iceoryx2::service::port_factory::event::PortFactory<Ipc>, BusError> {
+        let builder = self.node.service_builder(&Self::name(topic)?).event().max_notifiers(MAX_PORTS).max_listeners(MAX_PORTS).max_nodes(MAX_PORTS);
+        if create {
+            builder.open_or_create().map_err(ice("open event"))
+        } else {
+            builder.open().map_err(ice("open event"))
+        }
     }
     pub fn notifier(&self, topic: &str) -> Result<Notifier<Ipc>, BusError> {
-        self.event(topic)?.notifier_builder().create().map_err(ice("create notifier"))
+        self.event(topic, true)?.notifier_builder().create().map_err(ice("create notifier"))
     }
     pub fn listener(&self, topic: &str) -> Result<Listener<Ipc>, BusError> {
-        self.event(topic)?.listener_builder().create().map_err(ice("create listener"))
+        self.event(topic, true)?.listener_builder().create().map_err(ice("create listener"))
     }
 
     /// Removes resources of dead nodes of this run (a killed process's ports and segments).
@@ -369,7 +381,9 @@ pub fn live_nodes(run_id: &str) -> Result<Vec<LiveNode>, BusError> {
 /// standalone `opr replay` or `opr stats` that was the run's only process).
 pub fn remove_run_files_if_unused(run_id: &str) -> usize {
     match live_nodes(run_id) {
-        Ok(live) if live.is_empty() => remove_run_files(run_id),
+        // A run being started holds its locks before its processes have nodes: an `opr stats` in
+        // that moment must not delete what they are creating.
+        Ok(live) if live.is_empty() && !crate::run_lock::run_is_claimed(run_id) => remove_run_files(run_id),
         _ => 0,
     }
 }

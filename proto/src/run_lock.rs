@@ -94,12 +94,39 @@ pub fn host_lock(run_id: &str, role: &str) -> Result<RunLock, LockError> {
     RunLock::acquire_removable(&path, &what)
 }
 
+/// Whether another process holds a host-wide lock of run `run_id` (its `opr up`, or a role process
+/// started by hand): the run is starting or live even before any of its iceoryx2 nodes exists, so
+/// its shared memory must not be taken for leftovers. Locks this process holds do not count.
+pub fn run_is_claimed(run_id: &str) -> bool {
+    let prefix = format!("opr-lock-{run_id}-");
+    let Ok(entries) = std::fs::read_dir("/dev/shm") else { return false };
+    entries.flatten().filter(|e| e.file_name().to_string_lossy().starts_with(&prefix)).any(|e| held_by_another(&e.path()))
+}
+
+fn held_by_another(path: &Path) -> bool {
+    let Ok(mut file) = std::fs::OpenOptions::new().read(true).custom_flags(libc::O_NOFOLLOW).open(path) else { return false };
+    // SAFETY: flock on a descriptor this function owns; a shared lock taken here is released when
+    // the file closes.
+    if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_SH | libc::LOCK_NB) } == 0 {
+        return false;
+    }
+    let mut holder = String::new();
+    let _ = file.read_to_string(&mut holder);
+    let pid = holder.strip_prefix("pid ").and_then(|r| r.split(',').next()).and_then(|p| p.trim().parse::<u32>().ok());
+    pid != Some(std::process::id())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
+    /// A child forked by one test holds, until it execs, the lock descriptors another test has
+    /// open: these tests take turns.
+    static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
     #[test]
     fn a_second_holder_is_refused_with_the_first_ones_pid_and_gets_it_once_released() {
+        let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
         let dir = std::env::temp_dir().join(format!("opr-lock-test-{}", std::process::id()));
         let path = dir.join("locks/run.lock");
         let first = RunLock::acquire(&path, "run t").unwrap();
@@ -115,5 +142,27 @@ mod tests {
         assert!(!gone.exists());
         RunLock::acquire_removable(&gone, "x").unwrap();
         let _ = std::fs::remove_dir_all(dir);
+    }
+
+    #[test]
+    fn a_run_is_claimed_while_another_process_holds_one_of_its_locks_and_not_by_our_own() {
+        let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+        let id = format!("claimtest{}", std::process::id());
+        assert!(!run_is_claimed(&id));
+        let own = host_lock(&id, "run").unwrap();
+        assert!(!run_is_claimed(&id), "this process's own lock does not count");
+        drop(own);
+        // Another process (util-linux `flock`) holds the replay server's lock of the run.
+        let path = format!("/dev/shm/opr-lock-{id}-replay");
+        let mut other = std::process::Command::new("flock").args(["-o", "-x", &path, "sleep", "20"]).spawn().expect("the flock command (util-linux)");
+        let t0 = std::time::Instant::now();
+        while !run_is_claimed(&id) {
+            assert!(t0.elapsed() < std::time::Duration::from_secs(5), "the other process's lock was not seen");
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        let _ = other.kill();
+        let _ = other.wait();
+        assert!(!run_is_claimed(&id), "released when its holder died");
+        let _ = std::fs::remove_file(&path);
     }
 }
