@@ -378,9 +378,12 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
             if p.role == Role::Learner && status.success() {
                 break 'run;
             }
-            // An actor host is done once its actors stopped on the learner's word.
-            if role == HostRole::Actors && p.role == Role::Actor && status.success() {
-                if procs.iter_mut().filter(|q| q.role == Role::Actor).all(|q| matches!(q.child.try_wait(), Ok(Some(s)) if s.success())) {
+            // An actor exits cleanly only when told to stop (the learner's Stop, or a signal): it is
+            // done, not crashed. On the main host the learner's end follows (it writes its last
+            // checkpoint and summary after its Stop, so its actors may go first); an actor host is
+            // done once all its actors stopped.
+            if p.role == Role::Actor && status.success() {
+                if role == HostRole::Actors && procs.iter_mut().filter(|q| q.role == Role::Actor).all(|q| matches!(q.child.try_wait(), Ok(Some(s)) if s.success())) {
                     break 'run;
                 }
                 continue;
