@@ -134,6 +134,11 @@ fn subscribe(session: &zenoh::Session, run: &str, topic: &'static str, tx: &Sync
         .map_err(z)
 }
 
+/// A publisher on the run's `topic` with the congestion control that fits it.
+pub(crate) fn publisher<'a>(session: &'a zenoh::Session, run: &str, topic: &str, cc: CongestionControl) -> Result<zenoh::pubsub::Publisher<'a>, BridgeError> {
+    session.declare_publisher(key(run, topic)).congestion_control(cc).wait().map_err(z)
+}
+
 /// The next queued arrivals: waits up to 100 ms for the first (so the loop still sees `stop` and
 /// its once-a-second status), then takes what else is queued, at most a queue's worth.
 fn arrivals(rx: &Receiver<Inbound>) -> impl Iterator<Item = Inbound> + '_ {
@@ -347,7 +352,7 @@ fn main_outbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool,
     let control = bus.control_subscriber()?;
     let credits = bus.credits_subscriber()?;
     let wake = bus.listener(topic::WAKE_ACTORS)?;
-    let put = |topic: &str, cc: CongestionControl| session.declare_publisher(key(run, topic)).congestion_control(cc).wait().map_err(z);
+    let put = |topic, cc| publisher(session, run, topic, cc);
     let (z_params, z_control, z_credits) = (put("params", CongestionControl::Drop)?, put("control", CongestionControl::Block)?, put("credits", CongestionControl::Block)?);
     let mut last_control: Option<Control> = None;
     while !stop.load(Ordering::Relaxed) {
@@ -472,7 +477,7 @@ fn actor_outbound(plan: &BridgePlan, host_index: u32, session: &zenoh::Session, 
     let episodes = bus.episode_subscriber()?;
     let status = bus.status_subscriber()?;
     let wake = bus.listener(topic::WAKE_LEARNER)?;
-    let put = |topic: &str, cc: CongestionControl| session.declare_publisher(key(run, topic)).congestion_control(cc).wait().map_err(z);
+    let put = |topic, cc| publisher(session, run, topic, cc);
     let (z_traj, z_episodes, z_status) = (put("traj", CongestionControl::Block)?, put("episodes", CongestionControl::Block)?, put("status", CongestionControl::Drop)?);
     // There is no replay server here.
     let stats_server = bus.stats_server()?;

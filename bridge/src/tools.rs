@@ -32,8 +32,8 @@ fn valid_chunk(shape: TrajShape) -> AlignedBuf {
 /// NaN reward, truncated, random bytes) as a host that joined the cluster would. Returns how many.
 pub fn publish_junk(cluster: &ClusterConfig, run_id: &str, obs_len: usize, num_actions: usize, rounds: usize) -> Result<usize, BridgeError> {
     let session = zenoh::open(zenoh_config(cluster)?).wait().map_err(crate::bridge::z)?;
-    let traj = session.declare_publisher(key(run_id, "traj")).congestion_control(CongestionControl::Block).wait().map_err(crate::bridge::z)?;
-    let episodes = session.declare_publisher(key(run_id, "episodes")).congestion_control(CongestionControl::Block).wait().map_err(crate::bridge::z)?;
+    let traj = crate::bridge::publisher(&session, run_id, "traj", CongestionControl::Block)?;
+    let episodes = crate::bridge::publisher(&session, run_id, "episodes", CongestionControl::Block)?;
     // Declarations take a moment to reach the other side.
     std::thread::sleep(Duration::from_secs(2));
     let shape = TrajShape { agents: 1, steps: 20, obs_len, obs_dtype: ObsDtype::F32, num_actions };
@@ -107,15 +107,14 @@ fn pipe_delayed(mut from: TcpStream, into: TcpStream, delay: Duration) {
     let _ = writer.join();
 }
 
-fn bench_key(run_id: &str) -> String {
-    key(run_id, "bench/raw")
-}
+/// The raw benchmark's topic, beside the run's own.
+const BENCH_TOPIC: &str = "bench/raw";
 
 /// Raw zenoh's side of `opr bench cluster`: subscribes on the run's bench key with the session the
 /// cluster config gives and counts `count` messages (the baseline the bridge is compared with).
 pub fn raw_receive(cluster: &ClusterConfig, run_id: &str, count: u64) -> Result<Received, BridgeError> {
     let session = zenoh::open(zenoh_config(cluster)?).wait().map_err(crate::bridge::z)?;
-    let sub = session.declare_subscriber(bench_key(run_id)).wait().map_err(crate::bridge::z)?;
+    let sub = session.declare_subscriber(key(run_id, BENCH_TOPIC)).wait().map_err(crate::bridge::z)?;
     let got = Received::measure(count, Duration::from_secs(30), || match sub.recv_timeout(Duration::from_millis(100)) {
         Ok(Some(s)) => Ok(Some(s.payload().len())),
         Ok(None) => Ok(None),
@@ -129,7 +128,7 @@ pub fn raw_receive(cluster: &ClusterConfig, run_id: &str, count: u64) -> Result<
 /// back-pressure, as the bridge sends chunks), until `stop` is set.
 pub fn raw_send(cluster: &ClusterConfig, run_id: &str, size: usize, stop: &std::sync::atomic::AtomicBool) -> Result<u64, BridgeError> {
     let session = zenoh::open(zenoh_config(cluster)?).wait().map_err(crate::bridge::z)?;
-    let publisher = session.declare_publisher(bench_key(run_id)).congestion_control(CongestionControl::Block).wait().map_err(crate::bridge::z)?;
+    let publisher = crate::bridge::publisher(&session, run_id, BENCH_TOPIC, CongestionControl::Block)?;
     let payload = vec![7u8; size];
     let mut sent = 0u64;
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
