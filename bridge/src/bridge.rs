@@ -1,5 +1,6 @@
 //! The bridge process: local iceoryx2 topics ⇄ zenoh, one loop, no protocol of our own.
 
+use crate::batch::{BatchReader, BatchWriter};
 use crate::config::{ClusterConfig, Mode};
 use iceoryx2::port::update_connections::UpdateConnections;
 use opr_proto::bus::{send_in_place, topic, wait_for, Bus, BytesPublisher};
@@ -258,28 +259,66 @@ impl BridgeStatus {
 /// Called once per pass of the inbound loop with that pass's rejections.
 type Tick<'a> = dyn FnMut(&RejectCounts) + 'a;
 
-/// Copies `payload` (the slices zenoh reassembled it in, without joining them first) into a loan
-/// of `publisher` and sends it only if it parses as a trajectory of `kind` (validated in place, in
-/// the aligned loan).
-fn republish_traj(publisher: &BytesPublisher, payload: &zenoh::bytes::ZBytes, expect: &Expect, kind: TrajKind, rejects: &mut RejectCounts) -> Result<bool, BridgeError> {
-    let sent = send_in_place(publisher, payload.len(), |buf| {
-        let mut at = 0;
-        for slice in payload.slices() {
-            buf[at..at + slice.len()].copy_from_slice(slice);
-            at += slice.len();
+/// Republishes every frame of a batch (`payload`, read straight from the slices zenoh reassembled
+/// it in) into a loan of `publisher`, each sent only if it parses as a trajectory of `kind`
+/// (validated in place, in the aligned loan); `wake` is told of each sent.
+fn republish_batch(publisher: &BytesPublisher, payload: &zenoh::bytes::ZBytes, expect: &Expect, kind: TrajKind, wake: &mut Wake, traffic: &Traffic, rejects: &mut RejectCounts) -> Result<(), BridgeError> {
+    let mut frames = BatchReader::new(payload);
+    loop {
+        let len = match frames.next_len() {
+            Ok(Some(len)) => len,
+            Ok(None) => return Ok(()),
+            Err(broken) => {
+                rejects.count(RejectReason::BadLength);
+                tracing::warn!("remote {kind:?} batch rejected from a broken frame on ({} bytes dropped)", broken.rest);
+                return Ok(());
+            }
+        };
+        traffic.received(len);
+        let outcome = send_in_place(publisher, len, |buf| {
+            frames.read_frame(buf);
+            match TrajView::parse(buf, expect) {
+                Ok(v) if v.kind == kind => Ok(()),
+                Ok(_) => Err(RejectReason::BadKind),
+                Err(r) => Err(r.reason),
+            }
+        })?;
+        match outcome {
+            Ok(()) => wake.sent(),
+            Err(reason) => {
+                rejects.count(reason);
+                tracing::warn!("remote {kind:?} rejected: {}", reason.as_str());
+            }
         }
-        match TrajView::parse(buf, expect) {
-            Ok(v) if v.kind == kind => Ok(()),
-            Ok(_) => Err(RejectReason::BadKind),
-            Err(r) => Err(r.reason),
+    }
+}
+
+/// Wakes the consumer of a topic the bridge publishes on: once per pass, and also whenever half
+/// its buffer has been sent since (a batch can hold more than the buffer: the bridge would wait
+/// on a full buffer that nobody was told to drain).
+struct Wake {
+    notifier: iceoryx2::port::notifier::Notifier<opr_proto::bus::Ipc>,
+    every: usize,
+    pending: usize,
+}
+
+impl Wake {
+    fn new(notifier: iceoryx2::port::notifier::Notifier<opr_proto::bus::Ipc>, buffer: usize) -> Self {
+        Self { notifier, every: (buffer / 2).max(1), pending: 0 }
+    }
+
+    fn sent(&mut self) {
+        self.pending += 1;
+        if self.pending >= self.every {
+            self.flush();
         }
-    })?;
-    match sent {
-        Ok(()) => Ok(true),
-        Err(reason) => {
-            rejects.count(reason);
-            tracing::warn!("remote {kind:?} rejected: {}", reason.as_str());
-            Ok(false)
+    }
+
+    /// The end of a pass: wakes the consumer if anything was sent since it was last woken.
+    fn flush(&mut self) {
+        if self.pending > 0 {
+            let _ = self.notifier.notify();
+            self.pending = 0;
         }
     }
 }
@@ -302,20 +341,19 @@ fn main_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &A
     let traj = bus.traj_publisher(64 << 10)?;
     let episodes = bus.episode_publisher(64 << 10)?;
     let status = bus.status_publisher()?;
-    let wake_learner = bus.notifier(topic::WAKE_LEARNER)?;
+    let mut wake_learner = Wake::new(bus.notifier(topic::WAKE_LEARNER)?, opr_proto::bus::TRAJ_BUFFER);
+    let mut wake_stored = Wake::new(bus.notifier(topic::WAKE_REPLAY)?, opr_proto::bus::EPISODE_BUFFER);
     let wake_replay = bus.notifier(topic::WAKE_REPLAY)?;
     let stats_client = bus.stats_client()?;
     let episode_expect = Expect { obs_len: None, num_actions: None, ..plan.expect };
     while !stop.load(Ordering::Relaxed) {
         let mut rejects = RejectCounts::default();
-        let (mut chunks, mut stored) = (0, 0);
         for arrival in arrivals(&rx) {
             match arrival {
                 Inbound::Sample(topic, payload) => {
-                    traffic.received(payload.len());
                     match topic {
-                        "traj" => chunks += republish_traj(&traj, &payload, &plan.expect, TrajKind::Chunk, &mut rejects)? as usize,
-                        "episodes" => stored += republish_traj(&episodes, &payload, &episode_expect, TrajKind::Episode, &mut rejects)? as usize,
+                        "traj" => republish_batch(&traj, &payload, &plan.expect, TrajKind::Chunk, &mut wake_learner, traffic, &mut rejects)?,
+                        "episodes" => republish_batch(&episodes, &payload, &episode_expect, TrajKind::Episode, &mut wake_stored, traffic, &mut rejects)?,
                         _ => match ProcessStatus::from_bytes(&payload.to_bytes()).filter(|p| p.validate().is_ok()) {
                             Some(p) => {
                                 let _ = status.send_copy(p);
@@ -331,13 +369,9 @@ fn main_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &A
                 }
             }
         }
-        // One wake-up per batch: the learner and the replay server drain their topics when woken.
-        if chunks > 0 {
-            let _ = wake_learner.notify();
-        }
-        if stored > 0 {
-            let _ = wake_replay.notify();
-        }
+        // The learner and the replay server drain their topics when woken.
+        wake_learner.flush();
+        wake_stored.flush();
         tick(&rejects);
     }
     Ok(())
@@ -481,6 +515,7 @@ fn actor_outbound(plan: &BridgePlan, host_index: u32, session: &zenoh::Session, 
     let (z_traj, z_episodes, z_status) = (put("traj", CongestionControl::Block)?, put("episodes", CongestionControl::Block)?, put("status", CongestionControl::Drop)?);
     // There is no replay server here.
     let stats_server = bus.stats_server()?;
+    let mut batch = BatchWriter::default();
     while !stop.load(Ordering::Relaxed) {
         while let Ok(Some(request)) = stats_server.receive() {
             if request.payload().validate().is_ok() {
@@ -489,19 +524,7 @@ fn actor_outbound(plan: &BridgePlan, host_index: u32, session: &zenoh::Session, 
                 }
             }
         }
-        let mut busy = false;
-        for _ in 0..64 {
-            let Ok(Some(s)) = traj.receive() else { break };
-            z_traj.put(s.payload().to_vec()).wait().map_err(z)?;
-            traffic.sent(s.payload().len());
-            busy = true;
-        }
-        for _ in 0..64 {
-            let Ok(Some(s)) = episodes.receive() else { break };
-            z_episodes.put(s.payload().to_vec()).wait().map_err(z)?;
-            traffic.sent(s.payload().len());
-            busy = true;
-        }
+        let busy = send_batched(&traj, &z_traj, &mut batch, traffic)? | send_batched(&episodes, &z_episodes, &mut batch, traffic)?;
         while let Ok(Some(s)) = status.receive() {
             let mut p = *s.payload();
             p.host = host_index;
@@ -513,4 +536,23 @@ fn actor_outbound(plan: &BridgePlan, host_index: u32, session: &zenoh::Session, 
         }
     }
     Ok(())
+}
+
+/// Sends what `from` holds now (at most 64 messages) to `to` in batches; whether there was any.
+/// A lone message still goes at once: nothing waits for a batch to fill.
+fn send_batched(from: &opr_proto::bus::BytesSubscriber, to: &zenoh::pubsub::Publisher, batch: &mut BatchWriter, traffic: &Traffic) -> Result<bool, BridgeError> {
+    let mut any = false;
+    for _ in 0..64 {
+        let Ok(Some(s)) = from.receive() else { break };
+        if !batch.fits(s.payload().len()) {
+            to.put(batch.take()).wait().map_err(z)?;
+        }
+        batch.push(s.payload());
+        traffic.sent(s.payload().len());
+        any = true;
+    }
+    if !batch.is_empty() {
+        to.put(batch.take()).wait().map_err(z)?;
+    }
+    Ok(any)
 }

@@ -90,6 +90,26 @@ pub fn cartpole_chunk_shape(size: usize) -> TrajShape {
     (1..=agents).rev().map(shape).find(|s| s.total_len() <= size).unwrap_or(shape(1))
 }
 
+/// A complete CartPole chunk of `cartpole_chunk_shape(size)`, every agent and step written.
+fn cartpole_chunk(size: usize) -> opr_proto::AlignedBuf {
+    let shape = cartpole_chunk_shape(size);
+    let mut chunk = opr_proto::AlignedBuf::zeroed(shape.total_len());
+    let ids: Vec<u32> = (0..shape.agents as u32).collect();
+    let obs = [0.1f32; 4];
+    let mut w = TrajWriter::new(chunk.as_mut_bytes(), TrajKind::Chunk, shape).expect("shape fits");
+    w.set_meta(0, 0, 0);
+    w.set_agent_ids(&ids);
+    for t in 0..shape.steps {
+        for a in 0..shape.agents {
+            w.set_step(t, a, 1, &obs, (t % 2) as u8, 1.0, 0, &[0.5, 0.5], &[0.0, 0.0]);
+        }
+    }
+    for a in 0..shape.agents {
+        w.set_bootstrap_obs(a, &obs);
+    }
+    chunk
+}
+
 const OBJNAV_OBS: usize = 32 * 12 * 2;
 const OBJNAV_ACTIONS: usize = 6;
 
@@ -222,11 +242,28 @@ fn bench_transport(seconds: f64) -> Result<Value> {
         out.insert(format!("raw_msgs_per_s_{name}"), json!(raw_mps));
         out.insert(format!("chunk_vs_raw_{name}"), json!(mps / raw_mps));
     }
+    for (name, size) in [("4kib", 4096usize), ("1mib", 1 << 20)] {
+        out.insert(format!("validate_gb_per_s_{name}"), json!(validation(size, seconds.min(1.0))?));
+    }
     let (p50, p99) = latency(&run_id, 20_000)?;
     out.insert("p50_us".into(), json!(p50));
     out.insert("p99_us".into(), json!(p99));
     remove_run_files(&run_id);
     Ok(Value::Object(out))
+}
+
+/// GB/s of `TrajView::parse` (every check a learner, the replay server and a bridge run on each
+/// message) over one CartPole chunk of about `size` bytes, in this process.
+fn validation(size: usize, seconds: f64) -> Result<f64> {
+    let chunk = cartpole_chunk(size);
+    let (t0, mut n) = (Instant::now(), 0u64);
+    while t0.elapsed().as_secs_f64() < seconds {
+        for _ in 0..16 {
+            std::hint::black_box(TrajView::parse(std::hint::black_box(chunk.as_bytes()), &Expect::any())?);
+        }
+        n += 16;
+    }
+    Ok(n as f64 * chunk.len() as f64 / t0.elapsed().as_secs_f64() / 1e9)
 }
 
 fn bench_learner(seconds: f64, set: &[String]) -> Result<Value> {
@@ -510,21 +547,8 @@ pub fn peer(args: PeerArgs) -> Result<ExitCode> {
             let wake = bus.notifier(topic::WAKE_LEARNER)?;
             // One chunk written once and copied into every loan, as the raw zenoh sender copies a
             // prepared payload: the benchmark measures the carrying, not the writing.
+            let chunk = cartpole_chunk(args.size);
             let shape = cartpole_chunk_shape(args.size);
-            let mut chunk = opr_proto::AlignedBuf::zeroed(shape.total_len());
-            let ids: Vec<u32> = (0..shape.agents as u32).collect();
-            let obs = [0.1f32; 4];
-            let mut w = TrajWriter::new(chunk.as_mut_bytes(), TrajKind::Chunk, shape).expect("shape fits");
-            w.set_meta(0, 0, 0);
-            w.set_agent_ids(&ids);
-            for t in 0..shape.steps {
-                for a in 0..shape.agents {
-                    w.set_step(t, a, 1, &obs, (t % 2) as u8, 1.0, 0, &[0.5, 0.5], &[0.0, 0.0]);
-                }
-            }
-            for a in 0..shape.agents {
-                w.set_bootstrap_obs(a, &obs);
-            }
             loop {
                 let mut sample = publisher.loan_slice_uninit(shape.total_len()).map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
                 // SAFETY: u8 has no invalid values, and every byte is copied in before the send.
@@ -539,10 +563,12 @@ pub fn peer(args: PeerArgs) -> Result<ExitCode> {
         }
         PeerMode::ChunkSink => {
             let sub = bus.traj_subscriber()?;
+            // Woken by the bridge as the learner is.
+            let wake = bus.listener(topic::WAKE_LEARNER)?;
             let mut rejected = 0u64;
             let got = opr_bridge::measure::Received::measure(args.count, Duration::from_secs(30), || {
                 let Some(s) = sub.receive().map_err(|e| format!("receive: {e:?}"))? else {
-                    std::thread::sleep(Duration::from_micros(20));
+                    opr_proto::bus::wait_for(&wake, Duration::from_millis(1));
                     return Ok(None);
                 };
                 if TrajView::parse(s.payload(), &Expect::any()).is_err() {

@@ -41,6 +41,23 @@ pub enum BusError {
     ForeignFile { path: String, uid: u32 },
 }
 
+/// Chunks the learner's trajectory subscriber holds before a publisher waits.
+pub const TRAJ_BUFFER: usize = 16;
+/// Episodes the replay server's subscriber holds before a publisher waits.
+pub const EPISODE_BUFFER: usize = 64;
+
+/// How a lossless publisher waits while a subscriber's buffer is full: a few quick retries, then
+/// a short sleep between tries. (iceoryx2's own wait yields 10 000 times before it sleeps, which
+/// on a two-core host takes the CPU that the full subscriber — a bridge, the learner — needs to
+/// drain its buffer.)
+fn wait_for_room(info: &iceoryx2::port::BackpressureInfo) -> iceoryx2::port::BackpressureAction {
+    if info.retries >= 32 {
+        let pause = if info.elapsed_time < Duration::from_millis(1) { 20 } else { 200 };
+        std::thread::sleep(Duration::from_micros(pause));
+    }
+    iceoryx2::port::BackpressureAction::Retry
+}
+
 fn ice<E: core::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> BusError {
     move |e| BusError::Iceoryx { what, detail: format!("{e:?}") }
 }
@@ -149,22 +166,23 @@ impl Bus {
             .initial_max_slice_len(initial_len.max(64))
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(wait_for_room)
             .max_loaned_samples(2)
             .create()
             .map_err(ice("create publisher"))
     }
 
     pub fn traj_publisher(&self, initial_len: usize) -> Result<BytesPublisher, BusError> {
-        Self::bytes_publisher(self.lossless_bytes(topic::TRAJ, 16)?, initial_len)
+        Self::bytes_publisher(self.lossless_bytes(topic::TRAJ, TRAJ_BUFFER)?, initial_len)
     }
     pub fn traj_subscriber(&self) -> Result<BytesSubscriber, BusError> {
-        self.lossless_bytes(topic::TRAJ, 16)?.subscriber_builder().buffer_size(16).create().map_err(ice("create subscriber"))
+        self.lossless_bytes(topic::TRAJ, TRAJ_BUFFER)?.subscriber_builder().buffer_size(TRAJ_BUFFER).create().map_err(ice("create subscriber"))
     }
     pub fn episode_publisher(&self, initial_len: usize) -> Result<BytesPublisher, BusError> {
-        Self::bytes_publisher(self.lossless_bytes(topic::EPISODES, 64)?, initial_len)
+        Self::bytes_publisher(self.lossless_bytes(topic::EPISODES, EPISODE_BUFFER)?, initial_len)
     }
     pub fn episode_subscriber(&self) -> Result<BytesSubscriber, BusError> {
-        self.lossless_bytes(topic::EPISODES, 64)?.subscriber_builder().buffer_size(64).create().map_err(ice("create subscriber"))
+        self.lossless_bytes(topic::EPISODES, EPISODE_BUFFER)?.subscriber_builder().buffer_size(EPISODE_BUFFER).create().map_err(ice("create subscriber"))
     }
     pub fn bench_publisher(&self, topic: &str, initial_len: usize) -> Result<BytesPublisher, BusError> {
         Self::bytes_publisher(self.lossless_bytes(topic, 16)?, initial_len)

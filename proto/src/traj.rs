@@ -285,9 +285,35 @@ fn section<T: Pod>(bytes: &[u8], offset: usize, count: usize) -> &[T] {
     bytemuck::cast_slice(&bytes[offset..offset + count * core::mem::size_of::<T>()])
 }
 
+const F32_EXPONENT: u32 = 0x7f80_0000;
+
 fn all_finite(xs: &[f32]) -> bool {
-    // Sum of (x - x) is 0 for finite x and NaN otherwise; vectorises, unlike an early-exit loop.
-    xs.chunks(256).all(|c| c.iter().fold(0.0f32, |acc, &x| acc + (x - x)) == 0.0)
+    // NaN and ±inf have every exponent bit set. An integer max over the exponents vectorises; a
+    // float fold would not (its order of additions is fixed), nor would an early-exit loop.
+    xs.chunks(1024).all(|c| c.iter().fold(0u32, |m, x| m.max(x.to_bits() & F32_EXPONENT)) != F32_EXPONENT)
+}
+
+/// Whether every row of `n` sums to 1 within 1e-3. The usual action counts get a row length the
+/// compiler knows (unrolled, branch-free); others the plain loop.
+fn rows_sum_to_one(xs: &[f32], n: usize) -> bool {
+    fn fixed<const N: usize>(xs: &[f32]) -> bool {
+        let (rows, rest) = xs.as_chunks::<N>();
+        rest.is_empty() && rows.chunks(256).all(|c| c.iter().fold(true, |ok, r| ok & ((r.iter().sum::<f32>() - 1.0).abs() <= 1e-3)))
+    }
+    match n {
+        2 => fixed::<2>(xs),
+        3 => fixed::<3>(xs),
+        4 => fixed::<4>(xs),
+        6 => fixed::<6>(xs),
+        _ => xs.chunks_exact(n).all(|r| (r.iter().sum::<f32>() - 1.0).abs() <= 1e-3),
+    }
+}
+
+/// Whether every (finite) value is in [0, 1]: as bits, a non-negative float at most 1.0 is at
+/// most 1.0's bits, and a negative one (sign bit set) is above them; −0.0 counts as 0.
+fn all_unit_interval(xs: &[f32]) -> bool {
+    let one = 1.0f32.to_bits();
+    xs.chunks(1024).all(|c| c.iter().fold(0u32, |m, x| m.max(if x.to_bits() == 0x8000_0000 { 0 } else { x.to_bits() })) <= one)
 }
 
 impl<'a> TrajView<'a> {
@@ -342,10 +368,12 @@ impl<'a> TrajView<'a> {
 
     fn check_values(&self, expect: &Expect) -> Result<(), Reject> {
         let n = self.shape.num_actions as u8;
-        if let Some(i) = self.actions().iter().position(|&a| a >= n) {
+        // Folds first (they vectorise); the position of a bad value is looked for only when there is one.
+        if self.actions().iter().fold(0u8, |m, &a| m.max(a)) >= n {
+            let i = self.actions().iter().position(|&a| a >= n).unwrap_or(0);
             return Err(Reject::new(RejectReason::ActionOutOfRange, format!("action {} at step {} of {} actions", self.actions()[i], i, n)));
         }
-        if self.flags().iter().any(|&f| f & !(FLAG_DONE | FLAG_TRUNCATED | FLAG_SUCCESS) != 0) {
+        if self.flags().iter().fold(0u8, |m, &f| m | f) & !(FLAG_DONE | FLAG_TRUNCATED | FLAG_SUCCESS) != 0 {
             return Err(Reject::new(RejectReason::BadField, "unknown step flag bits"));
         }
         let scan_obs = self.shape.obs_dtype == ObsDtype::F32 && !expect.skip_obs_scan;
@@ -359,11 +387,11 @@ impl<'a> TrajView<'a> {
             return Err(Reject::new(RejectReason::NonFinite, "NaN or inf in rewards, mu, q or observations"));
         }
         let n = self.shape.num_actions;
-        for (i, row) in self.mu().chunks_exact(n).enumerate() {
-            let sum: f32 = row.iter().sum();
-            if row.iter().any(|&p| !(0.0..=1.0).contains(&p)) || (sum - 1.0).abs() > 1e-3 {
-                return Err(Reject::new(RejectReason::BadPolicy, format!("mu at row {i} is not a distribution (sum {sum})")));
-            }
+        let sum_is_one = |row: &[f32]| (row.iter().sum::<f32>() - 1.0).abs() <= 1e-3;
+        if !all_unit_interval(self.mu()) || !rows_sum_to_one(self.mu(), n) {
+            let i = self.mu().chunks_exact(n).position(|row| row.iter().any(|&p| !(0.0..=1.0).contains(&p)) || !sum_is_one(row)).unwrap_or(0);
+            let sum: f32 = self.mu().chunks_exact(n).nth(i).map_or(f32::NAN, |row| row.iter().sum());
+            return Err(Reject::new(RejectReason::BadPolicy, format!("mu at row {i} is not a distribution (sum {sum})")));
         }
         Ok(())
     }
@@ -413,6 +441,33 @@ impl<'a> TrajView<'a> {
 mod tests {
     use super::*;
     use crate::AlignedBuf;
+
+    #[test]
+    fn the_bitwise_checks_agree_with_the_float_ones_on_every_edge_case() {
+        let edges = [0.0f32, -0.0, 1.0, 0.5, f32::MIN_POSITIVE, 1e-45, -1e-45, -1e-30, 1.000_000_1, 0.999_999_9, f32::MAX, f32::MIN, f32::INFINITY, f32::NEG_INFINITY, f32::NAN, -f32::NAN, 2.0, -1.0];
+        for &x in &edges {
+            // Alone, and in a long run of good values (the chunked folds' every position).
+            for at in [0usize, 1, 1023, 1024, 2500] {
+                let mut xs = vec![0.25f32; 3000];
+                xs[at] = x;
+                assert_eq!(all_finite(&xs), x.is_finite(), "{x} at {at}");
+                if x.is_finite() {
+                    assert_eq!(all_unit_interval(&xs), (0.0..=1.0).contains(&x), "{x} at {at}");
+                }
+            }
+            assert_eq!(all_finite(&[x]), x.is_finite(), "{x}");
+        }
+        assert!(all_finite(&[]) && all_unit_interval(&[]));
+        for n in 1..=8 {
+            let mut xs = vec![1.0 / n as f32; n * 700];
+            assert!(rows_sum_to_one(&xs, n), "{n}");
+            for at in [0, n * 300 + n / 2, n * 700 - 1] {
+                xs[at] += 0.01;
+                assert!(!rows_sum_to_one(&xs, n), "{n} {at}");
+                xs[at] -= 0.01;
+            }
+        }
+    }
 
     fn shape() -> TrajShape {
         TrajShape { agents: 3, steps: 5, obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2 }

@@ -1,0 +1,154 @@
+//! Several trajectories in one zenoh message. zenoh's cost is per message (routing, framing, a
+//! wake-up on each side): a 4 KiB chunk sent alone pays all of it, so an actor host's bridge sends
+//! what its actors queued since its last send as one put, and the main host's bridge takes it
+//! apart again. Each frame is a little-endian `u32` length and then that many bytes, a `proto`
+//! layout unchanged; every frame is validated on its own at the receiving side.
+
+use std::io::Read;
+
+/// A batch is sent once it would pass this many bytes (a trajectory larger than that goes alone).
+pub const MAX_BATCH_BYTES: usize = 1 << 20;
+
+const LEN_BYTES: usize = 4;
+
+/// The frames of one outgoing batch.
+#[derive(Default)]
+pub struct BatchWriter {
+    buf: Vec<u8>,
+    frames: usize,
+}
+
+impl BatchWriter {
+    /// Whether `len` more bytes still fit (an empty batch takes anything).
+    pub fn fits(&self, len: usize) -> bool {
+        self.buf.is_empty() || self.buf.len() + LEN_BYTES + len <= MAX_BATCH_BYTES
+    }
+
+    pub fn push(&mut self, message: &[u8]) {
+        let len = u32::try_from(message.len()).expect("a trajectory is under 4 GiB (proto's layouts are)");
+        self.buf.extend_from_slice(&len.to_le_bytes());
+        self.buf.extend_from_slice(message);
+        self.frames += 1;
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.frames == 0
+    }
+
+    /// The batch's bytes; the writer is empty again.
+    pub fn take(&mut self) -> Vec<u8> {
+        self.frames = 0;
+        std::mem::take(&mut self.buf)
+    }
+}
+
+/// A batch's framing is broken from some frame on: what is left of it cannot be split.
+#[derive(Debug, PartialEq, Eq)]
+pub struct BrokenFrame {
+    /// Bytes of the batch not carried.
+    pub rest: usize,
+}
+
+/// Reads a batch frame by frame straight from zenoh's slices (no joined copy of the batch).
+pub struct BatchReader<'a> {
+    reader: zenoh::bytes::ZBytesReader<'a>,
+}
+
+impl<'a> BatchReader<'a> {
+    pub fn new(payload: &'a zenoh::bytes::ZBytes) -> Self {
+        Self { reader: payload.reader() }
+    }
+
+    /// The next frame's length: `Ok(None)` at the batch's end, an error where a length is cut
+    /// short or runs past the end (the rest of the batch is then dropped).
+    pub fn next_len(&mut self) -> Result<Option<usize>, BrokenFrame> {
+        let rest = self.reader.remaining();
+        if rest == 0 {
+            return Ok(None);
+        }
+        let mut len = [0u8; LEN_BYTES];
+        if rest < LEN_BYTES || self.reader.read_exact(&mut len).is_err() {
+            return Err(self.give_up(rest));
+        }
+        let len = u32::from_le_bytes(len) as usize;
+        if len > self.reader.remaining() {
+            return Err(self.give_up(rest));
+        }
+        Ok(Some(len))
+    }
+
+    /// Copies the frame whose length `next_len` gave into `into` (exactly that long).
+    pub fn read_frame(&mut self, into: &mut [u8]) {
+        self.reader.read_exact(into).expect("next_len checked that the frame is there");
+    }
+
+    fn give_up(&mut self, rest: usize) -> BrokenFrame {
+        std::io::copy(&mut self.reader, &mut std::io::sink()).ok();
+        BrokenFrame { rest }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use zenoh::bytes::ZBytes;
+
+    fn frames(payload: &ZBytes) -> (Vec<Vec<u8>>, Option<BrokenFrame>) {
+        let mut r = BatchReader::new(payload);
+        let mut out = Vec::new();
+        loop {
+            match r.next_len() {
+                Ok(Some(n)) => {
+                    let mut f = vec![0u8; n];
+                    r.read_frame(&mut f);
+                    out.push(f);
+                }
+                Ok(None) => return (out, None),
+                Err(e) => return (out, Some(e)),
+            }
+        }
+    }
+
+    #[test]
+    fn frames_come_back_as_they_went_in_also_from_several_slices() {
+        let messages: Vec<Vec<u8>> = (0..5).map(|i| vec![i as u8; 100 * i + 1]).collect();
+        let mut w = BatchWriter::default();
+        for m in &messages {
+            assert!(w.fits(m.len()));
+            w.push(m);
+        }
+        let bytes = w.take();
+        assert!(w.is_empty() && w.take().is_empty());
+        assert_eq!(frames(&ZBytes::from(bytes.clone())), (messages.clone(), None));
+        // The same batch as zenoh hands over a fragmented message: in pieces that split lengths.
+        let mut writer = ZBytes::writer();
+        for piece in bytes.chunks(3) {
+            writer.append(ZBytes::from(piece.to_vec()));
+        }
+        assert_eq!(frames(&writer.finish()), (messages, None));
+    }
+
+    #[test]
+    fn a_broken_length_ends_the_batch_and_says_how_much_was_lost() {
+        let mut w = BatchWriter::default();
+        w.push(b"first");
+        let mut bytes = w.take();
+        bytes.extend_from_slice(&1000u32.to_le_bytes());
+        bytes.extend_from_slice(b"short");
+        let (ok, broken) = frames(&ZBytes::from(bytes));
+        assert_eq!(ok, vec![b"first".to_vec()]);
+        assert_eq!(broken, Some(BrokenFrame { rest: 9 }));
+        // A length cut short.
+        let (ok, broken) = frames(&ZBytes::from(vec![1u8, 0]));
+        assert!(ok.is_empty() && broken == Some(BrokenFrame { rest: 2 }));
+    }
+
+    #[test]
+    fn a_full_batch_takes_no_more_but_an_empty_one_takes_anything() {
+        let mut w = BatchWriter::default();
+        assert!(w.fits(MAX_BATCH_BYTES * 2));
+        w.push(&vec![0u8; MAX_BATCH_BYTES - 100]);
+        // Its frame and the next length take 8 bytes of the 100 left.
+        assert!(w.fits(92) && !w.fits(93));
+    }
+}
