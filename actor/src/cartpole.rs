@@ -2,7 +2,7 @@
 //! terminal when |x| > 2.4 m or |θ| > 12°, reward 1 per step (the terminal step included), cut at 500
 //! steps, start state uniform in ±0.05. An episode that reaches the limit counts as a success.
 
-use crate::world::{EpisodeInfo, StepOutcome, World, WorldSpec};
+use crate::world::{EpisodeInfo, ObsSpec, StepOutcome, World, WorldSpec};
 use opr_proto::traj::ObsDtype;
 use rand::{rngs::StdRng, Rng, SeedableRng};
 
@@ -42,9 +42,13 @@ impl Default for CartPole {
     }
 }
 
+impl CartPole {
+    pub const SPEC: WorldSpec = WorldSpec { obs: ObsSpec { obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2, num_targets: 1, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false }, max_steps: MAX_STEPS };
+}
+
 impl World for CartPole {
     fn spec(&self) -> WorldSpec {
-        WorldSpec { obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2, num_targets: 1, max_steps: MAX_STEPS, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false }
+        Self::SPEC
     }
 
     fn reset(&mut self, seed: u64, _target: u32) {

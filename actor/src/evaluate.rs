@@ -2,7 +2,7 @@
 //! Used by `opr experiment` on the learner's snapshots; in-process, no transport.
 
 use crate::pool::Policy;
-use crate::world::{decode_obs, make_worlds, mix_seed};
+use crate::world::{decode_obs, mix_seed, WorldName};
 use serde::Serialize;
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
@@ -19,9 +19,9 @@ pub struct EvalResult {
 /// Runs `episodes` greedy episodes (argmax π) of `policy` on `target`, at most `max_steps` steps
 /// each, up to 32 in lockstep. Episode k starts from seed `mix_seed(seed, k)`, so every policy
 /// evaluated with one seed meets the same start states. O(episodes · steps · network).
-pub fn evaluate_greedy(world: &str, policy: &Policy, target: u32, episodes: usize, max_steps: usize, seed: u64) -> Result<EvalResult, String> {
+pub fn evaluate_greedy(world: &WorldName, policy: &Policy, target: u32, episodes: usize, max_steps: usize, seed: u64) -> Result<EvalResult, String> {
     let lanes = episodes.clamp(1, 32);
-    let mut worlds = make_worlds(world, lanes)?;
+    let mut worlds = world.build_many(lanes);
     let spec = worlds[0].spec();
     let (ob, o, n) = (spec.obs_bytes(), spec.obs_len, spec.num_actions);
     let mut wire = vec![0u8; lanes * ob];
@@ -80,14 +80,14 @@ pub fn evaluate_greedy(world: &str, policy: &Policy, target: u32, episodes: usiz
 #[cfg(test)]
 mod tests {
     use super::*;
-    use opr_learner::net::{Model, NetConfig};
+    use opr_policy::net::{Model, NetConfig};
 
     #[test]
     fn a_policy_that_always_says_done_succeeds_only_where_it_starts_in_reach() {
         // Bias the policy head to Done: every episode is one step long, and succeeds only when
         // the start pose already sees the target — rare, so success is low but the count is exact.
-        let spec = crate::world::make_world("objnav:0").unwrap().spec();
-        let net = NetConfig { obs_len: spec.obs_len, num_actions: spec.num_actions, num_targets: spec.num_targets, hidden: 8, camera_cols: spec.camera_cols, camera_rows: spec.camera_rows, camera_classes: spec.camera_classes, prev_action: true };
+        let world: crate::world::WorldName = "objnav:0".parse().unwrap();
+        let net = NetConfig::new(&world.spec(), 8);
         let model = Model::new(net, 1).unwrap();
         let mut w = model.flat_params().unwrap();
         let vars = model.sorted_vars();
@@ -100,11 +100,11 @@ mod tests {
         }
         model.load_flat(&w).unwrap();
         let policy = Policy { model, version: 0 };
-        let r = evaluate_greedy("objnav:0", &policy, 9, 40, 200, 7).unwrap();
+        let r = evaluate_greedy(&world, &policy, 9, 40, 200, 7).unwrap();
         assert_eq!(r.episodes, 40);
         assert!((r.mean_length - 1.0).abs() < 1e-9, "{r:?}");
         assert!(r.success < 0.5, "{r:?}");
-        let again = evaluate_greedy("objnav:0", &policy, 9, 40, 200, 7).unwrap();
+        let again = evaluate_greedy(&world, &policy, 9, 40, 200, 7).unwrap();
         assert_eq!(r, again, "fixed seeds give the same result");
     }
 }

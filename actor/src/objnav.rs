@@ -13,7 +13,7 @@
 //! The scene is static within an episode, so the camera image is a function of the pose: it is ray
 //! cast on first use of each pose and kept (a pose is a cell, one of 8 headings and 4 horizons).
 
-use crate::world::{EpisodeInfo, StepOutcome, World, WorldSpec};
+use crate::world::{EpisodeInfo, ObsSpec, StepOutcome, World, WorldSpec};
 use nalgebra::{Unit, Vector3};
 use opr_proto::traj::ObsDtype;
 use rand::{rngs::StdRng, Rng, SeedableRng};
@@ -599,19 +599,26 @@ impl ObjNav {
     }
 }
 
-impl World for ObjNav {
-    fn spec(&self) -> WorldSpec {
-        WorldSpec {
-            obs_len: 2 * self.params.cols * self.params.rows + 1,
+impl ObjNavParams {
+    /// The spec of a world with these parameters (camera depths and classes, previous action).
+    pub fn spec(&self) -> WorldSpec {
+        let obs = ObsSpec {
+            obs_len: 2 * self.cols * self.rows + 1,
             obs_dtype: ObsDtype::U8,
             num_actions: Action::ALL.len(),
             num_targets: TARGETS.len(),
-            max_steps: self.params.max_steps,
-            camera_cols: self.params.cols,
-            camera_rows: self.params.rows,
+            camera_cols: self.cols,
+            camera_rows: self.rows,
             camera_classes: class::COUNT,
             prev_action: true,
-        }
+        };
+        WorldSpec { obs, max_steps: self.max_steps }
+    }
+}
+
+impl World for ObjNav {
+    fn spec(&self) -> WorldSpec {
+        self.params.spec()
     }
 
     fn reset(&mut self, seed: u64, target: u32) {

@@ -9,7 +9,7 @@
 //!
 //! The paper leaves the constants open; the choices are the fields of [`PointGoalParams`].
 
-use crate::world::{EpisodeInfo, StepOutcome, World, WorldSpec};
+use crate::world::{EpisodeInfo, ObsSpec, StepOutcome, World, WorldSpec};
 use nalgebra::Vector2;
 use opr_proto::traj::ObsDtype;
 use rand::{rngs::StdRng, Rng, SeedableRng};
@@ -201,9 +201,19 @@ impl PointGoal {
     }
 }
 
+impl PointGoalParams {
+    /// The spec of a world with these parameters (velocity, goal vector, then the lattice).
+    pub fn spec(&self) -> WorldSpec {
+        let lattice = self.lattice_radii.len() * self.lattice_points;
+        let obs = ObsSpec { obs_len: 4 + lattice, obs_dtype: ObsDtype::F32, num_actions: 4, num_targets: 1, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false };
+        WorldSpec { obs, max_steps: self.max_steps }
+    }
+}
+
 impl World for PointGoal {
     fn spec(&self) -> WorldSpec {
-        WorldSpec { obs_len: 4 + self.lattice.len(), obs_dtype: ObsDtype::F32, num_actions: 4, num_targets: 1, max_steps: self.params.max_steps, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false }
+        debug_assert_eq!(self.params.spec().obs_len, 4 + self.lattice.len());
+        self.params.spec()
     }
 
     fn reset(&mut self, seed: u64, _target: u32) {

@@ -6,7 +6,7 @@
 
 use crate::world::{decode_obs, mix_seed, World, WorldSpec};
 use candle_core::Result;
-use opr_learner::net::Model;
+use opr_policy::net::Model;
 use opr_proto::traj::{TrajKind, TrajShape, TrajWriter, FLAG_DONE, FLAG_SUCCESS, FLAG_TRUNCATED};
 use rand::{rngs::StdRng, Rng, SeedableRng};
 

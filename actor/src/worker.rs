@@ -2,8 +2,7 @@
 //! into a loaned chunk → send → finished episodes to the replay server → status.
 
 use crate::pool::{AgentPool, Policy};
-use crate::world::make_worlds;
-use opr_learner::net::{Model, NetConfig};
+use opr_policy::net::{Model, NetConfig};
 use opr_proto::bus::{send_in_place, topic, wait_for, Bus, BytesSubscriber};
 use opr_proto::control::{Credits, Phase};
 use opr_proto::params::ParamsView;
@@ -57,7 +56,7 @@ impl ActorConfig {
 pub struct ActorPlan {
     pub run_id: String,
     pub seed: u64,
-    pub world: String,
+    pub world: crate::world::WorldName,
     /// Index of this actor process (0..procs).
     pub index: u32,
     /// Run-wide ids of the agents this process steps.
@@ -139,7 +138,7 @@ impl Inflight {
 /// Runs until the learner says stop or `stop` is set.
 pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
     let cfg = &plan.config;
-    let worlds = make_worlds(&plan.world, plan.agent_ids.len()).map_err(ActorError::Config)?;
+    let worlds = plan.world.build_many(plan.agent_ids.len());
     let mut pool = AgentPool::new(worlds, plan.agent_ids.clone(), plan.seed, 0);
     pool.record_episodes = cfg.send_episodes;
     let spec = pool.spec();

@@ -1,32 +1,21 @@
 //! The world trait every simulator implements. Worlds know nothing of transport or networks.
 
 use opr_proto::traj::ObsDtype;
+pub use opr_proto::ObsSpec;
 
-/// What a world's observations and actions look like.
+/// What a world's observations and actions look like (read through as its [`ObsSpec`]), and its
+/// episode limit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct WorldSpec {
-    /// Elements per observation (in the wire dtype).
-    pub obs_len: usize,
-    pub obs_dtype: ObsDtype,
-    pub num_actions: usize,
-    /// Navigation targets the world can be asked for (1 for worlds without targets).
-    pub num_targets: usize,
+    pub obs: ObsSpec,
     /// Steps after which an episode is cut (truncated, not terminal).
     pub max_steps: usize,
-    /// The observation starts with a semantic-depth camera of cols × rows rays (depths, then class
-    /// ids, row-major; 0 × 0: no camera).
-    pub camera_cols: usize,
-    pub camera_rows: usize,
-    /// Class ids the camera reports (0..camera_classes).
-    pub camera_classes: usize,
-    /// The observation ends with the id of the previous action (`num_actions` after a reset).
-    pub prev_action: bool,
 }
 
-impl WorldSpec {
-    /// Bytes of one observation on the wire.
-    pub fn obs_bytes(&self) -> usize {
-        self.obs_len * self.obs_dtype.size()
+impl std::ops::Deref for WorldSpec {
+    type Target = ObsSpec;
+    fn deref(&self) -> &ObsSpec {
+        &self.obs
     }
 }
 
@@ -83,8 +72,104 @@ pub fn decode_obs(dtype: ObsDtype, bytes: &[u8], out: &mut [f32]) {
     }
 }
 
-/// objnav's parameters from a world name: `objnav`, `objnav:<scene>`, then any of `:random`
-/// (objects re-placed every episode) and `:reach=<metres>` (the success distance; 1.5 is HiNL's).
+/// A world as a run config names it, parsed once: `cartpole`, `pointgoal`, `objnav`,
+/// `objnav:<scene>`, then any of `:random` (objects re-placed every episode) and `:reach=<metres>`
+/// (the success distance; 1.5 is HiNL's). Its spec is known without building it; a world is
+/// built only to be stepped.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub enum WorldName {
+    CartPole,
+    PointGoal,
+    ObjNav(crate::objnav::ObjNavParams),
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown world {0:?} (available: cartpole, pointgoal, objnav, objnav:<scene>[:random][:reach=<0.25..5 m>])")]
+pub struct UnknownWorld(pub String);
+
+impl std::str::FromStr for WorldName {
+    type Err = UnknownWorld;
+
+    fn from_str(name: &str) -> Result<Self, UnknownWorld> {
+        match name {
+            "cartpole" => Ok(Self::CartPole),
+            "pointgoal" => Ok(Self::PointGoal),
+            other => objnav_params(other).map(Self::ObjNav).ok_or_else(|| UnknownWorld(other.to_string())),
+        }
+    }
+}
+
+impl TryFrom<String> for WorldName {
+    type Error = UnknownWorld;
+    fn try_from(name: String) -> Result<Self, UnknownWorld> {
+        name.parse()
+    }
+}
+
+impl From<WorldName> for String {
+    fn from(w: WorldName) -> String {
+        w.to_string()
+    }
+}
+
+impl std::fmt::Display for WorldName {
+    /// The name it was parsed from, in its canonical spelling.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::CartPole => write!(f, "cartpole"),
+            Self::PointGoal => write!(f, "pointgoal"),
+            Self::ObjNav(p) => {
+                write!(f, "objnav:{}", p.scene)?;
+                if p.randomize_objects {
+                    write!(f, ":random")?;
+                }
+                if p.success_distance != crate::objnav::ObjNavParams::default().success_distance {
+                    write!(f, ":reach={}", p.success_distance)?;
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
+impl WorldName {
+    /// The name with only letters, digits and '-' (for run ids and file names).
+    pub fn slug(&self) -> String {
+        self.to_string().replace(|c: char| !c.is_ascii_alphanumeric(), "-")
+    }
+
+    /// What its observations and actions look like, without building it.
+    pub fn spec(&self) -> WorldSpec {
+        match self {
+            Self::CartPole => crate::cartpole::CartPole::SPEC,
+            Self::PointGoal => crate::pointgoal::PointGoalParams::default().spec(),
+            Self::ObjNav(p) => p.spec(),
+        }
+    }
+
+    /// One world, to be stepped.
+    pub fn build(&self) -> Box<dyn World> {
+        match self {
+            Self::CartPole => Box::new(crate::cartpole::CartPole::new()),
+            Self::PointGoal => Box::new(crate::pointgoal::PointGoal::new(crate::pointgoal::PointGoalParams::default())),
+            Self::ObjNav(p) => Box::new(crate::objnav::ObjNav::new(*p)),
+        }
+    }
+
+    /// `n` worlds for the agents of one process. Worlds with a fixed layout share one scene, so
+    /// each camera view is ray cast once per process rather than once per agent.
+    pub fn build_many(&self, n: usize) -> Vec<Box<dyn World>> {
+        match self {
+            Self::ObjNav(p) if !p.randomize_objects => {
+                let scene = std::sync::Arc::new(crate::objnav::Scene::build(*p, 0));
+                (0..n).map(|_| Box::new(crate::objnav::ObjNav::with_scene(scene.clone())) as Box<dyn World>).collect()
+            }
+            _ => (0..n).map(|_| self.build()).collect(),
+        }
+    }
+}
+
 fn objnav_params(name: &str) -> Option<crate::objnav::ObjNavParams> {
     let mut parts = name.split(':');
     if parts.next()? != "objnav" {
@@ -104,26 +189,14 @@ fn objnav_params(name: &str) -> Option<crate::objnav::ObjNavParams> {
     Some(p)
 }
 
-/// Builds a world by name (the `world` key of a run config).
-pub fn make_world(name: &str) -> Result<Box<dyn World>, String> {
-    match name {
-        "cartpole" => Ok(Box::new(crate::cartpole::CartPole::new())),
-        "pointgoal" => Ok(Box::new(crate::pointgoal::PointGoal::new(crate::pointgoal::PointGoalParams::default()))),
-        other => match objnav_params(other) {
-            Some(p) => Ok(Box::new(crate::objnav::ObjNav::new(p))),
-            None => Err(format!("unknown world {other:?} (available: cartpole, pointgoal, objnav, objnav:<scene>[:random][:reach=<0.25..5 m>])")),
-        },
-    }
+/// Builds a world by name (parses it; see [`WorldName`]).
+pub fn make_world(name: &str) -> Result<Box<dyn World>, UnknownWorld> {
+    Ok(name.parse::<WorldName>()?.build())
 }
 
-/// `n` worlds for the agents of one process. Worlds with a fixed layout share one scene, so each
-/// camera view is ray cast once per process rather than once per agent.
-pub fn make_worlds(name: &str, n: usize) -> Result<Vec<Box<dyn World>>, String> {
-    if let Some(p) = objnav_params(name).filter(|p| !p.randomize_objects) {
-        let scene = std::sync::Arc::new(crate::objnav::Scene::build(p, 0));
-        return Ok((0..n).map(|_| Box::new(crate::objnav::ObjNav::with_scene(scene.clone())) as Box<dyn World>).collect());
-    }
-    (0..n).map(|_| make_world(name)).collect()
+/// `n` worlds by name (see [`WorldName::build_many`]).
+pub fn make_worlds(name: &str, n: usize) -> Result<Vec<Box<dyn World>>, UnknownWorld> {
+    Ok(name.parse::<WorldName>()?.build_many(n))
 }
 
 /// Mixes seeds (splitmix64), so per-agent and per-episode seeds are independent.
@@ -132,4 +205,25 @@ pub fn mix_seed(a: u64, b: u64) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
     z ^ (z >> 31)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_world_name_round_trips_and_its_spec_is_the_built_worlds() {
+        for name in ["cartpole", "pointgoal", "objnav:0", "objnav:3:random", "objnav:1:reach=1.5", "objnav:2:random:reach=0.5"] {
+            let w: WorldName = name.parse().unwrap();
+            assert_eq!(w.to_string(), name);
+            assert_eq!(w.to_string().parse::<WorldName>().unwrap(), w);
+            assert_eq!(w.spec(), w.build().spec(), "{name}");
+            assert!(w.slug().bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-'), "{}", w.slug());
+        }
+        assert_eq!("objnav".parse::<WorldName>().unwrap().to_string(), "objnav:0");
+        for bad in ["chess", "objnav:x", "objnav:0:reach=9", "objnav:0:fast", ""] {
+            let e = bad.parse::<WorldName>().unwrap_err();
+            assert!(e.to_string().contains("unknown world") && e.to_string().contains("cartpole"), "{e}");
+        }
+    }
 }

@@ -272,7 +272,7 @@ fn bench_learner(seconds: f64, set: &[String]) -> Result<Value> {
     use opr_learner::net::Model;
     let cfg = RunConfig::load(None, set)?;
     let net = cfg.net();
-    let worlds = opr_actor::world::make_worlds(&cfg.run.world, 32).map_err(anyhow::Error::msg)?;
+    let worlds = cfg.run.world.build_many(32);
     let mut pool = AgentPool::new(worlds, (0..32).collect(), 1, 0);
     let policy = Policy { model: Model::new(net, 1)?, version: 0 };
     let shape = pool.chunk_shape(cfg.actor.t_max);

@@ -206,7 +206,7 @@ fn median(mut runs: Vec<Received>) -> (f64, f64) {
 fn bytes_per_env_step() -> Result<serde_json::Map<String, Value>> {
     let mut out = serde_json::Map::new();
     for name in ["cartpole", "pointgoal", "objnav"] {
-        let spec = opr_actor::world::make_world(name).map_err(anyhow::Error::msg)?.spec();
+        let spec = name.parse::<opr_actor::world::WorldName>()?.spec();
         let shape = opr_proto::traj::TrajShape { agents: 16, steps: 20, obs_len: spec.obs_len, obs_dtype: spec.obs_dtype, num_actions: spec.num_actions };
         out.insert(format!("bytes_per_env_step_{name}"), json!(shape.total_len() as f64 / (16.0 * 20.0)));
     }

@@ -9,9 +9,9 @@ use std::sync::atomic::AtomicBool;
 pub fn run(cfg: &RunConfig, stop: &AtomicBool) -> Result<()> {
     use opr_bridge::bridge::{BridgePlan, Side};
     anyhow::ensure!(cfg.cluster.enabled(), "opr bridge needs a [cluster] section in the run config");
-    let spec = opr_actor::world::make_world(&cfg.run.world).map_err(anyhow::Error::msg)?.spec();
+    let spec = cfg.run.world.spec();
     let side = if cfg.this_host().0 == 0 { Side::Main } else { Side::Actors };
-    let expect = opr_proto::traj::Expect { obs_len: Some(spec.obs_len), num_actions: Some(spec.num_actions), num_targets: Some(spec.num_targets), skip_obs_scan: false };
+    let expect = spec.expect();
     let plan = BridgePlan { run_id: cfg.run.id.clone(), cluster: cfg.cluster.clone(), side, expect, num_targets: spec.num_targets };
     tracing::info!("bridge of host {} for run {}", cfg.cluster.host, cfg.run.id);
     opr_bridge::bridge::run(&plan, stop)?;
@@ -107,7 +107,7 @@ pub fn tool(args: ToolArgs) -> Result<std::process::ExitCode> {
             // It only connects: the file's listen endpoints are another host's.
             cfg.cluster.listen.clear();
             cfg.cluster.connect.extend(connect);
-            let spec = opr_actor::world::make_world(&cfg.run.world).map_err(anyhow::Error::msg)?.spec();
+            let spec = cfg.run.world.spec();
             let n = opr_bridge::tools::publish_junk(&cfg.cluster, &run_id, spec.obs_len, spec.num_actions, rounds)?;
             println!("{n}");
         }

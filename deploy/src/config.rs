@@ -26,8 +26,9 @@ pub struct RunSection {
     /// The run folder itself, when the user named one (`opr up --run-dir`); empty: `<runs_dir>/<id>`.
     pub dir: PathBuf,
     pub seed: u64,
-    /// The simulator: `cartpole`.
-    pub world: String,
+    /// The simulator: `cartpole`, `pointgoal`, `objnav[:<scene>][:random][:reach=<m>]` (parsed
+    /// when the config is read).
+    pub world: opr_actor::world::WorldName,
     /// Agents in all (A3C: 32).
     pub agents: usize,
     /// Actor processes the agents are packed into; 0 = one per core.
@@ -49,7 +50,7 @@ impl Default for RunSection {
             runs_dir: PathBuf::from("runs"),
             dir: PathBuf::new(),
             seed: 1,
-            world: "cartpole".into(),
+            world: opr_actor::world::WorldName::CartPole,
             agents: 32,
             actor_procs: 0,
             max_restarts: 20,
@@ -145,7 +146,6 @@ impl RunConfig {
         if r.agents == 0 {
             bail!("key `run.agents`: must be at least 1");
         }
-        opr_actor::world::make_world(&r.world).map_err(|e| anyhow::anyhow!("key `run.world`: {e}"))?;
         if !r.id.is_empty() && !r.id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_') {
             bail!("key `run.id`: {:?} may hold only letters, digits, '-' and '_'", r.id);
         }
@@ -167,8 +167,7 @@ impl RunConfig {
             bail!("key `run.hang_restart_s`: {} s is shorter than the 1 s between two heartbeats (0 turns restarts off)", r.hang_restart_s);
         }
         self.actor.validate().map_err(|e| anyhow::anyhow!(e))?;
-        let spec = opr_actor::world::make_world(&r.world).expect("checked above").spec();
-        self.learner.validate_for_world(spec.num_targets).map_err(|e| anyhow::anyhow!(e))?;
+        self.learner.validate_for_world(r.world.spec().num_targets).map_err(|e| anyhow::anyhow!(e))?;
         self.replay.validate().map_err(|e| anyhow::anyhow!(e))?;
         // Each actor process holds at most max_inflight chunks of its agents' rollouts in flight: a
         // bigger batch is only ever filled by the actors' wait timeout (a crawl, not an error).
@@ -235,17 +234,7 @@ impl RunConfig {
     }
 
     pub fn net(&self) -> opr_learner::net::NetConfig {
-        let spec = opr_actor::world::make_world(&self.run.world).expect("validated").spec();
-        opr_learner::net::NetConfig {
-            obs_len: spec.obs_len,
-            num_actions: spec.num_actions,
-            num_targets: spec.num_targets,
-            hidden: self.learner.hidden,
-            camera_cols: spec.camera_cols,
-            camera_rows: spec.camera_rows,
-            camera_classes: spec.camera_classes,
-            prev_action: spec.prev_action,
-        }
+        opr_learner::net::NetConfig::new(&self.run.world.spec(), self.learner.hidden)
     }
 
     pub fn to_toml(&self) -> String {

@@ -230,7 +230,7 @@ fn run() -> Result<ExitCode> {
             cluster_args(&mut config);
             if config.run.id.is_empty() {
                 anyhow::ensure!(!config.cluster.enabled(), "a run of several hosts needs one run id on every host: give --run-id ID");
-                config.run.id = format!("{}-{}", config.run.world, timestamp());
+                config.run.id = format!("{}-{}", config.run.world.slug(), timestamp());
             }
             let stop = install_stop();
             let summary = launcher::up(&config, role, &stop, !quiet, false)?;
@@ -242,7 +242,7 @@ fn run() -> Result<ExitCode> {
             need_run_id(&config)?;
             let _claim = claim_role(&config, "replay")?;
             let stop = install_stop();
-            let spec = opr_actor::world::make_world(&config.run.world).map_err(anyhow::Error::msg)?.spec();
+            let spec = config.run.world.spec();
             let plan = opr_replay::server::ReplayPlan {
                 run_id: config.run.id.clone(),
                 seed: config.run.seed,
@@ -288,7 +288,7 @@ fn run() -> Result<ExitCode> {
             let plan = opr_actor::worker::ActorPlan {
                 run_id: config.run.id.clone(),
                 seed: config.run.seed,
-                world: config.run.world.clone(),
+                world: config.run.world,
                 index: index as u32,
                 agent_ids: config.agents_of(index),
                 net: config.net(),

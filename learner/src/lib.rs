@@ -1,7 +1,7 @@
-//! # opr-learner — the network and the algorithms
+//! # opr-learner — the algorithms and the learner process
 //!
-//! [`net::Model`] holds an [`net::ActorCritic`] (torso → policy and Q heads) and its variables;
-//! [`a2c::A2c`] is the on-policy update over a [`a2c::RolloutBatch`] decoded from trajectory chunks;
+//! The network it trains is `opr_policy`'s (re-exported as [`net`]: actors link that crate, not
+//! this one); [`a2c::A2c`] is the on-policy update over a [`a2c::RolloutBatch`] decoded from trajectory chunks;
 //! [`acer`] is the off-policy half of OPR, [`ewc`] a baseline, [`curriculum`] the target schedule;
 //! [`learner::Learner`] is the core that holds all training state and [`checkpoint`] saves it;
 //! [`worker`] is the process shell that receives chunks over iceoryx2, hands them to the core,
@@ -16,6 +16,6 @@ pub mod error;
 pub mod ewc;
 pub mod learner;
 pub mod metrics;
-pub mod net;
+pub use opr_policy::net;
 pub mod snapshot;
 pub mod worker;

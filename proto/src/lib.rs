@@ -39,12 +39,14 @@ pub mod plain;
 pub mod reject;
 pub mod run_lock;
 pub mod sample;
+pub mod spec;
 pub mod stats;
 pub mod status;
 pub mod traj;
 
 pub use header::{MsgHeader, MsgKind, LAYOUT_VERSION, MAGIC};
 pub use reject::{Reject, RejectCounts, RejectReason};
+pub use spec::ObsSpec;
 
 /// The most targets a run can have (the OPR paper uses 10). Bounds fixed-size stats tables.
 pub const MAX_TARGETS: usize = 16;

@@ -40,6 +40,20 @@ pub struct NetConfig {
 }
 
 impl NetConfig {
+    /// The network for a world's observations and actions, with torso layers `hidden` wide.
+    pub fn new(obs: &opr_proto::ObsSpec, hidden: usize) -> Self {
+        Self {
+            obs_len: obs.obs_len,
+            num_actions: obs.num_actions,
+            num_targets: obs.num_targets,
+            hidden,
+            camera_cols: obs.camera_cols,
+            camera_rows: obs.camera_rows,
+            camera_classes: obs.camera_classes,
+            prev_action: obs.prev_action,
+        }
+    }
+
     /// A plain MLP over `obs_len` features.
     pub fn mlp(obs_len: usize, num_actions: usize, num_targets: usize, hidden: usize) -> Self {
         Self { obs_len, num_actions, num_targets, hidden, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false }
