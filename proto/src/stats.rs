@@ -55,7 +55,7 @@ pub struct TargetStats {
 pub struct StatsReply {
     pub magic: u32,
     pub version: u16,
-    /// 0 optimal, 1 reservoir, 2 fifo.
+    /// [`Retention::as_u16`]: 0 optimal, 1 reservoir, 2 fifo.
     pub retention: u16,
     pub num_targets: u32,
     pub _pad: u32,
@@ -122,5 +122,35 @@ impl StatsReply {
 
     pub fn rejects(&self) -> RejectCounts {
         RejectCounts(self.rejected)
+    }
+}
+
+/// How a table of the replay server chooses what it keeps (a run config names it; a stats reply
+/// carries it as [`Retention::as_u16`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Retention {
+    Optimal,
+    Reservoir,
+    Fifo,
+}
+
+impl Retention {
+    pub fn as_u16(self) -> u16 {
+        match self {
+            Self::Optimal => 0,
+            Self::Reservoir => 1,
+            Self::Fifo => 2,
+        }
+    }
+    pub fn from_u16(v: u16) -> Option<Self> {
+        [Self::Optimal, Self::Reservoir, Self::Fifo].into_iter().find(|r| r.as_u16() == v)
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Optimal => "optimal",
+            Self::Reservoir => "reservoir",
+            Self::Fifo => "fifo",
+        }
     }
 }

@@ -14,36 +14,9 @@
 use opr_proto::traj::TrajView;
 use opr_proto::{AlignedBuf, MAX_TARGETS};
 use rand::{rngs::StdRng, Rng, SeedableRng};
-use serde::{Deserialize, Serialize};
 use std::collections::{BTreeSet, HashMap};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Retention {
-    Optimal,
-    Reservoir,
-    Fifo,
-}
-
-impl Retention {
-    pub fn as_u16(self) -> u16 {
-        match self {
-            Self::Optimal => 0,
-            Self::Reservoir => 1,
-            Self::Fifo => 2,
-        }
-    }
-    pub fn from_u16(v: u16) -> Option<Self> {
-        [Self::Optimal, Self::Reservoir, Self::Fifo].into_iter().find(|r| r.as_u16() == v)
-    }
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Optimal => "optimal",
-            Self::Reservoir => "reservoir",
-            Self::Fifo => "fifo",
-        }
-    }
-}
+pub use opr_proto::stats::Retention;
 
 /// Total order of episodes within a table: the table keeps the greatest keys.
 pub type RetentionKey = (u64, u64);
