@@ -268,7 +268,7 @@ fn validation(size: usize, seconds: f64) -> Result<f64> {
 
 fn bench_learner(seconds: f64, set: &[String]) -> Result<Value> {
     use opr_actor::pool::{AgentPool, Policy};
-    use opr_learner::a2c::{A2c, RolloutBatch};
+    use opr_learner::a2c::RolloutBatch;
     use opr_learner::net::Model;
     let cfg = RunConfig::load(None, set)?;
     let net = cfg.net();
@@ -290,11 +290,13 @@ fn bench_learner(seconds: f64, set: &[String]) -> Result<Value> {
     let mut batch = RolloutBatch::default();
     batch.push_chunk(&TrajView::parse(buf.as_bytes(), &Expect::any())?).map_err(anyhow::Error::msg)?;
     let model = Model::new(net, 2)?;
-    let mut a2c = A2c::new(&model, cfg.learner.a2c)?;
+    // The run's algorithm (`--set learner.algorithm=…`), as the learner core drives it.
+    let mut algorithm = opr_learner::algorithm::make(cfg.learner.algorithm, &model, &cfg.learner, 2)?;
+    let unguarded = |_: &str, _: f32| Ok(());
     let t0 = Instant::now();
     let mut updates = 0u64;
     while t0.elapsed().as_secs_f64() < seconds {
-        a2c.update(&model, &batch, None)?;
+        algorithm.on_policy(&model, &batch, None, &unguarded)?;
         updates += 1;
     }
     let dt = t0.elapsed().as_secs_f64();
@@ -310,13 +312,14 @@ fn bench_learner(seconds: f64, set: &[String]) -> Result<Value> {
         .collect();
     let (mut off_updates, mut off_steps) = (0u64, 0u64);
     let t1 = Instant::now();
-    while !episodes.is_empty() && t1.elapsed().as_secs_f64() < seconds {
-        off_steps += a2c.off_policy_update(&model, &episodes, &cfg.learner.curriculum.acer, None, None)?.steps as u64;
+    while cfg.learner.algorithm.replays() && !episodes.is_empty() && t1.elapsed().as_secs_f64() < seconds {
+        off_steps += algorithm.off_policy(&model, &episodes, &unguarded)?.steps as u64;
         off_updates += 1;
     }
     let dt1 = t1.elapsed().as_secs_f64();
     Ok(json!({
         "world": cfg.run.world,
+        "algorithm": cfg.learner.algorithm.name(),
         "samples_per_s": (updates * batch.samples() as u64) as f64 / dt,
         "off_policy_steps_per_s": off_steps as f64 / dt1,
         "off_policy_updates_per_s": off_updates as f64 / dt1,

@@ -4,7 +4,11 @@
 //! Read top to bottom: decode chunks into a [`RolloutBatch`] → one forward pass → n-step returns →
 //! loss → clipped gradient step → [`UpdateStats`].
 
+use crate::algorithm::{Algorithm, AlgorithmKind, LossGuard};
+use crate::checkpoint::{CheckpointMeta, CheckpointTensors};
+use crate::error::LearnerError;
 use crate::net::Model;
+use std::collections::HashMap;
 use candle_core::{Result, Tensor, D};
 use opr_proto::traj::{TrajView, FLAG_DONE, FLAG_TRUNCATED};
 use serde::{Deserialize, Serialize};
@@ -229,14 +233,6 @@ impl A2c {
         Ok(grad_norm)
     }
 
-    /// One off-policy ACER + CLEAR step on replayed episodes; `average` is the trust region's
-    /// average network (see [`crate::acer::AcerConfig::trust_region`]).
-    pub fn off_policy_update(&mut self, model: &Model, eps: &[crate::acer::StoredEpisodeBatch], cfg: &crate::acer::AcerConfig, penalty: Option<Tensor>, average: Option<&Model>) -> Result<crate::acer::AcerStats> {
-        let (loss, stats) = crate::acer::acer_loss(model, eps, cfg, average)?;
-        self.step(&loss, penalty)?;
-        Ok(stats)
-    }
-
     /// One gradient step on the batch (with an optional extra penalty). O(B·T) plus the network.
     pub fn update(&mut self, model: &Model, batch: &RolloutBatch, penalty: Option<Tensor>) -> Result<UpdateStats> {
         let (loss, mut stats) = self.loss(model, batch)?;
@@ -286,6 +282,32 @@ impl A2c {
             samples: n,
         };
         Ok((loss, stats))
+    }
+}
+
+impl Algorithm for A2c {
+    fn kind(&self) -> AlgorithmKind {
+        AlgorithmKind::A2c
+    }
+
+    fn on_policy(&mut self, model: &Model, batch: &RolloutBatch, penalty: Option<Tensor>, guard: &LossGuard) -> std::result::Result<UpdateStats, LearnerError> {
+        let (loss, mut stats) = self.loss(model, batch)?;
+        guard("on-policy loss", stats.loss)?;
+        stats.grad_norm = self.step(&loss, penalty)?;
+        Ok(stats)
+    }
+
+    fn optimiser(&self) -> &Adam {
+        &self.opt
+    }
+
+    fn save(&self, tensors: &mut HashMap<String, Tensor>, meta: &mut CheckpointMeta) {
+        tensors.extend(crate::checkpoint::adam_tensors(&self.opt));
+        meta.adam_t = self.opt.t;
+    }
+
+    fn load(&mut self, tensors: &CheckpointTensors, meta: &CheckpointMeta, _model: &Model) -> std::result::Result<(), LearnerError> {
+        Ok(crate::checkpoint::restore_adam(tensors, &mut self.opt, meta.adam_t)?)
     }
 }
 

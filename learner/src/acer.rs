@@ -9,7 +9,12 @@
 //! `Σ_a [1 − c/ρ(a)]₊ π(a)(Q(x,a) − V(x))·∇log π(a)`; critic `½(Q_ret − Q(x,a))²`;
 //! CLEAR `0.01·KL(μ ‖ π) + 0.005·(V − V_stored)²`.
 
-use crate::net::Model;
+use crate::a2c::{Adam, A2c, RolloutBatch, UpdateStats};
+use crate::algorithm::{Algorithm, AlgorithmKind, LossGuard};
+use crate::checkpoint::{CheckpointError, CheckpointMeta, CheckpointTensors};
+use crate::error::LearnerError;
+use crate::net::{Model, NetConfig};
+use std::collections::HashMap;
 use candle_core::{Result, Tensor, D};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -233,6 +238,83 @@ pub fn acer_loss(model: &Model, eps: &[StoredEpisodeBatch], cfg: &AcerConfig, av
         steps,
     };
     Ok((loss, stats))
+}
+
+/// OPR's learner: A2C on fresh rollouts and ACER + CLEAR on replayed episodes, one optimiser; with
+/// `trust_region`, an average network that follows the weights after every step.
+pub struct Acer {
+    a2c: A2c,
+    config: AcerConfig,
+    average: Option<Model>,
+}
+
+impl Acer {
+    /// The average network (with a trust region) starts at the weights `seed` gives `net`.
+    pub fn new(a2c: A2c, config: AcerConfig, net: NetConfig, seed: u64) -> std::result::Result<Self, LearnerError> {
+        let average = if config.trust_region { Some(Model::new(net, seed)?) } else { None };
+        Ok(Self { a2c, config, average })
+    }
+
+    /// θ_avg ← α·θ_avg + (1 − α)·θ.
+    fn follow_average(&self, model: &Model) -> Result<()> {
+        if let Some(avg) = &self.average {
+            let a = self.config.trust_alpha;
+            let blended: Vec<f32> = avg.flat_params()?.iter().zip(model.flat_params()?).map(|(x, y)| a * x + (1.0 - a) * y).collect();
+            avg.load_flat(&blended)?;
+        }
+        Ok(())
+    }
+}
+
+impl Algorithm for Acer {
+    fn kind(&self) -> AlgorithmKind {
+        AlgorithmKind::Acer
+    }
+
+    fn on_policy(&mut self, model: &Model, batch: &RolloutBatch, penalty: Option<Tensor>, guard: &LossGuard) -> std::result::Result<UpdateStats, LearnerError> {
+        let stats = self.a2c.on_policy(model, batch, penalty, guard)?;
+        self.follow_average(model)?;
+        Ok(stats)
+    }
+
+    fn off_policy(&mut self, model: &Model, episodes: &[StoredEpisodeBatch], guard: &LossGuard) -> std::result::Result<AcerStats, LearnerError> {
+        let (loss, stats) = acer_loss(model, episodes, &self.config, self.average.as_ref())?;
+        guard("off-policy loss", stats.loss)?;
+        self.a2c.step(&loss, None)?;
+        self.follow_average(model)?;
+        Ok(stats)
+    }
+
+    fn optimiser(&self) -> &Adam {
+        &self.a2c.opt
+    }
+
+    fn average(&self) -> Option<&Model> {
+        self.average.as_ref()
+    }
+
+    fn save(&self, tensors: &mut HashMap<String, Tensor>, meta: &mut CheckpointMeta) {
+        self.a2c.save(tensors, meta);
+        if let Some(avg) = &self.average {
+            tensors.extend(avg.sorted_vars().into_iter().map(|(name, v)| (format!("avg.{name}"), v.as_tensor().clone())));
+        }
+        meta.average = self.average.is_some();
+    }
+
+    fn load(&mut self, tensors: &CheckpointTensors, meta: &CheckpointMeta, model: &Model) -> std::result::Result<(), LearnerError> {
+        self.a2c.load(tensors, meta, model)?;
+        let Some(avg) = &self.average else { return Ok(()) };
+        if !meta.average {
+            tracing::warn!("{}: no average network (written without acer.trust_region); it restarts at the weights", tensors.path.display());
+            avg.load_flat(&model.flat_params()?)?;
+            return Ok(());
+        }
+        for (name, var) in avg.sorted_vars() {
+            let t = tensors.get(&format!("avg.{name}"), var.dims())?;
+            var.set(&t).map_err(|err| CheckpointError::Tensors { path: tensors.path.clone(), err })?;
+        }
+        Ok(())
+    }
 }
 
 #[cfg(test)]

@@ -4,6 +4,7 @@
 //! "key `learner.a2c.lr`: NaN is not a number; use e.g. 0.004".
 
 use crate::a2c::A2cConfig;
+use crate::algorithm::AlgorithmKind;
 use crate::acer::AcerConfig;
 use crate::curriculum::CurriculumConfig;
 use serde::{Deserialize, Serialize};
@@ -25,6 +26,9 @@ pub struct LearnerConfig {
     pub solve_window: usize,
     /// Write a checkpoint every this many updates (and at stop); 0 = only at stop.
     pub checkpoint_every: u64,
+    /// The algorithm (`acer`: A2C on fresh rollouts plus ACER on replayed episodes, OPR's; `a2c`:
+    /// on-policy only).
+    pub algorithm: AlgorithmKind,
     /// On-policy update hyperparameters.
     pub a2c: A2cConfig,
     /// Targets one after another, and the method that keeps the earlier ones.
@@ -33,7 +37,7 @@ pub struct LearnerConfig {
 
 impl Default for LearnerConfig {
     fn default() -> Self {
-        Self { hidden: 64, rollouts_per_update: 0, max_env_steps: 3_000_000, solve_return: 475.0, solve_window: 20, checkpoint_every: 200, a2c: A2cConfig::default(), curriculum: Default::default() }
+        Self { hidden: 64, rollouts_per_update: 0, max_env_steps: 3_000_000, solve_return: 475.0, solve_window: 20, checkpoint_every: 200, algorithm: AlgorithmKind::default(), a2c: A2cConfig::default(), curriculum: Default::default() }
     }
 }
 
@@ -52,6 +56,10 @@ impl LearnerConfig {
         finite("learner.solve_return", self.solve_return, d.solve_return)?;
         count("learner.solve_window", self.solve_window, 1, 1_000_000)?;
         validate_a2c(&self.a2c)?;
+        let method = self.curriculum.method;
+        if self.curriculum.enabled() && method.replays() && !self.algorithm.replays() {
+            return Err(format!("key `learner.algorithm`: {} learns from fresh rollouts only, and method {} replays stored episodes; use algorithm \"acer\" or method \"none\" / \"ewc\"", self.algorithm.name(), method.name()));
+        }
         self.curriculum.validate(opr_proto::MAX_TARGETS)
     }
 

@@ -8,7 +8,8 @@
 //! update counter is in every checkpoint, so a resumed run continues the same stream exactly with
 //! no generator to serialise (rand's `StdRng` has no stable serialised form).
 
-use crate::a2c::{A2c, Adam, RolloutBatch, UpdateStats};
+use crate::a2c::{Adam, RolloutBatch, UpdateStats};
+use crate::algorithm::Algorithm;
 use crate::acer::{AcerStats, StoredEpisodeBatch};
 use crate::checkpoint::{self, CheckpointMeta, CheckpointTensors};
 use crate::config::LearnerConfig;
@@ -128,12 +129,18 @@ pub struct Learner {
     seed: u64,
     order: Vec<u32>,
     model: Model,
-    a2c: A2c,
-    /// ACER's trust region: an average network that follows the weights slowly.
-    average: Option<Model>,
+    algorithm: Box<dyn Algorithm>,
     ewc: Option<Ewc>,
     tracker: EpisodeTracker,
     progress: Progress,
+}
+
+/// A non-finite loss or weight fails the update, naming what and the key most likely to blame.
+fn check_finite(lr: f64, what: &str, value: f32, update: u64) -> Result<(), LearnerError> {
+    if value.is_finite() {
+        return Ok(());
+    }
+    Err(LearnerError::NonFinite(format!("non-finite {what} ({value}) at update {update}: not published or checkpointed; lower learner.a2c.lr (now {lr}) or check the config")))
 }
 
 const RNG_SALT: u64 = 0x01ea_24e2;
@@ -156,12 +163,11 @@ impl Learner {
         let cur = &config.curriculum;
         let order = if cur.enabled() { cur.targets.clone() } else { vec![0] };
         let model = Model::new(net, seed)?;
-        let a2c = A2c::new(&model, config.a2c)?;
-        // Same seed, same weights: the average starts at the network.
-        let average = if cur.acer.trust_region { Some(Model::new(net, seed)?) } else { None };
+        // Same seed, same weights: an average network starts at the network.
+        let algorithm = crate::algorithm::make(config.algorithm, &model, &config, seed)?;
         let ewc = cur.method.ewc_online().map(|online| Ewc::new(cur.ewc_lambda, online.then_some(cur.ewc_gamma)));
         let tracker = EpisodeTracker::new(config.solve_window.max(1));
-        Ok(Self { net, config, seed, order, model, a2c, average, ewc, tracker, progress: Progress::default() })
+        Ok(Self { net, config, seed, order, model, algorithm, ewc, tracker, progress: Progress::default() })
     }
 
     pub fn config(&self) -> &LearnerConfig {
@@ -173,11 +179,14 @@ impl Learner {
     pub fn model(&self) -> &Model {
         &self.model
     }
+    pub fn algorithm(&self) -> &dyn Algorithm {
+        self.algorithm.as_ref()
+    }
     pub fn adam(&self) -> &Adam {
-        &self.a2c.opt
+        self.algorithm.optimiser()
     }
     pub fn average(&self) -> Option<&Model> {
-        self.average.as_ref()
+        self.algorithm.average()
     }
     pub fn ewc_anchors(&self) -> usize {
         self.ewc.as_ref().map_or(0, Ewc::anchors)
@@ -280,11 +289,9 @@ impl Learner {
         if let Some(p) = &penalty {
             self.check_finite("EWC penalty", p.to_scalar::<f32>()?, update)?;
         }
-        let (loss, mut stats) = self.a2c.loss(&self.model, batch)?;
-        self.check_finite("on-policy loss", stats.loss, update)?;
-        stats.grad_norm = self.a2c.step(&loss, penalty)?;
-        self.follow_average()?;
-        Ok(stats)
+        let lr = self.config.a2c.lr;
+        let guard = |what: &str, value: f32| check_finite(lr, what, value, update);
+        self.algorithm.on_policy(&self.model, batch, penalty, &guard)
     }
 
     /// OPR's off-policy half on episodes of the targets the method replays.
@@ -300,34 +307,17 @@ impl Learner {
             if eps.is_empty() {
                 break;
             }
-            let (loss, stats) = crate::acer::acer_loss(&self.model, &eps, &cur.acer, self.average.as_ref())?;
-            self.check_finite("off-policy loss", stats.loss, update)?;
-            self.a2c.step(&loss, None)?;
-            self.follow_average()?;
+            let lr = self.config.a2c.lr;
+            let guard = |what: &str, value: f32| check_finite(lr, what, value, update);
+            let stats = self.algorithm.off_policy(&self.model, &eps, &guard)?;
             self.progress.off_policy_updates += 1;
             (last, done) = (Some(stats), done + 1);
         }
         Ok((last, done))
     }
 
-    /// θ_avg ← α·θ_avg + (1 − α)·θ.
-    fn follow_average(&self) -> Result<(), LearnerError> {
-        if let Some(avg) = &self.average {
-            let a = self.config.curriculum.acer.trust_alpha;
-            let blended: Vec<f32> = avg.flat_params()?.iter().zip(self.model.flat_params()?).map(|(x, y)| a * x + (1.0 - a) * y).collect();
-            avg.load_flat(&blended)?;
-        }
-        Ok(())
-    }
-
     fn check_finite(&self, what: &str, value: f32, update: u64) -> Result<(), LearnerError> {
-        if value.is_finite() {
-            return Ok(());
-        }
-        Err(LearnerError::NonFinite(format!(
-            "non-finite {what} ({value}) at update {update}: not published or checkpointed; lower learner.a2c.lr (now {}) or check the config",
-            self.config.a2c.lr
-        )))
+        check_finite(self.config.a2c.lr, what, value, update)
     }
 
     fn check_weights(&self, weights: &[f32], update: u64) -> Result<(), LearnerError> {
@@ -432,25 +422,23 @@ impl Learner {
     /// Writes everything that influences later updates and counters (see [`crate::checkpoint`]);
     /// `wall_s`: the run's training time so far.
     pub fn save_checkpoint(&self, run_dir: &Path, wall_s: f64) -> Result<(), LearnerError> {
-        let mut tensors = checkpoint::adam_tensors(&self.a2c.opt);
-        if let Some(avg) = &self.average {
-            tensors.extend(avg.sorted_vars().into_iter().map(|(name, v)| (format!("avg.{name}"), v.as_tensor().clone())));
-        }
+        let mut tensors = std::collections::HashMap::new();
         if let Some(ewc) = &self.ewc {
             tensors.extend(ewc.to_tensors(&self.var_names()));
         }
-        let meta = CheckpointMeta {
+        let mut meta = CheckpointMeta {
             tensors: String::new(),
             progress: self.progress.clone(),
             episodes: self.tracker.episodes,
-            adam_t: self.a2c.opt.t,
+            adam_t: 0,
             target: self.target(),
             arch_hash: self.net.arch_hash(),
             wall_s,
-            average: self.average.is_some(),
+            average: false,
             ewc_anchors: self.ewc_anchors(),
             tracker: Some(self.tracker.clone()),
         };
+        self.algorithm.save(&mut tensors, &mut meta);
         Ok(checkpoint::save(run_dir, &tensors, meta)?)
     }
 
@@ -463,8 +451,7 @@ impl Learner {
             return Err(checkpoint::CheckpointError::Mismatch { path: run_dir.join("checkpoint.json"), what }.into());
         }
         let ewc = self.loaded_ewc(&tensors, &meta)?;
-        checkpoint::restore_adam(&tensors, &mut self.a2c.opt, meta.adam_t)?;
-        self.restore_average(&tensors, &meta)?;
+        self.algorithm.load(&tensors, &meta, &self.model)?;
         self.ewc = ewc;
         self.progress = meta.progress.clone();
         let window = self.config.solve_window.max(1);
@@ -507,20 +494,6 @@ impl Learner {
         let dims: std::collections::HashMap<String, Vec<usize>> = self.model.sorted_vars().into_iter().map(|(n, v)| (n, v.dims().to_vec())).collect();
         ewc.load_tensors(need, &self.var_names(), |key, var| tensors.get(key, &dims[var]))?;
         Ok(Some(ewc))
-    }
-
-    fn restore_average(&self, tensors: &CheckpointTensors, meta: &CheckpointMeta) -> Result<(), LearnerError> {
-        let Some(avg) = &self.average else { return Ok(()) };
-        if !meta.average {
-            tracing::warn!("{}: no average network (written without acer.trust_region); it restarts at the weights", tensors.path.display());
-            avg.load_flat(&self.model.flat_params()?)?;
-            return Ok(());
-        }
-        for (name, var) in avg.sorted_vars() {
-            let t = tensors.get(&format!("avg.{name}"), var.dims())?;
-            var.set(&t).map_err(|err| checkpoint::CheckpointError::Tensors { path: tensors.path.clone(), err })?;
-        }
-        Ok(())
     }
 }
 

@@ -9,6 +9,7 @@
 
 pub mod a2c;
 pub mod acer;
+pub mod algorithm;
 pub mod checkpoint;
 pub mod config;
 pub mod curriculum;

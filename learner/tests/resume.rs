@@ -4,6 +4,7 @@
 
 use opr_learner::a2c::RolloutBatch;
 use opr_learner::acer::StoredEpisodeBatch;
+use opr_learner::algorithm::AlgorithmKind;
 use opr_learner::curriculum::{CurriculumConfig, Method};
 use opr_learner::learner::{Learner, Progress, ReplaySource, StagePhase};
 use opr_learner::metrics::EpisodeTracker;
@@ -163,9 +164,9 @@ fn finish(learner: &mut Learner) {
 }
 
 /// Uninterrupted vs. stopped after `k` updates and resumed by a fresh learner.
-fn resumed_equals_uninterrupted(method: Method, trust_region: bool, k: usize) -> State {
+fn resumed_equals_uninterrupted(cfg: &LearnerConfig, k: usize) -> State {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = config(method, trust_region);
+    let (cfg, method, trust_region) = (cfg.clone(), cfg.curriculum.method, cfg.curriculum.acer.trust_region);
     let mut whole = Learner::new(net(), cfg.clone(), SEED).unwrap();
     let mut replay = MemoryReplay::new();
     drive(&mut whole, &mut replay, 0, k);
@@ -181,7 +182,7 @@ fn resumed_equals_uninterrupted(method: Method, trust_region: bool, k: usize) ->
     let penalties2 = drive(&mut resumed, &mut replay2, k, UPDATES);
     finish(&mut resumed);
 
-    let label = format!("{} (trust region {trust_region}) resumed after {k} updates", method.name());
+    let label = format!("{} with {} (trust region {trust_region}) resumed after {k} updates", method.name(), cfg_algorithm(&whole));
     assert_eq!(replay2.requests, replay.requests[requests_before..], "{label}: replay requests differ");
     assert_eq!(penalties2, penalties, "{label}: EWC penalties differ");
     if method.ewc_online().is_some() && k < 7 {
@@ -192,10 +193,18 @@ fn resumed_equals_uninterrupted(method: Method, trust_region: bool, k: usize) ->
     a
 }
 
+fn cfg_algorithm(l: &Learner) -> &'static str {
+    l.algorithm().kind().name()
+}
+
 fn every_stop_point(method: Method, trust_region: bool) -> State {
+    every_stop_point_of(&config(method, trust_region))
+}
+
+fn every_stop_point_of(cfg: &LearnerConfig) -> State {
     // 3: the update that spends the first target's budget (EWC consolidates; OPR starts collecting);
     // 5: inside the second target; 9: the last update (OPR stopped while collecting the last target).
-    let end = [3, 5, 9].map(|k| resumed_equals_uninterrupted(method, trust_region, k));
+    let end = [3, 5, 9].map(|k| resumed_equals_uninterrupted(cfg, k));
     assert!(end.windows(2).all(|w| w[0] == w[1]));
     let [s, ..] = end;
     assert_eq!(s.progress.updates, UPDATES as u64);
@@ -209,6 +218,16 @@ fn every_stop_point(method: Method, trust_region: bool) -> State {
 fn resume_none() {
     let s = every_stop_point(Method::None, false);
     assert_eq!((s.progress.off_policy_updates, s.ewc_anchors, s.ewc_penalty), (0, 0, None));
+}
+
+#[test]
+fn resume_a2c_alone_which_trains_as_the_acer_learner_does_when_nothing_is_replayed() {
+    let cfg = LearnerConfig { algorithm: AlgorithmKind::A2c, ..config(Method::None, false) };
+    let a2c = every_stop_point_of(&cfg);
+    assert_eq!(a2c, every_stop_point(Method::None, false));
+    // An algorithm that does not replay is refused a method that does, naming the key.
+    let e = Learner::new(net(), LearnerConfig { algorithm: AlgorithmKind::A2c, ..config(Method::Opr, false) }, SEED).err().unwrap().to_string();
+    assert!(e.contains("learner.algorithm") && e.contains("opr"), "{e}");
 }
 
 #[test]

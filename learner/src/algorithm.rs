@@ -1,0 +1,79 @@
+//! One learning algorithm behind one trait. The learner core ([`crate::learner::Learner`]) owns
+//! the network, the curriculum, EWC, the counters and the random stream, and asks its algorithm
+//! for updates; an algorithm owns its optimiser and whatever else it needs between updates (the
+//! trust region's average network, a target network, …) and saves that into the core's
+//! checkpoints. Adding an algorithm is one file implementing [`Algorithm`]; the loop is untouched.
+
+use crate::a2c::{Adam, RolloutBatch, UpdateStats};
+use crate::acer::{AcerStats, StoredEpisodeBatch};
+use crate::checkpoint::{CheckpointMeta, CheckpointTensors};
+use crate::error::LearnerError;
+use crate::net::Model;
+use candle_core::Tensor;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+
+/// Which algorithm a run trains with (`learner.algorithm`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AlgorithmKind {
+    /// On-policy advantage actor-critic (A3C's update, synchronous), nothing replayed.
+    A2c,
+    /// A2C on fresh rollouts plus ACER (Retrace, CLEAR's cloning terms, optional trust region) on
+    /// replayed episodes: OPR's learner.
+    #[default]
+    Acer,
+}
+
+impl AlgorithmKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::A2c => "a2c",
+            Self::Acer => "acer",
+        }
+    }
+
+    /// Whether it learns from replayed episodes (a curriculum method that replays needs one that does).
+    pub fn replays(self) -> bool {
+        self == Self::Acer
+    }
+}
+
+/// Checks a loss before the step it would drive (the core's non-finite guard): an error stops the
+/// update before any weight changes.
+pub type LossGuard<'a> = dyn Fn(&str, f32) -> Result<(), LearnerError> + 'a;
+
+pub trait Algorithm: Send {
+    fn kind(&self) -> AlgorithmKind;
+
+    /// One update on a batch of fresh rollouts; `penalty` (EWC's) is added to its loss.
+    fn on_policy(&mut self, model: &Model, batch: &RolloutBatch, penalty: Option<Tensor>, guard: &LossGuard) -> Result<UpdateStats, LearnerError>;
+
+    /// One update on replayed episodes (an algorithm that does not replay refuses).
+    fn off_policy(&mut self, _model: &Model, _episodes: &[StoredEpisodeBatch], _guard: &LossGuard) -> Result<AcerStats, LearnerError> {
+        Err(LearnerError::Usage(format!("{} does not learn from replayed episodes", self.kind().name())))
+    }
+
+    /// The optimiser (its moments are part of every checkpoint).
+    fn optimiser(&self) -> &Adam;
+
+    /// ACER's trust-region average network, where there is one.
+    fn average(&self) -> Option<&Model> {
+        None
+    }
+
+    /// Adds its state beyond the network's weights to a checkpoint being written.
+    fn save(&self, tensors: &mut HashMap<String, Tensor>, meta: &mut CheckpointMeta);
+
+    /// Restores that state from a checkpoint; `model` already holds the checkpoint's weights.
+    fn load(&mut self, tensors: &CheckpointTensors, meta: &CheckpointMeta, model: &Model) -> Result<(), LearnerError>;
+}
+
+/// A fresh algorithm of `kind` for `model`.
+pub fn make(kind: AlgorithmKind, model: &Model, config: &crate::config::LearnerConfig, seed: u64) -> Result<Box<dyn Algorithm>, LearnerError> {
+    let a2c = crate::a2c::A2c::new(model, config.a2c)?;
+    Ok(match kind {
+        AlgorithmKind::A2c => Box::new(a2c),
+        AlgorithmKind::Acer => Box::new(crate::acer::Acer::new(a2c, config.curriculum.acer, model.net.config, seed)?),
+    })
+}
