@@ -101,6 +101,22 @@ fn cartpole_is_solved_by_32_agents_in_2_actor_processes() {
 }
 
 #[test]
+fn ppo_solves_cartpole_with_32_agents_for_every_seed_tried() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    for seed in ["1", "2", "3"] {
+        let run_dir = tmp.path().join(format!("ppo-{seed}"));
+        let mut args = up_args(&run_dir, &["--set", "learner.algorithm=\"ppo\"", "--set", "learner.max_env_steps=1000000"]);
+        let at = args.iter().position(|a| a == "--seed").unwrap() + 1;
+        args[at] = seed.into();
+        let out = opr().args(args).output().unwrap();
+        let s = summary_of(&out);
+        assert!(s["solved"] == true && s["algorithm"] == "ppo", "seed {seed}: {s}");
+        assert!(s["mean_return_last20"].as_f64().unwrap() >= 475.0, "seed {seed}: {s}");
+    }
+}
+
+#[test]
 fn a_killed_actor_is_restarted_and_the_run_goes_on() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let tmp = tempfile::tempdir().unwrap();

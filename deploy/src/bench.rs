@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum Which {
-    /// Trajectory chunks between two processes: GB/s and msg/s at 4 KiB / 64 KiB / 1 MiB, latency.
+    /// Trajectory chunks between two processes: GB/s and msg/s at 4 KiB / 64 KiB / 1 MiB, latency, and the GB/s of validating a chunk.
     Transport,
     /// Learner updates on CartPole-sized chunks: samples/s.
     Learner,

@@ -23,6 +23,9 @@ pub enum AlgorithmKind {
     /// replayed episodes: OPR's learner.
     #[default]
     Acer,
+    /// Proximal policy optimisation: the clipped surrogate over epochs of minibatches, GAE
+    /// (`learner.ppo`), nothing replayed.
+    Ppo,
 }
 
 impl AlgorithmKind {
@@ -30,6 +33,7 @@ impl AlgorithmKind {
         match self {
             Self::A2c => "a2c",
             Self::Acer => "acer",
+            Self::Ppo => "ppo",
         }
     }
 
@@ -75,5 +79,6 @@ pub fn make(kind: AlgorithmKind, model: &Model, config: &crate::config::LearnerC
     Ok(match kind {
         AlgorithmKind::A2c => Box::new(a2c),
         AlgorithmKind::Acer => Box::new(crate::acer::Acer::new(a2c, config.curriculum.acer, model.net.config, seed)?),
+        AlgorithmKind::Ppo => Box::new(crate::ppo::Ppo::new(a2c, config.ppo)),
     })
 }

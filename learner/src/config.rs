@@ -5,6 +5,7 @@
 
 use crate::a2c::A2cConfig;
 use crate::algorithm::AlgorithmKind;
+use crate::ppo::PpoConfig;
 use crate::acer::AcerConfig;
 use crate::curriculum::CurriculumConfig;
 use serde::{Deserialize, Serialize};
@@ -29,15 +30,17 @@ pub struct LearnerConfig {
     /// The algorithm (`acer`: A2C on fresh rollouts plus ACER on replayed episodes, OPR's; `a2c`:
     /// on-policy only).
     pub algorithm: AlgorithmKind,
-    /// On-policy update hyperparameters.
+    /// On-policy update hyperparameters (PPO's learning rate, γ, value weight and clip too).
     pub a2c: A2cConfig,
+    /// PPO's own (with `algorithm = "ppo"`).
+    pub ppo: PpoConfig,
     /// Targets one after another, and the method that keeps the earlier ones.
     pub curriculum: CurriculumConfig,
 }
 
 impl Default for LearnerConfig {
     fn default() -> Self {
-        Self { hidden: 64, rollouts_per_update: 0, max_env_steps: 3_000_000, solve_return: 475.0, solve_window: 20, checkpoint_every: 200, algorithm: AlgorithmKind::default(), a2c: A2cConfig::default(), curriculum: Default::default() }
+        Self { hidden: 64, rollouts_per_update: 0, max_env_steps: 3_000_000, solve_return: 475.0, solve_window: 20, checkpoint_every: 200, algorithm: AlgorithmKind::default(), a2c: A2cConfig::default(), ppo: PpoConfig::default(), curriculum: Default::default() }
     }
 }
 
@@ -56,6 +59,7 @@ impl LearnerConfig {
         finite("learner.solve_return", self.solve_return, d.solve_return)?;
         count("learner.solve_window", self.solve_window, 1, 1_000_000)?;
         validate_a2c(&self.a2c)?;
+        validate_ppo(&self.ppo)?;
         let method = self.curriculum.method;
         if self.curriculum.enabled() && method.replays() && !self.algorithm.replays() {
             return Err(format!("key `learner.algorithm`: {} learns from fresh rollouts only, and method {} replays stored episodes; use algorithm \"acer\" or method \"none\" / \"ewc\"", self.algorithm.name(), method.name()));
@@ -77,6 +81,16 @@ fn validate_a2c(c: &A2cConfig) -> Result<(), String> {
     non_negative("learner.a2c.entropy_coef", c.entropy_coef, d.entropy_coef)?;
     non_negative("learner.a2c.value_coef", c.value_coef, d.value_coef)?;
     positive("learner.a2c.max_grad_norm", c.max_grad_norm, d.max_grad_norm)
+}
+
+/// The `[learner.ppo]` keys.
+fn validate_ppo(c: &PpoConfig) -> Result<(), String> {
+    let d = PpoConfig::default();
+    in_range("learner.ppo.clip", c.clip, Open(0.0), Open(1.0), d.clip)?;
+    in_range("learner.ppo.gae_lambda", c.gae_lambda, Closed(0.0), Closed(1.0), d.gae_lambda)?;
+    count("learner.ppo.epochs", c.epochs, 1, 100)?;
+    count("learner.ppo.minibatches", c.minibatches, 1, 4096)?;
+    non_negative("learner.ppo.entropy_coef", c.entropy_coef, d.entropy_coef)
 }
 
 /// The `[learner.curriculum.acer]` keys.

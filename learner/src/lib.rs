@@ -17,6 +17,7 @@ pub mod error;
 pub mod ewc;
 pub mod learner;
 pub mod metrics;
+pub mod ppo;
 pub use opr_policy::net;
 pub mod snapshot;
 pub mod worker;

@@ -41,6 +41,9 @@ pub struct LearnerPlan {
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Summary {
     pub run_id: String,
+    /// `learner.algorithm` of the run.
+    #[serde(default)]
+    pub algorithm: String,
     pub solved: bool,
     pub mean_return_last20: f64,
     pub mean_length_last20: f64,
@@ -467,6 +470,7 @@ impl<'p> Shell<'p> {
         Summary {
             run_id: self.plan.run_id.clone(),
             solved: self.finish.as_ref().is_some_and(|f| f.solved),
+            algorithm: l.algorithm().kind().name().into(),
             mean_return_last20: mean_return,
             mean_length_last20: mean_length,
             success_last20: success,

@@ -231,6 +231,13 @@ fn resume_a2c_alone_which_trains_as_the_acer_learner_does_when_nothing_is_replay
 }
 
 #[test]
+fn resume_ppo() {
+    // Epochs of shuffled minibatches: the shuffle follows the optimiser's step count.
+    let s = every_stop_point_of(&LearnerConfig { algorithm: AlgorithmKind::Ppo, ..config(Method::None, false) });
+    assert_eq!(s.adam_t, UPDATES as u64 * 4 * 2, "4 epochs × 2 minibatches (of 1 rollout) per update");
+}
+
+#[test]
 fn resume_opr() {
     let s = every_stop_point(Method::Opr, false);
     assert!(s.progress.off_policy_updates > 0);
