@@ -9,6 +9,7 @@ mod experiment;
 mod fuzz;
 mod launcher;
 mod render;
+mod serial;
 mod stats;
 
 use anyhow::{Context, Result};
@@ -98,6 +99,19 @@ enum Cmd {
         /// A zenoh endpoint of another host to connect to, e.g. tcp/10.0.0.1:7447 (repeatable).
         #[arg(long, value_name = "ENDPOINT")]
         connect: Vec<String>,
+    },
+    /// The whole run in this one process and thread, no transport: actors' agents, learner core
+    /// and replay store moved by a plain loop. Deterministic for its seed; slower than `opr up`.
+    /// Prints greedy success on every learned target after each stage, as JSON.
+    Serial {
+        #[command(flatten)]
+        cfg: ConfigArgs,
+        /// Greedy evaluation episodes per learned target after each stage.
+        #[arg(long, default_value_t = 100)]
+        eval_episodes: usize,
+        /// Step limit of an evaluation episode.
+        #[arg(long, default_value_t = 200)]
+        eval_max_steps: usize,
     },
     /// Run this host's bridge alone: the run's topics between this host and the others, over zenoh.
     Bridge {
@@ -235,6 +249,13 @@ fn run() -> Result<ExitCode> {
             let stop = install_stop();
             let summary = launcher::up(&config, role, &stop, !quiet, false)?;
             println!("{}", serde_json::to_string_pretty(&summary)?);
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Serial { cfg, eval_episodes, eval_max_steps } => {
+            let config = cfg.load(&[])?;
+            let out = serial::run(&config, eval_episodes, eval_max_steps)?;
+            let evals: Vec<_> = out.evals.iter().map(|e| serde_json::json!({"stage": e.stage, "success": e.success.iter().map(|(t, s)| serde_json::json!({"target": t, "success": s})).collect::<Vec<_>>()})).collect();
+            println!("{}", serde_json::to_string_pretty(&serde_json::json!({"evals": evals, "env_steps": out.env_steps, "off_policy_updates": out.off_policy_updates, "stop_reason": out.stop_reason}))?);
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Replay { cfg, resume } => {
