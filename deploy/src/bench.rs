@@ -42,6 +42,28 @@ pub struct BenchArgs {
     /// Config overrides for the processes a benchmark starts (replay, e2e), e.g. --set replay.persist=false.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     set: Vec<String>,
+    /// `learner`: the algorithm to time (default: the config's `learner.algorithm`).
+    #[arg(long, value_enum)]
+    algo: Option<AlgoArg>,
+}
+
+/// The algorithms `opr bench learner --algo` can time.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum AlgoArg {
+    A2c,
+    Acer,
+    Ppo,
+}
+
+impl AlgoArg {
+    fn kind(self) -> opr_learner::algorithm::AlgorithmKind {
+        use opr_learner::algorithm::AlgorithmKind as K;
+        match self {
+            Self::A2c => K::A2c,
+            Self::Acer => K::Acer,
+            Self::Ppo => K::Ppo,
+        }
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -266,11 +288,14 @@ fn validation(size: usize, seconds: f64) -> Result<f64> {
     Ok(n as f64 * chunk.len() as f64 / t0.elapsed().as_secs_f64() / 1e9)
 }
 
-fn bench_learner(seconds: f64, set: &[String]) -> Result<Value> {
+fn bench_learner(seconds: f64, set: &[String], algo: Option<AlgoArg>) -> Result<Value> {
     use opr_actor::pool::{AgentPool, Policy};
     use opr_learner::a2c::RolloutBatch;
     use opr_learner::net::Model;
-    let cfg = RunConfig::load(None, set)?;
+    let mut cfg = RunConfig::load(None, set)?;
+    if let Some(a) = algo {
+        cfg.learner.algorithm = a.kind();
+    }
     let net = cfg.net();
     let worlds = cfg.run.world.build_many(32);
     let mut pool = AgentPool::new(worlds, (0..32).collect(), 1, 0);
@@ -321,6 +346,7 @@ fn bench_learner(seconds: f64, set: &[String]) -> Result<Value> {
         "world": cfg.run.world,
         "algorithm": cfg.learner.algorithm.name(),
         "samples_per_s": (updates * batch.samples() as u64) as f64 / dt,
+        "replay_steps_per_s": off_steps as f64 / dt1,
         "off_policy_steps_per_s": off_steps as f64 / dt1,
         "off_policy_updates_per_s": off_updates as f64 / dt1,
         "off_policy_episodes": episodes.len(),
@@ -460,7 +486,7 @@ fn wait_for_stats(run_id: &str) -> Result<Value> {
 pub fn run(args: BenchArgs) -> Result<ExitCode> {
     let v = match args.which {
         Which::Transport => bench_transport(args.seconds)?,
-        Which::Learner => bench_learner(args.seconds, &args.set)?,
+        Which::Learner => bench_learner(args.seconds, &args.set, args.algo)?,
         Which::E2e => bench_e2e(&args.set)?,
         Which::Replay => bench_replay(args.seconds, &args.set)?,
         Which::Worlds => bench_worlds(args.seconds)?,
