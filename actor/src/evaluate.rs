@@ -19,7 +19,7 @@ pub struct EvalResult {
 /// Runs `episodes` greedy episodes (argmax π) of `policy` on `target`, at most `max_steps` steps
 /// each, up to 32 in lockstep. Episode k starts from seed `mix_seed(seed, k)`, so every policy
 /// evaluated with one seed meets the same start states. O(episodes · steps · network).
-pub fn evaluate_greedy(world: &WorldName, policy: &Policy, target: u32, episodes: usize, max_steps: usize, seed: u64) -> Result<EvalResult, String> {
+pub fn evaluate_greedy(world: &WorldName, policy: &Policy, target: u32, episodes: usize, max_steps: usize, seed: u64) -> candle_core::Result<EvalResult> {
     let lanes = episodes.clamp(1, 32);
     let mut worlds = world.build_many(lanes);
     let spec = worlds[0].spec();
@@ -45,7 +45,7 @@ pub fn evaluate_greedy(world: &WorldName, policy: &Policy, target: u32, episodes
             w.observe(&mut wire[lane * ob..(lane + 1) * ob]);
             decode_obs(spec.obs_dtype, &wire[lane * ob..(lane + 1) * ob], &mut obs[lane * o..(lane + 1) * o]);
         }
-        let (pi, _) = policy.act(&obs, &targets).map_err(|e| e.to_string())?;
+        let (pi, _) = policy.act(&obs, &targets)?;
         for lane in 0..lanes {
             let Some(steps) = running[lane] else { continue };
             let probs = &pi[lane * n..(lane + 1) * n];

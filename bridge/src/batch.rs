@@ -1,13 +1,20 @@
 //! Several trajectories in one zenoh message. zenoh's cost is per message (routing, framing, a
 //! wake-up on each side): a 4 KiB chunk sent alone pays all of it, so an actor host's bridge sends
 //! what its actors queued since its last send as one put, and the main host's bridge takes it
-//! apart again. Each frame is a little-endian `u32` length and then that many bytes, a `proto`
-//! layout unchanged; every frame is validated on its own at the receiving side.
+//! apart again. A batch starts with a magic and a version (a bridge of another build is refused by
+//! name, not misread); then each frame is a little-endian `u32` length and that many bytes, a
+//! `proto` layout unchanged. Every frame is validated on its own at the receiving side.
 
+use opr_proto::RejectReason;
 use std::io::Read;
 
 /// A batch is sent once it would pass this many bytes (a trajectory larger than that goes alone).
 pub const MAX_BATCH_BYTES: usize = 1 << 20;
+
+/// "OPRB", then the framing's version.
+pub const BATCH_MAGIC: u32 = u32::from_le_bytes(*b"OPRB");
+pub const BATCH_VERSION: u32 = 1;
+const HEADER_BYTES: usize = 8;
 
 const LEN_BYTES: usize = 4;
 
@@ -26,6 +33,10 @@ impl BatchWriter {
 
     pub fn push(&mut self, message: &[u8]) {
         let len = u32::try_from(message.len()).expect("a trajectory is under 4 GiB (proto's layouts are)");
+        if self.buf.is_empty() {
+            self.buf.extend_from_slice(&BATCH_MAGIC.to_le_bytes());
+            self.buf.extend_from_slice(&BATCH_VERSION.to_le_bytes());
+        }
         self.buf.extend_from_slice(&len.to_le_bytes());
         self.buf.extend_from_slice(message);
         self.frames += 1;
@@ -55,8 +66,19 @@ pub struct BatchReader<'a> {
 }
 
 impl<'a> BatchReader<'a> {
-    pub fn new(payload: &'a zenoh::bytes::ZBytes) -> Self {
-        Self { reader: payload.reader() }
+    /// Reads the batch's header: a payload without this build's magic and version is refused.
+    pub fn new(payload: &'a zenoh::bytes::ZBytes) -> Result<Self, RejectReason> {
+        let mut reader = payload.reader();
+        let mut header = [0u8; HEADER_BYTES];
+        reader.read_exact(&mut header).map_err(|_| RejectReason::BadLength)?;
+        let word = |i: usize| u32::from_le_bytes(header[i..i + 4].try_into().expect("4 bytes"));
+        if word(0) != BATCH_MAGIC {
+            return Err(RejectReason::BadMagic);
+        }
+        if word(4) != BATCH_VERSION {
+            return Err(RejectReason::BadVersion);
+        }
+        Ok(Self { reader })
     }
 
     /// The next frame's length: `Ok(None)` at the batch's end, an error where a length is cut
@@ -94,7 +116,7 @@ mod tests {
     use zenoh::bytes::ZBytes;
 
     fn frames(payload: &ZBytes) -> (Vec<Vec<u8>>, Option<BrokenFrame>) {
-        let mut r = BatchReader::new(payload);
+        let mut r = BatchReader::new(payload).unwrap();
         let mut out = Vec::new();
         loop {
             match r.next_len() {
@@ -133,14 +155,24 @@ mod tests {
         let mut w = BatchWriter::default();
         w.push(b"first");
         let mut bytes = w.take();
+        let header = bytes[..HEADER_BYTES].to_vec();
         bytes.extend_from_slice(&1000u32.to_le_bytes());
         bytes.extend_from_slice(b"short");
         let (ok, broken) = frames(&ZBytes::from(bytes));
         assert_eq!(ok, vec![b"first".to_vec()]);
         assert_eq!(broken, Some(BrokenFrame { rest: 9 }));
         // A length cut short.
-        let (ok, broken) = frames(&ZBytes::from(vec![1u8, 0]));
+        let (ok, broken) = frames(&ZBytes::from([header, vec![1u8, 0]].concat()));
         assert!(ok.is_empty() && broken == Some(BrokenFrame { rest: 2 }));
+    }
+
+    #[test]
+    fn a_payload_of_another_build_or_none_is_refused_by_its_header() {
+        let batch = |magic: u32, version: u32| ZBytes::from([magic.to_le_bytes(), version.to_le_bytes()].concat());
+        assert!(BatchReader::new(&batch(BATCH_MAGIC, BATCH_VERSION)).is_ok());
+        assert_eq!(BatchReader::new(&batch(0x4f50_5200, BATCH_VERSION)).err(), Some(RejectReason::BadMagic));
+        assert_eq!(BatchReader::new(&batch(BATCH_MAGIC, 2)).err(), Some(RejectReason::BadVersion));
+        assert_eq!(BatchReader::new(&ZBytes::from(vec![1u8, 2, 3])).err(), Some(RejectReason::BadLength));
     }
 
     #[test]
@@ -148,7 +180,7 @@ mod tests {
         let mut w = BatchWriter::default();
         assert!(w.fits(MAX_BATCH_BYTES * 2));
         w.push(&vec![0u8; MAX_BATCH_BYTES - 100]);
-        // Its frame and the next length take 8 bytes of the 100 left.
-        assert!(w.fits(92) && !w.fits(93));
+        // The header, its frame's length and the next length take 16 bytes of the 100 left.
+        assert!(w.fits(84) && !w.fits(85));
     }
 }

@@ -121,7 +121,8 @@ enum Inbound {
     Stats(zenoh::query::Query),
 }
 
-const INBOUND_QUEUE: usize = 256;
+/// Zenoh messages queued for the inbound thread: batches of up to 1 MiB, so at most 64 MiB held.
+const INBOUND_QUEUE: usize = 64;
 
 /// Subscribes to the run's `topic` with a callback that queues each sample on `tx`.
 fn subscribe(session: &zenoh::Session, run: &str, topic: &'static str, tx: &SyncSender<Inbound>) -> Result<zenoh::pubsub::Subscriber<()>, BridgeError> {
@@ -263,7 +264,14 @@ type Tick<'a> = dyn FnMut(&RejectCounts) + 'a;
 /// it in) into a loan of `publisher`, each sent only if it parses as a trajectory of `kind`
 /// (validated in place, in the aligned loan); `wake` is told of each sent.
 fn republish_batch(publisher: &BytesPublisher, payload: &zenoh::bytes::ZBytes, expect: &Expect, kind: TrajKind, wake: &mut Wake, traffic: &Traffic, rejects: &mut RejectCounts) -> Result<(), BridgeError> {
-    let mut frames = BatchReader::new(payload);
+    let mut frames = match BatchReader::new(payload) {
+        Ok(frames) => frames,
+        Err(reason) => {
+            rejects.count(reason);
+            tracing::warn!("remote {kind:?} batch rejected: {} (a bridge of another build, or not a bridge)", reason.as_str());
+            return Ok(());
+        }
+    };
     loop {
         let len = match frames.next_len() {
             Ok(Some(len)) => len,
@@ -354,12 +362,15 @@ fn main_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &A
                     match topic {
                         "traj" => republish_batch(&traj, &payload, &plan.expect, TrajKind::Chunk, &mut wake_learner, traffic, &mut rejects)?,
                         "episodes" => republish_batch(&episodes, &payload, &episode_expect, TrajKind::Episode, &mut wake_stored, traffic, &mut rejects)?,
-                        _ => match ProcessStatus::from_bytes(&payload.to_bytes()).filter(|p| p.validate().is_ok()) {
-                            Some(p) => {
-                                let _ = status.send_copy(p);
+                        _ => {
+                            traffic.received(payload.len());
+                            match ProcessStatus::from_bytes(&payload.to_bytes()).filter(|p| p.validate().is_ok()) {
+                                Some(p) => {
+                                    let _ = status.send_copy(p);
+                                }
+                                None => rejects.count(RejectReason::BadLength),
                             }
-                            None => rejects.count(RejectReason::BadLength),
-                        },
+                        }
                     }
                 }
                 Inbound::Stats(query) => {

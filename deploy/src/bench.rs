@@ -313,15 +313,16 @@ fn bench_learner(seconds: f64, set: &[String], algo: Option<AlgoArg>) -> Result<
         }
     }
     let mut batch = RolloutBatch::default();
-    batch.push_chunk(&TrajView::parse(buf.as_bytes(), &Expect::any())?).map_err(anyhow::Error::msg)?;
+    batch.push_chunk(&TrajView::parse(buf.as_bytes(), &Expect::any())?)?;
     let model = Model::new(net, 2)?;
     // The run's algorithm (`--set learner.algorithm=…`), as the learner core drives it.
     let mut algorithm = opr_learner::algorithm::make(cfg.learner.algorithm, &model, &cfg.learner, 2)?;
     let unguarded = |_: &str, _: f32| Ok(());
+    let no_penalty = || Ok(None);
     let t0 = Instant::now();
     let mut updates = 0u64;
     while t0.elapsed().as_secs_f64() < seconds {
-        algorithm.on_policy(&model, &batch, None, &unguarded)?;
+        algorithm.on_policy(&model, &batch, &no_penalty, &unguarded)?;
         updates += 1;
     }
     let dt = t0.elapsed().as_secs_f64();

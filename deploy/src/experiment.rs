@@ -191,7 +191,7 @@ fn evaluate_run(run_dir: &Path, cfg: &crate::config::RunConfig, sweep: &Sweep, b
                         policy.version = snap.env_steps;
                         loaded = true;
                     }
-                    let r = evaluate_greedy(&cfg.run.world, &policy, target, episodes, sweep.eval_max_steps, 0x5eed ^ cfg.run.seed).map_err(anyhow::Error::msg)?;
+                    let r = evaluate_greedy(&cfg.run.world, &policy, target, episodes, sweep.eval_max_steps, 0x5eed ^ cfg.run.seed)?;
                     cache.insert(key, r);
                     r
                 }

@@ -67,6 +67,8 @@ pub fn run(cfg: &RunConfig, eval_episodes: usize, eval_max_steps: usize) -> Resu
     let cur = &cfg.learner.curriculum;
     let store_in_training = !cur.enabled() || cur.method.stores_during_training(cur.online);
     let mut evals = Vec::new();
+    // When the current collection began (its wall-clock limit is the process learner's).
+    let mut collecting_since: Option<std::time::Instant> = None;
     while learner.finished().is_none() {
         let phase = learner.progress().phase;
         pool.set_target(learner.target());
@@ -77,7 +79,7 @@ pub fn run(cfg: &RunConfig, eval_episodes: usize, eval_max_steps: usize) -> Resu
             StagePhase::Training => {
                 let view = TrajView::parse(chunk.as_bytes(), &spec.expect())?;
                 learner.observe_episodes(&view);
-                batch.push_chunk(&view).map_err(anyhow::Error::msg)?;
+                batch.push_chunk(&view)?;
                 if batch.rollouts < learner.config().rollouts_per_update {
                     continue;
                 }
@@ -91,9 +93,15 @@ pub fn run(cfg: &RunConfig, eval_episodes: usize, eval_max_steps: usize) -> Resu
                 }
             }
             StagePhase::Collecting { offered0 } => {
+                let since = *collecting_since.get_or_insert_with(std::time::Instant::now);
                 let offered = store.tables[learner.target() as usize].offered;
-                if offered >= offered0 + cur.collect_episodes {
+                let timed_out = since.elapsed().as_secs_f64() >= cur.collect_timeout_s;
+                if timed_out {
+                    tracing::warn!("collection of target {} gave up after {} s with {} of {} episodes offered", learner.target(), cur.collect_timeout_s, offered - offered0, cur.collect_episodes);
+                }
+                if timed_out || offered >= offered0 + cur.collect_episodes {
                     learner.end_of_stage()?;
+                    collecting_since = None;
                 }
             }
             StagePhase::Finished => break,
@@ -122,7 +130,7 @@ fn offer_finished(pool: &mut AgentPool, store: &mut EpisodeStore, send: bool) ->
 fn evaluate(cfg: &RunConfig, learned: &[u32], stage: usize, policy: &Policy, episodes: usize, max_steps: usize) -> Result<StageEval> {
     let mut success = Vec::new();
     for &target in learned {
-        let r = evaluate_greedy(&cfg.run.world, policy, target, episodes, max_steps, 0x5eed ^ cfg.run.seed).map_err(anyhow::Error::msg)?;
+        let r = evaluate_greedy(&cfg.run.world, policy, target, episodes, max_steps, 0x5eed ^ cfg.run.seed)?;
         success.push((target, r.success));
     }
     Ok(StageEval { stage, success })

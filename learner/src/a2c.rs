@@ -4,7 +4,7 @@
 //! Read top to bottom: decode chunks into a [`RolloutBatch`] → one forward pass → n-step returns →
 //! loss → clipped gradient step → [`UpdateStats`].
 
-use crate::algorithm::{Algorithm, AlgorithmKind, LossGuard};
+use crate::algorithm::{Algorithm, AlgorithmKind, LossGuard, Penalty};
 use crate::checkpoint::{CheckpointMeta, CheckpointTensors};
 use crate::error::LearnerError;
 use crate::net::Model;
@@ -33,6 +33,16 @@ impl Default for A2cConfig {
     fn default() -> Self {
         Self { lr: 4e-3, gamma: 0.99, entropy_coef: 0.01, value_coef: 0.5, max_grad_norm: 0.5 }
     }
+}
+
+/// A chunk whose steps × observation length differ from those already in the batch.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("chunk of {steps}×{obs_len} after chunks of {batch_steps}×{batch_obs_len} (the actors of one run share actor.t_max)")]
+pub struct ChunkMismatch {
+    pub steps: usize,
+    pub obs_len: usize,
+    pub batch_steps: usize,
+    pub batch_obs_len: usize,
 }
 
 /// B agent-rollouts of T steps, decoded once to f32, agent-major (`b·(T+1) + t` for observations,
@@ -70,13 +80,13 @@ impl RolloutBatch {
 
     /// Appends every agent of a validated chunk. Chunks of another length than the first start a
     /// mismatch error (the actors of one run share t_max). O(chunk).
-    pub fn push_chunk(&mut self, v: &TrajView) -> std::result::Result<(), String> {
+    pub fn push_chunk(&mut self, v: &TrajView) -> std::result::Result<(), ChunkMismatch> {
         let s = v.shape;
         if self.rollouts == 0 {
             self.steps = s.steps;
             self.obs_len = s.obs_len;
         } else if s.steps != self.steps || s.obs_len != self.obs_len {
-            return Err(format!("chunk of {}×{} after chunks of {}×{}", s.steps, s.obs_len, self.steps, self.obs_len));
+            return Err(ChunkMismatch { steps: s.steps, obs_len: s.obs_len, batch_steps: self.steps, batch_obs_len: self.obs_len });
         }
         let (a_n, t_n, o, n) = (s.agents, s.steps, s.obs_len, s.num_actions);
         let obs_f32 = v.obs_f32();
@@ -290,7 +300,8 @@ impl Algorithm for A2c {
         AlgorithmKind::A2c
     }
 
-    fn on_policy(&mut self, model: &Model, batch: &RolloutBatch, penalty: Option<Tensor>, guard: &LossGuard) -> std::result::Result<UpdateStats, LearnerError> {
+    fn on_policy(&mut self, model: &Model, batch: &RolloutBatch, penalty: &Penalty, guard: &LossGuard) -> std::result::Result<UpdateStats, LearnerError> {
+        let penalty = penalty()?;
         let (loss, mut stats) = self.loss(model, batch)?;
         guard("on-policy loss", stats.loss)?;
         stats.grad_norm = self.step(&loss, penalty)?;

@@ -10,7 +10,7 @@
 //! CLEAR `0.01·KL(μ ‖ π) + 0.005·(V − V_stored)²`.
 
 use crate::a2c::{Adam, A2c, RolloutBatch, UpdateStats};
-use crate::algorithm::{Algorithm, AlgorithmKind, LossGuard};
+use crate::algorithm::{Algorithm, AlgorithmKind, LossGuard, Penalty};
 use crate::checkpoint::{CheckpointError, CheckpointMeta, CheckpointTensors};
 use crate::error::LearnerError;
 use crate::net::{Model, NetConfig};
@@ -271,7 +271,7 @@ impl Algorithm for Acer {
         AlgorithmKind::Acer
     }
 
-    fn on_policy(&mut self, model: &Model, batch: &RolloutBatch, penalty: Option<Tensor>, guard: &LossGuard) -> std::result::Result<UpdateStats, LearnerError> {
+    fn on_policy(&mut self, model: &Model, batch: &RolloutBatch, penalty: &Penalty, guard: &LossGuard) -> std::result::Result<UpdateStats, LearnerError> {
         let stats = self.a2c.on_policy(model, batch, penalty, guard)?;
         self.follow_average(model)?;
         Ok(stats)

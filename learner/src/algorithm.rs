@@ -44,14 +44,19 @@ impl AlgorithmKind {
 }
 
 /// Checks a loss before the step it would drive (the core's non-finite guard): an error stops the
-/// update before any weight changes.
+/// update before that step (an algorithm of several steps per update may have taken earlier ones;
+/// the core then publishes and checkpoints nothing more).
 pub type LossGuard<'a> = dyn Fn(&str, f32) -> Result<(), LearnerError> + 'a;
+
+/// EWC's penalty at the current weights, checked finite (None: no EWC or no anchor yet). A
+/// function, not a value: an algorithm that steps several times per update takes it at each step.
+pub type Penalty<'a> = dyn Fn() -> Result<Option<Tensor>, LearnerError> + 'a;
 
 pub trait Algorithm: Send {
     fn kind(&self) -> AlgorithmKind;
 
-    /// One update on a batch of fresh rollouts; `penalty` (EWC's) is added to its loss.
-    fn on_policy(&mut self, model: &Model, batch: &RolloutBatch, penalty: Option<Tensor>, guard: &LossGuard) -> Result<UpdateStats, LearnerError>;
+    /// One update on a batch of fresh rollouts; `penalty` (EWC's) is added to the loss of each step.
+    fn on_policy(&mut self, model: &Model, batch: &RolloutBatch, penalty: &Penalty, guard: &LossGuard) -> Result<UpdateStats, LearnerError>;
 
     /// One update on replayed episodes (an algorithm that does not replay refuses).
     fn off_policy(&mut self, _model: &Model, _episodes: &[StoredEpisodeBatch], _guard: &LossGuard) -> Result<AcerStats, LearnerError> {
@@ -79,6 +84,6 @@ pub fn make(kind: AlgorithmKind, model: &Model, config: &crate::config::LearnerC
     Ok(match kind {
         AlgorithmKind::A2c => Box::new(a2c),
         AlgorithmKind::Acer => Box::new(crate::acer::Acer::new(a2c, config.curriculum.acer, model.net.config, seed)?),
-        AlgorithmKind::Ppo => Box::new(crate::ppo::Ppo::new(a2c, config.ppo)),
+        AlgorithmKind::Ppo => Box::new(crate::ppo::Ppo::new(a2c, config.ppo, seed)),
     })
 }

@@ -48,6 +48,9 @@ pub struct CheckpointMeta {
     /// an older learner).
     #[serde(default)]
     pub tracker: Option<EpisodeTracker>,
+    /// `learner.algorithm` of the learner that wrote it (empty: an older learner, ACER's state).
+    #[serde(default)]
+    pub algorithm: String,
 }
 
 #[derive(Debug, thiserror::Error)]

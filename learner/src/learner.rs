@@ -282,16 +282,14 @@ impl Learner {
     }
 
     fn on_policy_step(&mut self, batch: &RolloutBatch, update: u64) -> Result<UpdateStats, LearnerError> {
-        let penalty = match &self.ewc {
-            Some(e) => e.penalty(&self.model)?,
-            None => None,
+        let (lr, ewc, model) = (self.config.a2c.lr, &self.ewc, &self.model);
+        let penalty = || -> Result<Option<candle_core::Tensor>, LearnerError> {
+            let Some(p) = ewc.as_ref().map(|e| e.penalty(model)).transpose()?.flatten() else { return Ok(None) };
+            check_finite(lr, "EWC penalty", p.to_scalar::<f32>()?, update)?;
+            Ok(Some(p))
         };
-        if let Some(p) = &penalty {
-            self.check_finite("EWC penalty", p.to_scalar::<f32>()?, update)?;
-        }
-        let lr = self.config.a2c.lr;
         let guard = |what: &str, value: f32| check_finite(lr, what, value, update);
-        self.algorithm.on_policy(&self.model, batch, penalty, &guard)
+        self.algorithm.on_policy(model, batch, &penalty, &guard)
     }
 
     /// OPR's off-policy half on episodes of the targets the method replays.
@@ -437,6 +435,7 @@ impl Learner {
             average: false,
             ewc_anchors: self.ewc_anchors(),
             tracker: Some(self.tracker.clone()),
+            algorithm: self.algorithm.kind().name().into(),
         };
         self.algorithm.save(&mut tensors, &mut meta);
         Ok(checkpoint::save(run_dir, &tensors, meta)?)
@@ -448,6 +447,11 @@ impl Learner {
         let Some((meta, tensors)) = checkpoint::read(run_dir, &self.net, &self.model.device)? else { return Ok(None) };
         if meta.progress.stage >= self.order.len() {
             let what = format!("stage {}, but the curriculum has {} targets", meta.progress.stage, self.order.len());
+            return Err(checkpoint::CheckpointError::Mismatch { path: run_dir.join("checkpoint.json"), what }.into());
+        }
+        let ours = self.algorithm.kind().name();
+        if !meta.algorithm.is_empty() && meta.algorithm != ours {
+            let what = format!("a checkpoint of learner.algorithm {:?}, and this run's is {ours:?}: resume with the algorithm that wrote it, or start the run afresh", meta.algorithm);
             return Err(checkpoint::CheckpointError::Mismatch { path: run_dir.join("checkpoint.json"), what }.into());
         }
         let ewc = self.loaded_ewc(&tensors, &meta)?;

@@ -4,7 +4,7 @@
 //! actors recorded with every step, so lagging asynchronous actors are clipped like stale data.
 
 use crate::a2c::{Adam, A2c, RolloutBatch, UpdateStats};
-use crate::algorithm::{Algorithm, AlgorithmKind, LossGuard};
+use crate::algorithm::{Algorithm, AlgorithmKind, LossGuard, Penalty};
 use crate::checkpoint::{CheckpointMeta, CheckpointTensors};
 use crate::error::LearnerError;
 use crate::net::Model;
@@ -73,11 +73,13 @@ pub struct Ppo {
     /// The optimiser and the shared hyperparameters (`learner.a2c`).
     a2c: A2c,
     config: PpoConfig,
+    /// The run's seed (the minibatch shuffle's, with the step count).
+    seed: u64,
 }
 
 impl Ppo {
-    pub fn new(a2c: A2c, config: PpoConfig) -> Self {
-        Self { a2c, config }
+    pub fn new(a2c: A2c, config: PpoConfig, seed: u64) -> Self {
+        Self { a2c, config, seed }
     }
 
     /// The loss of the rollouts `which` of `batch`, with their advantages and returns (indexed
@@ -136,12 +138,12 @@ impl Algorithm for Ppo {
     }
 
     /// `epochs` passes of `minibatches` steps over the batch, rollouts shuffled each pass by a
-    /// generator seeded with the optimiser's step count (in every checkpoint: a resumed run
-    /// shuffles alike). EWC's penalty, taken at the batch's first weights, joins the first step.
+    /// generator seeded with the run's seed and the optimiser's step count (in every checkpoint:
+    /// a resumed run shuffles alike). EWC's penalty joins every step, at that step's weights.
     /// The statistics are the last step's, over the whole batch's sample count.
-    fn on_policy(&mut self, model: &Model, batch: &RolloutBatch, mut penalty: Option<Tensor>, guard: &LossGuard) -> Result<UpdateStats, LearnerError> {
+    fn on_policy(&mut self, model: &Model, batch: &RolloutBatch, penalty: &Penalty, guard: &LossGuard) -> Result<UpdateStats, LearnerError> {
         let (adv, returns) = self.advantages(model, batch)?;
-        let mut rng = rand::rngs::StdRng::seed_from_u64(self.a2c.opt.t ^ 0x9e37_79b9);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(self.seed.rotate_left(32) ^ self.a2c.opt.t ^ 0x9e37_79b9);
         let mut order: Vec<usize> = (0..batch.rollouts).collect();
         let per = batch.rollouts.div_ceil(self.config.minibatches.clamp(1, batch.rollouts.max(1)));
         let mut last = None;
@@ -150,7 +152,7 @@ impl Algorithm for Ppo {
             for which in order.chunks(per) {
                 let (loss, mut stats) = self.minibatch_loss(model, batch, which, &adv, &returns)?;
                 guard("on-policy loss", stats.loss)?;
-                stats.grad_norm = self.a2c.step(&loss, penalty.take())?;
+                stats.grad_norm = self.a2c.step(&loss, penalty()?)?;
                 last = Some(stats);
             }
         }
@@ -203,7 +205,7 @@ mod tests {
         // One rollout of 3 steps; μ of the taken actions far from π, so some ratios clip.
         let obs = vec![0.1, -0.2, 0.3, 0.5, 0.0, -0.4, -0.3, 0.2, 0.1, 0.0, 0.0, 0.0];
         let batch = RolloutBatch { steps: 3, obs_len: 3, rollouts: 1, obs: obs.clone(), targets: vec![0], actions: vec![0, 1, 1], rewards: vec![1.0; 3], flags: vec![0; 3], mu_taken: vec![0.9, 0.05, 0.5], policy_versions: vec![0], hosts: vec![0] };
-        let ppo = Ppo::new(A2c::new(&model, Default::default()).unwrap(), PpoConfig { clip: 0.2, ..Default::default() });
+        let ppo = Ppo::new(A2c::new(&model, Default::default()).unwrap(), PpoConfig { clip: 0.2, ..Default::default() }, 1);
         let (adv, returns) = (vec![1.5, -2.0, 0.7], vec![1.0, 2.0, 3.0]);
         let (_, stats) = ppo.minibatch_loss(&model, &batch, &[0], &adv, &returns).unwrap();
         let pi: Vec<Vec<f32>> = model.net.forward(&model.input(&obs[..9], &[0, 0, 0]).unwrap()).unwrap().pi.to_vec2().unwrap();

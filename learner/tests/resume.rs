@@ -238,6 +238,17 @@ fn resume_ppo() {
 }
 
 #[test]
+fn a_checkpoint_of_another_algorithm_is_refused_naming_both() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = LearnerConfig { algorithm: AlgorithmKind::Ppo, ..config(Method::None, false) };
+    let mut l = Learner::new(net(), cfg, SEED).unwrap();
+    drive(&mut l, &mut MemoryReplay::new(), 0, 1);
+    l.save_checkpoint(dir.path(), 0.0).unwrap();
+    let e = Learner::new(net(), config(Method::None, false), SEED).unwrap().load_checkpoint(dir.path()).err().unwrap().to_string();
+    assert!(e.contains("\"ppo\"") && e.contains("\"acer\"") && e.contains("learner.algorithm"), "{e}");
+}
+
+#[test]
 fn resume_opr() {
     let s = every_stop_point(Method::Opr, false);
     assert!(s.progress.off_policy_updates > 0);
@@ -299,7 +310,7 @@ fn edit_meta(dir: &Path, edit: impl FnOnce(&mut serde_json::Map<String, serde_js
     std::fs::write(&path, serde_json::to_string(&v).unwrap()).unwrap();
 }
 
-const NEW_FIELDS: [&str; 7] = ["off_policy_updates", "phase", "lag_sum", "lag_n", "average", "ewc_anchors", "tracker"];
+const NEW_FIELDS: [&str; 8] = ["off_policy_updates", "phase", "lag_sum", "lag_n", "average", "ewc_anchors", "tracker", "algorithm"];
 
 #[test]
 fn an_ewc_checkpoint_without_its_anchors_is_refused_naming_the_file() {
