@@ -1,6 +1,7 @@
 //! The actor process: parameters and control at rollout boundaries → one rollout written in place
 //! into a loaned chunk → send → finished episodes to the replay server → status.
 
+use opr_proto::ConfigError;
 use crate::pool::{AgentPool, Policy};
 use opr_policy::net::{Model, NetConfig};
 use opr_proto::bus::{send_in_place, topic, wait_for, Bus, BytesSubscriber};
@@ -37,15 +38,15 @@ impl Default for ActorConfig {
 
 impl ActorConfig {
     /// Checks every numeric key's range; the message names the key.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         if self.t_max == 0 || self.t_max > 1000 {
-            return Err(format!("key `actor.t_max`: {} is outside 1..=1000", self.t_max));
+            return Err(ConfigError::new("actor.t_max", format!("{} is outside 1..=1000", self.t_max)));
         }
         if self.max_inflight == 0 || self.max_inflight > 64 {
-            return Err(format!("key `actor.max_inflight`: {} is outside 1..=64", self.max_inflight));
+            return Err(ConfigError::new("actor.max_inflight", format!("{} is outside 1..=64", self.max_inflight)));
         }
         if self.max_wait_ms == 0 || self.max_wait_ms > 600_000 {
-            return Err(format!("key `actor.max_wait_ms`: {} is outside 1..=600000 (ms)", self.max_wait_ms));
+            return Err(ConfigError::new("actor.max_wait_ms", format!("{} is outside 1..=600000 (ms)", self.max_wait_ms)));
         }
         Ok(())
     }

@@ -2,6 +2,7 @@
 //! how their bridges reach each other (zenoh mode, endpoints, TLS, authentication, access control).
 //! One file serves every host; each host says which one it is (`cluster.host`, `opr up --host`).
 
+use opr_proto::ConfigError;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
@@ -85,40 +86,40 @@ impl ClusterConfig {
     }
 
     /// Checks names, agent counts and that TLS settings come together; the message names the key.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         if !self.enabled() {
             return Ok(());
         }
         let mut seen = std::collections::HashSet::new();
         for h in &self.hosts {
             if h.name.is_empty() || !h.name.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_') {
-                return Err(format!("key `cluster.hosts`: host name {:?} may hold only letters, digits, '-' and '_'", h.name));
+                return Err(ConfigError::new("cluster.hosts", format!("host name {:?} may hold only letters, digits, '-' and '_'", h.name)));
             }
             if !seen.insert(&h.name) {
-                return Err(format!("key `cluster.hosts`: host {:?} appears twice", h.name));
+                return Err(ConfigError::new("cluster.hosts", format!("host {:?} appears twice", h.name)));
             }
         }
         if self.host_index().is_none() {
             let names: Vec<&str> = self.hosts.iter().map(|h| h.name.as_str()).collect();
-            return Err(format!("key `cluster.host`: {:?} is not one of cluster.hosts {names:?}; say which host this is with `opr up --host NAME`", self.host));
+            return Err(ConfigError::new("cluster.host", format!("{:?} is not one of cluster.hosts {names:?}; say which host this is with `opr up --host NAME`", self.host)));
         }
         if self.total_agents() == 0 {
-            return Err("key `cluster.hosts`: no host runs any agent".into());
+            return Err(ConfigError::new("cluster.hosts", "no host runs any agent"));
         }
         let tls = [&self.tls_ca, &self.tls_cert, &self.tls_key].iter().filter(|p| !p.as_os_str().is_empty()).count();
         if tls != 0 && tls != 3 {
-            return Err("keys `cluster.tls_ca`, `cluster.tls_cert`, `cluster.tls_key`: give all three (or none)".into());
+            return Err(ConfigError::new("cluster.tls_ca`, `cluster.tls_cert`, `cluster.tls_key", "give all three (or none)"));
         }
         let tls_endpoints = self.listen.iter().chain(&self.connect).any(|e| e.starts_with("tls/"));
         if tls_endpoints && tls == 0 {
-            return Err("key `cluster.listen`/`cluster.connect`: tls/ endpoints need cluster.tls_ca, tls_cert and tls_key".into());
+            return Err(ConfigError::new("cluster.listen`/`cluster.connect", "tls/ endpoints need cluster.tls_ca, tls_cert and tls_key"));
         }
         if self.password.is_empty() != self.user.is_empty() {
-            return Err("keys `cluster.user` and `cluster.password`: give both (or neither)".into());
+            return Err(ConfigError::new("cluster.user` and `cluster.password", "give both (or neither)"));
         }
         for e in self.listen.iter().chain(&self.connect) {
             if !(e.starts_with("tcp/") || e.starts_with("tls/")) {
-                return Err(format!("key `cluster.listen`/`cluster.connect`: endpoint {e:?} is not tcp/HOST:PORT or tls/HOST:PORT"));
+                return Err(ConfigError::new("cluster.listen`/`cluster.connect", format!("endpoint {e:?} is not tcp/HOST:PORT or tls/HOST:PORT")));
             }
         }
         Ok(())

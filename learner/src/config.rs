@@ -3,6 +3,7 @@
 //! Messages name the key and a value that works (the default), e.g.
 //! "key `learner.a2c.lr`: NaN is not a number; use e.g. 0.004".
 
+use opr_proto::ConfigError;
 use crate::a2c::A2cConfig;
 use crate::algorithm::AlgorithmKind;
 use crate::ppo::PpoConfig;
@@ -52,7 +53,7 @@ pub const MAX_LR: f64 = 1.0;
 impl LearnerConfig {
     /// Checks the range of every numeric key (curriculum targets only against the protocol's
     /// limit; [`LearnerConfig::validate_for_world`] also checks them against the world's targets).
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         let d = Self::default();
         count("learner.hidden", self.hidden, 1, MAX_HIDDEN)?;
         count("learner.max_env_steps", self.max_env_steps, 1, u64::MAX)?;
@@ -62,19 +63,19 @@ impl LearnerConfig {
         validate_ppo(&self.ppo)?;
         let method = self.curriculum.method;
         if self.curriculum.enabled() && method.replays() && !self.algorithm.replays() {
-            return Err(format!("key `learner.algorithm`: {} learns from fresh rollouts only, and method {} replays stored episodes; use algorithm \"acer\" or method \"none\" / \"ewc\"", self.algorithm.name(), method.name()));
+            return Err(ConfigError::new("learner.algorithm", format!("{} learns from fresh rollouts only, and method {} replays stored episodes; use algorithm \"acer\" or method \"none\" / \"ewc\"", self.algorithm.name(), method.name())));
         }
         self.curriculum.validate(opr_proto::MAX_TARGETS)
     }
 
     /// [`LearnerConfig::validate`], and every curriculum target exists in a world of `num_targets`.
-    pub fn validate_for_world(&self, num_targets: usize) -> Result<(), String> {
+    pub fn validate_for_world(&self, num_targets: usize) -> Result<(), ConfigError> {
         self.validate()?;
         self.curriculum.validate(num_targets)
     }
 }
 
-fn validate_a2c(c: &A2cConfig) -> Result<(), String> {
+fn validate_a2c(c: &A2cConfig) -> Result<(), ConfigError> {
     let d = A2cConfig::default();
     in_range("learner.a2c.lr", c.lr, Open(0.0), Closed(MAX_LR), d.lr)?;
     in_range("learner.a2c.gamma", c.gamma, Open(0.0), Closed(1.0), d.gamma)?;
@@ -84,7 +85,7 @@ fn validate_a2c(c: &A2cConfig) -> Result<(), String> {
 }
 
 /// The `[learner.ppo]` keys.
-fn validate_ppo(c: &PpoConfig) -> Result<(), String> {
+fn validate_ppo(c: &PpoConfig) -> Result<(), ConfigError> {
     let d = PpoConfig::default();
     in_range("learner.ppo.clip", c.clip, Open(0.0), Open(1.0), d.clip)?;
     in_range("learner.ppo.gae_lambda", c.gae_lambda, Closed(0.0), Closed(1.0), d.gae_lambda)?;
@@ -94,7 +95,7 @@ fn validate_ppo(c: &PpoConfig) -> Result<(), String> {
 }
 
 /// The `[learner.curriculum.acer]` keys.
-pub(crate) fn validate_acer(c: &AcerConfig) -> Result<(), String> {
+pub(crate) fn validate_acer(c: &AcerConfig) -> Result<(), ConfigError> {
     let d = AcerConfig::default();
     let key = |k: &str| format!("learner.curriculum.acer.{k}");
     in_range(&key("gamma"), c.gamma, Open(0.0), Closed(1.0), d.gamma)?;
@@ -116,7 +117,7 @@ pub(crate) enum End {
 pub(crate) use End::{Closed, Open};
 
 /// `value` is a number within (or at, for `Closed`) `lo` and `hi`.
-pub(crate) fn in_range<T: Number>(key: &str, value: T, lo: End, hi: End, example: T) -> Result<(), String> {
+pub(crate) fn in_range<T: Number>(key: &str, value: T, lo: End, hi: End, example: T) -> Result<(), ConfigError> {
     finite(key, value, example)?;
     let value_f64: f64 = value.into();
     let above = match lo {
@@ -139,7 +140,7 @@ pub(crate) fn in_range<T: Number>(key: &str, value: T, lo: End, hi: End, example
         Closed(h) => (h, ']'),
     };
     let range = if h == f64::INFINITY { format!("{lb}{l}, ∞)") } else { format!("{lb}{l}, {h}{hb}") };
-    Err(format!("key `{key}`: {value} is outside {range}; use e.g. {example}"))
+    Err(ConfigError::new(key, format!("{value} is outside {range}; use e.g. {example}")))
 }
 
 /// f32 or f64 (printed as written, so an f32 0.99 reads 0.99).
@@ -147,32 +148,32 @@ pub(crate) trait Number: Copy + Into<f64> + std::fmt::Display {}
 impl Number for f32 {}
 impl Number for f64 {}
 
-pub(crate) fn finite<T: Number>(key: &str, value: T, example: T) -> Result<(), String> {
+pub(crate) fn finite<T: Number>(key: &str, value: T, example: T) -> Result<(), ConfigError> {
     let v: f64 = value.into();
     if v.is_nan() {
-        return Err(format!("key `{key}`: NaN is not a number; use e.g. {example}"));
+        return Err(ConfigError::new(key, format!("NaN is not a number; use e.g. {example}")));
     }
     if !v.is_finite() {
-        return Err(format!("key `{key}`: {value} is not finite; use e.g. {example}"));
+        return Err(ConfigError::new(key, format!("{value} is not finite; use e.g. {example}")));
     }
     Ok(())
 }
 
-pub(crate) fn positive<T: Number>(key: &str, value: T, example: T) -> Result<(), String> {
+pub(crate) fn positive<T: Number>(key: &str, value: T, example: T) -> Result<(), ConfigError> {
     in_range(key, value, Open(0.0), Open(f64::INFINITY), example)
 }
 
-pub(crate) fn non_negative<T: Number>(key: &str, value: T, example: T) -> Result<(), String> {
+pub(crate) fn non_negative<T: Number>(key: &str, value: T, example: T) -> Result<(), ConfigError> {
     in_range(key, value, Closed(0.0), Open(f64::INFINITY), example)
 }
 
 /// An integer key within `lo..=hi`.
-pub(crate) fn count<T: PartialOrd + std::fmt::Display + Copy>(key: &str, value: T, lo: T, hi: T) -> Result<(), String> {
+pub(crate) fn count<T: PartialOrd + std::fmt::Display + Copy>(key: &str, value: T, lo: T, hi: T) -> Result<(), ConfigError> {
     if value < lo {
-        return Err(format!("key `{key}`: must be at least {lo}"));
+        return Err(ConfigError::new(key, format!("must be at least {lo}")));
     }
     if value > hi {
-        return Err(format!("key `{key}`: {value} is more than {hi}"));
+        return Err(ConfigError::new(key, format!("{value} is more than {hi}")));
     }
     Ok(())
 }
@@ -184,7 +185,7 @@ mod tests {
     fn err(edit: impl FnOnce(&mut LearnerConfig)) -> String {
         let mut c = LearnerConfig::default();
         edit(&mut c);
-        c.validate().expect_err("an invalid value passes")
+        c.validate().expect_err("an invalid value passes").to_string()
     }
 
     #[test]
@@ -241,8 +242,8 @@ mod tests {
     fn curriculum_targets_are_checked_against_the_world() {
         let c = LearnerConfig { curriculum: CurriculumConfig { targets: vec![0, 5], ..Default::default() }, ..Default::default() };
         c.validate().unwrap();
-        assert!(c.validate_for_world(4).unwrap_err().contains("learner.curriculum.targets"));
+        assert!(c.validate_for_world(4).unwrap_err().to_string().contains("learner.curriculum.targets"));
         let enabled_without_budget = LearnerConfig { curriculum: CurriculumConfig { targets: vec![0], steps_per_target: 0, ..Default::default() }, ..Default::default() };
-        assert!(enabled_without_budget.validate().unwrap_err().contains("learner.curriculum.steps_per_target"));
+        assert!(enabled_without_budget.validate().unwrap_err().to_string().contains("learner.curriculum.steps_per_target"));
     }
 }

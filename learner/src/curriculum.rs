@@ -10,6 +10,7 @@
 //! * `gdm` — one reservoir over all experience (episodes stored during training), replayed
 //!   uniformly, current target included; `fifo` — the same with first-in-first-out memory.
 
+use opr_proto::ConfigError;
 use crate::acer::AcerConfig;
 use serde::{Deserialize, Serialize};
 
@@ -145,17 +146,17 @@ impl CurriculumConfig {
 
     /// Checks the section against the world's number of targets and the range of every numeric
     /// key (ACER's included); the message names the key.
-    pub fn validate(&self, num_targets: usize) -> Result<(), String> {
+    pub fn validate(&self, num_targets: usize) -> Result<(), ConfigError> {
         use crate::config::{count, in_range, non_negative, Closed};
         if let Some(&t) = self.targets.iter().find(|&&t| t as usize >= num_targets.min(opr_proto::MAX_TARGETS)) {
-            return Err(format!("key `learner.curriculum.targets`: target {t} does not exist (the world has {num_targets})"));
+            return Err(ConfigError::new("learner.curriculum.targets", format!("target {t} does not exist (the world has {num_targets})")));
         }
         let mut seen = std::collections::HashSet::new();
         if let Some(t) = self.targets.iter().find(|t| !seen.insert(**t)) {
-            return Err(format!("key `learner.curriculum.targets`: target {t} appears twice (a target is never revisited)"));
+            return Err(ConfigError::new("learner.curriculum.targets", format!("target {t} appears twice (a target is never revisited)")));
         }
         if self.enabled() && self.steps_per_target == 0 {
-            return Err("key `learner.curriculum.steps_per_target`: must be at least 1".into());
+            return Err(ConfigError::new("learner.curriculum.steps_per_target", "must be at least 1"));
         }
         let d = Self::default();
         in_range("learner.curriculum.replay_ratio", self.replay_ratio, Closed(0.0), Closed(64.0), d.replay_ratio)?;
@@ -187,8 +188,8 @@ mod tests {
     #[test]
     fn validation_names_the_key() {
         let c = CurriculumConfig { targets: vec![0, 1, 1], ..Default::default() };
-        assert!(c.validate(10).unwrap_err().contains("appears twice"));
+        assert!(c.validate(10).unwrap_err().to_string().contains("appears twice"));
         let c = CurriculumConfig { targets: vec![12], ..Default::default() };
-        assert!(c.validate(10).unwrap_err().contains("learner.curriculum.targets"));
+        assert!(c.validate(10).unwrap_err().to_string().contains("learner.curriculum.targets"));
     }
 }

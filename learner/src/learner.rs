@@ -156,7 +156,7 @@ impl Learner {
     /// A fresh learner (weights from `seed`). Refuses a config [`LearnerConfig::validate`] refuses
     /// and an unresolved `rollouts_per_update` of 0.
     pub fn new(net: NetConfig, config: LearnerConfig, seed: u64) -> Result<Self, LearnerError> {
-        config.validate().map_err(LearnerError::Config)?;
+        config.validate().map_err(|e| LearnerError::Config(e.to_string()))?;
         if config.rollouts_per_update == 0 {
             return Err(LearnerError::Config("key `learner.rollouts_per_update`: 0 (= run.agents) must be resolved to the agent count by the launcher".into()));
         }

@@ -45,7 +45,7 @@ pub mod status;
 pub mod traj;
 
 pub use header::{MsgHeader, MsgKind, LAYOUT_VERSION, MAGIC};
-pub use reject::{Reject, RejectCounts, RejectReason};
+pub use reject::{ConfigError, Reject, RejectCounts, RejectReason};
 pub use spec::ObsSpec;
 
 /// The most targets a run can have (the OPR paper uses 10). Bounds fixed-size stats tables.

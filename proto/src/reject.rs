@@ -107,3 +107,17 @@ impl fmt::Display for RejectCounts {
         }
     }
 }
+
+/// A config value a process refuses: the key (or keys) and why, read "key `k`: why".
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{} `{key}`: {problem}", if key.contains('`') { "keys" } else { "key" })]
+pub struct ConfigError {
+    pub key: String,
+    pub problem: String,
+}
+
+impl ConfigError {
+    pub fn new(key: impl Into<String>, problem: impl Into<String>) -> Self {
+        Self { key: key.into(), problem: problem.into() }
+    }
+}

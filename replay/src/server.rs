@@ -4,6 +4,7 @@
 //! status. Actors publish into a 64-deep lossless buffer and never wait for an answer, so answering a
 //! request never stalls them; the loop waits on the replay wake-up event when idle.
 
+use opr_proto::ConfigError;
 use crate::log_thread::{open_log, LogWriter};
 use crate::store::{EpisodeStore, Retention};
 use opr_proto::bus::{topic, wait_for, Bus};
@@ -43,18 +44,18 @@ impl ReplayConfig {
     pub const MAX_SEGMENT_CHUNKS: u64 = 1_000_000;
 
     /// Checks every numeric key's range; the message names the key.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         if self.capacity == 0 {
-            return Err("key `replay.capacity`: must be at least 1".into());
+            return Err(ConfigError::new("replay.capacity", "must be at least 1"));
         }
         if self.capacity > Self::MAX_CAPACITY {
-            return Err(format!("key `replay.capacity`: {} is more than the {} episodes allowed", self.capacity, Self::MAX_CAPACITY));
+            return Err(ConfigError::new("replay.capacity", format!("{} is more than the {} episodes allowed", self.capacity, Self::MAX_CAPACITY)));
         }
         if self.segment_chunks == 0 {
-            return Err("key `replay.segment_chunks`: must be at least 1".into());
+            return Err(ConfigError::new("replay.segment_chunks", "must be at least 1"));
         }
         if self.segment_chunks > Self::MAX_SEGMENT_CHUNKS {
-            return Err(format!("key `replay.segment_chunks`: {} is more than the {} chunks a segment may have (the writer indexes each in memory)", self.segment_chunks, Self::MAX_SEGMENT_CHUNKS));
+            return Err(ConfigError::new("replay.segment_chunks", format!("{} is more than the {} chunks a segment may have (the writer indexes each in memory)", self.segment_chunks, Self::MAX_SEGMENT_CHUNKS)));
         }
         Ok(())
     }
