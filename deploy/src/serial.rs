@@ -108,7 +108,7 @@ pub fn run(cfg: &RunConfig, eval_episodes: usize, eval_max_steps: usize) -> Resu
         }
     }
     let p = learner.progress();
-    let stop_reason = learner.finished().map(|f| f.reason).context("the run ended without a reason")?;
+    let stop_reason = learner.finished().map(|f| f.to_string()).context("the run ended without a reason")?;
     Ok(SerialOutcome { evals, env_steps: p.env_steps, off_policy_updates: p.off_policy_updates, stop_reason })
 }
 

@@ -116,11 +116,31 @@ pub struct UpdateOutcome {
     pub stage_end: Option<StageEnd>,
 }
 
-/// Why the run is over.
+/// Why the run is over (its `Display` is `summary.json`'s `stop_reason`).
 #[derive(Clone, Debug, PartialEq)]
-pub struct Finish {
-    pub reason: String,
-    pub solved: bool,
+pub enum Finish {
+    /// The mean return of the last `window` episodes reached `learner.solve_return`.
+    Solved { mean_return: f64, window: usize },
+    /// `learner.max_env_steps` trained on.
+    BudgetSpent { env_steps: u64 },
+    /// The curriculum's last stage is done.
+    CurriculumDone { targets: usize },
+}
+
+impl Finish {
+    pub fn solved(&self) -> bool {
+        matches!(self, Self::Solved { .. })
+    }
+}
+
+impl std::fmt::Display for Finish {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Solved { mean_return, window } => write!(f, "solved: mean return {mean_return:.1} over the last {window} episodes"),
+            Self::BudgetSpent { env_steps } => write!(f, "step budget of {env_steps} env steps spent"),
+            Self::CurriculumDone { targets } => write!(f, "curriculum of {targets} targets done"),
+        }
+    }
 }
 
 pub struct Learner {
@@ -270,15 +290,14 @@ impl Learner {
     pub fn finished(&self) -> Option<Finish> {
         if self.curriculum() {
             let done = self.progress.phase == StagePhase::Finished;
-            return done.then(|| Finish { reason: format!("curriculum of {} targets done", self.order.len()), solved: false });
+            return done.then(|| Finish::CurriculumDone { targets: self.order.len() });
         }
         let cfg = &self.config;
         let (mean_return, _, _) = self.tracker.means();
         if cfg.solve_return > 0.0 && self.tracker.full() && mean_return >= cfg.solve_return {
-            let reason = format!("solved: mean return {mean_return:.1} over the last {} episodes", cfg.solve_window);
-            return Some(Finish { reason, solved: true });
+            return Some(Finish::Solved { mean_return, window: cfg.solve_window });
         }
-        (self.progress.env_steps >= cfg.max_env_steps).then(|| Finish { reason: format!("step budget of {} env steps spent", cfg.max_env_steps), solved: false })
+        (self.progress.env_steps >= cfg.max_env_steps).then(|| Finish::BudgetSpent { env_steps: cfg.max_env_steps })
     }
 
     fn on_policy_step(&mut self, batch: &RolloutBatch, update: u64) -> Result<UpdateStats, LearnerError> {

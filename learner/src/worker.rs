@@ -447,7 +447,7 @@ impl<'p> Shell<'p> {
         self.ports.command(Phase::Stop, self.learner.target(), false);
         let reason = match (&non_finite, &self.finish) {
             (Some(what), _) => what.clone(),
-            (None, Some(f)) => f.reason.clone(),
+            (None, Some(f)) => f.to_string(),
             (None, None) => "stopped by signal".to_string(),
         };
         let summary = self.summary(reason);
@@ -469,7 +469,7 @@ impl<'p> Shell<'p> {
         let wall_s = self.wall_s();
         Summary {
             run_id: self.plan.run_id.clone(),
-            solved: self.finish.as_ref().is_some_and(|f| f.solved),
+            solved: self.finish.as_ref().is_some_and(Finish::solved),
             algorithm: l.algorithm().kind().name().into(),
             mean_return_last20: mean_return,
             mean_length_last20: mean_length,

@@ -160,7 +160,8 @@ fn finish(learner: &mut Learner) {
         learner.end_of_stage().unwrap();
     }
     assert_eq!(learner.progress().phase, StagePhase::Finished);
-    assert_eq!(learner.finished().unwrap().reason, "curriculum of 3 targets done");
+    assert_eq!(learner.finished().unwrap(), opr_learner::learner::Finish::CurriculumDone { targets: 3 });
+    assert_eq!(learner.finished().unwrap().to_string(), "curriculum of 3 targets done");
 }
 
 /// Uninterrupted vs. stopped after `k` updates and resumed by a fresh learner.
