@@ -350,8 +350,8 @@ fn main_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &A
     let episodes = bus.episode_publisher(64 << 10)?;
     let status = bus.status_publisher()?;
     let mut wake_learner = Wake::new(bus.notifier(topic::WAKE_LEARNER)?, opr_proto::bus::TRAJ_BUFFER);
-    let mut wake_stored = Wake::new(bus.notifier(topic::WAKE_REPLAY)?, opr_proto::bus::EPISODE_BUFFER);
-    let wake_replay = bus.notifier(topic::WAKE_REPLAY)?;
+    // The replay server's one wake-up serves both its episodes and its stats queries.
+    let mut wake_replay = Wake::new(bus.notifier(topic::WAKE_REPLAY)?, opr_proto::bus::EPISODE_BUFFER);
     let stats_client = bus.stats_client()?;
     let episode_expect = Expect { obs_len: None, num_actions: None, ..plan.expect };
     while !stop.load(Ordering::Relaxed) {
@@ -361,7 +361,7 @@ fn main_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &A
                 Inbound::Sample(topic, payload) => {
                     match topic {
                         "traj" => republish_batch(&traj, &payload, &plan.expect, TrajKind::Chunk, &mut wake_learner, traffic, &mut rejects)?,
-                        "episodes" => republish_batch(&episodes, &payload, &episode_expect, TrajKind::Episode, &mut wake_stored, traffic, &mut rejects)?,
+                        "episodes" => republish_batch(&episodes, &payload, &episode_expect, TrajKind::Episode, &mut wake_replay, traffic, &mut rejects)?,
                         _ => {
                             traffic.received(payload.len());
                             match ProcessStatus::from_bytes(&payload.to_bytes()).filter(|p| p.validate().is_ok()) {
@@ -374,7 +374,7 @@ fn main_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &A
                     }
                 }
                 Inbound::Stats(query) => {
-                    if let Some(reply) = local_stats(&stats_client, &wake_replay) {
+                    if let Some(reply) = local_stats(&stats_client, &wake_replay.notifier) {
                         let _ = query.reply(query.key_expr().clone(), reply.as_bytes().to_vec()).wait();
                     }
                 }
@@ -382,7 +382,7 @@ fn main_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &A
         }
         // The learner and the replay server drain their topics when woken.
         wake_learner.flush();
-        wake_stored.flush();
+        wake_replay.flush();
         tick(&rejects);
     }
     Ok(())
