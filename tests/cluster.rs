@@ -34,9 +34,16 @@ fn new_hosts(tag: &str) -> Hosts {
 
 /// The shared run config of the two hosts: 16 agents each.
 fn cluster_args(hosts: &Hosts, run_id: &str, run_dir: &Path, host: usize, extra: &[&str]) -> Vec<String> {
-    let mut a: Vec<String> = ["up", "deploy/cartpole.toml", "--quiet", "--actor-procs", "1", "--seed", "1", "--run-id", run_id].iter().map(|s| s.to_string()).collect();
-    a.extend(["--run-dir".into(), run_dir.display().to_string(), "--host".into(), ["a", "b"][host].into(), "--role".into(), ["main", "actors"][host].into()]);
-    a.extend(["--set".into(), r#"cluster.hosts=[{name="a",agents=16},{name="b",agents=16}]"#.into()]);
+    let roles = ["main", "actors"];
+    up_args(hosts, "deploy/cartpole.toml", r#"cluster.hosts=[{name="a",agents=16},{name="b",agents=16}]"#, roles[host], run_id, run_dir, host, extra)
+}
+
+/// `opr up CONFIG` as host `host` (a or b) of `cluster_hosts` in `role`; b connects to a.
+#[allow(clippy::too_many_arguments)]
+fn up_args(hosts: &Hosts, config: &str, cluster_hosts: &str, role: &str, run_id: &str, run_dir: &Path, host: usize, extra: &[&str]) -> Vec<String> {
+    let mut a: Vec<String> = ["up", config, "--quiet", "--actor-procs", "1", "--seed", "1", "--run-id", run_id].iter().map(|s| s.to_string()).collect();
+    a.extend(["--run-dir".into(), run_dir.display().to_string(), "--host".into(), ["a", "b"][host].into(), "--role".into(), role.into()]);
+    a.extend(["--set".into(), cluster_hosts.into()]);
     let endpoint = format!("tcp/{}:7447", hosts.addr(0));
     if host == 0 {
         a.extend(["--set".into(), format!("cluster.listen=[{endpoint:?}]")]);
@@ -116,6 +123,48 @@ fn cartpole_is_solved_by_16_agents_here_and_16_on_another_host() {
     assert!(lag["a"].as_f64().is_some() && lag["b"].as_f64().is_some(), "{m}");
     // Host b's actors stopped on the learner's word and made steps: their chunks crossed.
     assert!(a["env_steps"].as_u64().unwrap() > 0, "{a}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_replay_server_on_a_host_of_its_own_stores_the_episodes_and_serves_the_learners_samples() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let hosts = new_hosts("replay");
+    let dir = tmp("replay");
+    // A short curriculum of two objnav targets whose second stage replays the first's episodes
+    // (GDM: every episode kept), all agents on a; b runs only the replay server.
+    let cluster_hosts = r#"cluster.hosts=[{name="a",agents=16},{name="b",agents=0}]"#;
+    let sets = ["--set", r#"cluster.replay_host="b""#, "--set", "learner.curriculum.targets=[0,5]", "--set", "learner.curriculum.steps_per_target=40000", "--set", "learner.curriculum.method=\"gdm\"", "--set", "replay.retention=\"reservoir\"", "--set", "replay.persist=true"];
+    let args = |host: usize, role: &str| up_args(&hosts, "deploy/objnav-opr.toml", cluster_hosts, role, "cl-replay", &dir.join(["a", "b"][host]), host, &sets);
+    // A role that does not fit the host is refused, naming why.
+    let wrong = opr_on(&hosts, 1, &args(1, "actors")).stderr(Stdio::piped()).output().unwrap();
+    assert!(!wrong.status.success() && String::from_utf8_lossy(&wrong.stderr).contains("--role replay"), "{}", String::from_utf8_lossy(&wrong.stderr));
+    let replay = Running(Some(opr_on(&hosts, 1, &args(1, "replay")).spawn().unwrap()));
+    let main = Running(Some(opr_on(&hosts, 0, &args(0, "main")).spawn().unwrap()));
+    // `opr stats` on the learner's host is answered by the replay server on b, which hears the
+    // statuses of both hosts' processes.
+    let mut v = Value::Null;
+    wait_for("stats from the replay host", Duration::from_secs(60), &mut || {
+        v = stats_on(main.id(), "cl-replay").unwrap_or(Value::Null);
+        let procs = v["processes"].as_array().cloned().unwrap_or_default();
+        let on = |role: &str, host: u64| procs.iter().any(|p| p["role"] == role && p["host"] == host);
+        on("replay", 1) && on("learner", 0) && on("actor", 0) && on("bridge", 0) && on("bridge", 1) && v["inserts_total"].as_u64() > Some(0)
+    });
+    let m = summary(&finish_within(main.take(), Duration::from_secs(240)));
+    let r = summary(&finish_within(replay.take(), Duration::from_secs(60)));
+    assert_eq!(m["stop_reason"], "curriculum of 2 targets done", "{m}");
+    assert_eq!(m["rejected"], 0, "{m}");
+    // The second stage trained on episodes sampled across the network.
+    assert!(m["off_policy_updates"].as_u64().unwrap() > 0, "{m}");
+    assert_eq!(r["role"], "replay", "{r}");
+    assert!(r["replay_inserts"].as_u64().unwrap() > 100, "{r}");
+    // The episodes are in b's log, none in a's folder.
+    let out = Command::new(env!("CARGO_BIN_EXE_opr")).arg("episodes").arg(dir.join("b")).arg("--json").output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let log: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(log["stored_total"].as_u64().unwrap() > 100 && log["damaged_chunks"] == 0, "{log}");
+    assert!(!dir.join("a/episodes").exists());
+    eprintln!("replay on host b: {} off-policy updates, {} episodes inserted, {} stored", m["off_policy_updates"], r["replay_inserts"], log["stored_total"]);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -159,7 +159,8 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
     let arch = plan.net.arch_hash();
     let mut policy = Policy { model: Model::new(plan.net, plan.seed)?, version: 0 };
     let mut rejects = RejectCounts::default();
-    let mut status = ProcessStatus::new(Role::Actor, plan.index);
+    // Its host is in its run-wide index.
+    let mut status = ProcessStatus { host: plan.index / opr_proto::status::ACTOR_PROCS_PER_HOST, ..ProcessStatus::new(Role::Actor, plan.index) };
     let mut loaded = false;
     let mut phase = Phase::Train;
     let mut store = true;

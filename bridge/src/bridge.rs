@@ -6,6 +6,7 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use opr_proto::bus::{send_in_place, topic, wait_for, Bus, BytesPublisher};
 use opr_proto::control::{Control, Credits};
 use opr_proto::plain::Plain;
+use opr_proto::sample::{write_reply_header, SampleRequest, REPLY_START, STATUS_REJECTED};
 use opr_proto::stats::{StatsReply, StatsRequest};
 use opr_proto::status::{rss_bytes, ProcessStatus, Role};
 use opr_proto::traj::{Expect, TrajKind, TrajView};
@@ -31,12 +32,12 @@ pub(crate) fn z<E: std::fmt::Display>(e: E) -> BridgeError {
     BridgeError::Zenoh(e.to_string())
 }
 
-/// Which way the topics flow through this host's bridge.
+/// Which way the learner's topics flow through this host's bridge.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Side {
-    /// The learner's host: chunks, episodes and status come in; params, control, credits go out.
+    /// The learner's host: chunks come in; params, control, credits go out.
     Main,
-    /// A host of actors only: the reverse.
+    /// Any other host: the reverse.
     Actors,
 }
 
@@ -48,6 +49,9 @@ pub struct BridgePlan {
     /// What a valid trajectory of the run's world looks like (remote input is validated).
     pub expect: Expect,
     pub num_targets: usize,
+    /// Whether the replay server runs on this host (`cluster.replay_host`): then episodes, statuses,
+    /// stats queries and sample requests come in; otherwise this host's go out to it.
+    pub replay_here: bool,
 }
 
 /// zenoh's session config from the cluster section: explicit endpoints, no multicast scouting,
@@ -99,6 +103,8 @@ struct Traffic {
     sent: AtomicU64,
     received: AtomicU64,
     bytes: AtomicU64,
+    /// Rejections of the threads that do not publish the bridge's status.
+    rejects: std::sync::Mutex<RejectCounts>,
 }
 
 impl Traffic {
@@ -110,15 +116,23 @@ impl Traffic {
         self.received.fetch_add(1, Ordering::Relaxed);
         self.bytes.fetch_add(bytes as u64, Ordering::Relaxed);
     }
+    fn rejected(&self, rejects: &RejectCounts) {
+        if rejects.total() > 0 {
+            self.rejects.lock().unwrap_or_else(|e| e.into_inner()).add(rejects);
+        }
+    }
+    fn take_rejects(&self) -> RejectCounts {
+        std::mem::take(&mut *self.rejects.lock().unwrap_or_else(|e| e.into_inner()))
+    }
 }
 
-/// What zenoh delivered, in the order it arrived: samples of the topics this side subscribes to
-/// and (main side) other hosts' stats queries. Subscriber callbacks push into one bounded channel,
-/// so the inbound thread sleeps until something arrives, and a full channel stalls zenoh's
-/// receiving side (back-pressure to the sender) rather than dropping.
+/// What zenoh delivered, in the order it arrived: samples of the topics a thread subscribes to
+/// and (the replay server's host) other hosts' queries. Callbacks push into one bounded channel
+/// per thread, so it sleeps until something arrives, and a full channel stalls zenoh's receiving
+/// side (back-pressure to the sender) rather than dropping.
 enum Inbound {
     Sample(&'static str, zenoh::bytes::ZBytes),
-    Stats(zenoh::query::Query),
+    Query(&'static str, zenoh::query::Query),
 }
 
 /// Zenoh messages queued for the inbound thread: batches of up to 1 MiB, so at most 64 MiB held.
@@ -136,6 +150,18 @@ fn subscribe(session: &zenoh::Session, run: &str, topic: &'static str, tx: &Sync
         .map_err(z)
 }
 
+/// Answers the run's `topic` queries with a callback that queues each on `tx`.
+fn queryable(session: &zenoh::Session, run: &str, topic: &'static str, tx: &SyncSender<Inbound>) -> Result<zenoh::query::Queryable<()>, BridgeError> {
+    let tx = tx.clone();
+    session
+        .declare_queryable(key(run, topic))
+        .callback(move |q| {
+            let _ = tx.send(Inbound::Query(topic, q));
+        })
+        .wait()
+        .map_err(z)
+}
+
 /// A publisher on the run's `topic` with the congestion control that fits it.
 pub(crate) fn publisher<'a>(session: &'a zenoh::Session, run: &str, topic: &str, cc: CongestionControl) -> Result<zenoh::pubsub::Publisher<'a>, BridgeError> {
     session.declare_publisher(key(run, topic)).congestion_control(cc).wait().map_err(z)
@@ -147,11 +173,11 @@ fn arrivals(rx: &Receiver<Inbound>) -> impl Iterator<Item = Inbound> + '_ {
     rx.recv_timeout(Duration::from_millis(100)).ok().into_iter().chain(std::iter::from_fn(|| rx.try_recv().ok()).take(INBOUND_QUEUE))
 }
 
-/// Held by each of the bridge's threads: however one ends (done, failed, panicked), the other
-/// sees `stop` and ends too.
-struct StopBothOnExit<'a>(&'a AtomicBool);
+/// Held by each of the bridge's threads: however one ends (done, failed, panicked), the others
+/// see `stop` and end too.
+struct StopAllOnExit<'a>(&'a AtomicBool);
 
-impl Drop for StopBothOnExit<'_> {
+impl Drop for StopAllOnExit<'_> {
     fn drop(&mut self) {
         self.0.store(true, Ordering::Relaxed);
     }
@@ -170,7 +196,7 @@ pub fn run(plan: &BridgePlan, stop: &AtomicBool) -> Result<(), BridgeError> {
     let hosts = session.liveliness().declare_subscriber(key(run, "hosts/*")).history(true).wait().map_err(z)?;
     tracing::info!("bridge of host {} ({:?} side) for run {run}: zenoh {}", plan.cluster.host, plan.side, session.zid());
     let traffic = Traffic::default();
-    let mut heartbeat = BridgeStatus { publisher: bus.status_publisher()?, status: ProcessStatus::new(Role::Bridge, 0), rejects: RejectCounts::default(), bytes_before: 0, since: Instant::now() };
+    let mut heartbeat = BridgeStatus { publisher: bus.status_publisher()?, status: ProcessStatus { host: host_index, ..ProcessStatus::new(Role::Bridge, 0) }, rejects: RejectCounts::default(), bytes_before: 0, since: Instant::now() };
     let mut present: std::collections::BTreeSet<String> = Default::default();
     let mut each_pass = |rejects_now: &RejectCounts| {
         while let Ok(Some(s)) = hosts.try_recv() {
@@ -182,21 +208,30 @@ pub fn run(plan: &BridgePlan, stop: &AtomicBool) -> Result<(), BridgeError> {
     };
     let result = std::thread::scope(|scope| {
         let outbound = scope.spawn(|| {
-            let _stop = StopBothOnExit(stop);
+            let _stop = StopAllOnExit(stop);
             match plan.side {
                 Side::Main => main_outbound(plan, &session, stop, &traffic),
-                Side::Actors => actor_outbound(plan, host_index, &session, stop, &traffic),
+                Side::Actors => actor_outbound(plan, &session, stop, &traffic),
+            }
+        });
+        let replay = scope.spawn(|| {
+            let _stop = StopAllOnExit(stop);
+            if plan.replay_here {
+                replay_inbound(plan, &session, stop, &traffic)
+            } else {
+                replay_outbound(plan, host_index, &session, stop, &traffic)
             }
         });
         let inbound = {
-            let _stop = StopBothOnExit(stop);
+            let _stop = StopAllOnExit(stop);
             match plan.side {
                 Side::Main => main_inbound(plan, &bus, &session, stop, &traffic, &mut each_pass),
                 Side::Actors => actor_inbound(plan, &bus, &session, stop, &traffic, &mut each_pass),
             }
         };
-        let outbound = outbound.join().unwrap_or_else(|_| Err(BridgeError::Zenoh("the outbound thread panicked".into())));
-        inbound.and(outbound)
+        let joined = |t: std::thread::ScopedJoinHandle<'_, Result<(), BridgeError>>, name: &str| t.join().unwrap_or_else(|_| Err(BridgeError::Zenoh(format!("the {name} thread panicked"))));
+        let (outbound, replay) = (joined(outbound, "outbound"), joined(replay, "replay"));
+        inbound.and(outbound).and(replay)
     });
     let _ = session.close().wait();
     result
@@ -242,6 +277,7 @@ impl BridgeStatus {
     /// Adds one pass's rejections; publishes when a second has gone by.
     fn fold(&mut self, rejects: &RejectCounts, traffic: &Traffic) {
         self.rejects.add(rejects);
+        self.rejects.add(&traffic.take_rejects());
         if self.since.elapsed() >= Duration::from_secs(1) {
             let bytes = traffic.bytes.load(Ordering::Relaxed);
             let s = &mut self.status;
@@ -331,59 +367,83 @@ impl Wake {
     }
 }
 
-/// Main host, inbound: other hosts' chunks, episodes and status, validated onto this host's topics;
-/// their stats queries, answered by this host's replay server.
+/// Main host, inbound: other hosts' chunks, validated onto this host's topic (the learner woken).
 fn main_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &AtomicBool, traffic: &Traffic, tick: &mut Tick) -> Result<(), BridgeError> {
-    let run = plan.run_id.as_str();
     let (tx, rx) = sync_channel(INBOUND_QUEUE);
-    let _subscribers = [subscribe(session, run, "traj", &tx)?, subscribe(session, run, "episodes", &tx)?, subscribe(session, run, "status", &tx)?];
-    let stats_tx = tx.clone();
-    let _stats = session
-        .declare_queryable(key(run, "stats"))
-        .callback(move |q| {
-            let _ = stats_tx.send(Inbound::Stats(q));
-        })
-        .wait()
-        .map_err(z)?;
+    let _subscriber = subscribe(session, &plan.run_id, "traj", &tx)?;
     drop(tx);
     let traj = bus.traj_publisher(64 << 10)?;
+    let mut wake_learner = Wake::new(bus.notifier(topic::WAKE_LEARNER)?, opr_proto::bus::TRAJ_BUFFER);
+    while !stop.load(Ordering::Relaxed) {
+        let mut rejects = RejectCounts::default();
+        for arrival in arrivals(&rx) {
+            if let Inbound::Sample(_, payload) = arrival {
+                republish_batch(&traj, &payload, &plan.expect, TrajKind::Chunk, &mut wake_learner, traffic, &mut rejects)?;
+            }
+        }
+        // The learner drains its topic when woken.
+        wake_learner.flush();
+        tick(&rejects);
+    }
+    Ok(())
+}
+
+/// The replay server's host, inbound: every other host's episodes and statuses, validated onto
+/// this host's topics (the replay server woken); their stats queries and the learner's sample
+/// requests, answered by this host's replay server.
+fn replay_inbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool, traffic: &Traffic) -> Result<(), BridgeError> {
+    let run = plan.run_id.as_str();
+    let bus = Bus::open(run, &format!("bridge-{}-replay", plan.cluster.host))?;
+    let (tx, rx) = sync_channel(INBOUND_QUEUE);
+    let _subscribers = [subscribe(session, run, "episodes", &tx)?, subscribe(session, run, "status", &tx)?];
+    let _queryables = [queryable(session, run, "stats", &tx)?, queryable(session, run, "samples", &tx)?];
+    drop(tx);
     let episodes = bus.episode_publisher(64 << 10)?;
     let status = bus.status_publisher()?;
-    let mut wake_learner = Wake::new(bus.notifier(topic::WAKE_LEARNER)?, opr_proto::bus::TRAJ_BUFFER);
-    // The replay server's one wake-up serves both its episodes and its stats queries.
+    // The replay server's one wake-up serves its episodes, its stats queries and sample requests.
     let mut wake_replay = Wake::new(bus.notifier(topic::WAKE_REPLAY)?, opr_proto::bus::EPISODE_BUFFER);
-    let stats_client = bus.stats_client()?;
+    let (stats_client, sample_client) = (bus.stats_client()?, bus.sample_client()?);
     let episode_expect = Expect { obs_len: None, num_actions: None, ..plan.expect };
     while !stop.load(Ordering::Relaxed) {
         let mut rejects = RejectCounts::default();
         for arrival in arrivals(&rx) {
             match arrival {
-                Inbound::Sample(topic, payload) => {
-                    match topic {
-                        "traj" => republish_batch(&traj, &payload, &plan.expect, TrajKind::Chunk, &mut wake_learner, traffic, &mut rejects)?,
-                        "episodes" => republish_batch(&episodes, &payload, &episode_expect, TrajKind::Episode, &mut wake_replay, traffic, &mut rejects)?,
-                        _ => {
-                            traffic.received(payload.len());
-                            match ProcessStatus::from_bytes(&payload.to_bytes()).filter(|p| p.validate().is_ok()) {
-                                Some(p) => {
-                                    let _ = status.send_copy(p);
-                                }
-                                None => rejects.count(RejectReason::BadLength),
-                            }
+                Inbound::Sample("episodes", payload) => republish_batch(&episodes, &payload, &episode_expect, TrajKind::Episode, &mut wake_replay, traffic, &mut rejects)?,
+                Inbound::Sample(_, payload) => {
+                    traffic.received(payload.len());
+                    match ProcessStatus::from_bytes(&payload.to_bytes()).filter(|p| p.validate().is_ok()) {
+                        Some(p) => {
+                            let _ = status.send_copy(p);
                         }
+                        None => rejects.count(RejectReason::BadLength),
                     }
                 }
-                Inbound::Stats(query) => {
-                    if let Some(reply) = local_stats(&stats_client, &wake_replay.notifier) {
-                        let _ = query.reply(query.key_expr().clone(), reply.as_bytes().to_vec()).wait();
+                Inbound::Query("stats", query) => {
+                    let Ok(pending) = stats_client.send_copy(StatsRequest::new()) else { continue };
+                    let _ = wake_replay.notifier.notify();
+                    if let Some(reply) = within_a_second(|| pending.receive().ok().flatten().map(|r| r.payload().as_bytes().to_vec())) {
+                        let _ = query.reply(query.key_expr().clone(), reply).wait();
+                    }
+                }
+                Inbound::Query(_, query) => {
+                    let request = query.payload().and_then(|p| SampleRequest::from_bytes(&p.to_bytes()));
+                    let Some(request) = request.filter(|r| r.validate().is_ok()) else {
+                        rejects.count(RejectReason::BadField);
+                        tracing::warn!("a malformed sample request from the network was rejected");
+                        continue;
+                    };
+                    traffic.received(std::mem::size_of::<SampleRequest>());
+                    let Ok(pending) = sample_client.send_copy(request) else { continue };
+                    let _ = wake_replay.notifier.notify();
+                    if let Some(reply) = within_a_second(|| pending.receive().ok().flatten().map(|r| r.payload().to_vec())) {
+                        traffic.sent(reply.len());
+                        let _ = query.reply(query.key_expr().clone(), reply).wait();
                     }
                 }
             }
         }
-        // The learner and the replay server drain their topics when woken.
-        wake_learner.flush();
         wake_replay.flush();
-        tick(&rejects);
+        traffic.rejected(&rejects);
     }
     Ok(())
 }
@@ -427,25 +487,23 @@ fn main_outbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool,
     Ok(())
 }
 
-/// The local replay server's stats (None when it does not answer within a second).
-fn local_stats(client: &opr_proto::bus::StatsClient, wake: &iceoryx2::port::notifier::Notifier<opr_proto::bus::Ipc>) -> Option<StatsReply> {
-    let pending = client.send_copy(StatsRequest::new()).ok()?;
-    let _ = wake.notify();
+/// `poll`ed until it gives a value (a reply of this host's replay server), at most a second.
+fn within_a_second<T>(mut poll: impl FnMut() -> Option<T>) -> Option<T> {
     let deadline = Instant::now() + Duration::from_secs(1);
     while Instant::now() < deadline {
-        if let Ok(Some(r)) = pending.receive() {
-            return Some(*r.payload());
+        if let Some(v) = poll() {
+            return Some(v);
         }
-        std::thread::sleep(Duration::from_micros(200));
+        std::thread::sleep(Duration::from_micros(100));
     }
     None
 }
 
-/// This host's `opr stats`, answered by the main host's replay server (a zenoh query).
-fn remote_stats(session: &zenoh::Session, run: &str) -> Option<StatsReply> {
-    let replies = session.get(key(run, "stats")).timeout(Duration::from_secs(2)).wait().ok()?;
+/// What the replay server's host answers to a query on `topic` (None: no answer in time).
+fn ask_remote(session: &zenoh::Session, run: &str, topic: &str, payload: Vec<u8>, timeout: Duration) -> Option<Vec<u8>> {
+    let replies = session.get(key(run, topic)).payload(payload).timeout(timeout).wait().ok()?;
     let sample = replies.recv().ok()?.into_result().ok()?;
-    StatsReply::from_bytes(&sample.payload().to_bytes()).filter(|r| r.validate().is_ok())
+    Some(sample.payload().to_bytes().into_owned())
 }
 
 /// Actor host, inbound: params, control and credits from the main host, validated onto this
@@ -511,38 +569,89 @@ fn actor_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &
     Ok(())
 }
 
-/// Actor host, outbound: every chunk and episode, reliably and in order (back-pressure), and each
-/// process's status stamped with this host's index. Actors wake this thread as they send chunks.
-/// This host's `opr stats` is answered here too, from the main host's replay server (a zenoh query,
-/// whose reply must not wait behind the inbound thread's queue).
-fn actor_outbound(plan: &BridgePlan, host_index: u32, session: &zenoh::Session, stop: &AtomicBool, traffic: &Traffic) -> Result<(), BridgeError> {
+/// Actor host, outbound: every chunk, reliably and in order (back-pressure). Actors wake this
+/// thread as they send chunks.
+fn actor_outbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool, traffic: &Traffic) -> Result<(), BridgeError> {
     let run = plan.run_id.as_str();
     let bus = Bus::open(run, &format!("bridge-{}-out", plan.cluster.host))?;
     let traj = bus.traj_subscriber()?;
-    let episodes = bus.episode_subscriber()?;
-    let status = bus.status_subscriber()?;
     let wake = bus.listener(topic::WAKE_LEARNER)?;
-    let put = |topic, cc| publisher(session, run, topic, cc);
-    let (z_traj, z_episodes, z_status) = (put("traj", CongestionControl::Block)?, put("episodes", CongestionControl::Block)?, put("status", CongestionControl::Drop)?);
-    // There is no replay server here.
-    let stats_server = bus.stats_server()?;
+    let z_traj = publisher(session, run, "traj", CongestionControl::Block)?;
     let mut batch = BatchWriter::default();
     while !stop.load(Ordering::Relaxed) {
+        if !send_batched(&traj, &z_traj, &mut batch, traffic)? {
+            wait_for(&wake, Duration::from_millis(5));
+        }
+    }
+    Ok(())
+}
+
+/// A host without the replay server, outbound: its episodes (reliably, in order) and each of its
+/// processes' status (stamped with this host's index) to the replay server's host; this host's
+/// stats queries (`opr stats`, the learner's) and, on the learner's host, its sample requests,
+/// answered there (zenoh queries, their replies validated here). Woken as the replay server
+/// would be.
+fn replay_outbound(plan: &BridgePlan, host_index: u32, session: &zenoh::Session, stop: &AtomicBool, traffic: &Traffic) -> Result<(), BridgeError> {
+    let run = plan.run_id.as_str();
+    let bus = Bus::open(run, &format!("bridge-{}-replay", plan.cluster.host))?;
+    let episodes = bus.episode_subscriber()?;
+    let status = bus.status_subscriber()?;
+    let wake = bus.listener(topic::WAKE_REPLAY)?;
+    let (z_episodes, z_status) = (publisher(session, run, "episodes", CongestionControl::Block)?, publisher(session, run, "status", CongestionControl::Drop)?);
+    let stats_server = bus.stats_server()?;
+    // Only the learner samples: on its host the bridge stands in for the replay server.
+    let sample_server = if plan.side == Side::Main { Some(bus.sample_server()?) } else { None };
+    let wake_clients = bus.notifier(topic::WAKE_CLIENTS)?;
+    let mut batch = BatchWriter::default();
+    while !stop.load(Ordering::Relaxed) {
+        let mut rejects = RejectCounts::default();
+        let mut busy = false;
         while let Ok(Some(request)) = stats_server.receive() {
-            if request.payload().validate().is_ok() {
-                if let Some(reply) = remote_stats(session, run) {
+            busy = true;
+            let reply = ask_remote(session, run, "stats", Vec::new(), Duration::from_secs(2)).and_then(|b| StatsReply::from_bytes(&b));
+            match reply.filter(|r| r.validate().is_ok()) {
+                Some(reply) => {
                     let _ = request.send_copy(reply);
                 }
+                None => tracing::warn!("no valid stats reply from the replay server's host"),
             }
         }
-        let busy = send_batched(&traj, &z_traj, &mut batch, traffic)? | send_batched(&episodes, &z_episodes, &mut batch, traffic)?;
+        while let Some(Ok(Some(request))) = sample_server.as_ref().map(|s| s.receive()) {
+            busy = true;
+            let reply = ask_remote(session, run, "samples", request.payload().as_bytes().to_vec(), Duration::from_millis(900));
+            let reply = reply.filter(|b| match opr_proto::sample::parse_reply(b, &plan.expect) {
+                Ok(_) => true,
+                Err(r) => {
+                    rejects.count(r.reason);
+                    tracing::warn!("a sample reply from the network was rejected: {r}");
+                    false
+                }
+            });
+            // Without a valid reply, an empty one: the learner need not wait out its deadline.
+            let bytes = reply.unwrap_or_else(|| {
+                let mut empty = vec![0u8; REPLY_START];
+                write_reply_header(&mut empty, 0, STATUS_REJECTED);
+                empty
+            });
+            traffic.received(bytes.len());
+            match request.loan_slice_uninit(bytes.len()) {
+                Ok(response) => {
+                    let _ = response.write_from_slice(&bytes).send();
+                }
+                Err(e) => tracing::warn!("could not loan a {}-byte sample reply: {e:?}", bytes.len()),
+            }
+        }
+        if busy {
+            let _ = wake_clients.notify();
+        }
+        busy |= send_batched(&episodes, &z_episodes, &mut batch, traffic)?;
         while let Ok(Some(s)) = status.receive() {
             let mut p = *s.payload();
             p.host = host_index;
             z_status.put(p.as_bytes().to_vec()).wait().map_err(z)?;
         }
+        traffic.rejected(&rejects);
         if !busy {
-            // Episodes of a collection come without a chunk to wake us: look again soon.
             wait_for(&wake, Duration::from_millis(5));
         }
     }

@@ -43,8 +43,11 @@ pub const MAX_ACTOR_PROCS_PER_HOST: usize = opr_proto::status::ACTOR_PROCS_PER_H
 pub struct ClusterConfig {
     /// This host's name (one of `hosts`); usually given per machine with `opr up --host NAME`.
     pub host: String,
-    /// Every host, the main one (learner and replay server) first.
+    /// Every host, the main one (the learner's) first.
     pub hosts: Vec<HostEntry>,
+    /// The host that runs the replay server (one of `hosts`); empty: the main host. On another
+    /// host, episodes, statuses, stats queries and the learner's sample requests cross to it.
+    pub replay_host: String,
     pub mode: Mode,
     /// zenoh endpoints this host listens on, e.g. `tcp/10.0.0.1:7447` or `tls/10.0.0.1:7447`.
     pub listen: Vec<String>,
@@ -75,6 +78,11 @@ impl ClusterConfig {
         self.hosts.iter().position(|h| h.name == self.host)
     }
 
+    /// The replay server's position in `hosts` (0, the main host, unless `replay_host` names another).
+    pub fn replay_index(&self) -> usize {
+        self.hosts.iter().position(|h| h.name == self.replay_host).unwrap_or(0)
+    }
+
     /// Agents of all hosts.
     pub fn total_agents(&self) -> usize {
         self.hosts.iter().map(|h| h.agents).sum()
@@ -103,6 +111,10 @@ impl ClusterConfig {
             let names: Vec<&str> = self.hosts.iter().map(|h| h.name.as_str()).collect();
             return Err(ConfigError::new("cluster.host", format!("{:?} is not one of cluster.hosts {names:?}; say which host this is with `opr up --host NAME`", self.host)));
         }
+        if !self.replay_host.is_empty() && !self.hosts.iter().any(|h| h.name == self.replay_host) {
+            let names: Vec<&str> = self.hosts.iter().map(|h| h.name.as_str()).collect();
+            return Err(ConfigError::new("cluster.replay_host", format!("{:?} is not one of cluster.hosts {names:?}", self.replay_host)));
+        }
         if self.total_agents() == 0 {
             return Err(ConfigError::new("cluster.hosts", "no host runs any agent"));
         }
@@ -123,5 +135,25 @@ impl ClusterConfig {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_replay_host_is_one_of_the_hosts_and_by_default_the_main_one() {
+        let hosts = vec![HostEntry { name: "a".into(), agents: 16 }, HostEntry { name: "r".into(), agents: 0 }];
+        let mut c = ClusterConfig { host: "r".into(), hosts, ..Default::default() };
+        c.validate().unwrap();
+        assert_eq!(c.replay_index(), 0);
+        c.replay_host = "r".into();
+        c.validate().unwrap();
+        assert_eq!(c.replay_index(), 1);
+        c.replay_host = "x".into();
+        let e = c.validate().unwrap_err();
+        assert_eq!(e.key, "cluster.replay_host");
+        assert!(e.problem.contains("\"x\"") && e.problem.contains("\"r\""), "{e}");
     }
 }

@@ -10,9 +10,10 @@ pub fn run(cfg: &RunConfig, stop: &AtomicBool) -> Result<()> {
     use opr_bridge::bridge::{BridgePlan, Side};
     anyhow::ensure!(cfg.cluster.enabled(), "opr bridge needs a [cluster] section in the run config");
     let spec = cfg.run.world.spec();
-    let side = if cfg.this_host().0 == 0 { Side::Main } else { Side::Actors };
-    let expect = spec.expect();
-    let plan = BridgePlan { run_id: cfg.run.id.clone(), cluster: cfg.cluster.clone(), side, expect, num_targets: spec.num_targets };
+    let host = cfg.this_host().0;
+    let side = if host == 0 { Side::Main } else { Side::Actors };
+    let replay_here = host == cfg.cluster.replay_index();
+    let plan = BridgePlan { run_id: cfg.run.id.clone(), cluster: cfg.cluster.clone(), side, expect: spec.expect(), num_targets: spec.num_targets, replay_here };
     tracing::info!("bridge of host {} for run {}", cfg.cluster.host, cfg.run.id);
     opr_bridge::bridge::run(&plan, stop)?;
     Ok(())

@@ -262,10 +262,35 @@ fn check_folder(dir: &Path, resume: bool) -> Result<()> {
 /// What this host runs of a run of several hosts.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum HostRole {
-    /// Replay server, learner, this host's actors (and its bridge, with a cluster).
+    /// Learner, replay server (unless `cluster.replay_host` names another host), this host's actors
+    /// (and its bridge, with a cluster).
     Main,
     /// This host's actors and its bridge.
     Actors,
+    /// The replay server of a run whose `cluster.replay_host` is this host, this host's actors and
+    /// its bridge.
+    Replay,
+}
+
+impl HostRole {
+    /// What the host at `index` of `cluster.hosts` runs: the first is the main one.
+    pub fn of_host(cluster: &opr_bridge::ClusterConfig, index: usize) -> Self {
+        if index == 0 {
+            Self::Main
+        } else if index == cluster.replay_index() {
+            Self::Replay
+        } else {
+            Self::Actors
+        }
+    }
+
+    fn as_str(self) -> &'static str {
+        match self {
+            Self::Main => "main",
+            Self::Actors => "actors",
+            Self::Replay => "replay",
+        }
+    }
 }
 
 /// Checks that the run config and the role fit together on this build.
@@ -276,14 +301,15 @@ fn check_role(cfg: &RunConfig, role: HostRole) -> Result<()> {
         return Ok(());
     }
     anyhow::ensure!(crate::bridge::BUILT, "{}", crate::bridge::NOT_BUILT);
-    let main = cfg.this_host().0 == 0;
-    if main != (role == HostRole::Main) {
-        bail!(
-            "host {:?} is {} of cluster.hosts, so it runs --role {}: the first host is the main one",
-            c.host,
-            if main { "the first" } else { "not the first" },
-            if main { "main" } else { "actors" }
-        );
+    let index = cfg.this_host().0;
+    let expected = HostRole::of_host(c, index);
+    if role != expected {
+        let why = match expected {
+            HostRole::Main => "the first of cluster.hosts (the main one)".to_string(),
+            HostRole::Replay => "cluster.replay_host".to_string(),
+            HostRole::Actors => format!("neither the first of cluster.hosts nor cluster.replay_host ({:?})", c.hosts[c.replay_index()].name),
+        };
+        bail!("host {:?} is {why}, so it runs --role {}", c.host, expected.as_str());
     }
     Ok(())
 }
@@ -300,15 +326,15 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
     // own cleanup of dead nodes takes care of what the dead run left.
     opr_proto::bus::remove_run_files_if_unused(&run_id);
     let actor_procs = cfg.actor_procs();
-    if resume && !cfg.replay.persist && role == HostRole::Main {
+    let replay_here = cfg.this_host().0 == cfg.cluster.replay_index();
+    if resume && !cfg.replay.persist && replay_here {
         eprintln!("opr: warning: replay.persist = false in this run's config: the replay server resumes empty (a resumed curriculum has no stored episodes of earlier targets)");
     }
-    eprintln!(
-        "opr: run {run_id}: {} agents of {} in {actor_procs} actor process(es), run folder {}",
-        cfg.run.agents,
-        cfg.run.world,
-        run_dir.display()
-    );
+    let here = match cfg.cluster.enabled() {
+        true => format!("host {} (--role {}): {} of {} agents", cfg.cluster.host, role.as_str(), cfg.this_host().2, cfg.cluster.total_agents()),
+        false => format!("{} agents", cfg.run.agents),
+    };
+    eprintln!("opr: run {run_id}: {here} of {} in {actor_procs} actor process(es), run folder {}", cfg.run.world, run_dir.display());
 
     let mut procs = Supervised(Vec::new());
     let mut start = |role, index| -> Result<()> {
@@ -316,8 +342,10 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
         procs.push(Proc { name: proc_name(role, index), role, index, child, stderr, restarts: 0, peak_rss_kb: 0, started: Instant::now(), silent_reported: false, killed_because: None });
         Ok(())
     };
-    if role == HostRole::Main {
+    if replay_here {
         start(Role::Replay, 0)?;
+    }
+    if role == HostRole::Main {
         start(Role::Learner, 0)?;
     }
     for i in 0..actor_procs {
@@ -329,6 +357,9 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
 
     let bus = Bus::open(&run_id, "supervisor")?;
     let status_sub = bus.status_subscriber()?;
+    // The replay server's own host ends its part on the learner's Stop (its bridge carries it).
+    let control_sub = if role == HostRole::Replay { Some(bus.control_subscriber()?) } else { None };
+    let this_host = cfg.this_host().0 as u32;
     let mut latest: HashMap<(u32, u32), ProcessStatus> = HashMap::new();
     let mut heard: HashMap<u32, Instant> = HashMap::new();
     let cur = &cfg.learner.curriculum;
@@ -342,21 +373,27 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
 
     'run: while !stop.load(Ordering::Relaxed) {
         while let Ok(Some(s)) = status_sub.receive() {
-            // Statuses of other hosts' processes (carried here by the bridge, which stamps their
-            // host) are not ours to watch.
-            if s.validate().is_ok() && s.host == 0 {
+            // Statuses of other hosts' processes (carried here by the bridge, to the replay
+            // server) are not ours to watch.
+            if s.validate().is_ok() && s.host == this_host {
                 latest.insert((s.role, s.index), *s);
                 heard.insert(s.pid, Instant::now());
             }
         }
+        while let Some(Ok(Some(c))) = control_sub.as_ref().map(|c| c.receive()) {
+            if c.payload().validate(usize::MAX).is_ok_and(|p| p == opr_proto::control::Phase::Stop) {
+                break 'run;
+            }
+        }
         let learner = latest.get(&(Role::Learner as u32, 0)).copied();
-        let replay_size = latest.get(&(Role::Replay as u32, 0)).map(|s| s.episodes).unwrap_or(0);
+        // (The replay server's status, when it runs on another host, stays there.)
+        let replay_size = match latest.get(&(Role::Replay as u32, 0)) {
+            _ if !replay_here => format!("on host {}", cfg.cluster.hosts[cfg.cluster.replay_index()].name),
+            s => format!("{} eps", s.map_or(0, |s| s.episodes)),
+        };
         if let Some(l) = learner {
             bar.set_position(l.env_steps);
-            let msg = format!(
-                "{:.0} frames/s  return {:.1}  lag {:.2}  replay {} eps  restarts {}",
-                l.frames_per_s, l.mean_return, l.policy_lag, replay_size, total_restarts
-            );
+            let msg = format!("{:.0} frames/s  return {:.1}  lag {:.2}  replay {replay_size}  restarts {total_restarts}", l.frames_per_s, l.mean_return, l.policy_lag);
             if plain_progress && last_line.elapsed() >= Duration::from_secs(5) {
                 eprintln!("opr: {:>6.1}s {} steps  {msg}", t0.elapsed().as_secs_f64(), l.env_steps);
                 last_line = Instant::now();
@@ -427,9 +464,13 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
     let removed = opr_proto::bus::remove_run_files_if_unused(&run_id);
     tracing::debug!("removed {removed} shared-memory files of run {run_id}");
     outcome?;
-    if role == HostRole::Actors {
+    if role != HostRole::Main {
         let steps: u64 = latest.values().filter(|s| s.role == Role::Actor as u32).map(|s| s.env_steps).sum();
-        let summary = serde_json::json!({"run_id": run_id, "host": cfg.cluster.host, "role": "actors", "env_steps": steps, "restarts": total_restarts, "actor_procs": actor_procs, "run_dir": run_dir.display().to_string()});
+        let mut summary = serde_json::json!({"run_id": run_id, "host": cfg.cluster.host, "role": role.as_str(), "env_steps": steps, "restarts": total_restarts, "actor_procs": actor_procs, "run_dir": run_dir.display().to_string()});
+        if let Some(r) = latest.get(&(Role::Replay as u32, 0)) {
+            summary["replay_stored_episodes"] = serde_json::json!(r.episodes);
+            summary["replay_inserts"] = serde_json::json!(r.updates);
+        }
         std::fs::write(run_dir.join("summary.json"), serde_json::to_string_pretty(&summary)?)?;
         return Ok(summary);
     }

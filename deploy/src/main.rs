@@ -89,8 +89,10 @@ enum Cmd {
         /// Continue the run in this folder: its config, replay contents and learner checkpoint.
         #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["config", "run_dir", "run_id", "seed"])]
         resume: Option<PathBuf>,
-        /// Several hosts (a `[cluster]` config): `main` runs replay, learner, this host's actors and
-        /// its bridge (the first of cluster.hosts); `actors` runs this host's actors and bridge.
+        /// Several hosts (a `[cluster]` config): `main` runs the learner, the replay server (unless
+        /// cluster.replay_host is another host), this host's actors and its bridge (the first of
+        /// cluster.hosts); `replay` the replay server, actors and bridge of cluster.replay_host;
+        /// `actors` this host's actors and bridge.
         #[arg(long, value_enum, default_value = "main")]
         role: launcher::HostRole,
         /// Which host of cluster.hosts this is (sets cluster.host).
@@ -271,6 +273,7 @@ fn run() -> Result<ExitCode> {
                 config: config.replay.clone(),
                 episodes_dir: config.run_dir().join("episodes"),
                 resume,
+                host: config.this_host().0 as u32,
             };
             tracing::info!("replay server for run {} ({} retention, capacity {})", plan.run_id, plan.config.retention.name(), plan.config.capacity);
             let result = opr_replay::server::run(&plan, &stop);

@@ -24,6 +24,8 @@ unsafe impl Plain for crate::control::Credits {}
 unsafe impl Plain for crate::status::ProcessStatus {}
 // SAFETY: repr(C), integers and floats, padding spelled out (`_pad`, `_pad2`), 8-byte multiple.
 unsafe impl Plain for crate::stats::StatsReply {}
+// SAFETY: repr(C): u32, u16, u16 (`_pad`), u64, u32, u32, u64; 32 bytes, no implicit padding.
+unsafe impl Plain for crate::sample::SampleRequest {}
 
 #[cfg(test)]
 mod tests {

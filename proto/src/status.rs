@@ -69,8 +69,8 @@ pub struct ProcessStatus {
     pub policy_lag: f64,
     pub rss_bytes: u64,
     pub current_target: u32,
-    /// The process's host: its index in `cluster.hosts` (0, the main host, without a cluster),
-    /// stamped by the bridge that carries the status off its host.
+    /// The process's host: its index in `cluster.hosts` (0, the main host, without a cluster), set by
+    /// the process and stamped again by the bridge that carries the status off its host.
     pub host: u32,
     /// Messages this process refused, per [`RejectReason`].
     pub rejected: [u64; RejectReason::COUNT],

@@ -179,7 +179,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         // 13 over 3 targets: quotas 5, 4, 4, so the order targets were added in matters.
         let config = ReplayConfig { capacity: 13, retention: Retention::Fifo, persist: true, segment_chunks: 3 };
-        let plan = |resume| ReplayPlan { run_id: "t".into(), seed: 1, num_targets: 3, config: config.clone(), episodes_dir: dir.path().into(), resume };
+        let plan = |resume| ReplayPlan { run_id: "t".into(), seed: 1, num_targets: 3, config: config.clone(), episodes_dir: dir.path().into(), resume, host: 0 };
         let mut live: Option<Contents> = None;
         for restart in 0..8 {
             let mut store = EpisodeStore::new(Retention::Fifo, 13, 1);

@@ -72,6 +72,8 @@ pub struct ReplayPlan {
     pub episodes_dir: std::path::PathBuf,
     /// Rebuild the tables from the episode log before serving.
     pub resume: bool,
+    /// This host's index in the cluster (0 on one host), stamped on the server's status.
+    pub host: u32,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -228,7 +230,7 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
     let expect = Expect { num_targets: Some(plan.num_targets), ..Expect::any() };
     let mut rejects = RejectCounts::default();
     let mut rates = Rates::new();
-    let mut status = ProcessStatus::new(Role::Replay, 0);
+    let mut status = ProcessStatus { host: plan.host, ..ProcessStatus::new(Role::Replay, 0) };
     let mut tick = Instant::now();
 
     while !stop.load(Ordering::Relaxed) {
