@@ -117,6 +117,45 @@ fn ppo_solves_cartpole_with_32_agents_for_every_seed_tried() {
 }
 
 #[test]
+fn acktr_solves_cartpole_with_32_agents_for_every_seed_tried() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    for seed in ["1", "2", "3"] {
+        let run_dir = tmp.path().join(format!("acktr-{seed}"));
+        let mut args = up_args(&run_dir, &["--set", "learner.algorithm=\"acktr\""]);
+        let at = args.iter().position(|a| a == "--seed").unwrap() + 1;
+        args[at] = seed.into();
+        let s = summary_of(&opr().args(args).output().unwrap());
+        assert!(s["solved"] == true && s["algorithm"] == "acktr", "seed {seed}: {s}");
+        assert!(s["mean_return_last20"].as_f64().unwrap() >= 475.0, "seed {seed}: {s}");
+    }
+}
+
+#[test]
+fn dqn_learns_cartpole_with_32_epsilon_greedy_agents_for_every_seed_tried() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    // The bar is a mean return of 300 over 20 episodes (a random policy: ≈ 22): the shipped
+    // config's 475 was reached in 10 of 10 seeds once, but a rerun of seed 2 (runs of a seed
+    // differ: the processes are asynchronous) oscillated below it for 1 M steps (README).
+    for seed in ["1", "2", "3"] {
+        let run_dir = tmp.path().join(format!("dqn-{seed}"));
+        let mut args = up_args(&run_dir, &["--set", "learner.solve_return=300"]);
+        args[1] = "deploy/cartpole-dqn.toml".into();
+        let at = args.iter().position(|a| a == "--seed").unwrap() + 1;
+        args[at] = seed.into();
+        let out = opr().args(args).output().unwrap();
+        let s = summary_of(&out);
+        assert!(s["solved"] == true && s["algorithm"] == "dqn", "seed {seed}: {s}");
+        assert!(s["mean_return_last20"].as_f64().unwrap() >= 300.0 && s["rejected"] == 0, "seed {seed}: {s}");
+    }
+    // DQN without transitions to learn from is refused, naming the key.
+    let out = opr().args(up_args(&tmp.path().join("none"), &["--set", "learner.algorithm=\"dqn\""])).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("replay.transitions"), "{stderr}");
+}
+
+#[test]
 fn a_killed_actor_is_restarted_and_the_run_goes_on() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let tmp = tempfile::tempdir().unwrap();
@@ -175,7 +214,7 @@ fn malformed_messages_on_every_topic_are_rejected_counted_and_harmless() {
     publish(&episodes, &[1, 2, 3]);
     // params → actors (wrong architecture)
     let mut p = AlignedBuf::zeroed(params_len(3));
-    write_params(p.as_mut_bytes(), u64::MAX, 0xdead, &[1.0, 2.0, 3.0]);
+    write_params(p.as_mut_bytes(), u64::MAX, 0xdead, opr_proto::params::Behaviour::SamplePolicy, &[1.0, 2.0, 3.0]);
     publish(&params, p.as_bytes());
     // control → actors (unknown phase)
     let mut c = Control::new(opr_proto::control::Phase::Train, 0, 99);

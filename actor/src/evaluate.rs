@@ -16,7 +16,8 @@ pub struct EvalResult {
     pub mean_length: f64,
 }
 
-/// Runs `episodes` greedy episodes (argmax π) of `policy` on `target`, at most `max_steps` steps
+/// Runs `episodes` greedy episodes ([`Policy::greedy`]: argmax π, or argmax Q for a value-based
+/// learner's policy) of `policy` on `target`, at most `max_steps` steps
 /// each, up to 32 in lockstep. Episode k starts from seed `mix_seed(seed, k)`, so every policy
 /// evaluated with one seed meets the same start states. O(episodes · steps · network).
 pub fn evaluate_greedy(world: &WorldName, policy: &Policy, target: u32, episodes: usize, max_steps: usize, seed: u64) -> candle_core::Result<EvalResult> {
@@ -45,11 +46,10 @@ pub fn evaluate_greedy(world: &WorldName, policy: &Policy, target: u32, episodes
             w.observe(&mut wire[lane * ob..(lane + 1) * ob]);
             decode_obs(spec.obs_dtype, &wire[lane * ob..(lane + 1) * ob], &mut obs[lane * o..(lane + 1) * o]);
         }
-        let (pi, _) = policy.act(&obs, &targets)?;
+        let (pi, q) = policy.act(&obs, &targets)?;
         for lane in 0..lanes {
             let Some(steps) = running[lane] else { continue };
-            let probs = &pi[lane * n..(lane + 1) * n];
-            let action = probs.iter().enumerate().fold(0, |best, (i, &p)| if p > probs[best] { i } else { best }) as u8;
+            let action = policy.greedy(&pi[lane * n..(lane + 1) * n], &q[lane * n..(lane + 1) * n]) as u8;
             let out = worlds[lane].step(action);
             let steps = steps + 1;
             if out.ended() || steps >= max_steps {
@@ -99,7 +99,7 @@ mod tests {
             at += v.elem_count();
         }
         model.load_flat(&w).unwrap();
-        let policy = Policy { model, version: 0 };
+        let policy = Policy::new(model);
         let r = evaluate_greedy(&world, &policy, 9, 40, 200, 7).unwrap();
         assert_eq!(r.episodes, 40);
         assert!((r.mean_length - 1.0).abs() < 1e-9, "{r:?}");

@@ -6,7 +6,8 @@
 
 use crate::world::{decode_obs, mix_seed, World, WorldSpec};
 use candle_core::Result;
-use opr_policy::net::Model;
+use opr_policy::net::{argmax, Model};
+use opr_proto::params::Behaviour;
 use opr_proto::traj::{TrajKind, TrajShape, TrajWriter, FLAG_DONE, FLAG_SUCCESS, FLAG_TRUNCATED};
 use rand::{rngs::StdRng, Rng, SeedableRng};
 
@@ -63,13 +64,42 @@ impl FinishedEpisode {
     }
 }
 
-/// Batched inference: π(·|s) and Q(s,·) for all agents at once.
+/// Batched inference: π(·|s) and Q(s,·) for all agents at once, and how actions are chosen from
+/// them (the learner says so with each snapshot).
 pub struct Policy {
     pub model: Model,
     pub version: u64,
+    pub behaviour: Behaviour,
 }
 
 impl Policy {
+    /// Version 0, sampling π until the learner's first snapshot says otherwise.
+    pub fn new(model: Model) -> Self {
+        Self { model, version: 0, behaviour: Behaviour::SamplePolicy }
+    }
+
+    /// The greedy action for one agent: argmax Q where actions are ε-greedy on Q, else argmax π.
+    pub fn greedy(&self, pi: &[f32], q: &[f32]) -> usize {
+        match self.behaviour {
+            Behaviour::SamplePolicy => argmax(pi),
+            Behaviour::EpsilonGreedy(_) => argmax(q),
+        }
+    }
+
+    /// The distribution the actor samples from for one agent: π itself, or ε-greedy on Q
+    /// (ε/N everywhere plus 1 − ε on the first greedy action), written into `out`.
+    pub fn behaviour_probs<'a>(&self, pi: &'a [f32], q: &[f32], out: &'a mut [f32]) -> &'a [f32] {
+        match self.behaviour {
+            Behaviour::SamplePolicy => pi,
+            Behaviour::EpsilonGreedy(eps) => {
+                let greedy = argmax(q);
+                out.fill(eps / q.len() as f32);
+                out[greedy] += 1.0 - eps;
+                out
+            }
+        }
+    }
+
     /// Returns (π, Q), each [A × N] row-major.
     pub fn act(&self, obs: &[f32], targets: &[u32]) -> Result<(Vec<f32>, Vec<f32>)> {
         let heads = self.model.net.forward(&self.model.input(obs, targets)?)?;
@@ -174,11 +204,12 @@ impl AgentPool {
         writer.set_meta(self.target, actor_id, policy.version);
         writer.set_agent_ids(&self.agent_ids);
         let targets = vec![self.target; self.agents()];
+        let mut greedy_mix = vec![0.0f32; n_act];
         for t in 0..steps {
             self.decode_all();
             let (pi, q) = policy.act(&self.obs_f32, &targets)?;
             for a in 0..self.agents() {
-                let probs = &pi[a * n_act..(a + 1) * n_act];
+                let probs = policy.behaviour_probs(&pi[a * n_act..(a + 1) * n_act], &q[a * n_act..(a + 1) * n_act], &mut greedy_mix);
                 let action = sample(&mut self.rng, probs);
                 let obs = &self.obs_wire[a * ob..(a + 1) * ob];
                 let out = self.worlds[a].step(action);

@@ -95,6 +95,7 @@ fn newest_params(sub: &BytesSubscriber, arch: u32, loaded: &mut bool, policy: &m
             Ok(p) if !*loaded || p.header.version > policy.version => {
                 policy.model.load_flat(p.weights)?;
                 policy.version = p.header.version;
+                policy.behaviour = p.behaviour;
                 *loaded = true;
                 updated = true;
             }
@@ -157,7 +158,7 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
     let wake_learner = bus.notifier(topic::WAKE_LEARNER)?;
     let wake_replay = bus.notifier(topic::WAKE_REPLAY)?;
     let arch = plan.net.arch_hash();
-    let mut policy = Policy { model: Model::new(plan.net, plan.seed)?, version: 0 };
+    let mut policy = Policy::new(Model::new(plan.net, plan.seed)?);
     let mut rejects = RejectCounts::default();
     // Its host is in its run-wide index.
     let mut status = ProcessStatus { host: plan.index / opr_proto::status::ACTOR_PROCS_PER_HOST, ..ProcessStatus::new(Role::Actor, plan.index) };

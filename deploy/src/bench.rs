@@ -53,6 +53,8 @@ pub enum AlgoArg {
     A2c,
     Acer,
     Ppo,
+    Dqn,
+    Acktr,
 }
 
 impl AlgoArg {
@@ -62,6 +64,8 @@ impl AlgoArg {
             Self::A2c => K::A2c,
             Self::Acer => K::Acer,
             Self::Ppo => K::Ppo,
+            Self::Dqn => K::Dqn,
+            Self::Acktr => K::Acktr,
         }
     }
 }
@@ -299,7 +303,7 @@ fn bench_learner(seconds: f64, set: &[String], algo: Option<AlgoArg>) -> Result<
     let net = cfg.net();
     let worlds = cfg.run.world.build_many(32);
     let mut pool = AgentPool::new(worlds, (0..32).collect(), 1, 0);
-    let policy = Policy { model: Model::new(net, 1)?, version: 0 };
+    let policy = Policy::new(Model::new(net, 1)?);
     let shape = pool.chunk_shape(cfg.actor.t_max);
     let mut buf = opr_proto::AlignedBuf::zeroed(shape.total_len());
     // Roll out until 16 episodes finished (for the off-policy figure); the last chunk is the batch.
@@ -319,13 +323,30 @@ fn bench_learner(seconds: f64, set: &[String], algo: Option<AlgoArg>) -> Result<
     let mut algorithm = opr_learner::algorithm::make(cfg.learner.algorithm, &model, &cfg.learner, 2)?;
     let unguarded = |_: &str, _: f32| Ok(());
     let no_penalty = || Ok(None);
+    // An algorithm that learns from replayed transitions (DQN) trains on a sample of its batch size.
+    let transitions = match algorithm.transition_plan(batch.samples(), u64::MAX) {
+        Some((count, _)) => {
+            let mut table = opr_replay::transitions::TransitionTable::new(1 << 20);
+            table.push(&TrajView::parse(buf.as_bytes(), &Expect::any())?);
+            let mut b = opr_proto::AlignedBuf::zeroed(table.sample_shape(count as usize).context("a chunk is stored")?.total_len());
+            table.sample_into(1, count as usize, &mut <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(3), b.as_mut_bytes())?;
+            let mut t = RolloutBatch::default();
+            t.push_chunk(&TrajView::parse(b.as_bytes(), &Expect::any())?)?;
+            Some(t)
+        }
+        None => None,
+    };
     let t0 = Instant::now();
     let mut updates = 0u64;
     while t0.elapsed().as_secs_f64() < seconds {
-        algorithm.on_policy(&model, &batch, &no_penalty, &unguarded)?;
+        match &transitions {
+            Some(t) => algorithm.transition_update(&model, t, &no_penalty, &unguarded)?,
+            None => algorithm.on_policy(&model, &batch, &no_penalty, &unguarded)?,
+        };
         updates += 1;
     }
     let dt = t0.elapsed().as_secs_f64();
+    let trained = transitions.as_ref().unwrap_or(&batch).samples();
     // Off-policy: ACER + CLEAR on 16 replayed episodes of the rollout's agents.
     let episodes: Vec<opr_learner::acer::StoredEpisodeBatch> = finished
         .iter()
@@ -346,13 +367,13 @@ fn bench_learner(seconds: f64, set: &[String], algo: Option<AlgoArg>) -> Result<
     Ok(json!({
         "world": cfg.run.world,
         "algorithm": cfg.learner.algorithm.name(),
-        "samples_per_s": (updates * batch.samples() as u64) as f64 / dt,
+        "samples_per_s": (updates * trained as u64) as f64 / dt,
         "replay_steps_per_s": off_steps as f64 / dt1,
         "off_policy_steps_per_s": off_steps as f64 / dt1,
         "off_policy_updates_per_s": off_updates as f64 / dt1,
         "off_policy_episodes": episodes.len(),
         "updates_per_s": updates as f64 / dt,
-        "batch_samples": batch.samples(),
+        "batch_samples": trained,
         "hidden": net.hidden,
         "threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_else(|_| "all cores".into()),
     }))

@@ -180,6 +180,16 @@ impl RunConfig {
                 self.actor.max_inflight
             );
         }
+        let dqn = self.learner.algorithm == opr_learner::algorithm::AlgorithmKind::Dqn;
+        if dqn && self.replay.transitions == 0 {
+            bail!("key `replay.transitions`: learner.algorithm = \"dqn\" learns from transitions the replay server keeps; set how many (e.g. --set replay.transitions=100000)");
+        }
+        if !dqn && self.replay.transitions > 0 {
+            bail!("key `replay.transitions`: only learner.algorithm = \"dqn\" replays transitions; leave it out (0) with {}", self.learner.algorithm.name());
+        }
+        if dqn && self.cluster.replay_index() != 0 {
+            bail!("key `cluster.replay_host`: DQN's replay server reads the actors' chunks beside the learner; leave replay_host out (the main host)");
+        }
         let cur = &self.learner.curriculum;
         if let Some(want) = cur.method.retention().filter(|_| cur.enabled()) {
             if self.replay.retention.name() != want {

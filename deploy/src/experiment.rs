@@ -175,7 +175,11 @@ fn evaluate_run(run_dir: &Path, cfg: &crate::config::RunConfig, sweep: &Sweep, b
         }
     }
     let model = Model::new(cfg.net(), 0)?;
-    let mut policy = Policy { model, version: 0 };
+    let mut policy = Policy::new(model);
+    // A value-based learner's greedy policy is argmax Q.
+    if cfg.learner.algorithm == opr_learner::algorithm::AlgorithmKind::Dqn {
+        policy.behaviour = opr_proto::params::Behaviour::EpsilonGreedy(0.0);
+    }
     let mut points = Vec::new();
     for snap in snaps {
         let last = snap.point == per_stage;

@@ -102,7 +102,7 @@ pub fn run(a: FuzzArgs) -> Result<ExitCode> {
     let chunk = traj_seed(TrajKind::Chunk);
     let episode = traj_seed(TrajKind::Episode);
     let mut params = AlignedBuf::zeroed(params_len(16));
-    write_params(params.as_mut_bytes(), 3, 0xabc, &[0.5; 16]);
+    write_params(params.as_mut_bytes(), 3, 0xabc, opr_proto::params::Behaviour::SamplePolicy, &[0.5; 16]);
     let mut reply = AlignedBuf::zeroed(REPLY_START + episode.len());
     write_reply_header(reply.as_mut_bytes(), 1, 0);
     reply.as_mut_bytes()[REPLY_START..].copy_from_slice(episode.as_bytes());

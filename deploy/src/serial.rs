@@ -14,11 +14,13 @@ use opr_learner::net::Model;
 use opr_proto::traj::{TrajKind, TrajView, TrajWriter};
 use opr_proto::AlignedBuf;
 use opr_replay::store::EpisodeStore;
+use opr_replay::transitions::TransitionTable;
 use rand::SeedableRng;
 
 /// The store as the core's replay source (the replay server's sampling, in process).
 struct StoreReplay<'a> {
     store: &'a mut EpisodeStore,
+    transitions: Option<&'a TransitionTable>,
 }
 
 impl ReplaySource for StoreReplay<'_> {
@@ -30,6 +32,15 @@ impl ReplaySource for StoreReplay<'_> {
 
     fn offered(&mut self, target: u32) -> Option<u64> {
         self.store.tables.get(target as usize).map(|t| t.offered)
+    }
+
+    fn sample_transitions(&mut self, mask: u64, count: u32, seed: u64) -> Option<RolloutBatch> {
+        let table = self.transitions?;
+        let mut buf = AlignedBuf::zeroed(table.sample_shape(count as usize)?.total_len());
+        table.sample_into(mask, count as usize, &mut rand::rngs::StdRng::seed_from_u64(seed), buf.as_mut_bytes()).ok()?;
+        let mut batch = RolloutBatch::default();
+        batch.push_chunk(&TrajView::parse(buf.as_bytes(), &opr_proto::traj::Expect::any()).ok()?).ok()?;
+        Some(batch)
     }
 }
 
@@ -59,8 +70,10 @@ pub fn run(cfg: &RunConfig, eval_episodes: usize, eval_max_steps: usize) -> Resu
     let agents = cfg.run.agents;
     let mut pool = AgentPool::new(cfg.run.world.build_many(agents), (0..agents as u32).collect(), seed, learner.target());
     let spec = pool.spec();
-    let mut policy = Policy { model: Model::new(net, seed)?, version: 0 };
+    let mut policy = Policy::new(Model::new(net, seed)?);
     let mut store = EpisodeStore::new(cfg.replay.retention, cfg.replay.capacity, seed);
+    let mut transitions = (cfg.replay.transitions > 0).then(|| TransitionTable::new(cfg.replay.transitions));
+    policy.behaviour = learner.behaviour();
     let shape = pool.chunk_shape(cfg.actor.t_max);
     let mut chunk = AlignedBuf::zeroed(shape.total_len());
     let mut batch = RolloutBatch::default();
@@ -80,14 +93,22 @@ pub fn run(cfg: &RunConfig, eval_episodes: usize, eval_max_steps: usize) -> Resu
                 let view = TrajView::parse(chunk.as_bytes(), &spec.expect())?;
                 learner.observe_episodes(&view);
                 batch.push_chunk(&view)?;
+                if let Some(t) = transitions.as_mut() {
+                    t.push(&view);
+                }
                 if batch.rollouts < learner.config().rollouts_per_update {
                     continue;
                 }
                 let stage = learner.progress().stage;
-                let outcome = learner.on_policy_update(&batch, &mut StoreReplay { store: &mut store })?;
+                let outcome = learner.on_policy_update(&batch, &mut StoreReplay { store: &mut store, transitions: transitions.as_ref() })?;
                 batch.clear();
                 policy.model.load_flat(&outcome.weights)?;
                 policy.version += 1;
+                policy.behaviour = learner.behaviour();
+                if learner.progress().updates % 50 == 0 {
+                    let (mean_return, _, success) = learner.tracker().means();
+                    tracing::info!("{} env steps: mean return {mean_return:.1}, success {success:.2}, loss {:.4}, actors {:?}", learner.progress().env_steps, outcome.stats.loss, policy.behaviour);
+                }
                 if outcome.stage_end.is_some() {
                     evals.push(evaluate(cfg, &learner.order()[..=stage], stage, &policy, eval_episodes, eval_max_steps)?);
                 }

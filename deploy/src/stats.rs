@@ -90,6 +90,9 @@ pub fn to_json(run_id: &str, r: &StatsReply, procs: &[(ProcessStatus, u32)]) -> 
         "insert_rate": r.insert_rate,
         "sample_rate": r.sample_rate,
         "uptime_s": r.uptime_s,
+        "transitions_stored": r.transitions_stored,
+        "transitions_inserted": r.transitions_inserted,
+        "transitions_capacity": r.transitions_capacity,
         "targets": targets,
         "rejected": rejects_json(&r.rejects()),
         "rejected_all_processes": rejects_json(&all),
@@ -158,6 +161,9 @@ pub fn render(v: &Value) -> String {
         f(&v["sample_rate"]),
         v["sampled_steps_total"]
     );
+    if u(&v["transitions_capacity"]) > 0 {
+        s += &format!("transitions (DQN) {} of {} kept, {} ever\n", u(&v["transitions_stored"]), u(&v["transitions_capacity"]), u(&v["transitions_inserted"]));
+    }
     let rejected: Vec<String> = v["rejected_all_processes"]
         .as_object()
         .into_iter()

@@ -252,10 +252,15 @@ impl A2c {
 
     /// The on-policy loss of the batch and its statistics (`grad_norm` 0: no step taken yet).
     pub fn loss(&self, model: &Model, batch: &RolloutBatch) -> Result<(Tensor, UpdateStats)> {
+        self.loss_with(model, batch, |x| model.net.forward(x))
+    }
+
+    /// [`A2c::loss`] with the network's outputs from `forward` (ACKTR's tapped forward pass).
+    pub fn loss_with(&self, model: &Model, batch: &RolloutBatch, mut forward: impl FnMut(&Tensor) -> Result<crate::net::Heads>) -> Result<(Tensor, UpdateStats)> {
         let (t_n, b_n) = (batch.steps, batch.rollouts);
         let dev = &model.device;
         let targets_rows: Vec<u32> = batch.targets.iter().flat_map(|&t| std::iter::repeat_n(t, t_n + 1)).collect();
-        let heads = model.net.forward(&model.input(&batch.obs, &targets_rows)?)?;
+        let heads = forward(&model.input(&batch.obs, &targets_rows)?)?;
         let values: Vec<f32> = heads.value()?.detach().to_vec1()?;
         let returns = n_step_returns(&batch.rewards, &batch.flags, &values, t_n, self.config.gamma);
 

@@ -26,6 +26,11 @@ pub enum AlgorithmKind {
     /// Proximal policy optimisation: the clipped surrogate over epochs of minibatches, GAE
     /// (`learner.ppo`), nothing replayed.
     Ppo,
+    /// Q-learning on transitions the replay server keeps (`replay.transitions`), ε-greedy actors
+    /// (`learner.dqn`).
+    Dqn,
+    /// A2C's losses stepped by K-FAC's natural gradient with a KL-limited step (`learner.acktr`).
+    Acktr,
 }
 
 impl AlgorithmKind {
@@ -34,6 +39,8 @@ impl AlgorithmKind {
             Self::A2c => "a2c",
             Self::Acer => "acer",
             Self::Ppo => "ppo",
+            Self::Dqn => "dqn",
+            Self::Acktr => "acktr",
         }
     }
 
@@ -63,6 +70,23 @@ pub trait Algorithm: Send {
         Err(LearnerError::Usage(format!("{} does not learn from replayed episodes", self.kind().name())))
     }
 
+    /// Where it learns from replayed transitions instead of fresh rollouts (DQN): transitions per
+    /// gradient step, and the gradient steps an update that received `fresh` env steps takes when
+    /// `env_steps` have been trained on (0 while the replay fills). None: it learns from rollouts.
+    fn transition_plan(&self, _fresh: usize, _env_steps: u64) -> Option<(u32, u32)> {
+        None
+    }
+
+    /// One gradient step on replayed transitions (a batch of one-step rollouts: rows s and s′).
+    fn transition_update(&mut self, _model: &Model, _batch: &RolloutBatch, _penalty: &Penalty, _guard: &LossGuard) -> Result<UpdateStats, LearnerError> {
+        Err(LearnerError::Usage(format!("{} does not learn from replayed transitions", self.kind().name())))
+    }
+
+    /// How the actors choose actions after `env_steps` (sent with every snapshot).
+    fn behaviour(&self, _env_steps: u64) -> opr_proto::params::Behaviour {
+        opr_proto::params::Behaviour::SamplePolicy
+    }
+
     /// The optimiser (its moments are part of every checkpoint).
     fn optimiser(&self) -> &Adam;
 
@@ -85,5 +109,7 @@ pub fn make(kind: AlgorithmKind, model: &Model, config: &crate::config::LearnerC
         AlgorithmKind::A2c => Box::new(a2c),
         AlgorithmKind::Acer => Box::new(crate::acer::Acer::new(a2c, config.curriculum.acer, model.net.config, seed)?),
         AlgorithmKind::Ppo => Box::new(crate::ppo::Ppo::new(a2c, config.ppo, seed)),
+        AlgorithmKind::Dqn => Box::new(crate::dqn::Dqn::new(a2c, config.dqn, model, config.env_step_budget())?),
+        AlgorithmKind::Acktr => Box::new(crate::acktr::Acktr::new(a2c, config.acktr, model)?),
     })
 }

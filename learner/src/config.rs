@@ -6,6 +6,8 @@
 use opr_proto::ConfigError;
 use crate::a2c::A2cConfig;
 use crate::algorithm::AlgorithmKind;
+use crate::acktr::AcktrConfig;
+use crate::dqn::DqnConfig;
 use crate::ppo::PpoConfig;
 use crate::acer::AcerConfig;
 use crate::curriculum::CurriculumConfig;
@@ -35,13 +37,17 @@ pub struct LearnerConfig {
     pub a2c: A2cConfig,
     /// PPO's own (with `algorithm = "ppo"`).
     pub ppo: PpoConfig,
+    /// DQN's own (with `algorithm = "dqn"`).
+    pub dqn: DqnConfig,
+    /// ACKTR's own (with `algorithm = "acktr"`).
+    pub acktr: AcktrConfig,
     /// Targets one after another, and the method that keeps the earlier ones.
     pub curriculum: CurriculumConfig,
 }
 
 impl Default for LearnerConfig {
     fn default() -> Self {
-        Self { hidden: 64, rollouts_per_update: 0, max_env_steps: 3_000_000, solve_return: 475.0, solve_window: 20, checkpoint_every: 200, algorithm: AlgorithmKind::default(), a2c: A2cConfig::default(), ppo: PpoConfig::default(), curriculum: Default::default() }
+        Self { hidden: 64, rollouts_per_update: 0, max_env_steps: 3_000_000, solve_return: 475.0, solve_window: 20, checkpoint_every: 200, algorithm: AlgorithmKind::default(), a2c: A2cConfig::default(), ppo: PpoConfig::default(), dqn: DqnConfig::default(), acktr: AcktrConfig::default(), curriculum: Default::default() }
     }
 }
 
@@ -51,6 +57,13 @@ pub const MAX_HIDDEN: usize = 16_384;
 pub const MAX_LR: f64 = 1.0;
 
 impl LearnerConfig {
+    /// The env steps the whole run trains on: every stage's budget in a curriculum, else
+    /// `max_env_steps` (DQN's ε schedule spans a share of it).
+    pub fn env_step_budget(&self) -> u64 {
+        let cur = &self.curriculum;
+        if cur.enabled() { cur.steps_per_target.saturating_mul(cur.targets.len() as u64) } else { self.max_env_steps }
+    }
+
     /// Checks the range of every numeric key (curriculum targets only against the protocol's
     /// limit; [`LearnerConfig::validate_for_world`] also checks them against the world's targets).
     pub fn validate(&self) -> Result<(), ConfigError> {
@@ -61,6 +74,8 @@ impl LearnerConfig {
         count("learner.solve_window", self.solve_window, 1, 1_000_000)?;
         validate_a2c(&self.a2c)?;
         validate_ppo(&self.ppo)?;
+        validate_dqn(&self.dqn)?;
+        validate_acktr(&self.acktr)?;
         let method = self.curriculum.method;
         if self.curriculum.enabled() && method.replays() && !self.algorithm.replays() {
             return Err(ConfigError::new("learner.algorithm", format!("{} learns from fresh rollouts only, and method {} replays stored episodes; use algorithm \"acer\" or method \"none\" / \"ewc\"", self.algorithm.name(), method.name())));
@@ -82,6 +97,27 @@ fn validate_a2c(c: &A2cConfig) -> Result<(), ConfigError> {
     non_negative("learner.a2c.entropy_coef", c.entropy_coef, d.entropy_coef)?;
     non_negative("learner.a2c.value_coef", c.value_coef, d.value_coef)?;
     positive("learner.a2c.max_grad_norm", c.max_grad_norm, d.max_grad_norm)
+}
+
+/// The `[learner.acktr]` keys.
+fn validate_acktr(c: &AcktrConfig) -> Result<(), ConfigError> {
+    let d = AcktrConfig::default();
+    in_range("learner.acktr.lr", c.lr, Open(0.0), Closed(MAX_LR), d.lr)?;
+    positive("learner.acktr.kl_clip", c.kl_clip, d.kl_clip)?;
+    positive("learner.acktr.damping", c.damping, d.damping)?;
+    in_range("learner.acktr.stats_decay", c.stats_decay, Closed(0.0), Open(1.0), d.stats_decay)?;
+    count("learner.acktr.inverse_every", c.inverse_every, 1, 1_000_000)?;
+    in_range("learner.acktr.momentum", c.momentum, Closed(0.0), Open(1.0), d.momentum)
+}
+
+/// The `[learner.dqn]` keys.
+fn validate_dqn(c: &DqnConfig) -> Result<(), ConfigError> {
+    let d = DqnConfig::default();
+    count("learner.dqn.batch_size", c.batch_size, 1, opr_proto::sample::SampleRequest::MAX_COUNT)?;
+    positive("learner.dqn.replay_ratio", c.replay_ratio, d.replay_ratio)?;
+    in_range("learner.dqn.epsilon_start", c.epsilon_start, Closed(0.0), Closed(1.0), d.epsilon_start)?;
+    in_range("learner.dqn.epsilon_end", c.epsilon_end, Closed(0.0), Closed(1.0), d.epsilon_end)?;
+    in_range("learner.dqn.epsilon_fraction", c.epsilon_fraction, Open(0.0), Closed(1.0), d.epsilon_fraction)
 }
 
 /// The `[learner.ppo]` keys.

@@ -33,6 +33,21 @@ pub trait ReplaySource {
     fn offered(&mut self, _target: u32) -> Option<u64> {
         None
     }
+    /// `count` transitions of the targets in `mask`, uniformly over the stored steps, as one-step
+    /// rollouts (rows s and s′); None when none are stored or the store does not answer.
+    fn sample_transitions(&mut self, _mask: u64, _count: u32, _seed: u64) -> Option<RolloutBatch> {
+        None
+    }
+}
+
+/// EWC's penalty at `model`'s current weights, checked finite, as the function an algorithm calls
+/// before each of its steps.
+fn ewc_penalty<'a>(ewc: &'a Option<Ewc>, model: &'a Model, lr: f64, update: u64) -> impl Fn() -> Result<Option<candle_core::Tensor>, LearnerError> + 'a {
+    move || {
+        let Some(p) = ewc.as_ref().map(|e| e.penalty(model)).transpose()?.flatten() else { return Ok(None) };
+        check_finite(lr, "EWC penalty", p.to_scalar::<f32>()?, update)?;
+        Ok(Some(p))
+    }
 }
 
 /// Where the learner is in the current target's stage.
@@ -221,6 +236,10 @@ impl Learner {
     pub fn order(&self) -> &[u32] {
         &self.order
     }
+    /// How the actors choose actions now (the algorithm's, e.g. DQN's current ε).
+    pub fn behaviour(&self) -> opr_proto::params::Behaviour {
+        self.algorithm.behaviour(self.progress.env_steps)
+    }
     /// The target of the current stage.
     pub fn target(&self) -> u32 {
         self.order[self.progress.stage]
@@ -266,7 +285,10 @@ impl Learner {
         }
         let update = self.progress.updates + 1;
         let mut rng = StdRng::seed_from_u64(splitmix64(self.seed ^ RNG_SALT) ^ splitmix64(update));
-        let stats = self.on_policy_step(batch, update)?;
+        let stats = match self.algorithm.transition_plan(batch.samples(), self.progress.env_steps) {
+            Some((count, steps)) => self.transition_steps(count, steps, &mut rng, replay, update)?,
+            None => self.on_policy_step(batch, update)?,
+        };
         let (acer, off_policy_updates) = self.off_policy_steps(&mut rng, replay, update)?;
         let weights = self.model.flat_params()?;
         self.check_weights(&weights, update)?;
@@ -302,13 +324,24 @@ impl Learner {
 
     fn on_policy_step(&mut self, batch: &RolloutBatch, update: u64) -> Result<UpdateStats, LearnerError> {
         let (lr, ewc, model) = (self.config.a2c.lr, &self.ewc, &self.model);
-        let penalty = || -> Result<Option<candle_core::Tensor>, LearnerError> {
-            let Some(p) = ewc.as_ref().map(|e| e.penalty(model)).transpose()?.flatten() else { return Ok(None) };
-            check_finite(lr, "EWC penalty", p.to_scalar::<f32>()?, update)?;
-            Ok(Some(p))
-        };
+        let penalty = ewc_penalty(ewc, model, lr, update);
         let guard = |what: &str, value: f32| check_finite(lr, what, value, update);
         self.algorithm.on_policy(model, batch, &penalty, &guard)
+    }
+
+    /// `steps` gradient steps on `count` replayed transitions each, of the current target (the
+    /// last step's statistics; zeros while the replay fills or has nothing yet).
+    fn transition_steps(&mut self, count: u32, steps: u32, rng: &mut StdRng, replay: &mut dyn ReplaySource, update: u64) -> Result<UpdateStats, LearnerError> {
+        let mut last = UpdateStats::default();
+        let (lr, ewc, model) = (self.config.a2c.lr, &self.ewc, &self.model);
+        let penalty = ewc_penalty(ewc, model, lr, update);
+        let guard = |what: &str, value: f32| check_finite(lr, what, value, update);
+        let mask = 1u64 << self.order[self.progress.stage];
+        for _ in 0..steps {
+            let Some(batch) = replay.sample_transitions(mask, count, rng.random()) else { break };
+            last = self.algorithm.transition_update(model, &batch, &penalty, &guard)?;
+        }
+        Ok(last)
     }
 
     /// OPR's off-policy half on episodes of the targets the method replays.

@@ -8,11 +8,13 @@
 //! publishes parameters and metrics, and stops the run when the core says so.
 
 pub mod a2c;
+pub mod acktr;
 pub mod acer;
 pub mod algorithm;
 pub mod checkpoint;
 pub mod config;
 pub mod curriculum;
+pub mod dqn;
 pub mod error;
 pub mod ewc;
 pub mod learner;

@@ -77,32 +77,53 @@ struct BusReplay {
     expect: Expect,
 }
 
-impl ReplaySource for BusReplay {
-    /// Waits up to 1 s for the reply.
-    fn sample(&mut self, mask: u64, count: u32, seed: u64) -> Vec<StoredEpisodeBatch> {
-        let Ok(pending) = self.samples.send_copy(opr_proto::sample::SampleRequest::new(mask, count, seed)) else { return Vec::new() };
+impl BusReplay {
+    /// The replay server's validated reply to `request`, read by `read` (None: no valid reply
+    /// within 1 s).
+    fn ask<T>(&mut self, request: opr_proto::sample::SampleRequest, read: impl FnOnce(Vec<TrajView>) -> T) -> Option<T> {
+        let pending = self.samples.send_copy(request).ok()?;
         let _ = self.wake.notify();
         let deadline = Instant::now() + Duration::from_secs(1);
         while Instant::now() < deadline {
             match pending.receive() {
                 Ok(Some(r)) => {
                     return match opr_proto::sample::parse_reply(r.payload(), &self.expect) {
-                        Ok((_, eps)) => eps.iter().filter(|e| e.shape.steps > 0).map(StoredEpisodeBatch::from_view).collect(),
+                        Ok((_, views)) => Some(read(views)),
                         Err(e) => {
                             tracing::warn!("sample reply rejected: {e}");
-                            Vec::new()
+                            None
                         }
                     };
                 }
                 Ok(None) => std::thread::sleep(Duration::from_micros(50)),
                 Err(e) => {
                     tracing::warn!("sample reply: {e:?}");
-                    return Vec::new();
+                    return None;
                 }
             }
         }
         tracing::warn!("the replay server did not answer a sample request within 1 s");
-        Vec::new()
+        None
+    }
+}
+
+impl ReplaySource for BusReplay {
+    /// Waits up to 1 s for the reply.
+    fn sample(&mut self, mask: u64, count: u32, seed: u64) -> Vec<StoredEpisodeBatch> {
+        let episodes = |eps: Vec<TrajView>| eps.iter().filter(|e| e.shape.steps > 0).map(StoredEpisodeBatch::from_view).collect();
+        self.ask(opr_proto::sample::SampleRequest::new(mask, count, seed), episodes).unwrap_or_default()
+    }
+
+    /// Waits up to 1 s for the reply: one chunk of a step per transition.
+    fn sample_transitions(&mut self, mask: u64, count: u32, seed: u64) -> Option<RolloutBatch> {
+        let batch = |views: Vec<TrajView>| {
+            let mut batch = RolloutBatch::default();
+            for v in views.iter().filter(|v| v.kind == opr_proto::traj::TrajKind::Chunk && v.shape.steps == 1) {
+                batch.push_chunk(v).ok()?;
+            }
+            (batch.rollouts > 0).then_some(batch)
+        };
+        self.ask(opr_proto::sample::SampleRequest::transitions(mask, count, seed), batch).flatten()
     }
 
     /// None: no answer in 1 s.
@@ -142,9 +163,9 @@ impl Ports {
         let _ = self.wake_actors.notify();
     }
 
-    fn publish(&self, version: u64, weights: &[f32]) -> Result<(), LearnerError> {
+    fn publish(&self, version: u64, behaviour: opr_proto::params::Behaviour, weights: &[f32]) -> Result<(), LearnerError> {
         opr_proto::bus::send_in_place(&self.params, params_len(weights.len()), |buf| {
-            write_params(buf, version, self.arch, weights);
+            write_params(buf, version, self.arch, behaviour, weights);
             Ok::<(), std::convert::Infallible>(())
         })?
         .map_err(|never| match never {})
@@ -264,7 +285,8 @@ impl<'p> Shell<'p> {
 
     /// Publishes the starting weights and sends the actors to the phase the learner is in.
     fn begin(&mut self) -> Result<(), LearnerError> {
-        self.ports.publish(self.learner.progress().policy_version, &self.learner.model().flat_params()?)?;
+        let l = &self.learner;
+        self.ports.publish(l.progress().policy_version, l.behaviour(), &l.model().flat_params()?)?;
         let target = self.learner.target();
         match self.learner.progress().phase {
             StagePhase::Training => self.ports.command(Phase::Train, target, self.store_in_training()),
@@ -338,7 +360,7 @@ impl<'p> Shell<'p> {
         }
         self.tick_steps += self.batch.samples() as u64;
         let (version, updates) = (self.learner.progress().policy_version, self.learner.progress().updates);
-        self.ports.publish(version, &out.weights)?;
+        self.ports.publish(version, self.learner.behaviour(), &out.weights)?;
         self.ports.send_credits();
         let every = self.plan.config.checkpoint_every;
         if every > 0 && updates % every == 0 {

@@ -102,6 +102,25 @@ impl ReplaySource for MemoryReplay {
     fn offered(&mut self, target: u32) -> Option<u64> {
         Some(10 * target as u64 + 3)
     }
+
+    /// Transitions drawn from the request's seed (a third of them terminal).
+    fn sample_transitions(&mut self, mask: u64, count: u32, seed: u64) -> Option<RolloutBatch> {
+        self.requests.push((mask, count, seed));
+        let (mut rng, n) = (rand::rngs::StdRng::seed_from_u64(seed), count as usize);
+        Some(RolloutBatch {
+            steps: 1,
+            obs_len: 3,
+            rollouts: n,
+            obs: (0..n * 2 * 3).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            targets: vec![mask.trailing_zeros(); n],
+            actions: (0..n).map(|_| rng.random_range(0..2)).collect(),
+            rewards: (0..n).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            flags: (0..n).map(|i| if i % 3 == 0 { FLAG_DONE } else { 0 }).collect(),
+            mu_taken: vec![0.5; n],
+            policy_versions: vec![0; n],
+            hosts: vec![0; n],
+        })
+    }
 }
 
 /// Feeds updates `from..to` the way the process loop does (a finished collection ends the stage).
@@ -236,6 +255,32 @@ fn resume_ppo() {
     // Epochs of shuffled minibatches: the shuffle follows the optimiser's step count.
     let s = every_stop_point_of(&LearnerConfig { algorithm: AlgorithmKind::Ppo, ..config(Method::None, false) });
     assert_eq!(s.adam_t, UPDATES as u64 * 4 * 2, "4 epochs × 2 minibatches (of 1 rollout) per update");
+}
+
+#[test]
+fn resume_dqn_with_its_target_network_and_epsilon() {
+    // 8 fresh steps an update, 4 transitions a gradient step, ratio 1: 2 steps an update; the target
+    // network refreshed every 7 steps, so every stop point resumes between two refreshes (the TD
+    // targets then come from the restored target network).
+    let dqn = opr_learner::dqn::DqnConfig { batch_size: 4, replay_ratio: 1.0, target_update_every: 7, learning_starts: 0, ..Default::default() };
+    let cfg = LearnerConfig { algorithm: AlgorithmKind::Dqn, dqn, ..config(Method::None, false) };
+    let s = every_stop_point_of(&cfg);
+    assert_eq!(s.adam_t, UPDATES as u64 * 2);
+    // ε follows the env steps trained on (checkpointed): from 1.0 at the start to 0.05 once half
+    // of the 72-step budget is spent.
+    assert_eq!(Learner::new(net(), cfg.clone(), SEED).unwrap().behaviour(), opr_proto::params::Behaviour::EpsilonGreedy(1.0));
+    let mut l = Learner::new(net(), cfg, SEED).unwrap();
+    drive(&mut l, &mut MemoryReplay::new(), 0, 5);
+    assert!(matches!(l.behaviour(), opr_proto::params::Behaviour::EpsilonGreedy(e) if (e - 0.05).abs() < 1e-6), "{:?}", l.behaviour());
+}
+
+#[test]
+fn resume_acktr_with_its_kronecker_factors_inverses_and_momentum() {
+    // Inverses refreshed every 4 updates: the stop points 3, 5 and 9 resume between refreshes, so
+    // the steps after them use the restored inverses (and factors, and momentum).
+    let acktr = opr_learner::acktr::AcktrConfig { inverse_every: 4, ..Default::default() };
+    let s = every_stop_point_of(&LearnerConfig { algorithm: AlgorithmKind::Acktr, acktr, ..config(Method::None, false) });
+    assert_eq!(s.adam_t, 0, "ACKTR steps by K-FAC, not Adam");
 }
 
 #[test]

@@ -10,7 +10,7 @@
 //! Parameters have stable names (`torso.fc1`, `policy`, `q`, …) and travel as one flat f32 vector in
 //! name order, so the actor's inference copy and the learner's training copy load the same weights.
 
-use candle_core::{DType, Device, Module, Result, Tensor, D};
+use candle_core::{DType, Device, Module, Result, Tensor, Var, D};
 use candle_nn::{linear, Linear, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
@@ -145,13 +145,34 @@ impl ActorCritic {
 
     /// `x`: [B, input_len], built by [`Model::input`].
     pub fn forward(&self, x: &Tensor) -> Result<Heads> {
-        let h = self.fc1.forward(x)?.tanh()?;
-        let h = self.fc2.forward(&h)?.tanh()?;
-        let logits = self.policy.forward(&h)?;
+        Ok(self.forward_inner(x, None)?.0)
+    }
+
+    /// [`ActorCritic::forward`] with a zero "tap" added to the output of each linear layer (fc1, fc2,
+    /// policy, q): a tap's gradient is ∂L/∂s at that layer (K-FAC's G factor), returned with each
+    /// layer's input (its A factor), detached.
+    pub fn forward_tapped(&self, x: &Tensor) -> Result<(Heads, Vec<Tensor>, Vec<Var>)> {
+        let (rows, h, n) = (x.dims2()?.0, self.config.hidden, self.config.num_actions);
+        let taps = [h, h, n, n].map(|w| Var::zeros((rows, w), DType::F32, x.device()));
+        let taps: Vec<Var> = taps.into_iter().collect::<Result<_>>()?;
+        let (heads, inputs) = self.forward_inner(x, Some(&taps))?;
+        Ok((heads, inputs, taps))
+    }
+
+    /// The forward pass (taps added when given) and the input of each linear layer.
+    fn forward_inner(&self, x: &Tensor, taps: Option<&[Var]>) -> Result<(Heads, Vec<Tensor>)> {
+        let tapped = |s: Tensor, i: usize| match taps {
+            Some(t) => s + t[i].as_tensor(),
+            None => Ok(s),
+        };
+        let h1 = tapped(self.fc1.forward(x)?, 0)?.tanh()?;
+        let h2 = tapped(self.fc2.forward(&h1)?, 1)?.tanh()?;
+        let logits = tapped(self.policy.forward(&h2)?, 2)?;
         let log_pi = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
         let pi = log_pi.exp()?;
-        let q = self.q.forward(&h)?;
-        Ok(Heads { log_pi, pi, q })
+        let q = tapped(self.q.forward(&h2)?, 3)?;
+        let inputs = if taps.is_some() { vec![x.detach(), h1.detach(), h2.detach(), h2.detach()] } else { Vec::new() };
+        Ok((Heads { log_pi, pi, q }, inputs))
     }
 }
 
@@ -336,4 +357,9 @@ mod tests {
         }
         assert_eq!(h.value().unwrap().dims(), &[2]);
     }
+}
+
+/// The index of the largest value (the first of equal ones): the greedy action of π or Q.
+pub fn argmax(xs: &[f32]) -> usize {
+    xs.iter().enumerate().fold(0, |best, (i, &x)| if x > xs[best] { i } else { best })
 }

@@ -17,10 +17,13 @@ use iceoryx2::prelude::ZeroCopySend;
 pub struct SampleRequest {
     pub magic: u32,
     pub version: u16,
-    pub _pad: u16,
-    /// Bit i set: episodes of target i may be returned.
+    /// [`SampleRequest::EPISODES`] or [`SampleRequest::TRANSITIONS`].
+    pub kind: u16,
+    /// Bit i set: episodes (transitions) of target i may be returned.
     pub target_mask: u64,
-    /// How many episodes (drawn uniformly with replacement over the stored episodes of those targets).
+    /// How many episodes (drawn uniformly with replacement over the stored episodes of those
+    /// targets), or transitions (drawn uniformly over the stored steps; the reply holds them as one
+    /// chunk of a step per transition: s and s′ as its two observations).
     pub count: u32,
     /// Stop adding episodes once the reply would exceed this many bytes (0: no limit).
     pub max_bytes: u32,
@@ -29,13 +32,23 @@ pub struct SampleRequest {
 
 impl SampleRequest {
     pub const MAX_COUNT: u32 = 4096;
+    pub const EPISODES: u16 = 0;
+    pub const TRANSITIONS: u16 = 1;
 
     pub fn new(target_mask: u64, count: u32, seed: u64) -> Self {
-        Self { magic: MAGIC, version: LAYOUT_VERSION, _pad: 0, target_mask, count, max_bytes: 0, seed }
+        Self { magic: MAGIC, version: LAYOUT_VERSION, kind: Self::EPISODES, target_mask, count, max_bytes: 0, seed }
+    }
+
+    /// `count` transitions of the targets in `target_mask`, uniformly over the stored steps.
+    pub fn transitions(target_mask: u64, count: u32, seed: u64) -> Self {
+        Self { kind: Self::TRANSITIONS, ..Self::new(target_mask, count, seed) }
     }
 
     pub fn validate(&self) -> Result<(), Reject> {
         check_magic_version(self.magic, self.version)?;
+        if self.kind > Self::TRANSITIONS {
+            return Err(Reject::new(RejectReason::BadKind, format!("sample kind {}", self.kind)));
+        }
         if self.count == 0 || self.count > Self::MAX_COUNT {
             return Err(Reject::new(RejectReason::BadField, format!("count {} (1..={})", self.count, Self::MAX_COUNT)));
         }

@@ -70,6 +70,10 @@ pub struct StatsReply {
     pub insert_rate: f64,
     pub sample_rate: f64,
     pub uptime_s: f64,
+    /// DQN's replay (`replay.transitions`): transitions kept now, ever kept, at most kept (0: off).
+    pub transitions_stored: u64,
+    pub transitions_inserted: u64,
+    pub transitions_capacity: u64,
     pub targets: [TargetStats; MAX_TARGETS],
     pub rejected: [u64; crate::RejectReason::COUNT],
     /// The latest status of every process the replay server heard on the status topic (so
@@ -101,6 +105,9 @@ impl StatsReply {
             insert_rate: 0.0,
             sample_rate: 0.0,
             uptime_s: 0.0,
+            transitions_stored: 0,
+            transitions_inserted: 0,
+            transitions_capacity: 0,
             targets: [TargetStats::default(); MAX_TARGETS],
             rejected: [0; crate::RejectReason::COUNT],
             num_processes: 0,

@@ -319,6 +319,14 @@ fn all_unit_interval(xs: &[f32]) -> bool {
 impl<'a> TrajView<'a> {
     /// Validates everything a learner or the replay store relies on. O(message length).
     pub fn parse(bytes: &'a [u8], expect: &Expect) -> Result<Self, Reject> {
+        let view = Self::parse_layout(bytes, expect)?;
+        view.check_values(expect)?;
+        Ok(view)
+    }
+
+    /// Header, shape and length only, not the values: for bytes this process validated with
+    /// [`TrajView::parse`] once already and kept (a store's own copies). O(1).
+    pub fn parse_layout(bytes: &'a [u8], expect: &Expect) -> Result<Self, Reject> {
         let kind = if bytes.len() >= MsgHeader::SIZE && bytemuck::pod_read_unaligned::<MsgHeader>(&bytes[..MsgHeader::SIZE]).kind == MsgKind::Episode as u16 {
             TrajKind::Episode
         } else {
@@ -361,9 +369,7 @@ impl<'a> TrajView<'a> {
         if header.target_id as usize >= num_targets {
             return Err(Reject::new(RejectReason::TargetOutOfRange, format!("target {} of {}", header.target_id, num_targets)));
         }
-        let view = Self { bytes, kind, header, shape, layout };
-        view.check_values(expect)?;
-        Ok(view)
+        Ok(Self { bytes, kind, header, shape, layout })
     }
 
     fn check_values(&self, expect: &Expect) -> Result<(), Reject> {

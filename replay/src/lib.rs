@@ -8,3 +8,4 @@ mod log_thread;
 pub mod persist;
 pub mod server;
 pub mod store;
+pub mod transitions;

@@ -178,7 +178,7 @@ mod tests {
     fn restarts_keep_deleting_dead_segments_and_rebuild_the_same_store() {
         let dir = tempfile::tempdir().unwrap();
         // 13 over 3 targets: quotas 5, 4, 4, so the order targets were added in matters.
-        let config = ReplayConfig { capacity: 13, retention: Retention::Fifo, persist: true, segment_chunks: 3 };
+        let config = ReplayConfig { capacity: 13, retention: Retention::Fifo, persist: true, segment_chunks: 3, ..Default::default() };
         let plan = |resume| ReplayPlan { run_id: "t".into(), seed: 1, num_targets: 3, config: config.clone(), episodes_dir: dir.path().into(), resume, host: 0 };
         let mut live: Option<Contents> = None;
         for restart in 0..8 {

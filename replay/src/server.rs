@@ -7,8 +7,9 @@
 use opr_proto::ConfigError;
 use crate::log_thread::{open_log, LogWriter};
 use crate::store::{EpisodeStore, Retention};
+use crate::transitions::TransitionTable;
 use opr_proto::bus::{topic, wait_for, Bus};
-use opr_proto::sample::{write_reply_header, REPLY_START, STATUS_EMPTY, STATUS_OK, STATUS_REJECTED};
+use opr_proto::sample::{write_reply_header, SampleRequest, REPLY_START, STATUS_EMPTY, STATUS_OK, STATUS_REJECTED};
 use opr_proto::stats::{StatsReply, TargetStats, MAX_PROCESSES};
 use opr_proto::status::{rss_bytes, ProcessStatus, Role};
 use opr_proto::traj::{Expect, TrajView};
@@ -29,11 +30,14 @@ pub struct ReplayConfig {
     pub persist: bool,
     /// Commits (MCAP chunks) per log segment before a new one starts; bounds the writer's memory.
     pub segment_chunks: u64,
+    /// DQN's replay: the most transitions (env steps) kept from the actors' rollout chunks, oldest
+    /// evicted first, sampled uniformly; 0: no transitions kept. Held in memory only.
+    pub transitions: usize,
 }
 
 impl Default for ReplayConfig {
     fn default() -> Self {
-        Self { capacity: 50_000, retention: Retention::Optimal, persist: true, segment_chunks: 4096 }
+        Self { capacity: 50_000, retention: Retention::Optimal, persist: true, segment_chunks: 4096, transitions: 0 }
     }
 }
 
@@ -50,6 +54,9 @@ impl ReplayConfig {
         }
         if self.capacity > Self::MAX_CAPACITY {
             return Err(ConfigError::new("replay.capacity", format!("{} is more than the {} episodes allowed", self.capacity, Self::MAX_CAPACITY)));
+        }
+        if self.transitions > Self::MAX_CAPACITY {
+            return Err(ConfigError::new("replay.transitions", format!("{} is more than the {} transitions allowed", self.transitions, Self::MAX_CAPACITY)));
         }
         if self.segment_chunks == 0 {
             return Err(ConfigError::new("replay.segment_chunks", "must be at least 1"));
@@ -212,6 +219,57 @@ impl ProcessTable {
     }
 }
 
+/// Keeps the chunks `chunks` holds now (at most 256) in `table`; whether there were any.
+fn keep_transitions(table: &mut TransitionTable, chunks: &opr_proto::bus::BytesSubscriber, expect: &Expect, rejects: &mut RejectCounts) -> bool {
+    let mut any = false;
+    for _ in 0..256 {
+        let Ok(Some(sample)) = chunks.receive() else { break };
+        any = true;
+        match TrajView::parse(sample.payload(), expect) {
+            Ok(view) if view.kind == opr_proto::traj::TrajKind::Chunk => table.push(&view),
+            Ok(_) => rejects.count(opr_proto::RejectReason::BadKind),
+            Err(r) => {
+                rejects.count(r.reason);
+                tracing::warn!("chunk rejected: {r}");
+            }
+        }
+    }
+    any
+}
+
+/// A sample request as the server holds it while answering.
+type SampleRequestIn = iceoryx2::active_request::ActiveRequest<opr_proto::bus::Ipc, SampleRequest, (), [u8], ()>;
+
+/// Answers a (valid) request for transitions with one chunk of a step per transition, written in
+/// place into the loaned reply; just the header (status EMPTY) when none of those targets are kept.
+fn answer_transitions(table: Option<&TransitionTable>, req: &SampleRequest, request: &SampleRequestIn, rng: &mut StdRng, rates: &mut Rates) {
+    let shape = table.and_then(|t| t.sample_shape(req.count as usize));
+    if let (Some(table), Some(shape)) = (table, shape) {
+        let total = REPLY_START + shape.total_len();
+        let Ok(mut response) = request.loan_slice_uninit(total) else {
+            tracing::warn!("could not loan a {total}-byte sample reply");
+            return;
+        };
+        // SAFETY: u8 has no invalid values; the header and the chunk cover all `total` bytes
+        // before the response is sent.
+        let buf = unsafe { &mut *(response.payload_mut() as *mut [core::mem::MaybeUninit<u8>] as *mut [u8]) };
+        if table.sample_into(req.target_mask, req.count as usize, rng, &mut buf[REPLY_START..]).is_ok() {
+            write_reply_header(&mut buf[..], 1, STATUS_OK);
+            rates.samples += 1;
+            rates.sampled_steps += req.count as u64;
+            if let Err(e) = unsafe { response.assume_init() }.send() {
+                tracing::warn!("sample reply not delivered: {e:?}");
+            }
+            return;
+        }
+    }
+    let mut empty = [0u8; REPLY_START];
+    write_reply_header(&mut empty, 0, STATUS_EMPTY);
+    if let Err(e) = request.loan_slice_uninit(REPLY_START).map(|r| r.write_from_slice(&empty).send()) {
+        tracing::warn!("sample reply not delivered: {e:?}");
+    }
+}
+
 /// Runs the server until `stop` is set.
 pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
     let bus = Bus::open(&plan.run_id, "replay")?;
@@ -225,6 +283,9 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
     let wake = bus.listener(topic::WAKE_REPLAY)?;
     let wake_clients = bus.notifier(topic::WAKE_CLIENTS)?;
     let mut store = EpisodeStore::new(plan.config.retention, plan.config.capacity, plan.seed);
+    // DQN's transitions: the actors' chunks, read beside the learner (zero-copy: one shared sample).
+    let mut transitions = (plan.config.transitions > 0).then(|| TransitionTable::new(plan.config.transitions));
+    let chunks = if transitions.is_some() { Some(bus.traj_subscriber()?) } else { None };
     let mut log = open_log(plan, &mut store)?;
     let mut rng = StdRng::seed_from_u64(plan.seed ^ 0x5eed);
     let expect = Expect { num_targets: Some(plan.num_targets), ..Expect::any() };
@@ -254,6 +315,9 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
                 }
             }
         }
+        if let (Some(table), Some(chunks)) = (transitions.as_mut(), chunks.as_ref()) {
+            busy |= keep_transitions(table, chunks, &expect, &mut rejects);
+        }
         while let Ok(Some(s)) = status_sub.receive() {
             processes.heard(&s);
         }
@@ -268,6 +332,10 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
             busy = true;
             answered = true;
             let req = *request.payload();
+            if req.kind == SampleRequest::TRANSITIONS && req.validate().is_ok() {
+                answer_transitions(transitions.as_ref(), &req, &request, &mut rng, &mut rates);
+                continue;
+            }
             let picked = match req.validate() {
                 Ok(()) => store.sample(req.target_mask, req.count as usize, &mut rng),
                 Err(r) => {
@@ -317,6 +385,9 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
             rates.roll();
             let mut reply = stats_reply(&store, &rates.view(), &rejects);
             reply.acknowledged_total = acknowledged;
+            if let Some(t) = &transitions {
+                (reply.transitions_stored, reply.transitions_inserted, reply.transitions_capacity) = (t.steps() as u64, t.inserted, plan.config.transitions as u64);
+            }
             processes.fill(&mut reply);
             if let Err(e) = request.send_copy(reply) {
                 tracing::warn!("stats reply not delivered: {e:?}");
@@ -335,7 +406,8 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
             tick = Instant::now();
         }
         if !busy {
-            wait_for(&wake, Duration::from_millis(10));
+            // Chunks wake the learner, not this loop: look often when keeping them.
+            wait_for(&wake, Duration::from_millis(if transitions.is_some() { 1 } else { 10 }));
         }
     }
     // Drain what actors already sent, so a clean stop loses nothing either.

@@ -1,0 +1,240 @@
+//! DQN (Mnih et al. 2015) as seed 003 configures it: Q-learning on transitions the replay server
+//! keeps FIFO and samples uniformly over steps, actors ε-greedy on Q with a linear schedule
+//! (1.0 → 0.1 over the first half of training there), an optional target network refreshed every
+//! k gradient steps, optional double DQN (van Hasselt et al. 2016), Huber or squared TD loss.
+//! The network is the actor-critic's; DQN trains its Q head and torso (the policy head is unused).
+
+use crate::a2c::{Adam, A2c, RolloutBatch, UpdateStats};
+use crate::algorithm::{Algorithm, AlgorithmKind, LossGuard, Penalty};
+use crate::checkpoint::{CheckpointMeta, CheckpointTensors};
+use crate::error::LearnerError;
+use crate::net::Model;
+use candle_core::Tensor;
+use opr_proto::params::Behaviour;
+use opr_proto::traj::FLAG_DONE;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+
+/// The TD error's loss.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TdLoss {
+    /// Quadratic within ±1, linear beyond (DQN's error clipping).
+    #[default]
+    Huber,
+    /// ½ δ².
+    Mse,
+}
+
+/// `[learner.dqn]`; the learning rate, γ and the gradient clip are `learner.a2c`'s.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DqnConfig {
+    /// Transitions per gradient step (sampled uniformly by the replay server).
+    pub batch_size: u32,
+    /// Transitions replayed per env step received: each learner update of S fresh steps takes
+    /// round(replay_ratio · S / batch_size) gradient steps (at least 1).
+    pub replay_ratio: f32,
+    /// Refresh the target network every this many gradient steps; 0: no target network (the
+    /// online network gives the bootstrap).
+    pub target_update_every: u64,
+    /// Double DQN: the online network picks the next action, the target network values it.
+    pub double: bool,
+    pub loss: TdLoss,
+    /// ε falls linearly from `epsilon_start` to `epsilon_end` over this share of the run's env-step
+    /// budget, then stays.
+    pub epsilon_start: f32,
+    pub epsilon_end: f32,
+    pub epsilon_fraction: f32,
+    /// Env steps trained on before the first gradient step (the replay fills meanwhile).
+    pub learning_starts: u64,
+}
+
+impl Default for DqnConfig {
+    fn default() -> Self {
+        Self { batch_size: 64, replay_ratio: 4.0, target_update_every: 250, double: true, loss: TdLoss::Huber, epsilon_start: 1.0, epsilon_end: 0.05, epsilon_fraction: 0.5, learning_starts: 1000 }
+    }
+}
+
+/// ε after `env_steps` of a run of `budget` steps.
+pub fn epsilon(c: &DqnConfig, env_steps: u64, budget: u64) -> f32 {
+    let span = (c.epsilon_fraction as f64 * budget as f64).max(1.0);
+    let f = (env_steps as f64 / span).min(1.0) as f32;
+    c.epsilon_start + f * (c.epsilon_end - c.epsilon_start)
+}
+
+/// The bootstrapped target of one transition: r if s′ ends the episode, else r + γ·Q̂(s′), where
+/// Q̂(s′) is max over the target network's values, or (double DQN) the target network's value of
+/// the online network's greedy action. `next_online` and `next_target` are Q(s′,·) of each.
+pub fn td_target(reward: f32, flags: u8, next_online: &[f32], next_target: &[f32], gamma: f32, double: bool) -> f32 {
+    if flags & FLAG_DONE != 0 {
+        return reward;
+    }
+    let next = if double { next_target[opr_policy::net::argmax(next_online)] } else { next_target.iter().copied().fold(f32::NEG_INFINITY, f32::max) };
+    reward + gamma * next
+}
+
+pub struct Dqn {
+    /// The optimiser and the shared hyperparameters (`learner.a2c`).
+    a2c: A2c,
+    config: DqnConfig,
+    /// The frozen copy the bootstrap is read from (None: `target_update_every` 0).
+    target: Option<Model>,
+    /// The run's env-step budget (ε's schedule spans a share of it).
+    budget: u64,
+}
+
+impl Dqn {
+    pub fn new(a2c: A2c, config: DqnConfig, model: &Model, budget: u64) -> candle_core::Result<Self> {
+        let target = if config.target_update_every > 0 { Some(copy_of(model)?) } else { None };
+        Ok(Self { a2c, config, target, budget })
+    }
+
+    /// Gradient steps for an update that received `fresh` env steps.
+    pub fn steps_for(&self, fresh: usize) -> u32 {
+        ((self.config.replay_ratio as f64 * fresh as f64 / self.config.batch_size as f64).round() as u32).max(1)
+    }
+
+    /// The TD loss of a batch of transitions (each rollout one step: rows s and s′).
+    pub fn loss(&self, model: &Model, batch: &RolloutBatch) -> candle_core::Result<(Tensor, UpdateStats)> {
+        let (n, o, dev) = (batch.rollouts, batch.obs_len, &model.device);
+        let rows: Vec<u32> = batch.targets.iter().flat_map(|&t| [t, t]).collect();
+        let q_all = model.net.forward(&model.input(&batch.obs, &rows)?)?.q;
+        let pick = |odd: u32| Tensor::from_vec((0..n as u32).map(|b| 2 * b + odd).collect::<Vec<u32>>(), n, dev);
+        let q_s = q_all.index_select(&pick(0)?, 0)?;
+        let next_online: Vec<Vec<f32>> = q_all.index_select(&pick(1)?, 0)?.detach().to_vec2()?;
+        let next_target = match &self.target {
+            Some(t) => {
+                let next_obs: Vec<f32> = (0..n).flat_map(|b| batch.obs[(2 * b + 1) * o..(2 * b + 2) * o].iter().copied()).collect();
+                t.net.forward(&t.input(&next_obs, &batch.targets)?)?.q.to_vec2()?
+            }
+            None => next_online.clone(),
+        };
+        let gamma = self.a2c.config.gamma;
+        let y: Vec<f32> = (0..n).map(|b| td_target(batch.rewards[b], batch.flags[b], &next_online[b], &next_target[b], gamma, self.config.double)).collect();
+        let actions = Tensor::from_slice(&batch.actions, (n, 1), dev)?;
+        let q_a = q_s.gather(&actions, 1)?.squeeze(1)?;
+        let td = (q_a - Tensor::from_vec(y, n, dev)?)?;
+        let loss = match self.config.loss {
+            TdLoss::Mse => (td.sqr()? * 0.5)?.mean_all()?,
+            TdLoss::Huber => {
+                let a = td.abs()?;
+                let quad = a.clamp(0.0f32, 1.0f32)?;
+                ((quad.sqr()? * 0.5)? + (a - &quad)?)?.mean_all()?
+            }
+        };
+        let value = loss.to_scalar::<f32>()?;
+        // No policy loss or entropy: the Q head is all DQN trains.
+        Ok((loss, UpdateStats { loss: value, policy_loss: 0.0, value_loss: value, entropy: 0.0, mean_rho: 1.0, grad_norm: 0.0, samples: n }))
+    }
+}
+
+/// A separate network holding `model`'s current weights.
+fn copy_of(model: &Model) -> candle_core::Result<Model> {
+    let copy = Model::new(model.net.config, 0)?;
+    copy.load_flat(&model.flat_params()?)?;
+    Ok(copy)
+}
+
+impl Algorithm for Dqn {
+    fn kind(&self) -> AlgorithmKind {
+        AlgorithmKind::Dqn
+    }
+
+    /// DQN does not learn from fresh rollouts as such: they reach it through the replay server.
+    fn on_policy(&mut self, _model: &Model, _batch: &RolloutBatch, _penalty: &Penalty, _guard: &LossGuard) -> Result<UpdateStats, LearnerError> {
+        Err(LearnerError::Usage("dqn learns from replayed transitions (transition_update)".into()))
+    }
+
+    fn transition_plan(&self, fresh_steps: usize, env_steps: u64) -> Option<(u32, u32)> {
+        let steps = if env_steps >= self.config.learning_starts { self.steps_for(fresh_steps) } else { 0 };
+        Some((self.config.batch_size, steps))
+    }
+
+    fn transition_update(&mut self, model: &Model, batch: &RolloutBatch, penalty: &Penalty, guard: &LossGuard) -> Result<UpdateStats, LearnerError> {
+        let penalty = penalty()?;
+        let (loss, mut stats) = self.loss(model, batch)?;
+        guard("TD loss", stats.loss)?;
+        stats.grad_norm = self.a2c.step(&loss, penalty)?;
+        if let Some(t) = &self.target {
+            if self.a2c.opt.t % self.config.target_update_every == 0 {
+                t.load_flat(&model.flat_params()?)?;
+            }
+        }
+        Ok(stats)
+    }
+
+    fn behaviour(&self, env_steps: u64) -> Behaviour {
+        Behaviour::EpsilonGreedy(epsilon(&self.config, env_steps, self.budget))
+    }
+
+    fn optimiser(&self) -> &Adam {
+        &self.a2c.opt
+    }
+
+    fn save(&self, tensors: &mut HashMap<String, Tensor>, meta: &mut CheckpointMeta) {
+        self.a2c.save(tensors, meta);
+        if let Some(t) = &self.target {
+            tensors.extend(t.sorted_vars().into_iter().map(|(name, v)| (format!("dqn_target.{name}"), v.as_tensor().clone())));
+        }
+    }
+
+    fn load(&mut self, tensors: &CheckpointTensors, meta: &CheckpointMeta, model: &Model) -> Result<(), LearnerError> {
+        self.a2c.load(tensors, meta, model)?;
+        let Some(t) = &self.target else { return Ok(()) };
+        for (name, var) in t.sorted_vars() {
+            let key = format!("dqn_target.{name}");
+            if !tensors.contains(&key) {
+                tracing::warn!("{}: no target network (written without learner.dqn.target_update_every); it restarts at the weights", tensors.path.display());
+                t.load_flat(&model.flat_params()?)?;
+                return Ok(());
+            }
+            var.set(&tensors.get(&key, var.dims())?).map_err(|err| crate::checkpoint::CheckpointError::Tensors { path: tensors.path.clone(), err })?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bellman_targets_by_hand() {
+        let (online, target) = ([1.0, 5.0, 2.0], [4.0, 3.0, 6.0]);
+        // A terminal step: the reward alone.
+        assert_eq!(td_target(1.5, FLAG_DONE, &online, &target, 0.9, false), 1.5);
+        // DQN: r + γ max_a Q_target(s′, a) = 1 + 0.9 · 6.
+        assert!((td_target(1.0, 0, &online, &target, 0.9, false) - 6.4).abs() < 1e-6);
+        // Double DQN: the online network's greedy action (1) valued by the target network (3).
+        assert!((td_target(1.0, 0, &online, &target, 0.9, true) - 3.7).abs() < 1e-6);
+        // A time-out bootstraps (its s′ stands in from s, see the replay server's transitions).
+        assert!((td_target(1.0, opr_proto::traj::FLAG_TRUNCATED, &online, &target, 0.5, false) - 4.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn epsilon_falls_linearly_over_its_share_of_the_budget_then_stays() {
+        let c = DqnConfig { epsilon_start: 1.0, epsilon_end: 0.1, epsilon_fraction: 0.5, ..Default::default() };
+        assert_eq!(epsilon(&c, 0, 1000), 1.0);
+        assert!((epsilon(&c, 250, 1000) - 0.55).abs() < 1e-6);
+        assert!((epsilon(&c, 500, 1000) - 0.1).abs() < 1e-6);
+        assert!((epsilon(&c, 900, 1000) - 0.1).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_td_loss_of_a_transition_by_hand() {
+        // One transition, no target network: the loss is the Huber loss of Q(s, a) − (r + γ max Q(s′)).
+        let net = crate::net::NetConfig::mlp(2, 2, 1, 4);
+        let model = Model::new(net, 3).unwrap();
+        let a2c = A2c::new(&model, crate::a2c::A2cConfig { gamma: 0.5, ..Default::default() }).unwrap();
+        let dqn = Dqn::new(a2c, DqnConfig { target_update_every: 0, double: false, ..Default::default() }, &model, 100).unwrap();
+        let obs = vec![0.3, -0.2, 0.7, 0.1];
+        let batch = RolloutBatch { steps: 1, obs_len: 2, rollouts: 1, obs: obs.clone(), targets: vec![0], actions: vec![1], rewards: vec![2.0], flags: vec![0], mu_taken: vec![0.5], policy_versions: vec![0], hosts: vec![0] };
+        let (_, stats) = dqn.loss(&model, &batch).unwrap();
+        let q: Vec<Vec<f32>> = model.net.forward(&model.input(&obs, &[0, 0]).unwrap()).unwrap().q.to_vec2().unwrap();
+        let y = 2.0 + 0.5 * q[1][0].max(q[1][1]);
+        let d = (q[0][1] - y).abs();
+        let huber = if d <= 1.0 { 0.5 * d * d } else { d - 0.5 };
+        assert!((stats.loss - huber).abs() < 1e-5, "{} vs {huber}", stats.loss);
+    }
+}

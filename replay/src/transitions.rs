@@ -1,0 +1,219 @@
+//! DQN's replay: the actors' rollout chunks kept whole in a FIFO ring bounded in steps, sampled
+//! uniformly over the stored steps. A sample is written as one chunk of a step per transition —
+//! agent i's two observations are s and s′ — so it is validated and read like any chunk.
+
+use opr_proto::traj::{Expect, TrajKind, TrajShape, TrajView, TrajWriter, FLAG_DONE, FLAG_TRUNCATED};
+use opr_proto::AlignedBuf;
+use rand::Rng;
+use std::collections::VecDeque;
+
+/// Stored chunks, oldest first, holding at most `capacity` steps (transitions).
+pub struct TransitionTable {
+    chunks: VecDeque<StoredChunk>,
+    steps: usize,
+    capacity: usize,
+    /// Transitions ever stored (evicted ones included).
+    pub inserted: u64,
+}
+
+struct StoredChunk {
+    bytes: AlignedBuf,
+    target: u32,
+    steps: usize,
+    /// Transitions stored before this chunk (its steps are `first..first + steps`).
+    first: u64,
+}
+
+impl StoredChunk {
+    fn view(&self) -> TrajView<'_> {
+        TrajView::parse_layout(self.bytes.as_bytes(), &Expect::any()).expect("validated when stored")
+    }
+}
+
+/// Why a sample could not be written.
+#[derive(Debug, PartialEq, Eq, thiserror::Error)]
+pub enum TransitionError {
+    #[error("no stored transition of the targets asked for")]
+    Empty,
+    #[error("chunks of different shapes are stored ({0:?} and {1:?}); a run's actors share one")]
+    MixedShapes(TrajShape, TrajShape),
+}
+
+impl TransitionTable {
+    pub fn new(capacity: usize) -> Self {
+        Self { chunks: VecDeque::new(), steps: 0, capacity, inserted: 0 }
+    }
+
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// Keeps a validated chunk (copied), evicting the oldest while over capacity. O(chunk).
+    pub fn push(&mut self, chunk: &TrajView) {
+        let steps = chunk.shape.agents * chunk.shape.steps;
+        self.chunks.push_back(StoredChunk { bytes: AlignedBuf::from_bytes(chunk.bytes()), target: chunk.header.target_id, steps, first: self.inserted });
+        self.steps += steps;
+        self.inserted += steps as u64;
+        while self.steps > self.capacity && self.chunks.len() > 1 {
+            let old = self.chunks.pop_front().expect("non-empty");
+            self.steps -= old.steps;
+        }
+    }
+
+    /// The reply's shape for `count` transitions (None: nothing stored).
+    pub fn sample_shape(&self, count: usize) -> Option<TrajShape> {
+        let s = self.chunks.front()?.view().shape;
+        Some(TrajShape { agents: count, steps: 1, ..s })
+    }
+
+    /// Writes `count` transitions of the targets in `mask`, each drawn uniformly over the stored
+    /// steps (chunks by their step count, then a step and an agent), into `buf` (exactly
+    /// `sample_shape(count).total_len()` bytes). A time-out's s′ is the next episode's first
+    /// observation, so such a step goes out flagged TRUNCATED with s′ = s (the learner bootstraps
+    /// from s, as A2C does there). O(count · obs).
+    pub fn sample_into(&self, mask: u64, count: usize, rng: &mut impl Rng, buf: &mut [u8]) -> Result<(), TransitionError> {
+        let shape = self.sample_shape(count).ok_or(TransitionError::Empty)?;
+        let mut w = TrajWriter::new(buf, TrajKind::Chunk, shape).expect("buffer sized by sample_shape");
+        let mut ids = Vec::with_capacity(count);
+        let mut target = None;
+        for i in 0..count {
+            let c = self.pick(mask, rng).ok_or(TransitionError::Empty)?;
+            let v = c.view();
+            if (v.shape.obs_len, v.shape.obs_dtype, v.shape.num_actions) != (shape.obs_len, shape.obs_dtype, shape.num_actions) {
+                return Err(TransitionError::MixedShapes(shape, v.shape));
+            }
+            let (a_n, n) = (v.shape.agents, v.shape.num_actions);
+            let (t, a) = (rng.random_range(0..v.shape.steps), rng.random_range(0..a_n));
+            let j = t * a_n + a;
+            let ob = shape.obs_len * shape.obs_dtype.size();
+            let obs = |row: usize| &v.obs_bytes()[row * ob..(row + 1) * ob];
+            let flags = v.flags()[j];
+            let next = if flags & FLAG_TRUNCATED != 0 && flags & FLAG_DONE == 0 { j } else { j + a_n };
+            w.set_step(0, i, v.episode_ids()[j], obs(j), v.actions()[j], v.rewards()[j], flags, &v.mu()[j * n..(j + 1) * n], &v.q()[j * n..(j + 1) * n]);
+            w.set_bootstrap_obs(i, obs(next));
+            ids.push(v.agent_ids()[a]);
+            target.get_or_insert(v.header.target_id);
+        }
+        w.set_agent_ids(&ids);
+        w.set_meta(target.unwrap_or(0), 0, 0);
+        Ok(())
+    }
+
+    /// A chunk of a target in `mask`, chosen with probability ∝ its steps: a stored step drawn
+    /// uniformly, its chunk found by binary search (a few tries when other targets' chunks are
+    /// stored too). O(log chunks).
+    fn pick(&self, mask: u64, rng: &mut impl Rng) -> Option<&StoredChunk> {
+        let first = self.chunks.front()?.first;
+        for _ in 0..64 {
+            let step = rng.random_range(first..self.inserted);
+            let i = self.chunks.partition_point(|c| c.first + c.steps as u64 <= step);
+            let c = &self.chunks[i];
+            if mask >> c.target.min(63) & 1 == 1 {
+                return Some(c);
+            }
+        }
+        None
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use opr_proto::traj::{ObsDtype, FLAG_DONE};
+    use rand::{rngs::StdRng, SeedableRng};
+
+    /// A chunk of 2 agents × 3 steps whose observation at (t, a) is [k, t, a] (f32), reward k·10 + t,
+    /// action a; step 1 of agent 0 is a time-out, step 2 of agent 1 a terminal step.
+    fn chunk(k: u32, target: u32) -> AlignedBuf {
+        let shape = TrajShape { agents: 2, steps: 3, obs_len: 3, obs_dtype: ObsDtype::F32, num_actions: 2 };
+        let mut buf = AlignedBuf::zeroed(shape.total_len());
+        let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Chunk, shape).unwrap();
+        w.set_meta(target, 0, 0);
+        w.set_agent_ids(&[100 + k, 200 + k]);
+        for t in 0..3 {
+            for a in 0..2 {
+                let flags = match (t, a) {
+                    (1, 0) => FLAG_TRUNCATED,
+                    (2, 1) => FLAG_DONE,
+                    _ => 0,
+                };
+                w.set_step(t, a, 1, &[k as f32, t as f32, a as f32], a as u8, (k * 10 + t as u32) as f32, flags, &[0.5, 0.5], &[0.0, 0.0]);
+            }
+        }
+        for a in 0..2 {
+            w.set_bootstrap_obs(a, &[k as f32, 3.0, a as f32]);
+        }
+        buf
+    }
+
+    fn push(t: &mut TransitionTable, k: u32, target: u32) {
+        let b = chunk(k, target);
+        t.push(&TrajView::parse(b.as_bytes(), &Expect::any()).unwrap());
+    }
+
+    fn sample(t: &TransitionTable, mask: u64, count: usize, seed: u64) -> Result<AlignedBuf, TransitionError> {
+        let shape = t.sample_shape(count).ok_or(TransitionError::Empty)?;
+        let mut buf = AlignedBuf::zeroed(shape.total_len());
+        t.sample_into(mask, count, &mut StdRng::seed_from_u64(seed), buf.as_mut_bytes())?;
+        Ok(buf)
+    }
+
+    #[test]
+    fn a_sampled_transition_is_a_stored_step_with_its_next_observation() {
+        let mut t = TransitionTable::new(1000);
+        assert_eq!(sample(&t, 1, 4, 1).unwrap_err(), TransitionError::Empty);
+        for k in 0..3 {
+            push(&mut t, k, 0);
+        }
+        let buf = sample(&t, 1, 256, 7).unwrap();
+        let v = TrajView::parse(buf.as_bytes(), &Expect::any()).unwrap();
+        assert_eq!((v.shape.agents, v.shape.steps), (256, 1));
+        let obs = v.obs_f32();
+        let (mut timeouts, mut terminals) = (0, 0);
+        for i in 0..256 {
+            let (s, s2) = (&obs[i * 3..i * 3 + 3], &obs[(256 + i) * 3..(256 + i) * 3 + 3]);
+            let (k, step, a) = (s[0], s[1], s[2]);
+            assert_eq!(v.actions()[i] as f32, a);
+            assert_eq!(v.rewards()[i], k * 10.0 + step);
+            assert_eq!(v.agent_ids()[i], if a == 0.0 { 100 } else { 200 } + k as u32);
+            if v.flags()[i] == FLAG_TRUNCATED {
+                // A time-out's next observation is the next episode's: s′ = s stands in.
+                assert_eq!((step, a), (1.0, 0.0));
+                assert_eq!(s2, s);
+                timeouts += 1;
+            } else {
+                terminals += (v.flags()[i] == FLAG_DONE) as usize;
+                assert_eq!(s2, &[k, step + 1.0, a][..]);
+            }
+        }
+        // 18 stored steps, one time-out and one terminal in each chunk: about 256/6 of each.
+        assert!((20..70).contains(&timeouts) && (20..70).contains(&terminals), "{timeouts} {terminals}");
+    }
+
+    #[test]
+    fn the_oldest_chunks_go_first_and_sampling_is_uniform_over_what_is_kept() {
+        let mut t = TransitionTable::new(12);
+        for k in 0..5 {
+            push(&mut t, k, 0);
+        }
+        // 6 steps a chunk, at most 12 kept: chunks 3 and 4.
+        assert_eq!((t.steps(), t.inserted), (12, 30));
+        let buf = sample(&t, 1, 4000, 3).unwrap();
+        let v = TrajView::parse(buf.as_bytes(), &Expect::any()).unwrap();
+        let from_3 = (0..4000).filter(|&i| v.obs_f32()[i * 3] == 3.0).count();
+        assert!(v.obs_f32().chunks(3).take(4000).all(|o| o[0] == 3.0 || o[0] == 4.0));
+        assert!((1800..2200).contains(&from_3), "{from_3}");
+    }
+
+    #[test]
+    fn only_the_targets_asked_for_are_sampled() {
+        let mut t = TransitionTable::new(1000);
+        push(&mut t, 1, 0);
+        push(&mut t, 2, 3);
+        let buf = sample(&t, 1 << 3, 100, 5).unwrap();
+        let v = TrajView::parse(buf.as_bytes(), &Expect::any()).unwrap();
+        assert_eq!(v.header.target_id, 3);
+        assert!(v.obs_f32().chunks(3).take(100).all(|o| o[0] == 2.0));
+        assert_eq!(sample(&t, 1 << 5, 10, 5).unwrap_err(), TransitionError::Empty);
+    }
+}
