@@ -160,9 +160,39 @@ fn check_damage(seg: &Segment, damage: Range<usize>, corrupt: impl Fn(&mut [u8])
     }
     // No damage goes unreported, though it cost nothing (an index entry, a chunk's time range),
     // but in the Header's strings of a file without the data section CRC a finished one ends with.
+    // Nor bytes of a chunk's zstd frame whose change decodes to the very same records (a window
+    // size that still fits, an unused bit): no reader can tell, and nothing was damaged.
     let header_len = u64::from_le_bytes(seg.file[9..17].try_into().unwrap()) as usize;
     let unprotected = !seg.finished && damage.start >= 8 && damage.end <= 17 + header_len;
-    assert!(!report.damaged.is_empty() || report.torn_tail.is_some() || unprotected, "{what}: the damage is not reported: {report:?}");
+    let invisible = decodes_alike(&seg.file, &buf, &damage);
+    assert!(!report.damaged.is_empty() || report.torn_tail.is_some() || unprotected || invisible, "{what}: the damage is not reported: {report:?}");
+}
+
+/// Whether `damage` lies inside the compressed data of one chunk record whose damaged frame
+/// decompresses to the same bytes as the original.
+fn decodes_alike(original: &[u8], damaged: &[u8], damage: &Range<usize>) -> bool {
+    let mut at = 8;
+    while at + 9 <= original.len() {
+        let len = u64::from_le_bytes(original[at + 1..at + 9].try_into().unwrap()) as usize;
+        let body = at + 9..(at + 9 + len).min(original.len());
+        if damage.start < body.end {
+            if original[at] != 0x06 || damage.start < body.start || damage.end > body.end {
+                return false;
+            }
+            // Chunk body: start, end, uncompressed size (u64 each), CRC (u32), compression (u32
+            // length + bytes), records length (u64), then the records.
+            let b = &original[body.clone()];
+            let name_len = u32::from_le_bytes(b[28..32].try_into().unwrap()) as usize;
+            let data = body.start + 32 + name_len + 8;
+            if &b[32..32 + name_len] != b"zstd" || damage.start < data {
+                return false;
+            }
+            let decode = |file: &[u8]| zstd::stream::decode_all(&file[data..body.end]).ok();
+            return decode(original).is_some() && decode(original) == decode(damaged);
+        }
+        at = body.end;
+    }
+    false
 }
 
 fn damage_trials(finished: bool, seed: u64) {
