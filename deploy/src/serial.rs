@@ -9,7 +9,7 @@ use opr_actor::evaluate::evaluate_greedy;
 use opr_actor::pool::{AgentPool, Policy};
 use opr_learner::a2c::RolloutBatch;
 use opr_learner::acer::StoredEpisodeBatch;
-use opr_learner::learner::{Learner, ReplaySource, StagePhase};
+use opr_learner::learner::{Event, Learner, ReplaySource, StagePhase};
 use opr_learner::net::Model;
 use opr_proto::traj::{TrajKind, TrajView, TrajWriter};
 use opr_proto::AlignedBuf;
@@ -102,14 +102,17 @@ pub fn run(cfg: &RunConfig, eval_episodes: usize, eval_max_steps: usize) -> Resu
                 let stage = learner.progress().stage;
                 let outcome = learner.on_policy_update(&batch, &mut StoreReplay { store: &mut store, transitions: transitions.as_ref() })?;
                 batch.clear();
-                policy.model.load_flat(&outcome.weights)?;
-                policy.version += 1;
-                policy.behaviour = learner.behaviour();
+                for event in &outcome.events {
+                    if let Event::Params { version, behaviour, weights } = event {
+                        policy.model.load_flat(weights)?;
+                        (policy.version, policy.behaviour) = (*version, *behaviour);
+                    }
+                }
                 if learner.progress().updates % 50 == 0 {
                     let (mean_return, _, success) = learner.tracker().means();
                     tracing::info!("{} env steps: mean return {mean_return:.1}, success {success:.2}, loss {:.4}, actors {:?}", learner.progress().env_steps, outcome.stats.loss, policy.behaviour);
                 }
-                if outcome.stage_end.is_some() {
+                if outcome.stage_ended() {
                     evals.push(evaluate(cfg, &learner.order()[..=stage], stage, &policy, eval_episodes, eval_max_steps)?);
                 }
             }

@@ -105,15 +105,32 @@ impl Progress {
     }
 }
 
-/// What the shell does when a stage's budget is spent or its collection is over.
+/// Where a stage's budget or its collection leads (the core turns it into [`Event`]s).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum StageEnd {
+enum StageEnd {
     /// Collect episodes of `target` with the trained policy, then call [`Learner::end_of_stage`].
     Collect { target: u32 },
     /// Train the target of the next stage.
     Train { stage: usize, target: u32 },
     /// The curriculum is done.
     Done,
+}
+
+/// What the process shell must do after an update or a stage's end, in the order given: the
+/// core decides, the shell only moves it onto the bus or the disk.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Event {
+    /// Publish these weights (all finite), with the policy version and how actors act.
+    Params { version: u64, behaviour: opr_proto::params::Behaviour, weights: Vec<f32> },
+    /// Tell the actors to train on or collect `target` of curriculum stage `stage`; `store`: send
+    /// finished episodes to the replay server.
+    Control { phase: opr_proto::control::Phase, stage: usize, target: u32, store: bool },
+    /// Write this snapshot of the current weights.
+    Snapshot(SnapshotEntry),
+    /// Write a checkpoint now (every `checkpoint_every` updates).
+    Checkpoint,
+    /// The run is over, for this reason.
+    Finished(Finish),
 }
 
 /// The result of one on-policy update (and the off-policy updates after it).
@@ -123,12 +140,16 @@ pub struct UpdateOutcome {
     /// The last off-policy update's losses, if there was one.
     pub acer: Option<AcerStats>,
     pub off_policy_updates: u32,
-    /// The weights after the updates, all finite: what the shell publishes.
-    pub weights: Vec<f32>,
-    /// A snapshot point this update reached (the shell writes the file).
-    pub snapshot: Option<SnapshotEntry>,
-    /// This update spent the stage's budget.
-    pub stage_end: Option<StageEnd>,
+    /// What the shell does now.
+    pub events: Vec<Event>,
+}
+
+impl UpdateOutcome {
+    /// Whether this update ended a curriculum stage's training (the actors are told a new phase,
+    /// or the curriculum is done).
+    pub fn stage_ended(&self) -> bool {
+        self.events.iter().any(|e| matches!(e, Event::Control { .. } | Event::Finished(Finish::CurriculumDone { .. })))
+    }
 }
 
 /// Why the run is over (its `Display` is `summary.json`'s `stop_reason`).
@@ -294,16 +315,62 @@ impl Learner {
         self.check_weights(&weights, update)?;
         let steps_before = self.progress.stage_steps;
         self.count(batch);
-        let snapshot = self.snapshot_due(steps_before);
-        let stage_end = if self.budget_spent() { Some(self.finish_training(batch, &mut rng, replay)?) } else { None };
-        Ok(UpdateOutcome { stats, acer, off_policy_updates, weights, snapshot, stage_end })
+        let mut events = vec![Event::Params { version: self.progress.policy_version, behaviour: self.behaviour(), weights }];
+        let every = self.config.checkpoint_every;
+        if every > 0 && self.progress.updates % every == 0 {
+            events.push(Event::Checkpoint);
+        }
+        events.extend(self.snapshot_due(steps_before).map(Event::Snapshot));
+        if self.budget_spent() {
+            let end = self.finish_training(batch, &mut rng, replay)?;
+            events.extend(self.stage_events(end));
+        } else if let Some(f) = self.finished() {
+            events.push(Event::Finished(f));
+        }
+        Ok(UpdateOutcome { stats, acer, off_policy_updates, events })
     }
 
-    /// After the collection of a trained target: on to the next stage, or done.
-    pub fn end_of_stage(&mut self) -> Result<StageEnd, LearnerError> {
+    /// After the collection of a trained target: on to the next stage, or done (the events say).
+    pub fn end_of_stage(&mut self) -> Result<Vec<Event>, LearnerError> {
         match self.progress.phase {
-            StagePhase::Collecting { .. } => Ok(self.advance()),
+            StagePhase::Collecting { .. } => {
+                let end = self.advance();
+                Ok(self.stage_events(end))
+            }
             other => Err(LearnerError::Usage(format!("end_of_stage while {other:?}"))),
+        }
+    }
+
+    /// What the shell does before the first update of a fresh or resumed run: publish the weights
+    /// and send the actors to the phase the core is in (or say the run is over).
+    pub fn start_events(&self) -> Result<Vec<Event>, LearnerError> {
+        use opr_proto::control::Phase;
+        let p = &self.progress;
+        let mut events = vec![Event::Params { version: p.policy_version, behaviour: self.behaviour(), weights: self.model.flat_params()? }];
+        let (stage, target) = (p.stage, self.target());
+        match p.phase {
+            StagePhase::Training => events.push(Event::Control { phase: Phase::Train, stage, target, store: self.stores_in_training() }),
+            StagePhase::Collecting { .. } => events.push(Event::Control { phase: Phase::Collect, stage, target, store: true }),
+            StagePhase::Finished => {}
+        }
+        events.extend(self.finished().map(Event::Finished));
+        Ok(events)
+    }
+
+    /// Whether actors send finished episodes to the replay server while training.
+    fn stores_in_training(&self) -> bool {
+        let cur = &self.config.curriculum;
+        !cur.enabled() || cur.method.stores_during_training(cur.online)
+    }
+
+    /// What the actors are told when a stage's training or collection ends.
+    fn stage_events(&self, end: StageEnd) -> Vec<Event> {
+        use opr_proto::control::Phase;
+        let stage = self.progress.stage;
+        match end {
+            StageEnd::Collect { target } => vec![Event::Control { phase: Phase::Collect, stage, target, store: true }],
+            StageEnd::Train { stage, target } => vec![Event::Control { phase: Phase::Train, stage, target, store: self.stores_in_training() }],
+            StageEnd::Done => self.finished().map(Event::Finished).into_iter().collect(),
         }
     }
 
@@ -591,11 +658,16 @@ mod tests {
     #[test]
     fn snapshots_fall_at_fractions_of_the_budget_and_the_last_at_its_end() {
         let mut l = learner(4);
-        let mut points = Vec::new();
+        let (mut points, mut last) = (Vec::new(), Vec::new());
         for _ in 0..3 {
             let out = l.on_policy_update(&batch(l.target()), &mut NoReplay).unwrap();
-            points.push(out.snapshot.map(|s| (s.stage, s.target, s.point, s.stage_steps, s.file)));
+            let snapshot = out.events.iter().find_map(|e| if let Event::Snapshot(s) = e { Some(s.clone()) } else { None });
+            points.push(snapshot.map(|s| (s.stage, s.target, s.point, s.stage_steps, s.file)));
+            last = out.events;
         }
+        // The third update's events, in order: its weights, the stage's last snapshot, then the
+        // actors sent on to the next stage's target.
+        assert!(matches!(&last[..], [Event::Params { version: 3, .. }, Event::Snapshot(_), Event::Control { phase: opr_proto::control::Phase::Train, stage: 1, target: 0, .. }]), "{last:?}");
         // Budget 24 in four points (6, 12, 18, 24) and 8 steps per update: the third update crosses two.
         assert_eq!(points[0], Some((0, 1, 1, 8, "stage-00-01.safetensors".to_string())));
         assert_eq!(points[1].as_ref().map(|p| p.2), Some(2));

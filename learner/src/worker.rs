@@ -6,7 +6,7 @@ pub use crate::config::LearnerConfig;
 pub use crate::error::LearnerError;
 use crate::a2c::{RolloutBatch, UpdateStats};
 use crate::acer::{AcerStats, StoredEpisodeBatch};
-use crate::learner::{Finish, Learner, ReplaySource, StageEnd, StagePhase};
+use crate::learner::{Event, Finish, Learner, ReplaySource, StagePhase};
 use crate::metrics::{MetricsCsv, MetricsRow};
 use crate::net::NetConfig;
 pub use crate::snapshot::{load_snapshot, save_snapshot, SnapshotEntry};
@@ -274,29 +274,18 @@ impl<'p> Shell<'p> {
         })
     }
 
-    fn store_in_training(&self) -> bool {
-        let cur = &self.plan.config.curriculum;
-        !cur.enabled() || cur.method.stores_during_training(cur.online)
-    }
-
     fn wall_s(&self) -> f64 {
         self.wall_before + self.start.elapsed().as_secs_f64()
     }
 
     /// Publishes the starting weights and sends the actors to the phase the learner is in.
     fn begin(&mut self) -> Result<(), LearnerError> {
-        let l = &self.learner;
-        self.ports.publish(l.progress().policy_version, l.behaviour(), &l.model().flat_params()?)?;
-        let target = self.learner.target();
-        match self.learner.progress().phase {
-            StagePhase::Training => self.ports.command(Phase::Train, target, self.store_in_training()),
-            StagePhase::Collecting { .. } => {
-                tracing::info!("resuming the collection of target {target}");
-                self.ports.command(Phase::Collect, target, true);
-            }
-            StagePhase::Finished => {}
+        if matches!(self.learner.progress().phase, StagePhase::Collecting { .. }) {
+            tracing::info!("resuming the collection of target {}", self.learner.target());
         }
-        self.finish = self.learner.finished();
+        for event in self.learner.start_events()? {
+            self.apply(event)?;
+        }
         Ok(())
     }
 
@@ -359,38 +348,34 @@ impl<'p> Shell<'p> {
             self.last_acer = a;
         }
         self.tick_steps += self.batch.samples() as u64;
-        let (version, updates) = (self.learner.progress().policy_version, self.learner.progress().updates);
-        self.ports.publish(version, self.learner.behaviour(), &out.weights)?;
-        self.ports.send_credits();
-        let every = self.plan.config.checkpoint_every;
-        if every > 0 && updates % every == 0 {
-            self.learner.save_checkpoint(&self.plan.run_dir, self.wall_s())?;
-        }
-        let _ = self.ports.wake_actors.notify();
-        if let Some(entry) = &out.snapshot {
-            save_snapshot(&self.plan.run_dir, self.learner.model(), entry)?;
-        }
-        if let Some(end) = out.stage_end {
-            self.stage_end(end);
+        for event in out.events {
+            self.apply(event)?;
         }
         self.batch.clear();
         Ok(())
     }
 
-    fn stage_end(&mut self, end: StageEnd) {
-        self.collection = None;
-        match end {
-            StageEnd::Collect { target } => {
-                self.ports.command(Phase::Collect, target, true);
-                let p = self.learner.progress();
-                tracing::info!("target {target} trained ({} steps); collecting {} episodes", p.stage_steps, self.plan.config.curriculum.collect_episodes);
+    /// Carries out one of the core's events on the bus or the disk.
+    fn apply(&mut self, event: Event) -> Result<(), LearnerError> {
+        match event {
+            Event::Params { version, behaviour, weights } => {
+                self.ports.publish(version, behaviour, &weights)?;
+                self.ports.send_credits();
+                let _ = self.ports.wake_actors.notify();
             }
-            StageEnd::Train { stage, target } => {
-                self.ports.command(Phase::Train, target, self.store_in_training());
-                tracing::info!("stage {stage}: training target {target}");
+            Event::Checkpoint => self.learner.save_checkpoint(&self.plan.run_dir, self.wall_s())?,
+            Event::Snapshot(entry) => save_snapshot(&self.plan.run_dir, self.learner.model(), &entry)?,
+            Event::Control { phase, stage, target, store } => {
+                self.collection = None;
+                self.ports.command(phase, target, store);
+                match phase {
+                    Phase::Collect => tracing::info!("target {target} trained ({} steps); collecting {} episodes", self.learner.progress().stage_steps, self.plan.config.curriculum.collect_episodes),
+                    _ => tracing::info!("stage {stage}: training target {target}"),
+                }
             }
-            StageEnd::Done => {}
+            Event::Finished(f) => self.finish = Some(f),
         }
+        Ok(())
     }
 
     /// While collecting: ends the stage once the replay server has been offered enough episodes
@@ -412,8 +397,9 @@ impl<'p> Shell<'p> {
             tracing::warn!("collection of target {target} timed out after {:.0} s with {} episodes", cur.collect_timeout_s, offered - c.offered0);
         }
         if offered - c.offered0 >= cur.collect_episodes || timed_out {
-            let end = self.learner.end_of_stage()?;
-            self.stage_end(end);
+            for event in self.learner.end_of_stage()? {
+                self.apply(event)?;
+            }
         }
         Ok(())
     }
