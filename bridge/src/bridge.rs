@@ -174,13 +174,29 @@ fn arrivals(rx: &Receiver<Inbound>) -> impl Iterator<Item = Inbound> + '_ {
 }
 
 /// Held by each of the bridge's threads: however one ends (done, failed, panicked), the others
-/// see `stop` and end too.
-struct StopAllOnExit<'a>(&'a AtomicBool);
+/// see `stop` and end too; a panic also marks `failed`.
+struct StopAllOnExit<'a> {
+    stop: &'a AtomicBool,
+    failed: &'a AtomicBool,
+}
 
 impl Drop for StopAllOnExit<'_> {
     fn drop(&mut self) {
-        self.0.store(true, Ordering::Relaxed);
+        if std::thread::panicking() {
+            self.failed.store(true, Ordering::SeqCst);
+        }
+        self.stop.store(true, Ordering::SeqCst);
     }
+}
+
+/// Runs one of the bridge's threads: `failed` marked if it errs or panics, `stop` set as it ends.
+fn watched(stop: &AtomicBool, failed: &AtomicBool, body: impl FnOnce() -> Result<(), BridgeError>) -> Result<(), BridgeError> {
+    let _stop = StopAllOnExit { stop, failed };
+    let result = body();
+    if result.is_err() {
+        failed.store(true, Ordering::SeqCst);
+    }
+    result
 }
 
 /// Runs the bridge until `stop` is set: one thread carries what comes in from zenoh onto this
@@ -206,29 +222,29 @@ pub fn run(plan: &BridgePlan, stop: &AtomicBool) -> Result<(), BridgeError> {
         }
         heartbeat.fold(rejects_now, &traffic);
     };
+    // Set when a thread fails (an error or a panic): the bridge then stops, but the run has not
+    // ended, so the other hosts' actors are not told to stop.
+    let failed = AtomicBool::new(false);
     let result = std::thread::scope(|scope| {
         let outbound = scope.spawn(|| {
-            let _stop = StopAllOnExit(stop);
-            match plan.side {
-                Side::Main => main_outbound(plan, &session, stop, &traffic),
+            watched(stop, &failed, || match plan.side {
+                Side::Main => main_outbound(plan, &session, stop, &failed, &traffic),
                 Side::Actors => actor_outbound(plan, &session, stop, &traffic),
-            }
+            })
         });
         let replay = scope.spawn(|| {
-            let _stop = StopAllOnExit(stop);
-            if plan.replay_here {
-                replay_inbound(plan, &session, stop, &traffic)
-            } else {
-                replay_outbound(plan, host_index, &session, stop, &traffic)
-            }
+            watched(stop, &failed, || {
+                if plan.replay_here {
+                    replay_inbound(plan, &session, stop, &traffic)
+                } else {
+                    replay_outbound(plan, host_index, &session, stop, &traffic)
+                }
+            })
         });
-        let inbound = {
-            let _stop = StopAllOnExit(stop);
-            match plan.side {
-                Side::Main => main_inbound(plan, &bus, &session, stop, &traffic, &mut each_pass),
-                Side::Actors => actor_inbound(plan, &bus, &session, stop, &traffic, &mut each_pass),
-            }
-        };
+        let inbound = watched(stop, &failed, || match plan.side {
+            Side::Main => main_inbound(plan, &bus, &session, stop, &traffic, &mut each_pass),
+            Side::Actors => actor_inbound(plan, &bus, &session, stop, &traffic, &mut each_pass),
+        });
         let joined = |t: std::thread::ScopedJoinHandle<'_, Result<(), BridgeError>>, name: &str| t.join().unwrap_or_else(|_| Err(BridgeError::Zenoh(format!("the {name} thread panicked"))));
         let (outbound, replay) = (joined(outbound, "outbound"), joined(replay, "replay"));
         inbound.and(outbound).and(replay)
@@ -427,11 +443,16 @@ fn replay_inbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool
                 }
                 Inbound::Query(_, query) => {
                     let request = query.payload().and_then(|p| SampleRequest::from_bytes(&p.to_bytes()));
-                    let Some(request) = request.filter(|r| r.validate().is_ok()) else {
-                        rejects.count(RejectReason::BadField);
-                        tracing::warn!("a malformed sample request from the network was rejected");
+                    let Some(request) = request else {
+                        rejects.count(RejectReason::BadLength);
+                        tracing::warn!("a sample request from the network of the wrong size was rejected");
                         continue;
                     };
+                    if let Err(r) = request.validate() {
+                        rejects.count(r.reason);
+                        tracing::warn!("a sample request from the network was rejected: {r}");
+                        continue;
+                    }
                     traffic.received(std::mem::size_of::<SampleRequest>());
                     let Ok(pending) = sample_client.send_copy(request) else { continue };
                     let _ = wake_replay.notifier.notify();
@@ -450,7 +471,7 @@ fn replay_inbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool
 
 /// Main host, outbound: params (latest wins), control and credits to every other host, as the
 /// learner publishes them (it wakes this thread). When the run ends, a final Stop.
-fn main_outbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool, traffic: &Traffic) -> Result<(), BridgeError> {
+fn main_outbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool, failed: &AtomicBool, traffic: &Traffic) -> Result<(), BridgeError> {
     let run = plan.run_id.as_str();
     let bus = Bus::open(run, &format!("bridge-{}-out", plan.cluster.host))?;
     let params = bus.params_subscriber()?;
@@ -481,9 +502,12 @@ fn main_outbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool,
         }
     }
     // The main host's bridge goes when the run does (the learner finished, or Ctrl-C): tell the
-    // other hosts' actors to stop, since the learner's own Stop may not have crossed yet.
-    let (target, seq) = last_control.map_or((0, 1), |c| (c.target_id, c.seq + 1));
-    let _ = z_control.put(Control::new(opr_proto::control::Phase::Stop, target, seq).with_store(false).as_bytes().to_vec()).wait();
+    // other hosts' actors to stop, since the learner's own Stop may not have crossed yet. Not when
+    // a thread of this bridge failed: the supervisor restarts it and the run goes on.
+    if !failed.load(Ordering::SeqCst) {
+        let (target, seq) = last_control.map_or((0, 1), |c| (c.target_id, c.seq + 1));
+        let _ = z_control.put(Control::new(opr_proto::control::Phase::Stop, target, seq).with_store(false).as_bytes().to_vec()).wait();
+    }
     Ok(())
 }
 
@@ -606,16 +630,6 @@ fn replay_outbound(plan: &BridgePlan, host_index: u32, session: &zenoh::Session,
     while !stop.load(Ordering::Relaxed) {
         let mut rejects = RejectCounts::default();
         let mut busy = false;
-        while let Ok(Some(request)) = stats_server.receive() {
-            busy = true;
-            let reply = ask_remote(session, run, "stats", Vec::new(), Duration::from_secs(2)).and_then(|b| StatsReply::from_bytes(&b));
-            match reply.filter(|r| r.validate().is_ok()) {
-                Some(reply) => {
-                    let _ = request.send_copy(reply);
-                }
-                None => tracing::warn!("no valid stats reply from the replay server's host"),
-            }
-        }
         while let Some(Ok(Some(request))) = sample_server.as_ref().map(|s| s.receive()) {
             busy = true;
             let reply = ask_remote(session, run, "samples", request.payload().as_bytes().to_vec(), Duration::from_millis(900));
@@ -639,6 +653,16 @@ fn replay_outbound(plan: &BridgePlan, host_index: u32, session: &zenoh::Session,
                     let _ = response.write_from_slice(&bytes).send();
                 }
                 Err(e) => tracing::warn!("could not loan a {}-byte sample reply: {e:?}", bytes.len()),
+            }
+        }
+        while let Ok(Some(request)) = stats_server.receive() {
+            busy = true;
+            let reply = ask_remote(session, run, "stats", Vec::new(), Duration::from_millis(900)).and_then(|b| StatsReply::from_bytes(&b));
+            match reply.filter(|r| r.validate().is_ok()) {
+                Some(reply) => {
+                    let _ = request.send_copy(reply);
+                }
+                None => tracing::warn!("no valid stats reply from the replay server's host"),
             }
         }
         if busy {

@@ -297,7 +297,7 @@ impl HostRole {
 fn check_role(cfg: &RunConfig, role: HostRole) -> Result<()> {
     let c = &cfg.cluster;
     if !c.enabled() {
-        anyhow::ensure!(role == HostRole::Main, "--role actors needs a [cluster] section listing the hosts (see README, Several hosts)");
+        anyhow::ensure!(role == HostRole::Main, "--role {} needs a [cluster] section listing the hosts (see README, Several hosts)", role.as_str());
         return Ok(());
     }
     anyhow::ensure!(crate::bridge::BUILT, "{}", crate::bridge::NOT_BUILT);

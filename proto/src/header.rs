@@ -6,7 +6,11 @@ use bytemuck::{Pod, Zeroable};
 /// `b"OPR1"` read as a native u32.
 pub const MAGIC: u32 = u32::from_ne_bytes(*b"OPR1");
 /// Bumped whenever any layout in this crate changes; receivers reject other versions.
-pub const LAYOUT_VERSION: u16 = 1;
+pub const LAYOUT_VERSION: u16 = 2;
+/// The trajectory layouts (chunks, episodes) are unchanged since version 1: episode logs written
+/// then still read. Version 2 changed the params header (behaviour), the stats reply (transitions)
+/// and the sample request (kind).
+const TRAJ_SINCE: u16 = 1;
 
 #[repr(u16)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -58,7 +62,8 @@ impl MsgHeader {
         if h.magic != MAGIC {
             return Err(Reject::new(RejectReason::BadMagic, format!("magic {:#010x}", h.magic)));
         }
-        if h.version != LAYOUT_VERSION {
+        let traj = matches!(want, MsgKind::Chunk | MsgKind::Episode) && (TRAJ_SINCE..=LAYOUT_VERSION).contains(&h.version);
+        if h.version != LAYOUT_VERSION && !traj {
             return Err(Reject::new(
                 RejectReason::BadVersion,
                 format!("layout version {} (this build speaks {})", h.version, LAYOUT_VERSION),
@@ -87,4 +92,26 @@ pub fn check_magic_version(magic: u32, version: u16) -> Result<(), Reject> {
         return Err(Reject::new(RejectReason::BadVersion, format!("layout version {version} (this build speaks {LAYOUT_VERSION})")));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn header(kind: MsgKind, version: u16) -> [u8; MsgHeader::SIZE] {
+        let mut h = MsgHeader::new(kind, MsgHeader::SIZE);
+        h.version = version;
+        bytemuck::cast(h)
+    }
+
+    #[test]
+    fn trajectories_of_layout_1_still_read_and_other_messages_of_it_are_refused() {
+        for kind in [MsgKind::Chunk, MsgKind::Episode] {
+            assert!(MsgHeader::check(&header(kind, 1), kind).is_ok(), "{kind:?}");
+            assert!(MsgHeader::check(&header(kind, LAYOUT_VERSION), kind).is_ok());
+            assert_eq!(MsgHeader::check(&header(kind, LAYOUT_VERSION + 1), kind).unwrap_err().reason, RejectReason::BadVersion);
+        }
+        assert_eq!(MsgHeader::check(&header(MsgKind::Params, 1), MsgKind::Params).unwrap_err().reason, RejectReason::BadVersion);
+        assert_eq!(check_magic_version(MAGIC, 1).unwrap_err().reason, RejectReason::BadVersion);
+    }
 }

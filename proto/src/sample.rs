@@ -49,6 +49,10 @@ impl SampleRequest {
         if self.kind > Self::TRANSITIONS {
             return Err(Reject::new(RejectReason::BadKind, format!("sample kind {}", self.kind)));
         }
+        // A transitions reply is one chunk, which names one target.
+        if self.kind == Self::TRANSITIONS && self.target_mask.count_ones() > 1 {
+            return Err(Reject::new(RejectReason::BadField, format!("transitions of one target at a time, not mask {:#x}", self.target_mask)));
+        }
         if self.count == 0 || self.count > Self::MAX_COUNT {
             return Err(Reject::new(RejectReason::BadField, format!("count {} (1..={})", self.count, Self::MAX_COUNT)));
         }
@@ -108,4 +112,18 @@ pub fn parse_reply<'a>(bytes: &'a [u8], expect: &Expect) -> Result<(SampleReplyH
         return Err(Reject::new(RejectReason::BadLength, "bytes after the last episode"));
     }
     Ok((h, out))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn transitions_are_asked_of_one_target_and_unknown_kinds_are_refused() {
+        assert!(SampleRequest::transitions(1 << 3, 64, 1).validate().is_ok());
+        assert_eq!(SampleRequest::transitions(0b11, 64, 1).validate().unwrap_err().reason, RejectReason::BadField);
+        assert!(SampleRequest::new(0b11, 8, 1).validate().is_ok());
+        let r = SampleRequest { kind: 7, ..SampleRequest::new(1, 8, 1) };
+        assert_eq!(r.validate().unwrap_err().reason, RejectReason::BadKind);
+    }
 }

@@ -253,7 +253,11 @@ fn answer_transitions(table: Option<&TransitionTable>, req: &SampleRequest, requ
         // SAFETY: u8 has no invalid values; the header and the chunk cover all `total` bytes
         // before the response is sent.
         let buf = unsafe { &mut *(response.payload_mut() as *mut [core::mem::MaybeUninit<u8>] as *mut [u8]) };
-        if table.sample_into(req.target_mask, req.count as usize, rng, &mut buf[REPLY_START..]).is_ok() {
+        let sampled = table.sample_into(req.target_mask, req.count as usize, rng, &mut buf[REPLY_START..]);
+        if let Err(e @ crate::transitions::TransitionError::MixedShapes(..)) = &sampled {
+            tracing::warn!("transitions not sampled: {e}");
+        }
+        if sampled.is_ok() {
             write_reply_header(&mut buf[..], 1, STATUS_OK);
             rates.samples += 1;
             rates.sampled_steps += req.count as u64;
@@ -283,10 +287,12 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
     let wake = bus.listener(topic::WAKE_REPLAY)?;
     let wake_clients = bus.notifier(topic::WAKE_CLIENTS)?;
     let mut store = EpisodeStore::new(plan.config.retention, plan.config.capacity, plan.seed);
+    let mut log = open_log(plan, &mut store)?;
     // DQN's transitions: the actors' chunks, read beside the learner (zero-copy: one shared sample).
+    // Subscribed only now: a full buffer of a subscriber still rebuilding its log would hold up
+    // the actors (the topic is lossless).
     let mut transitions = (plan.config.transitions > 0).then(|| TransitionTable::new(plan.config.transitions));
     let chunks = if transitions.is_some() { Some(bus.traj_subscriber()?) } else { None };
-    let mut log = open_log(plan, &mut store)?;
     let mut rng = StdRng::seed_from_u64(plan.seed ^ 0x5eed);
     let expect = Expect { num_targets: Some(plan.num_targets), ..Expect::any() };
     let mut rejects = RejectCounts::default();

@@ -10,18 +10,27 @@ use std::collections::VecDeque;
 /// Stored chunks, oldest first, holding at most `capacity` steps (transitions).
 pub struct TransitionTable {
     chunks: VecDeque<StoredChunk>,
+    /// Chunks evicted so far: chunk number n is `chunks[n - evicted]`.
+    evicted: u64,
+    /// Per target: its kept chunks, oldest first (the oldest chunk of all is its target's oldest).
+    targets: std::collections::BTreeMap<u32, TargetChunks>,
     steps: usize,
     capacity: usize,
     /// Transitions ever stored (evicted ones included).
     pub inserted: u64,
 }
 
+/// One target's kept chunks: (its steps stored before the chunk, chunk number, steps).
+#[derive(Default)]
+struct TargetChunks {
+    chunks: VecDeque<(u64, u64, usize)>,
+    inserted: u64,
+}
+
 struct StoredChunk {
     bytes: AlignedBuf,
     target: u32,
     steps: usize,
-    /// Transitions stored before this chunk (its steps are `first..first + steps`).
-    first: u64,
 }
 
 impl StoredChunk {
@@ -41,7 +50,7 @@ pub enum TransitionError {
 
 impl TransitionTable {
     pub fn new(capacity: usize) -> Self {
-        Self { chunks: VecDeque::new(), steps: 0, capacity, inserted: 0 }
+        Self { chunks: VecDeque::new(), evicted: 0, targets: Default::default(), steps: 0, capacity, inserted: 0 }
     }
 
     pub fn steps(&self) -> usize {
@@ -51,12 +60,20 @@ impl TransitionTable {
     /// Keeps a validated chunk (copied), evicting the oldest while over capacity. O(chunk).
     pub fn push(&mut self, chunk: &TrajView) {
         let steps = chunk.shape.agents * chunk.shape.steps;
-        self.chunks.push_back(StoredChunk { bytes: AlignedBuf::from_bytes(chunk.bytes()), target: chunk.header.target_id, steps, first: self.inserted });
+        let (target, number) = (chunk.header.target_id, self.evicted + self.chunks.len() as u64);
+        self.chunks.push_back(StoredChunk { bytes: AlignedBuf::from_bytes(chunk.bytes()), target, steps });
+        let t = self.targets.entry(target).or_default();
+        t.chunks.push_back((t.inserted, number, steps));
+        t.inserted += steps as u64;
         self.steps += steps;
         self.inserted += steps as u64;
         while self.steps > self.capacity && self.chunks.len() > 1 {
             let old = self.chunks.pop_front().expect("non-empty");
+            self.evicted += 1;
             self.steps -= old.steps;
+            if let Some(t) = self.targets.get_mut(&old.target) {
+                t.chunks.pop_front();
+            }
         }
     }
 
@@ -66,8 +83,9 @@ impl TransitionTable {
         Some(TrajShape { agents: count, steps: 1, ..s })
     }
 
-    /// Writes `count` transitions of the targets in `mask`, each drawn uniformly over the stored
-    /// steps (chunks by their step count, then a step and an agent), into `buf` (exactly
+    /// Writes `count` transitions of the target in `mask` (one bit; a request of several is
+    /// refused by its validation), each drawn uniformly over that target's stored steps (chunks by
+    /// their step count, then a step and an agent), into `buf` (exactly
     /// `sample_shape(count).total_len()` bytes). A time-out's s′ is the next episode's first
     /// observation, so such a step goes out flagged TRUNCATED with s′ = s (the learner bootstraps
     /// from s, as A2C does there). O(count · obs).
@@ -99,20 +117,14 @@ impl TransitionTable {
         Ok(())
     }
 
-    /// A chunk of a target in `mask`, chosen with probability ∝ its steps: a stored step drawn
-    /// uniformly, its chunk found by binary search (a few tries when other targets' chunks are
-    /// stored too). O(log chunks).
+    /// A chunk of the target in `mask` (one bit), chosen with probability ∝ its steps: one of that
+    /// target's stored steps drawn uniformly, its chunk found by binary search. O(log chunks).
     fn pick(&self, mask: u64, rng: &mut impl Rng) -> Option<&StoredChunk> {
-        let first = self.chunks.front()?.first;
-        for _ in 0..64 {
-            let step = rng.random_range(first..self.inserted);
-            let i = self.chunks.partition_point(|c| c.first + c.steps as u64 <= step);
-            let c = &self.chunks[i];
-            if mask >> c.target.min(63) & 1 == 1 {
-                return Some(c);
-            }
-        }
-        None
+        let t = self.targets.get(&mask.trailing_zeros())?;
+        let &(first, _, _) = t.chunks.front()?;
+        let step = rng.random_range(first..t.inserted);
+        let i = t.chunks.partition_point(|&(start, _, steps)| start + steps as u64 <= step);
+        self.chunks.get((t.chunks[i].1 - self.evicted) as usize)
     }
 }
 
@@ -203,6 +215,23 @@ mod tests {
         let from_3 = (0..4000).filter(|&i| v.obs_f32()[i * 3] == 3.0).count();
         assert!(v.obs_f32().chunks(3).take(4000).all(|o| o[0] == 3.0 || o[0] == 4.0));
         assert!((1800..2200).contains(&from_3), "{from_3}");
+    }
+
+    #[test]
+    fn a_target_of_one_chunk_among_many_is_still_sampled_and_eviction_keeps_each_targets_index() {
+        let mut t = TransitionTable::new(60);
+        for k in 0..40 {
+            push(&mut t, k, if k == 37 { 3 } else { 0 });
+        }
+        // 10 chunks of 6 steps kept (30..39): one of target 3 among nine of target 0.
+        let v3 = sample(&t, 1 << 3, 50, 1).unwrap();
+        assert!(TrajView::parse(v3.as_bytes(), &Expect::any()).unwrap().obs_f32().chunks(3).take(50).all(|o| o[0] == 37.0));
+        let v0 = sample(&t, 1, 500, 2).unwrap();
+        assert!(TrajView::parse(v0.as_bytes(), &Expect::any()).unwrap().obs_f32().chunks(3).take(500).all(|o| (30.0..40.0).contains(&o[0]) && o[0] != 37.0));
+        for k in 40..60 {
+            push(&mut t, k, 0);
+        }
+        assert_eq!(sample(&t, 1 << 3, 5, 3).unwrap_err(), TransitionError::Empty, "target 3's only chunk was evicted");
     }
 
     #[test]
