@@ -100,55 +100,41 @@ fn cartpole_is_solved_by_32_agents_in_2_actor_processes() {
     assert!(shm_files_of("solve").is_empty(), "shared memory left behind: {:?}", shm_files_of("solve"));
 }
 
+/// `opr up CONFIG` on CartPole for seeds 1–3 with `sets`: each run reaches a mean return of `bar`
+/// over its last 20 episodes (the solve condition) with `algorithm`, rejecting nothing.
+fn learns_for_every_seed_tried(config: &str, algorithm: &str, sets: &[&str], bar: f64) {
+    let tmp = tempfile::tempdir().unwrap();
+    for seed in ["1", "2", "3"] {
+        let mut args = up_args(&tmp.path().join(format!("{algorithm}-{seed}")), sets);
+        args[1] = config.into();
+        let at = args.iter().position(|a| a == "--seed").unwrap() + 1;
+        args[at] = seed.into();
+        let s = summary_of(&opr().args(args).output().unwrap());
+        assert!(s["solved"] == true && s["algorithm"] == algorithm && s["rejected"] == 0, "seed {seed}: {s}");
+        assert!(s["mean_return_last20"].as_f64().unwrap() >= bar, "seed {seed}: {s}");
+    }
+}
+
 #[test]
 fn ppo_solves_cartpole_with_32_agents_for_every_seed_tried() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let tmp = tempfile::tempdir().unwrap();
-    for seed in ["1", "2", "3"] {
-        let run_dir = tmp.path().join(format!("ppo-{seed}"));
-        let mut args = up_args(&run_dir, &["--set", "learner.algorithm=\"ppo\"", "--set", "learner.max_env_steps=1000000"]);
-        let at = args.iter().position(|a| a == "--seed").unwrap() + 1;
-        args[at] = seed.into();
-        let out = opr().args(args).output().unwrap();
-        let s = summary_of(&out);
-        assert!(s["solved"] == true && s["algorithm"] == "ppo", "seed {seed}: {s}");
-        assert!(s["mean_return_last20"].as_f64().unwrap() >= 475.0, "seed {seed}: {s}");
-    }
+    learns_for_every_seed_tried("deploy/cartpole.toml", "ppo", &["--set", "learner.algorithm=\"ppo\"", "--set", "learner.max_env_steps=1000000"], 475.0);
 }
 
 #[test]
 fn acktr_solves_cartpole_with_32_agents_for_every_seed_tried() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let tmp = tempfile::tempdir().unwrap();
-    for seed in ["1", "2", "3"] {
-        let run_dir = tmp.path().join(format!("acktr-{seed}"));
-        let mut args = up_args(&run_dir, &["--set", "learner.algorithm=\"acktr\""]);
-        let at = args.iter().position(|a| a == "--seed").unwrap() + 1;
-        args[at] = seed.into();
-        let s = summary_of(&opr().args(args).output().unwrap());
-        assert!(s["solved"] == true && s["algorithm"] == "acktr", "seed {seed}: {s}");
-        assert!(s["mean_return_last20"].as_f64().unwrap() >= 475.0, "seed {seed}: {s}");
-    }
+    learns_for_every_seed_tried("deploy/cartpole.toml", "acktr", &["--set", "learner.algorithm=\"acktr\""], 475.0);
 }
 
 #[test]
 fn dqn_learns_cartpole_with_32_epsilon_greedy_agents_for_every_seed_tried() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let tmp = tempfile::tempdir().unwrap();
     // The bar is a mean return of 300 over 20 episodes (a random policy: ≈ 22): the shipped
     // config's 475 was reached in 10 of 10 seeds once, but a rerun of seed 2 (runs of a seed
     // differ: the processes are asynchronous) oscillated below it for 1 M steps (README).
-    for seed in ["1", "2", "3"] {
-        let run_dir = tmp.path().join(format!("dqn-{seed}"));
-        let mut args = up_args(&run_dir, &["--set", "learner.solve_return=300"]);
-        args[1] = "deploy/cartpole-dqn.toml".into();
-        let at = args.iter().position(|a| a == "--seed").unwrap() + 1;
-        args[at] = seed.into();
-        let out = opr().args(args).output().unwrap();
-        let s = summary_of(&out);
-        assert!(s["solved"] == true && s["algorithm"] == "dqn", "seed {seed}: {s}");
-        assert!(s["mean_return_last20"].as_f64().unwrap() >= 300.0 && s["rejected"] == 0, "seed {seed}: {s}");
-    }
+    learns_for_every_seed_tried("deploy/cartpole-dqn.toml", "dqn", &["--set", "learner.solve_return=300"], 300.0);
+    let tmp = tempfile::tempdir().unwrap();
     // DQN without transitions to learn from is refused, naming the key.
     let out = opr().args(up_args(&tmp.path().join("none"), &["--set", "learner.algorithm=\"dqn\""])).output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
