@@ -96,6 +96,14 @@ pub fn kl_scale(lr: f64, kl_clip: f64, v_f_v: f64) -> f64 {
     if v_f_v <= 0.0 { 1.0 } else { (kl_clip / (lr * lr * v_f_v)).sqrt().min(1.0) }
 }
 
+/// The rows of a batch's forward pass that are steps (each rollout's last row is its bootstrap state).
+fn step_rows(batch: &RolloutBatch, dev: &candle_core::Device) -> candle_core::Result<Tensor> {
+    let t_n = batch.steps;
+    let rows: Vec<u32> = (0..batch.rollouts).flat_map(|b| (0..t_n).map(move |t| (b * (t_n + 1) + t) as u32)).collect();
+    let n = rows.len();
+    Tensor::from_vec(rows, n, dev)
+}
+
 impl Acktr {
     pub fn new(a2c: A2c, config: AcktrConfig, model: &Model) -> Result<Self, LearnerError> {
         let vars: HashMap<String, Var> = model.sorted_vars().into_iter().collect();
@@ -130,10 +138,9 @@ impl Acktr {
     /// ACKTR's sampled Fisher loss over the batch's steps: −mean log π(a_t) (the actions were drawn
     /// from the behaviour policy, ≈ π) − mean (Q(s,a) − sg(Q(s,a) + ε))², ε ~ N(0, 1).
     fn fisher_loss(&self, log_pi: &Tensor, q: &Tensor, batch: &RolloutBatch) -> candle_core::Result<Tensor> {
-        let (t_n, dev) = (batch.steps, log_pi.device());
-        let rows: Vec<u32> = (0..batch.rollouts).flat_map(|b| (0..t_n).map(move |t| (b * (t_n + 1) + t) as u32)).collect();
-        let n = rows.len();
-        let (rows, actions) = (Tensor::from_vec(rows, n, dev)?, Tensor::from_slice(&batch.actions, (n, 1), dev)?);
+        let (dev, rows) = (log_pi.device(), step_rows(batch, log_pi.device())?);
+        let n = rows.dims1()?;
+        let actions = Tensor::from_slice(&batch.actions, (n, 1), dev)?;
         let log_pi_a = log_pi.index_select(&rows, 0)?.gather(&actions, 1)?.squeeze(1)?;
         let q_a = q.index_select(&rows, 0)?.gather(&actions, 1)?.squeeze(1)?;
         let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0xf15e ^ self.updates);
@@ -204,8 +211,11 @@ impl Algorithm for Acktr {
         let (log_pi, q) = outputs.expect("the loss ran the forward pass");
         let fisher = self.fisher_loss(&log_pi, &q, batch)?;
         let fisher_grads = fisher.backward()?;
-        let out_grads: Vec<Tensor> = taps.iter().map(|t| fisher_grads.get(t.as_tensor()).cloned().unwrap_or_else(|| t.as_tensor().zeros_like().expect("zeros"))).collect();
-        self.accumulate(&inputs, &out_grads)?;
+        // The factors of the rows the Fisher loss averages over: the steps, not the bootstrap rows.
+        let rows = step_rows(batch, log_pi.device())?;
+        let out_grads: Vec<Tensor> = taps.iter().map(|t| fisher_grads.get(t.as_tensor()).cloned().unwrap_or_else(|| t.as_tensor().zeros_like().expect("zeros"))).collect::<Vec<_>>();
+        let pick = |ts: &[Tensor]| ts.iter().map(|t| t.index_select(&rows, 0)).collect::<candle_core::Result<Vec<_>>>();
+        self.accumulate(&pick(&inputs)?, &pick(&out_grads)?)?;
         let total = match penalty {
             Some(p) => (&loss + p)?,
             None => loss,
