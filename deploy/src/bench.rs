@@ -328,11 +328,7 @@ fn bench_learner(seconds: f64, set: &[String], algo: Option<AlgoArg>) -> Result<
         Some((count, _)) => {
             let mut table = opr_replay::transitions::TransitionTable::new(1 << 20);
             table.push(&TrajView::parse(buf.as_bytes(), &Expect::any())?);
-            let mut b = opr_proto::AlignedBuf::zeroed(table.sample_shape(count as usize).context("a chunk is stored")?.total_len());
-            table.sample_into(1, count as usize, &mut <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(3), b.as_mut_bytes())?;
-            let mut t = RolloutBatch::default();
-            t.push_chunk(&TrajView::parse(b.as_bytes(), &Expect::any())?)?;
-            Some(t)
+            Some(crate::serial::transition_batch(&table, 1, count, 3).context("a chunk is stored")?)
         }
         None => None,
     };

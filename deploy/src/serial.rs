@@ -35,13 +35,18 @@ impl ReplaySource for StoreReplay<'_> {
     }
 
     fn sample_transitions(&mut self, mask: u64, count: u32, seed: u64) -> Option<RolloutBatch> {
-        let table = self.transitions?;
-        let mut buf = AlignedBuf::zeroed(table.sample_shape(count as usize)?.total_len());
-        table.sample_into(mask, count as usize, &mut rand::rngs::StdRng::seed_from_u64(seed), buf.as_mut_bytes()).ok()?;
-        let mut batch = RolloutBatch::default();
-        batch.push_chunk(&TrajView::parse(buf.as_bytes(), &opr_proto::traj::Expect::any()).ok()?).ok()?;
-        Some(batch)
+        transition_batch(self.transitions?, mask, count, seed)
     }
+}
+
+/// `count` transitions of the target in `mask` sampled from `table` with `seed`, as the learner
+/// reads the replay server's reply (a chunk of one-step rollouts); None when none are stored.
+pub fn transition_batch(table: &TransitionTable, mask: u64, count: u32, seed: u64) -> Option<RolloutBatch> {
+    let mut buf = AlignedBuf::zeroed(table.sample_shape(count as usize)?.total_len());
+    table.sample_into(mask, count as usize, &mut rand::rngs::StdRng::seed_from_u64(seed), buf.as_mut_bytes()).ok()?;
+    let mut batch = RolloutBatch::default();
+    batch.push_chunk(&TrajView::parse(buf.as_bytes(), &opr_proto::traj::Expect::any()).ok()?).ok()?;
+    Some(batch)
 }
 
 /// Greedy success of every target learned so far, measured when a stage's training ended.
