@@ -611,6 +611,44 @@ fn opr_keeps_earlier_targets_that_sequential_a3c_forgets() {
     let _ = std::fs::remove_dir_all(&out_dir);
 }
 
+/// Issue 9's short Table I: A2C, DQN and ACER on pointgoal, two seeds, 300 k env steps each, through
+/// the real service (`opr experiment` starts `opr up` for each run). Each run's final weights,
+/// evaluated greedily on 100 episodes, must complete clearly more of them than random actions on
+/// the same episodes, and ACER (no curriculum) must have replayed episodes.
+/// Measured (an earlier build, A2C at lr 7e-4): A2C 61 / 65 %, DQN 50 / 43 %, random 0 %.
+#[test]
+fn a2c_and_dqn_on_pointgoal_beat_a_random_policy_clearly() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let out_dir = std::env::temp_dir().join(format!("opr-e2e-pointgoal-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out_dir);
+    let out = opr().args(["experiment", "deploy/pointgoal-table1-short.toml", "--out"]).arg(&out_dir).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "opr experiment failed: {}\n{stdout}\n{}", out.status, String::from_utf8_lossy(&out.stderr));
+    let results = std::fs::read_to_string(out_dir.join("results.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = results.lines().skip(1).map(|l| l.split(',').collect()).collect();
+    let completed = |algorithm: &str| -> Vec<f64> { rows.iter().filter(|f| f[0] == algorithm).map(|f| f[5].parse().unwrap()).collect() };
+    let random = completed("random");
+    assert_eq!(random.len(), 1, "{results}");
+    for algorithm in ["a2c", "dqn", "acer"] {
+        let c = completed(algorithm);
+        assert_eq!(c.len(), 2, "{algorithm}: two seeds\n{results}");
+        let mean = c.iter().sum::<f64>() / 2.0;
+        assert!(c.iter().all(|&x| x > random[0]) && mean >= random[0] + 0.2, "{algorithm} completed {c:?} against random {:.2}\n{stdout}", random[0]);
+    }
+    for row in rows.iter().filter(|f| f[0] != "random") {
+        assert!(row[2].parse::<u64>().unwrap() >= 300_000, "every run spends its budget: {row:?}");
+    }
+    for f in ["table.md", "curves.png"] {
+        assert!(std::fs::metadata(out_dir.join(f)).map(|m| m.len() > 0).unwrap_or(false), "{f} missing");
+    }
+    assert!(stdout.contains("| A2C |") && stdout.contains("| DQN |") && stdout.contains("| ACER |"), "{stdout}");
+    for seed in [1, 2] {
+        let summary: Value = serde_json::from_str(&std::fs::read_to_string(out_dir.join(format!("runs/acer-s{seed}/summary.json"))).unwrap()).unwrap();
+        assert!(summary["off_policy_updates"].as_u64().unwrap() > 100, "ACER replayed nothing: {summary}");
+    }
+    let _ = std::fs::remove_dir_all(&out_dir);
+}
+
 // ---- Nothing lost, part two: what a careful operator tries next. ----
 
 /// Waits for `child` to exit within `timeout` (killing it otherwise) and returns its output.

@@ -1,5 +1,5 @@
 //! Greedy evaluation: a policy's success rate and SPL on one target, over fixed-seed episodes.
-//! Used by `opr experiment` on the learner's snapshots; in-process, no transport.
+//! Used by `opr experiment` on the learner's snapshots and final weights; in-process, no transport.
 
 use crate::pool::Policy;
 use crate::world::{decode_obs, mix_seed, WorldName};
@@ -14,6 +14,8 @@ pub struct EvalResult {
     /// Success weighted by (shortest path / max(path, shortest path)), averaged over episodes.
     pub spl: f64,
     pub mean_length: f64,
+    /// Reward per step over all the episodes' steps (seed 001's "average score").
+    pub mean_reward: f64,
 }
 
 /// Runs `episodes` greedy episodes ([`Policy::greedy`]: argmax π, or argmax Q for a value-based
@@ -21,16 +23,43 @@ pub struct EvalResult {
 /// each, up to 32 in lockstep. Episode k starts from seed `mix_seed(seed, k)`, so every policy
 /// evaluated with one seed meets the same start states. O(episodes · steps · network).
 pub fn evaluate_greedy(world: &WorldName, policy: &Policy, target: u32, episodes: usize, max_steps: usize, seed: u64) -> candle_core::Result<EvalResult> {
+    let n = world.spec().obs.num_actions;
+    evaluate(world, target, episodes, max_steps, seed, &mut |obs, targets, actions| {
+        let (pi, q) = policy.act(obs, targets)?;
+        for (lane, a) in actions.iter_mut().enumerate() {
+            *a = policy.greedy(&pi[lane * n..(lane + 1) * n], &q[lane * n..(lane + 1) * n]) as u8;
+        }
+        Ok(())
+    })
+}
+
+/// The same episodes as [`evaluate_greedy`] with uniformly random actions: the baseline a learned
+/// policy must beat.
+pub fn evaluate_random(world: &WorldName, target: u32, episodes: usize, max_steps: usize, seed: u64) -> candle_core::Result<EvalResult> {
+    use rand::{Rng, SeedableRng};
+    let n = world.spec().obs.num_actions;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    evaluate(world, target, episodes, max_steps, seed, &mut |_, _, actions| {
+        actions.iter_mut().for_each(|a| *a = rng.random_range(0..n) as u8);
+        Ok(())
+    })
+}
+
+/// Chooses every lane's action from the lanes' observations and targets.
+type ChooseActions<'a> = dyn FnMut(&[f32], &[u32], &mut [u8]) -> candle_core::Result<()> + 'a;
+
+fn evaluate(world: &WorldName, target: u32, episodes: usize, max_steps: usize, seed: u64, choose: &mut ChooseActions) -> candle_core::Result<EvalResult> {
     let lanes = episodes.clamp(1, 32);
     let mut worlds = world.build_many(lanes);
     let spec = worlds[0].spec();
-    let (ob, o, n) = (spec.obs_bytes(), spec.obs_len, spec.num_actions);
+    let (ob, o) = (spec.obs_bytes(), spec.obs_len);
     let mut wire = vec![0u8; lanes * ob];
     let mut obs = vec![0f32; lanes * o];
+    let mut actions = vec![0u8; lanes];
     // Per lane: the steps of the episode it runs (None: idle).
     let mut running: Vec<Option<usize>> = vec![None; lanes];
     let mut next = 0usize;
-    let (mut done, mut successes, mut spl_sum, mut len_sum) = (0usize, 0usize, 0.0f64, 0usize);
+    let (mut done, mut successes, mut spl_sum, mut len_sum, mut reward_sum) = (0usize, 0usize, 0.0f64, 0usize, 0.0f64);
     let start = |w: &mut Box<dyn crate::world::World>, k: usize| {
         w.set_episode_limit(max_steps);
         w.reset(mix_seed(seed, 0xe7a1_0000 ^ k as u64), target);
@@ -46,11 +75,11 @@ pub fn evaluate_greedy(world: &WorldName, policy: &Policy, target: u32, episodes
             w.observe(&mut wire[lane * ob..(lane + 1) * ob]);
             decode_obs(spec.obs_dtype, &wire[lane * ob..(lane + 1) * ob], &mut obs[lane * o..(lane + 1) * o]);
         }
-        let (pi, q) = policy.act(&obs, &targets)?;
+        choose(&obs, &targets, &mut actions)?;
         for lane in 0..lanes {
             let Some(steps) = running[lane] else { continue };
-            let action = policy.greedy(&pi[lane * n..(lane + 1) * n], &q[lane * n..(lane + 1) * n]) as u8;
-            let out = worlds[lane].step(action);
+            let out = worlds[lane].step(actions[lane]);
+            reward_sum += out.reward as f64;
             let steps = steps + 1;
             if out.ended() || steps >= max_steps {
                 let info = worlds[lane].episode_info();
@@ -74,7 +103,7 @@ pub fn evaluate_greedy(world: &WorldName, policy: &Policy, target: u32, episodes
         }
     }
     let e = episodes.max(1) as f64;
-    Ok(EvalResult { target, episodes, success: successes as f64 / e, spl: spl_sum / e, mean_length: len_sum as f64 / e })
+    Ok(EvalResult { target, episodes, success: successes as f64 / e, spl: spl_sum / e, mean_length: len_sum as f64 / e, mean_reward: reward_sum / len_sum.max(1) as f64 })
 }
 
 #[cfg(test)]
@@ -106,5 +135,16 @@ mod tests {
         assert!(r.success < 0.5, "{r:?}");
         let again = evaluate_greedy(&world, &policy, 9, 40, 200, 7).unwrap();
         assert_eq!(r, again, "fixed seeds give the same result");
+    }
+
+    #[test]
+    fn random_actions_on_pointgoal_rarely_reach_the_goal_and_repeat_for_a_seed() {
+        let world: crate::world::WorldName = "pointgoal".parse().unwrap();
+        let r = evaluate_random(&world, 0, 64, 500, 3).unwrap();
+        assert_eq!(r.episodes, 64);
+        assert!(r.success <= 0.1, "{r:?}");
+        assert!(r.mean_length > 2.0 && r.mean_reward < 0.0, "{r:?}");
+        assert_eq!(r, evaluate_random(&world, 0, 64, 500, 3).unwrap());
+        assert_ne!(r, evaluate_random(&world, 0, 64, 500, 4).unwrap(), "another seed, other episodes");
     }
 }

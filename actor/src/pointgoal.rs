@@ -5,9 +5,13 @@
 //! Observation: the clipped goal vector (eq. 3) d·d_max / max(d_max, ‖d‖), the velocity, and a radial
 //! collision lattice (1 where a lattice point lies inside an obstacle or outside the map).
 //! Reward, eq. 6: −10 on a crash (ends the episode), +10 when ‖d‖ < ε and ‖v‖ < ϵ (ends it), else
-//! eq. 5: f = −‖d‖²/100 − min(3‖v‖² − 80, 0)·(‖d‖² + 1)/(3‖d‖² + 1) − 80; all times `reward_scale`.
+//! eq. 5: f = −‖d‖²/100 − min(3‖v‖² − 80, 0)·(‖d‖² + 1)/(3‖d‖² + 1) − 80, times `shaping_scale`;
+//! plus `progress_scale` per metre of approach; all times `reward_scale`.
 //!
-//! The paper leaves the constants open; the choices are the fields of [`PointGoalParams`].
+//! The paper leaves the constants open; the choices are the fields of [`PointGoalParams`]. Its
+//! eq. 5 as printed makes a crash the best outcome (see `shaping_scale`), which its own curves
+//! (a plateau near −3 per step, completion from −1.5) contradict: the default scales it.
+//! `pointgoal:shaping=1:progress=0` is eq. 5/6 as printed.
 
 use crate::world::{EpisodeInfo, ObsSpec, StepOutcome, World, WorldSpec};
 use nalgebra::Vector2;
@@ -43,7 +47,18 @@ pub struct PointGoalParams {
     pub min_start_goal: f32,
     /// Episode limit T = 500 steps (50 s).
     pub max_steps: usize,
-    /// Multiplies every reward (1.0 = eq. 5/6 exactly).
+    /// Multiplies eq. 5, the shaped reward of every step that neither crashes nor succeeds:
+    /// 1/400. Eq. 5 as printed costs about −53 a step away from the goal against −10 for a
+    /// crash, so ending the episode on the nearest wall is optimal (32 A2C agents learn exactly
+    /// that, 28-step episodes, no goal ever); scaled, a 50-step path costs ≈ 7 < the crash's 10.
+    pub shaping_scale: f32,
+    /// Shaping by approach: + this × (‖d‖ before − ‖d‖ after) every step, per metre: 3. Within
+    /// an episode it is potential-based (Ng et al. 1999, Φ = −this·‖d‖), but the episode ends
+    /// wherever it crashes, so its total, this × (‖d₀‖ − ‖d_end‖), pays a crash near the goal
+    /// more than one far away: not strictly policy-invariant. Eq. 5 barely changes beyond 2 m
+    /// from the goal, so without it exploration rarely finds the goal in 1 M steps.
+    pub progress_scale: f32,
+    /// Multiplies every reward (1.0 with `shaping_scale` 1.0 = eq. 5/6 exactly).
     pub reward_scale: f32,
 }
 
@@ -63,6 +78,8 @@ impl Default for PointGoalParams {
             lattice_points: 8,
             min_start_goal: 3.0,
             max_steps: 500,
+            shaping_scale: 0.0025,
+            progress_scale: 3.0,
             reward_scale: 1.0,
         }
     }
@@ -176,7 +193,7 @@ impl PointGoal {
         } else if self.goal_reached() {
             10.0
         } else {
-            shaped_reward((self.goal - self.pos).norm(), self.vel.norm())
+            shaped_reward((self.goal - self.pos).norm(), self.vel.norm()) * self.params.shaping_scale
         };
         r * self.params.reward_scale
     }
@@ -257,7 +274,8 @@ impl World for PointGoal {
         self.steps += 1;
         self.crashed = self.crashes_at(self.pos);
         self.success = !self.crashed && self.goal_reached();
-        let reward = self.reward_now();
+        let progress = (self.goal - old).norm() - (self.goal - self.pos).norm();
+        let reward = self.reward_now() + progress * p.progress_scale * p.reward_scale;
         let terminal = self.crashed || self.success;
         StepOutcome { reward, terminal, truncated: !terminal && self.steps >= p.max_steps }
     }

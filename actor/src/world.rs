@@ -72,20 +72,20 @@ pub fn decode_obs(dtype: ObsDtype, bytes: &[u8], out: &mut [f32]) {
     }
 }
 
-/// A world as a run config names it, parsed once: `cartpole`, `pointgoal`, `objnav`,
-/// `objnav:<scene>`, then any of `:random` (objects re-placed every episode) and `:reach=<metres>`
-/// (the success distance; 1.5 is HiNL's). Its spec is known without building it; a world is
-/// built only to be stepped.
+/// A world as a run config names it, parsed once: `cartpole`, `pointgoal` (then optionally
+/// `:shaping=<scale>`, the factor on eq. 5, and `:progress=<reward per metre of approach>`), `objnav`, `objnav:<scene>`, then any of `:random`
+/// (objects re-placed every episode) and `:reach=<metres>` (the success distance; 1.5 is HiNL's).
+/// Its spec is known without building it; a world is built only to be stepped.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(try_from = "String", into = "String")]
 pub enum WorldName {
     CartPole,
-    PointGoal,
+    PointGoal(crate::pointgoal::PointGoalParams),
     ObjNav(crate::objnav::ObjNavParams),
 }
 
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("unknown world {0:?} (available: cartpole, pointgoal, objnav, objnav:<scene>[:random][:reach=<0.25..5 m>])")]
+#[error("unknown world {0:?} (available: cartpole, pointgoal[:shaping=<0..1>][:progress=<0..100>], objnav, objnav:<scene>[:random][:reach=<0.25..5 m>])")]
 pub struct UnknownWorld(pub String);
 
 impl std::str::FromStr for WorldName {
@@ -94,8 +94,10 @@ impl std::str::FromStr for WorldName {
     fn from_str(name: &str) -> Result<Self, UnknownWorld> {
         match name {
             "cartpole" => Ok(Self::CartPole),
-            "pointgoal" => Ok(Self::PointGoal),
-            other => objnav_params(other).map(Self::ObjNav).ok_or_else(|| UnknownWorld(other.to_string())),
+            other => pointgoal_params(other)
+                .map(Self::PointGoal)
+                .or_else(|| objnav_params(other).map(Self::ObjNav))
+                .ok_or_else(|| UnknownWorld(other.to_string())),
         }
     }
 }
@@ -118,7 +120,17 @@ impl std::fmt::Display for WorldName {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             Self::CartPole => write!(f, "cartpole"),
-            Self::PointGoal => write!(f, "pointgoal"),
+            Self::PointGoal(p) => {
+                write!(f, "pointgoal")?;
+                let d = crate::pointgoal::PointGoalParams::default();
+                if p.shaping_scale != d.shaping_scale {
+                    write!(f, ":shaping={}", p.shaping_scale)?;
+                }
+                if p.progress_scale != d.progress_scale {
+                    write!(f, ":progress={}", p.progress_scale)?;
+                }
+                Ok(())
+            }
             Self::ObjNav(p) => {
                 write!(f, "objnav:{}", p.scene)?;
                 if p.randomize_objects {
@@ -143,7 +155,7 @@ impl WorldName {
     pub fn spec(&self) -> WorldSpec {
         match self {
             Self::CartPole => crate::cartpole::CartPole::SPEC,
-            Self::PointGoal => crate::pointgoal::PointGoalParams::default().spec(),
+            Self::PointGoal(p) => p.spec(),
             Self::ObjNav(p) => p.spec(),
         }
     }
@@ -152,7 +164,7 @@ impl WorldName {
     pub fn build(&self) -> Box<dyn World> {
         match self {
             Self::CartPole => Box::new(crate::cartpole::CartPole::new()),
-            Self::PointGoal => Box::new(crate::pointgoal::PointGoal::new(crate::pointgoal::PointGoalParams::default())),
+            Self::PointGoal(p) => Box::new(crate::pointgoal::PointGoal::new(*p)),
             Self::ObjNav(p) => Box::new(crate::objnav::ObjNav::new(*p)),
         }
     }
@@ -168,6 +180,22 @@ impl WorldName {
             _ => (0..n).map(|_| self.build()).collect(),
         }
     }
+}
+
+fn pointgoal_params(name: &str) -> Option<crate::pointgoal::PointGoalParams> {
+    let mut parts = name.split(':');
+    if parts.next()? != "pointgoal" {
+        return None;
+    }
+    let mut p = crate::pointgoal::PointGoalParams::default();
+    for part in parts {
+        match part.split_once('=') {
+            Some(("shaping", x)) => p.shaping_scale = x.parse().ok().filter(|s: &f32| (0.0..=1.0).contains(s))?,
+            Some(("progress", x)) => p.progress_scale = x.parse().ok().filter(|s: &f32| (0.0..=100.0).contains(s))?,
+            _ => return None,
+        }
+    }
+    Some(p)
 }
 
 fn objnav_params(name: &str) -> Option<crate::objnav::ObjNavParams> {
@@ -213,7 +241,7 @@ mod tests {
 
     #[test]
     fn a_world_name_round_trips_and_its_spec_is_the_built_worlds() {
-        for name in ["cartpole", "pointgoal", "objnav:0", "objnav:3:random", "objnav:1:reach=1.5", "objnav:2:random:reach=0.5"] {
+        for name in ["cartpole", "pointgoal", "pointgoal:shaping=0.01", "pointgoal:shaping=1:progress=0", "objnav:0", "objnav:3:random", "objnav:1:reach=1.5", "objnav:2:random:reach=0.5"] {
             let w: WorldName = name.parse().unwrap();
             assert_eq!(w.to_string(), name);
             assert_eq!(w.to_string().parse::<WorldName>().unwrap(), w);
@@ -221,7 +249,7 @@ mod tests {
             assert!(w.slug().bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-'), "{}", w.slug());
         }
         assert_eq!("objnav".parse::<WorldName>().unwrap().to_string(), "objnav:0");
-        for bad in ["chess", "objnav:x", "objnav:0:reach=9", "objnav:0:fast", ""] {
+        for bad in ["chess", "pointgoal:shaping=2", "pointgoal:fast", "objnav:x", "objnav:0:reach=9", "objnav:0:fast", ""] {
             let e = bad.parse::<WorldName>().unwrap_err();
             assert!(e.to_string().contains("unknown world") && e.to_string().contains("cartpole"), "{e}");
         }

@@ -5,8 +5,17 @@ use nalgebra::Vector2;
 use opr_actor::pointgoal::{shaped_reward, PointGoal, PointGoalParams, ACTIONS};
 use opr_actor::world::World;
 
+/// Eq. 5/6 as the paper prints them (the default scales eq. 5 and adds progress shaping).
+fn as_printed() -> PointGoalParams {
+    PointGoalParams { shaping_scale: 1.0, progress_scale: 0.0, ..PointGoalParams::default() }
+}
+
 fn obstacle_free_world() -> PointGoal {
-    let mut w = PointGoal::new(PointGoalParams::default());
+    obstacle_free_world_with(as_printed())
+}
+
+fn obstacle_free_world_with(params: PointGoalParams) -> PointGoal {
+    let mut w = PointGoal::new(params);
     // Find a seed whose map leaves (5, 5)±2 m free of obstacles.
     for seed in 0..1000 {
         w.reset(seed, 0);
@@ -40,6 +49,22 @@ fn rewards_equal_eq5_and_eq6_by_hand() {
     assert_ne!(w.reward_now(), 10.0, "too fast for the goal");
     w.set_state(Vector2::new(0.1, 5.0), Vector2::zeros(), Vector2::new(5.2, 5.0));
     assert_eq!(w.reward_now(), -10.0, "crash: outside the map");
+}
+
+#[test]
+fn the_default_reward_scales_eq5_and_pays_for_approach() {
+    let p = PointGoalParams::default();
+    let mut w = obstacle_free_world_with(p);
+    w.set_state(Vector2::new(5.0, 5.0), Vector2::new(1.0, 0.0), Vector2::new(7.0, 5.0));
+    assert!((w.reward_now() - shaped_reward(2.0, 1.0) * p.shaping_scale).abs() < 1e-6);
+    // One step towards the goal at 1 m/s: 0.1 m closer, so + progress_scale · 0.1 on top of eq. 5.
+    let out = w.step(0);
+    let d = (w.goal - w.pos).norm();
+    let by_hand = shaped_reward(d, w.vel.norm()) * p.shaping_scale + p.progress_scale * (2.0 - d);
+    assert!((out.reward - by_hand).abs() < 1e-5, "{} vs {by_hand}", out.reward);
+    assert!(out.reward > 0.0, "approaching pays more than the scaled eq. 5 costs");
+    // A 50-step path far from the goal costs less than a crash.
+    assert!(50.0 * -shaped_reward(5.0, 0.0) * p.shaping_scale < 10.0);
 }
 
 #[test]

@@ -191,7 +191,7 @@ impl RunConfig {
             bail!("key `cluster.replay_host`: DQN's replay server reads the actors' chunks beside the learner; leave replay_host out (the main host)");
         }
         let cur = &self.learner.curriculum;
-        if let Some(want) = cur.method.retention().filter(|_| cur.enabled()) {
+        if let Some(want) = cur.method.retention().filter(|_| cur.replays_episodes()) {
             if self.replay.retention.name() != want {
                 bail!(
                     "key `replay.retention`: method {} needs replay.retention = \"{want}\", not \"{}\" (set both, e.g. --set replay.retention={want})",
@@ -298,6 +298,10 @@ mod tests {
         for entry in std::fs::read_dir(dir).unwrap().flatten() {
             if entry.path().extension().is_some_and(|e| e == "toml") && entry.file_name() != "Cargo.toml" {
                 let text = std::fs::read_to_string(entry.path()).unwrap();
+                if text.parse::<toml::Table>().unwrap().contains_key("comparison") {
+                    crate::compare::load(&entry.path()).unwrap_or_else(|e| panic!("{}: {e:#}", entry.path().display()));
+                    continue;
+                }
                 if text.parse::<toml::Table>().unwrap().contains_key("experiment") {
                     crate::experiment::load_sweep(&entry.path()).unwrap_or_else(|e| panic!("{}: {e:#}", entry.path().display()));
                     continue;

@@ -23,14 +23,15 @@ use std::path::{Path, PathBuf};
 
 #[derive(Args)]
 pub struct ExperimentArgs {
-    /// Sweep file (TOML with an [experiment] section).
-    sweep: PathBuf,
+    /// Sweep file (TOML): an [experiment] section (curriculum runs) or a [comparison] section
+    /// (algorithms × seeds on one task, seed 001's Table I).
+    pub sweep: PathBuf,
     /// Output folder (default: <runs_dir of the base config>/<sweep file name>).
     #[arg(long)]
-    out: Option<PathBuf>,
+    pub out: Option<PathBuf>,
     /// Only evaluate and tabulate runs that exist; train nothing.
     #[arg(long)]
-    no_train: bool,
+    pub no_train: bool,
 }
 
 #[derive(Debug, Deserialize)]
@@ -164,22 +165,8 @@ fn evaluate_run(run_dir: &Path, cfg: &crate::config::RunConfig, sweep: &Sweep, b
     let order = &cfg.learner.curriculum.targets;
     let per_stage = cfg.learner.curriculum.snapshots_per_target;
     let cache_path = run_dir.join("eval.csv");
-    let mut cache: BTreeMap<(String, u32), EvalResult> = BTreeMap::new();
-    if let Ok(text) = std::fs::read_to_string(&cache_path) {
-        for line in text.lines().skip(1) {
-            let f: Vec<&str> = line.split(',').collect();
-            if f.len() == 6 {
-                let r = EvalResult { target: f[1].parse()?, episodes: f[2].parse()?, success: f[3].parse()?, spl: f[4].parse()?, mean_length: f[5].parse()? };
-                cache.insert((f[0].to_string(), r.target), r);
-            }
-        }
-    }
-    let model = Model::new(cfg.net(), 0)?;
-    let mut policy = Policy::new(model);
-    // A value-based learner's greedy policy is argmax Q.
-    if cfg.learner.algorithm == opr_learner::algorithm::AlgorithmKind::Dqn {
-        policy.behaviour = opr_proto::params::Behaviour::EpsilonGreedy(0.0);
-    }
+    let mut cache = read_eval_cache(&cache_path)?;
+    let mut policy = greedy_policy(Model::new(cfg.net(), 0)?, cfg.learner.algorithm);
     let mut points = Vec::new();
     for snap in snaps {
         let last = snap.point == per_stage;
@@ -204,12 +191,50 @@ fn evaluate_run(run_dir: &Path, cfg: &crate::config::RunConfig, sweep: &Sweep, b
         }
         bar.inc(1);
     }
-    let mut out = String::from("file,target,episodes,success,spl,mean_length\n");
-    for ((file, _), r) in &cache {
-        let _ = writeln!(out, "{file},{},{},{},{},{}", r.target, r.episodes, r.success, r.spl, r.mean_length);
-    }
-    std::fs::write(&cache_path, out).with_context(|| format!("writing {}", cache_path.display()))?;
+    write_eval_cache(&cache_path, &cache)?;
     Ok(points)
+}
+
+/// The policy that evaluates `model` greedily: argmax π, or argmax Q for a value-based learner.
+pub(crate) fn greedy_policy(model: Model, algorithm: opr_learner::algorithm::AlgorithmKind) -> Policy {
+    let mut policy = Policy::new(model);
+    if algorithm == opr_learner::algorithm::AlgorithmKind::Dqn {
+        policy.behaviour = opr_proto::params::Behaviour::EpsilonGreedy(0.0);
+    }
+    policy
+}
+
+/// A run's greedy evaluations, by (weights file, target): `eval.csv` in the run's folder.
+pub(crate) type EvalCache = BTreeMap<(String, u32), EvalResult>;
+
+/// Reads an [`EvalCache`] (none is empty); rows of older builds, without `mean_reward`, read as 0.
+pub(crate) fn read_eval_cache(path: &Path) -> Result<EvalCache> {
+    let mut cache = EvalCache::new();
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(cache) };
+    for line in text.lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        if f.len() == 6 || f.len() == 7 {
+            let bad = || format!("{}: bad line {line:?}", path.display());
+            let r = EvalResult {
+                target: f[1].parse().with_context(bad)?,
+                episodes: f[2].parse().with_context(bad)?,
+                success: f[3].parse().with_context(bad)?,
+                spl: f[4].parse().with_context(bad)?,
+                mean_length: f[5].parse().with_context(bad)?,
+                mean_reward: f.get(6).map_or(Ok(0.0), |v| v.parse()).with_context(bad)?,
+            };
+            cache.insert((f[0].to_string(), r.target), r);
+        }
+    }
+    Ok(cache)
+}
+
+pub(crate) fn write_eval_cache(path: &Path, cache: &EvalCache) -> Result<()> {
+    let mut out = String::from("file,target,episodes,success,spl,mean_length,mean_reward\n");
+    for ((file, _), r) in cache {
+        let _ = writeln!(out, "{file},{},{},{},{},{},{}", r.target, r.episodes, r.success, r.spl, r.mean_length, r.mean_reward);
+    }
+    std::fs::write(path, out).with_context(|| format!("writing {}", path.display()))
 }
 
 /// stage × target success of a run's stage-end snapshots: `m[stage][target index in order]`.
@@ -235,8 +260,15 @@ fn average_success(m: &[Vec<Option<EvalResult>>]) -> Vec<Option<f64>> {
 }
 
 fn run_training(spec: &RunSpec, sweep_dir: &Path, sweep: &Sweep, run_dir: &Path) -> Result<()> {
+    let overrides: Vec<String> = sweep.set.iter().cloned().chain(spec.overrides()).collect();
+    train_run(&sweep_dir.join(&sweep.base), &overrides, run_dir, |s| s.stop_reason.starts_with("curriculum"))
+}
+
+/// Trains one run of a sweep as an `opr up` child process (its output in `<run_dir>.log`), unless
+/// its `summary.json` says `finished`; an unfinished run's folder is started again from scratch.
+pub(crate) fn train_run(base: &Path, overrides: &[String], run_dir: &Path, finished: impl Fn(&Summary) -> bool) -> Result<()> {
     if let Ok(text) = std::fs::read_to_string(run_dir.join("summary.json")) {
-        if serde_json::from_str::<Summary>(&text).is_ok_and(|s| s.stop_reason.starts_with("curriculum")) {
+        if serde_json::from_str::<Summary>(&text).is_ok_and(|s| finished(&s)) {
             return Ok(());
         }
     }
@@ -246,8 +278,8 @@ fn run_training(spec: &RunSpec, sweep_dir: &Path, sweep: &Sweep, run_dir: &Path)
     }
     let exe = std::env::current_exe().context("finding the opr binary")?;
     let mut cmd = std::process::Command::new(exe);
-    cmd.arg("up").arg(sweep_dir.join(&sweep.base)).arg("--run-dir").arg(run_dir).arg("--quiet");
-    for s in sweep.set.iter().cloned().chain(spec.overrides()) {
+    cmd.arg("up").arg(base).arg("--run-dir").arg(run_dir).arg("--quiet");
+    for s in overrides {
         cmd.arg("--set").arg(s);
     }
     let log_path = run_dir.with_extension("log");
@@ -255,7 +287,8 @@ fn run_training(spec: &RunSpec, sweep_dir: &Path, sweep: &Sweep, run_dir: &Path)
     let log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
     let status = cmd.stdout(log.try_clone()?).stderr(log).status().context("starting opr up")?;
     if !status.success() {
-        bail!("run {} failed ({status}); its log is {}", spec.dir_name(), log_path.display());
+        let name = run_dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+        bail!("run {name} failed ({status}); its log is {}", log_path.display());
     }
     Ok(())
 }
@@ -279,6 +312,9 @@ pub fn load_sweep(path: &Path) -> Result<(Sweep, String, crate::config::RunConfi
 }
 
 pub fn run(args: ExperimentArgs) -> Result<()> {
+    if crate::compare::is_comparison(&args.sweep)? {
+        return crate::compare::run(&args);
+    }
     let (sweep, text, base, runs) = load_sweep(&args.sweep)?;
     let sweep_dir = args.sweep.parent().map(Path::to_path_buf).unwrap_or_default();
     let name = args.sweep.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "experiment".into());
@@ -306,12 +342,13 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         bar.set_message(spec.dir_name());
         let points = evaluate_run(&run_dir, &cfg, &sweep, &bar)?;
         bar.finish_and_clear();
-        plot_curves(&out.join(format!("curves-{}.png", spec.dir_name())), &points, &order, cfg.learner.curriculum.steps_per_target)?;
+        plot_curves(&out.join(format!("curves-{}.png", spec.dir_name())), &curves_title(spec), &points, &order, cfg.learner.curriculum.steps_per_target)?;
         results.push((spec.clone(), points, summary));
     }
     write_matrix(&out.join("matrix.csv"), &results, &order)?;
     write_table(&out.join("table.md"), &results, &order, &base, &sweep, started.elapsed().as_secs_f64())?;
-    plot_as(&out.join("as.png"), &results, &order)?;
+    let runs: Vec<(RunSpec, Vec<Point>)> = results.iter().map(|(s, p, _)| (s.clone(), p.clone())).collect();
+    plot_as(&out.join("as.png"), &runs, &order)?;
     eprintln!("experiment done in {:.0} s: {}/table.md, matrix.csv, as.png, curves-*.png", started.elapsed().as_secs_f64(), out.display());
     print!("{}", std::fs::read_to_string(out.join("table.md"))?);
     Ok(())
@@ -419,67 +456,113 @@ fn write_table(path: &Path, results: &[(RunSpec, Vec<Point>, Summary)], order: &
         }
         let _ = writeln!(s);
     }
-    let _ = writeln!(s, "Plot colours (curves-*.png, as.png): {}.", PALETTE_NAMES.join(", "));
     std::fs::write(path, s).with_context(|| format!("writing {}", path.display()))
 }
 
-const PALETTE: [RGBColor; 10] = [
-    RGBColor(31, 119, 180),
-    RGBColor(255, 127, 14),
-    RGBColor(44, 160, 44),
-    RGBColor(214, 39, 40),
-    RGBColor(148, 103, 189),
-    RGBColor(140, 86, 75),
-    RGBColor(227, 119, 194),
-    RGBColor(127, 127, 127),
-    RGBColor(188, 189, 34),
-    RGBColor(23, 190, 207),
-];
-const PALETTE_NAMES: [&str; 10] = ["blue", "orange", "green", "red", "purple", "brown", "pink", "grey", "olive", "cyan"];
+use crate::plot::{FONT, PALETTE};
 
-/// Success per target over env steps; the stage of each target shaded in its colour. The build has
-/// no font stack, so there is no text: colours follow the target order (listed in table.md).
-fn plot_curves(path: &Path, points: &[Point], order: &[u32], steps_per_target: u64) -> Result<()> {
-    let total = (steps_per_target * order.len() as u64).max(1) as f64;
-    let root = BitMapBackend::new(path, (1000, 360)).into_drawing_area();
+/// Success per target over env steps; the stage of each target shaded in its colour.
+fn plot_curves(path: &Path, title: &str, points: &[Point], order: &[u32], steps_per_target: u64) -> Result<()> {
+    crate::plot::register_font()?;
+    let total = (steps_per_target * order.len() as u64).max(1) as f64 / 1e6;
+    let root = BitMapBackend::new(path, (1100, 440)).into_drawing_area();
     root.fill(&WHITE)?;
-    let area = root.margin(20, 20, 20, 20);
-    let mut chart = ChartBuilder::on(&area).build_cartesian_2d(0.0..total, 0.0..1.02)?;
+    let mut chart = ChartBuilder::on(&root).caption(title, (FONT, 20)).margin(14).x_label_area_size(40).y_label_area_size(55).build_cartesian_2d(0.0..total, 0.0..1.02)?;
+    chart.configure_mesh().x_desc("env steps (millions); shaded: the target being trained").y_desc("greedy success").label_style((FONT, 13)).axis_desc_style((FONT, 14)).draw()?;
+    let stage_len = steps_per_target as f64 / 1e6;
     for st in 0..order.len() {
         let c = PALETTE[st % PALETTE.len()];
-        let (x0, x1) = (st as f64 * steps_per_target as f64, (st + 1) as f64 * steps_per_target as f64);
-        chart.draw_series(std::iter::once(Rectangle::new([(x0, 0.0), (x1, 1.02)], c.mix(0.12).filled())))?;
-    }
-    for y in [0.25, 0.5, 0.75, 1.0] {
-        chart.draw_series(LineSeries::new([(0.0, y), (total, y)], RGBColor(220, 220, 220)))?;
+        chart.draw_series(std::iter::once(Rectangle::new([(st as f64 * stage_len, 0.0), ((st + 1) as f64 * stage_len, 1.02)], c.mix(0.12).filled())))?;
     }
     for (i, &t) in order.iter().enumerate() {
-        let mut line: Vec<(f64, f64)> = points.iter().filter(|p| p.result.target == t).map(|p| (p.snap.env_steps as f64, p.result.success)).collect();
+        let mut line: Vec<(f64, f64)> = points.iter().filter(|p| p.result.target == t).map(|p| (p.snap.env_steps as f64 / 1e6, p.result.success)).collect();
         line.sort_by(|a, b| a.0.total_cmp(&b.0));
         let c = PALETTE[i % PALETTE.len()];
-        chart.draw_series(LineSeries::new(line.iter().copied(), c.stroke_width(2)))?;
+        chart.draw_series(LineSeries::new(line.iter().copied(), c.stroke_width(2)))?.label(target_name(t)).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
         chart.draw_series(line.iter().map(|&p| Circle::new(p, 3, c.filled())))?;
     }
+    chart.configure_series_labels().position(SeriesLabelPosition::UpperRight).label_font((FONT, 13)).background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
     root.present()?;
     Ok(())
 }
 
-/// AS against stage, one line per run label (colours in sweep order).
-fn plot_as(path: &Path, results: &[(RunSpec, Vec<Point>, Summary)], order: &[u32]) -> Result<()> {
-    let root = BitMapBackend::new(path, (640, 400)).into_drawing_area();
+/// AS against stage, one line per run label (mean over its seeds), in sweep order.
+fn plot_as(path: &Path, runs: &[(RunSpec, Vec<Point>)], order: &[u32]) -> Result<()> {
+    crate::plot::register_font()?;
+    let root = BitMapBackend::new(path, (760, 460)).into_drawing_area();
     root.fill(&WHITE)?;
-    let area = root.margin(20, 20, 20, 20);
-    let mut chart = ChartBuilder::on(&area).build_cartesian_2d(-0.2..(order.len() as f64 - 0.8), 0.0..1.02)?;
-    for y in [0.25, 0.5, 0.75, 1.0] {
-        chart.draw_series(LineSeries::new([(-0.2, y), (order.len() as f64, y)], RGBColor(220, 220, 220)))?;
+    let n = order.len() as f64;
+    let mut chart = ChartBuilder::on(&root).caption("Average success over the learned targets", (FONT, 20)).margin(14).x_label_area_size(45).y_label_area_size(55).build_cartesian_2d(-0.2..(n - 0.8), 0.0..1.02)?;
+    let names: Vec<String> = order.iter().map(|&t| target_name(t)).collect();
+    chart
+        .configure_mesh()
+        .x_labels(order.len())
+        .x_label_formatter(&|x| names.get(x.round() as usize).filter(|_| (x - x.round()).abs() < 0.01).cloned().unwrap_or_default())
+        .x_desc("after the stage of target")
+        .y_desc("AS (greedy success, mean over targets so far)")
+        .label_style((FONT, 12))
+        .axis_desc_style((FONT, 14))
+        .draw()?;
+    let mut labels: Vec<String> = Vec::new();
+    for (spec, _) in runs {
+        if !labels.contains(&spec.label()) {
+            labels.push(spec.label());
+        }
     }
-    let rows = by_label(results, |points, _| average_success(&success_matrix(points, order)));
-    for (i, (_, runs)) in rows.iter().enumerate() {
+    for (i, label) in labels.iter().enumerate() {
+        let per_seed: Vec<Vec<Option<f64>>> = runs.iter().filter(|(s, _)| s.label() == *label).map(|(_, points)| average_success(&success_matrix(points, order))).collect();
         let c = PALETTE[i % PALETTE.len()];
-        let line: Vec<(f64, f64)> = (0..order.len()).filter_map(|st| mean(runs.iter().filter_map(|r| r[st])).map(|v| (st as f64, v))).collect();
-        chart.draw_series(LineSeries::new(line.iter().copied(), c.stroke_width(3)))?;
+        let line: Vec<(f64, f64)> = (0..order.len()).filter_map(|st| mean(per_seed.iter().filter_map(|r| r[st])).map(|v| (st as f64, v))).collect();
+        chart.draw_series(LineSeries::new(line.iter().copied(), c.stroke_width(3)))?.label(label.clone()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3)));
         chart.draw_series(line.iter().map(|&p| Circle::new(p, 4, c.filled())))?;
     }
+    chart.configure_series_labels().position(SeriesLabelPosition::UpperRight).label_font((FONT, 13)).background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
     root.present()?;
     Ok(())
+}
+
+/// Redraws a sweep's plots from its `matrix.csv` alone (no runs, no evaluation): `opr plot DIR`.
+/// The stage length is read off the data (the latest stage-end snapshot of the first stage).
+pub fn replot(dir: &Path) -> Result<Vec<PathBuf>> {
+    let path = dir.join("matrix.csv");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+    let target_id = |name: &str| -> Result<u32> {
+        opr_actor::objnav::TARGETS.iter().position(|t| *t == name).map(|i| i as u32).or_else(|| name.strip_prefix("target ").and_then(|n| n.parse().ok())).with_context(|| format!("{}: unknown target {name:?}", path.display()))
+    };
+    let mut runs: Vec<(RunSpec, Vec<Point>)> = Vec::new();
+    let mut order: Vec<u32> = Vec::new();
+    for line in text.lines().skip(1).filter(|l| !l.trim().is_empty()) {
+        let f: Vec<&str> = line.split(',').collect();
+        anyhow::ensure!(f.len() == 13, "{}: bad line {line:?}", path.display());
+        let bad = || format!("{}: bad line {line:?}", path.display());
+        let spec = RunSpec { method: parse_method(f[0])?, memory: if f[1].is_empty() { None } else { Some(f[1].parse().with_context(bad)?) }, seed: f[2].parse().with_context(bad)? };
+        let stage: usize = f[3].parse().with_context(bad)?;
+        let stage_target = target_id(f[4])?;
+        if order.len() <= stage {
+            order.resize(stage + 1, u32::MAX);
+        }
+        order[stage] = stage_target;
+        let snap = SnapshotEntry { stage, target: stage_target, point: f[5].parse().with_context(bad)?, env_steps: f[6].parse().with_context(bad)?, stage_steps: 0, file: String::new() };
+        let result = EvalResult { target: target_id(f[7])?, episodes: f[8].parse().with_context(bad)?, success: f[9].parse().with_context(bad)?, spl: f[10].parse().with_context(bad)?, mean_length: f[11].parse().with_context(bad)?, mean_reward: 0.0 };
+        let point = Point { snap, result, last: f[12] == "1" };
+        match runs.iter_mut().find(|(s, _)| s.dir_name() == spec.dir_name()) {
+            Some((_, points)) => points.push(point),
+            None => runs.push((spec, vec![point])),
+        }
+    }
+    anyhow::ensure!(!runs.is_empty() && !order.contains(&u32::MAX), "{}: no complete stages", path.display());
+    let steps_per_target = runs.iter().flat_map(|(_, ps)| ps.iter().filter(|p| p.snap.stage == 0 && p.last).map(|p| p.snap.env_steps)).max().unwrap_or(1);
+    let mut written = Vec::new();
+    for (spec, points) in &runs {
+        let file = dir.join(format!("curves-{}.png", spec.dir_name()));
+        plot_curves(&file, &curves_title(spec), points, &order, steps_per_target)?;
+        written.push(file);
+    }
+    plot_as(&dir.join("as.png"), &runs, &order)?;
+    written.push(dir.join("as.png"));
+    Ok(written)
+}
+
+fn curves_title(spec: &RunSpec) -> String {
+    format!("{}, seed {}: greedy success per target over training", spec.label(), spec.seed)
 }

@@ -487,6 +487,10 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
     summary["actor_procs"] = serde_json::json!(actor_procs);
     summary["run_dir"] = serde_json::json!(run_dir.display().to_string());
     name_hosts(&mut summary["policy_lag_by_host"], cfg);
+    match crate::plot::run_curves(&run_dir) {
+        Ok(path) => summary["curves"] = serde_json::json!(path.display().to_string()),
+        Err(e) => tracing::warn!("no curves.png: {e:#}"),
+    }
     std::fs::write(&summary_path, serde_json::to_string_pretty(&summary)?)?;
     if stop.load(Ordering::Relaxed) {
         bail!("stopped by Ctrl-C; partial summary in {}", summary_path.display());

@@ -3,11 +3,13 @@
 mod bench;
 mod bench_cluster;
 mod bridge;
+mod compare;
 mod config;
 mod episodes;
 mod experiment;
 mod fuzz;
 mod launcher;
+mod plot;
 mod render;
 mod serial;
 mod stats;
@@ -164,8 +166,9 @@ enum Cmd {
         #[arg(long, default_value_t = 3.0, value_parser = seconds)]
         timeout_s: f64,
     },
-    /// Run a sweep of curriculum runs (methods × memory sizes × seeds), evaluate them greedily and
-    /// write matrix.csv, table.md and plots.
+    /// Run a sweep, evaluate it greedily and write its tables and plots: curriculum runs (methods ×
+    /// memory sizes × seeds: matrix.csv, table.md) or algorithms compared on one task (seed 001's
+    /// Table I: results.csv, table.md, curves.png).
     Experiment(experiment::ExperimentArgs),
     /// Benchmarks: transport, learner, e2e, replay, worlds.
     Bench(bench::BenchArgs),
@@ -173,6 +176,13 @@ enum Cmd {
     Fuzz(fuzz::FuzzArgs),
     /// Draw an objnav scene and an episode's path top-down to PNG, with the camera's rays.
     Render(render::RenderArgs),
+    /// Redraw plots: a run folder's curves.png from its metrics.csv (mean return, success,
+    /// frames/s and policy lag over env steps; `opr up` draws it when a run ends), or a curriculum
+    /// sweep's curves-*.png and as.png from its matrix.csv.
+    Plot {
+        /// A run folder (runs/<run-id>/) or a sweep's output folder (with matrix.csv).
+        dir: PathBuf,
+    },
     #[command(hide = true)]
     BenchPeer(bench::PeerArgs),
     /// Test tools for a cluster: a hostile host's junk, a delaying TCP relay.
@@ -366,6 +376,19 @@ fn run() -> Result<ExitCode> {
         Cmd::Bench(args) => bench::run(args),
         Cmd::Render(args) => {
             render::run(args)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Plot { dir } => {
+            let written = if dir.join("matrix.csv").exists() {
+                experiment::replot(&dir)?
+            } else if dir.join("metrics.csv").exists() {
+                vec![plot::run_curves(&dir)?]
+            } else {
+                anyhow::bail!("{} has neither metrics.csv (a run folder) nor matrix.csv (a curriculum sweep's folder); a comparison's curves: opr experiment SWEEP --no-train", dir.display());
+            };
+            for path in written {
+                println!("{}", path.display());
+            }
             Ok(ExitCode::SUCCESS)
         }
         Cmd::BenchPeer(args) => bench::peer(args),

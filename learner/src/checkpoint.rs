@@ -183,6 +183,17 @@ pub fn restore_adam(tensors: &CheckpointTensors, adam: &mut Adam, adam_t: u64) -
     Ok(())
 }
 
+/// Loads only the weights of `run_dir`'s checkpoint into `model` (to evaluate a run's final
+/// policy); None when there is none.
+pub fn load_weights(run_dir: &Path, model: &Model) -> Result<Option<CheckpointMeta>, CheckpointError> {
+    let Some((meta, tensors)) = read(run_dir, &model.net.config, &model.device)? else { return Ok(None) };
+    for (name, var) in model.sorted_vars() {
+        let w = tensors.get(&format!("w.{name}"), var.dims())?;
+        var.set(&w).map_err(|err| CheckpointError::Tensors { path: tensors.path.clone(), err })?;
+    }
+    Ok(Some(meta))
+}
+
 /// Loads the weights and Adam's state of `run_dir`'s checkpoint into `model` and `adam` (None when
 /// there is none). The rest of the learner's state: [`crate::learner::Learner::load_checkpoint`].
 pub fn load(run_dir: &Path, model: &Model, adam: &mut Adam) -> Result<Option<CheckpointMeta>, CheckpointError> {

@@ -30,6 +30,9 @@ pub struct LearnerConfig {
     pub solve_window: usize,
     /// Write a checkpoint every this many updates (and at stop); 0 = only at stop.
     pub checkpoint_every: u64,
+    /// A metrics row after this many env steps at most (besides one a second), so a fast run's
+    /// learning curve has points.
+    pub metrics_every_steps: u64,
     /// The algorithm (`acer`: A2C on fresh rollouts plus ACER on replayed episodes, OPR's; `a2c`:
     /// on-policy only).
     pub algorithm: AlgorithmKind,
@@ -47,7 +50,7 @@ pub struct LearnerConfig {
 
 impl Default for LearnerConfig {
     fn default() -> Self {
-        Self { hidden: 64, rollouts_per_update: 0, max_env_steps: 3_000_000, solve_return: 475.0, solve_window: 20, checkpoint_every: 200, algorithm: AlgorithmKind::default(), a2c: A2cConfig::default(), ppo: PpoConfig::default(), dqn: DqnConfig::default(), acktr: AcktrConfig::default(), curriculum: Default::default() }
+        Self { hidden: 64, rollouts_per_update: 0, max_env_steps: 3_000_000, solve_return: 475.0, solve_window: 20, checkpoint_every: 200, metrics_every_steps: 20_000, algorithm: AlgorithmKind::default(), a2c: A2cConfig::default(), ppo: PpoConfig::default(), dqn: DqnConfig::default(), acktr: AcktrConfig::default(), curriculum: Default::default() }
     }
 }
 
@@ -70,6 +73,7 @@ impl LearnerConfig {
         let d = Self::default();
         count("learner.hidden", self.hidden, 1, MAX_HIDDEN)?;
         count("learner.max_env_steps", self.max_env_steps, 1, u64::MAX)?;
+        count("learner.metrics_every_steps", self.metrics_every_steps, 1, u64::MAX)?;
         finite("learner.solve_return", self.solve_return, d.solve_return)?;
         count("learner.solve_window", self.solve_window, 1, 1_000_000)?;
         validate_a2c(&self.a2c)?;
@@ -77,8 +81,9 @@ impl LearnerConfig {
         validate_dqn(&self.dqn)?;
         validate_acktr(&self.acktr)?;
         let method = self.curriculum.method;
-        if self.curriculum.enabled() && method.replays() && !self.algorithm.replays() {
-            return Err(ConfigError::new("learner.algorithm", format!("{} learns from fresh rollouts only, and method {} replays stored episodes; use algorithm \"acer\" or method \"none\" / \"ewc\"", self.algorithm.name(), method.name())));
+        if self.curriculum.replays_episodes() && !self.algorithm.replays() {
+            let other = if self.curriculum.enabled() { "\"none\" / \"ewc\"" } else { "\"opr\" (the default; without curriculum targets it replays nothing)" };
+            return Err(ConfigError::new("learner.algorithm", format!("{} learns from fresh rollouts only, and method {} replays stored episodes; use algorithm \"acer\" or method {other}", self.algorithm.name(), method.name())));
         }
         self.curriculum.validate(opr_proto::MAX_TARGETS)
     }
@@ -281,5 +286,23 @@ mod tests {
         assert!(c.validate_for_world(4).unwrap_err().to_string().contains("learner.curriculum.targets"));
         let enabled_without_budget = LearnerConfig { curriculum: CurriculumConfig { targets: vec![0], steps_per_target: 0, ..Default::default() }, ..Default::default() };
         assert!(enabled_without_budget.validate().unwrap_err().to_string().contains("learner.curriculum.steps_per_target"));
+    }
+
+    #[test]
+    fn without_a_curriculum_only_gdm_and_fifo_replay_and_only_acer_may() {
+        use crate::curriculum::Method;
+        let with = |algorithm, method| LearnerConfig { algorithm, curriculum: CurriculumConfig { method, ..Default::default() }, ..Default::default() };
+        for method in [Method::Opr, Method::None, Method::Ewc] {
+            assert!(!with(AlgorithmKind::A2c, method).curriculum.replays_episodes(), "{method:?}");
+            with(AlgorithmKind::A2c, method).validate().unwrap();
+        }
+        for method in [Method::Gdm, Method::Fifo] {
+            assert!(with(AlgorithmKind::Acer, method).curriculum.replays_episodes(), "{method:?}");
+            with(AlgorithmKind::Acer, method).validate().unwrap();
+            let e = with(AlgorithmKind::A2c, method).validate().unwrap_err().to_string();
+            assert!(e.contains("learner.algorithm") && e.contains("\"opr\""), "{e}");
+        }
+        assert_eq!(Method::Fifo.replay_mask(&[0], 0), 1, "target 0, the one being learned");
+        assert_eq!(Method::Opr.replay_mask(&[0], 0), 0);
     }
 }

@@ -144,6 +144,17 @@ impl CurriculumConfig {
         !self.targets.is_empty()
     }
 
+    /// Whether the learner replays stored episodes at all: a curriculum's replaying method, or,
+    /// without one (the order is target 0 alone), `gdm` / `fifo`, which replay the target being
+    /// learned (ACER with a replay of recent episodes).
+    pub fn replays_episodes(&self) -> bool {
+        if self.enabled() {
+            self.method.replays()
+        } else {
+            self.method.replay_mask(&[0], 0) != 0
+        }
+    }
+
     /// Checks the section against the world's number of targets and the range of every numeric
     /// key (ACER's included); the message names the key.
     pub fn validate(&self, num_targets: usize) -> Result<(), ConfigError> {

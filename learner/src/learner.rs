@@ -411,10 +411,12 @@ impl Learner {
         Ok(last)
     }
 
-    /// OPR's off-policy half on episodes of the targets the method replays.
+    /// OPR's off-policy half on episodes of the targets the method replays. Without a curriculum
+    /// the order is `[0]`: `gdm` and `fifo` replay that one target's stored episodes (ACER as a
+    /// single-task algorithm), the other methods nothing.
     fn off_policy_steps(&mut self, rng: &mut StdRng, replay: &mut dyn ReplaySource, update: u64) -> Result<(Option<AcerStats>, u32), LearnerError> {
         let cur = &self.config.curriculum;
-        let mask = if cur.enabled() { cur.method.replay_mask(&self.order, self.progress.stage) } else { 0 };
+        let mask = cur.method.replay_mask(&self.order, self.progress.stage);
         let (mut last, mut done) = (None, 0u32);
         if mask == 0 {
             return Ok((last, done));

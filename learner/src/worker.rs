@@ -212,6 +212,8 @@ struct Shell<'p> {
     wall_before: f64,
     tick: Instant,
     tick_steps: u64,
+    /// Env steps at the last metrics row.
+    row_steps: u64,
     collection: Option<Collection>,
     finish: Option<Finish>,
 }
@@ -269,6 +271,7 @@ impl<'p> Shell<'p> {
             wall_before,
             tick: now,
             tick_steps: 0,
+            row_steps: 0,
             collection: None,
             finish: None,
         })
@@ -404,11 +407,14 @@ impl<'p> Shell<'p> {
         Ok(())
     }
 
-    /// A metrics row and a status message, once a second and when the run is finished.
+    /// A metrics row and a status message once a second, after `learner.metrics_every_steps`
+    /// env steps, and when the run is finished.
     fn report(&mut self) -> Result<(), LearnerError> {
-        if self.tick.elapsed() < Duration::from_secs(1) && self.finish.is_none() {
+        let steps_due = self.learner.progress().env_steps >= self.row_steps.saturating_add(self.plan.config.metrics_every_steps);
+        if self.tick.elapsed() < Duration::from_secs(1) && !steps_due && self.finish.is_none() {
             return Ok(());
         }
+        self.row_steps = self.learner.progress().env_steps;
         let fps = self.tick_steps as f64 / self.tick.elapsed().as_secs_f64();
         (self.tick, self.tick_steps) = (Instant::now(), 0);
         let (l, p) = (&self.learner, self.learner.progress());
