@@ -649,6 +649,36 @@ fn a2c_and_dqn_on_pointgoal_beat_a_random_policy_clearly() {
     let _ = std::fs::remove_dir_all(&out_dir);
 }
 
+/// Issue 10's dashboard on a live run: `opr top --once` (the same frame the interactive screen
+/// draws, printed as text) lists the run's processes, its replay table and the learning curve;
+/// once the run is stopped it says that no run is live, and `opr up` left curves.png behind.
+#[test]
+fn opr_top_shows_a_live_runs_processes_replay_and_curve_and_says_when_it_is_gone() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let run_dir = tmp.path().join("top");
+    let child = spawn_up(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=100000000"]);
+    wait_until("episodes in the metrics and the replay server", Duration::from_secs(90), || {
+        let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap_or_default();
+        let episodes = csv.lines().last().and_then(|l| l.split(',').nth(11)).and_then(|x| x.parse::<u64>().ok()).unwrap_or(0);
+        episodes > 0 && replay_stats("top").is_some_and(|v| v["stored_total"].as_u64().unwrap_or(0) > 0)
+    });
+    let top = |run_dir: &Path| {
+        let out = opr().args(["top", "--once", "--width", "150", "--height", "45", "--run-dir"]).arg(run_dir).output().unwrap();
+        assert!(out.status.success(), "opr top failed: {}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stdout).to_string()
+    };
+    let screen = top(&run_dir);
+    for want in ["opr top — run top", "cartpole · acer", "learner", "replay", "actor-0", "actor-1", "stored / quota", "M env steps", "learning curve", "inserts"] {
+        assert!(screen.contains(want), "{want:?} is not on the screen:\n{screen}");
+    }
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let _ = finish(child);
+    let screen = top(&run_dir);
+    assert!(screen.contains("No live run \"top\""), "{screen}");
+    assert!(std::fs::metadata(run_dir.join("curves.png")).map(|m| m.len() > 10_000).unwrap_or(false), "opr up drew no curves.png");
+}
+
 // ---- Nothing lost, part two: what a careful operator tries next. ----
 
 /// Waits for `child` to exit within `timeout` (killing it otherwise) and returns its output.

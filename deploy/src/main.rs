@@ -13,6 +13,7 @@ mod plot;
 mod render;
 mod serial;
 mod stats;
+mod top;
 
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
@@ -166,6 +167,10 @@ enum Cmd {
         #[arg(long, default_value_t = 3.0, value_parser = seconds)]
         timeout_s: f64,
     },
+    /// A live dashboard of a run (default: the newest): every process by host and role, the
+    /// learning curve so far, the replay server's tables and rates. Keys: 1 processes, 2 curve,
+    /// 3 replay, 0 all, tab, q quit. `--once` prints one frame as text.
+    Top(top::TopArgs),
     /// Run a sweep, evaluate it greedily and write its tables and plots: curriculum runs (methods ×
     /// memory sizes × seeds: matrix.csv, table.md) or algorithms compared on one task (seed 001's
     /// Table I: results.csv, table.md, curves.png).
@@ -371,6 +376,7 @@ fn run() -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Episodes(args) => episodes::run(args),
+        Cmd::Top(args) => top::run(args).map(|()| ExitCode::SUCCESS),
         Cmd::Fuzz(args) => fuzz::run(args),
         Cmd::Experiment(args) => experiment::run(args).map(|()| ExitCode::SUCCESS),
         Cmd::Bench(args) => bench::run(args),
