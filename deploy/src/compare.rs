@@ -103,10 +103,8 @@ pub fn is_comparison(path: &Path) -> Result<bool> {
 /// Reads a comparison file and checks it: the base config and every run's config must load.
 /// Returns the comparison, its text, the base config and the runs.
 pub fn load(path: &Path) -> Result<(Comparison, String, crate::config::RunConfig, Vec<Run>)> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read sweep {}", path.display()))?;
-    let file: ComparisonFile = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let (file, text, dir) = crate::experiment::read_sweep_file::<ComparisonFile>(path)?;
     let c = file.comparison;
-    let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
     let base = crate::config::RunConfig::load(Some(&dir.join(&c.base)), &c.set)?;
     if c.algorithms.is_empty() || c.seeds.is_empty() {
         bail!("{}: comparison.algorithms and comparison.seeds must not be empty", path.display());

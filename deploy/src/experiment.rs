@@ -293,13 +293,18 @@ pub(crate) fn train_run(base: &Path, overrides: &[String], run_dir: &Path, finis
     Ok(())
 }
 
+/// A sweep file's text, parsed as `T`, and its folder (the base config is relative to it).
+pub(crate) fn read_sweep_file<T: serde::de::DeserializeOwned>(path: &Path) -> Result<(T, String, PathBuf)> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read sweep {}", path.display()))?;
+    let file: T = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    Ok((file, text, path.parent().map(Path::to_path_buf).unwrap_or_default()))
+}
+
 /// Reads a sweep file and checks it: its base config and every run's config must load.
 /// Returns the sweep, its text, the base config and the runs.
 pub fn load_sweep(path: &Path) -> Result<(Sweep, String, crate::config::RunConfig, Vec<RunSpec>)> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read sweep {}", path.display()))?;
-    let file: SweepFile = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let (file, text, sweep_dir) = read_sweep_file::<SweepFile>(path)?;
     let sweep = file.experiment;
-    let sweep_dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
     let base = crate::config::RunConfig::load(Some(&sweep_dir.join(&sweep.base)), &sweep.set)?;
     anyhow::ensure!(base.learner.curriculum.enabled(), "{}: the base config has no learner.curriculum.targets", sweep.base.display());
     let runs = expand(&sweep)?;
