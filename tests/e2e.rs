@@ -661,7 +661,9 @@ fn opr_top_shows_a_live_runs_processes_replay_and_curve_and_says_when_it_is_gone
     wait_until("episodes in the metrics and the replay server", Duration::from_secs(90), || {
         let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap_or_default();
         let episodes = csv.lines().last().and_then(|l| l.split(',').nth(11)).and_then(|x| x.parse::<u64>().ok()).unwrap_or(0);
-        episodes > 0 && replay_stats("top").is_some_and(|v| v["stored_total"].as_u64().unwrap_or(0) > 0)
+        // The replay server lists a process once it heard its first heartbeat (one a second).
+        let heard = |v: &Value, role: &str| v["processes"].as_array().map_or(0, |ps| ps.iter().filter(|p| p["role"] == role).count());
+        episodes > 0 && replay_stats("top").is_some_and(|v| v["stored_total"].as_u64().unwrap_or(0) > 0 && heard(&v, "actor") == 2 && heard(&v, "replay") == 1 && heard(&v, "learner") == 1)
     });
     let top = |run_dir: &Path| {
         let out = opr().args(["top", "--once", "--width", "150", "--height", "45", "--run-dir"]).arg(run_dir).output().unwrap();
@@ -672,6 +674,11 @@ fn opr_top_shows_a_live_runs_processes_replay_and_curve_and_says_when_it_is_gone
     for want in ["opr top — run top", "cartpole · acer", "learner", "replay", "actor-0", "actor-1", "stored / quota", "M env steps", "learning curve", "inserts"] {
         assert!(screen.contains(want), "{want:?} is not on the screen:\n{screen}");
     }
+    // A killed actor is restarted by the supervisor, and the dashboard counts it.
+    let victim = pids_with(&run_dir, "--index 1")[0];
+    unsafe { libc::kill(victim, libc::SIGKILL) };
+    let restarts_of_actor_1 = |screen: &str| screen.lines().find(|l| l.contains("actor-1")).map(|l| l.split_whitespace().nth(7).unwrap_or("").to_string());
+    wait_until("actor-1's restart on the dashboard", Duration::from_secs(60), || restarts_of_actor_1(&top(&run_dir)).as_deref() == Some("1"));
     unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
     let _ = finish(child);
     let screen = top(&run_dir);

@@ -125,6 +125,16 @@ fn watch_heartbeat(p: &mut Proc, heard: &HashMap<u32, Instant>, run: &crate::con
     }
 }
 
+/// `restarts.json` in the run folder: every process of this host by name, with its restarts so far
+/// (what `opr top` shows). Written whole and renamed into place, so a reader never sees half.
+fn write_restarts(run_dir: &Path, procs: &[Proc]) {
+    let counts: serde_json::Map<String, serde_json::Value> = procs.iter().map(|p| (p.name.clone(), serde_json::json!(p.restarts))).collect();
+    let (path, tmp) = (run_dir.join("restarts.json"), run_dir.join("restarts.json.tmp"));
+    if let Err(e) = std::fs::write(&tmp, serde_json::Value::Object(counts).to_string()).and_then(|()| std::fs::rename(&tmp, &path)) {
+        tracing::warn!("cannot write {}: {e}", path.display());
+    }
+}
+
 fn proc_name(role: Role, index: usize) -> String {
     match role {
         Role::Actor => format!("actor-{index}"),
@@ -370,6 +380,7 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
     let (t0, mut last_line, mut last_rss) = (Instant::now(), Instant::now(), Instant::now());
     let mut outcome: Result<()> = Ok(());
     let mut total_restarts = 0u32;
+    write_restarts(&run_dir, &procs);
 
     'run: while !stop.load(Ordering::Relaxed) {
         while let Ok(Some(s)) = status_sub.receive() {
@@ -453,6 +464,7 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
             (p.started, p.silent_reported) = (Instant::now(), false);
             p.restarts += 1;
             total_restarts += 1;
+            write_restarts(&run_dir, &procs);
         }
         std::thread::sleep(Duration::from_millis(50));
     }

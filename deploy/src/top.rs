@@ -69,6 +69,9 @@ pub struct Snapshot {
     pub stats: std::result::Result<Value, String>,
     /// (env steps, mean return, success, stage, target) of metrics.csv's rows so far.
     pub curve: Vec<[f64; 5]>,
+    /// Restarts by process name (`actor-0`, `learner`, …) of the run folder's host, from the
+    /// supervisor's `restarts.json`.
+    pub restarts: std::collections::BTreeMap<String, u64>,
     /// World, algorithm and the hosts' names, from the run's config.
     pub world: String,
     pub algorithm: String,
@@ -77,7 +80,7 @@ pub struct Snapshot {
 
 impl Default for Snapshot {
     fn default() -> Self {
-        Self { run_id: String::new(), stats: Err("not asked yet".into()), curve: Vec::new(), world: String::new(), algorithm: String::new(), hosts: Vec::new() }
+        Self { run_id: String::new(), stats: Err("not asked yet".into()), curve: Vec::new(), restarts: Default::default(), world: String::new(), algorithm: String::new(), hosts: Vec::new() }
     }
 }
 
@@ -89,10 +92,12 @@ impl Snapshot {
             .map(|rows| rows.into_iter().filter(|r| r[5] > 0.0).map(|r| [r[0], r[1], r[2], r[3], r[4]]).collect())
             .unwrap_or_default();
         let cfg = crate::config::RunConfig::load(Some(&run_dir.join("config.toml")), &[]).ok();
+        let restarts = std::fs::read_to_string(run_dir.join("restarts.json")).ok().and_then(|t| serde_json::from_str(&t).ok()).unwrap_or_default();
         Self {
             run_id: run_id.to_string(),
             stats,
             curve,
+            restarts,
             world: cfg.as_ref().map(|c| c.run.world.to_string()).unwrap_or_default(),
             algorithm: cfg.as_ref().map(|c| c.learner.algorithm.name().to_string()).unwrap_or_default(),
             hosts: cfg.map(|c| c.cluster.hosts.iter().map(|h| h.name.clone()).collect()).unwrap_or_default(),
@@ -220,7 +225,7 @@ fn header_line(snap: &Snapshot) -> Line<'static> {
 
 fn processes(f: &mut Frame, area: Rect, snap: &Snapshot, v: &Value) {
     let num = |x: &Value| x.as_f64().unwrap_or(0.0);
-    let header = Row::new(["host", "process", "pid", "env steps", "frames/s", "policy lag", "RSS MiB", "rejected", "heard"]).style(Style::default().add_modifier(Modifier::BOLD));
+    let header = Row::new(["host", "process", "pid", "env steps", "frames/s", "policy lag", "RSS MiB", "rejected", "restarts", "heard"]).style(Style::default().add_modifier(Modifier::BOLD));
     let rows: Vec<Row> = v["processes"]
         .as_array()
         .into_iter()
@@ -231,6 +236,8 @@ fn processes(f: &mut Frame, area: Rect, snap: &Snapshot, v: &Value) {
             let rejected: u64 = p["rejected"].as_object().into_iter().flatten().map(|(_, n)| n.as_u64().unwrap_or(0)).sum();
             let age = num(&p["heartbeat_age_s"]);
             let style = if age > 5.0 { Style::default().fg(Color::Red) } else { Style::default() };
+            // The supervisor's count is known for the processes of the run folder's host (0).
+            let restarts = snap.restarts.get(&name).filter(|_| p["host"].as_u64() == Some(0)).map_or_else(|| "–".to_string(), u64::to_string);
             Row::new([
                 snap.host_name(p["host"].as_u64().unwrap_or(0)),
                 name,
@@ -240,6 +247,7 @@ fn processes(f: &mut Frame, area: Rect, snap: &Snapshot, v: &Value) {
                 if role == "learner" { format!("{:.2}", num(&p["policy_lag"])) } else { String::new() },
                 format!("{:.1}", num(&p["rss_mb"])),
                 rejected.to_string(),
+                restarts,
                 format!("{age:.1} s ago"),
             ])
             .style(style)
@@ -258,7 +266,7 @@ fn processes(f: &mut Frame, area: Rect, snap: &Snapshot, v: &Value) {
             }
         })
         .collect();
-    let widths = [6, 10, 8, 12, 10, 10, 8, 8, 10].map(Constraint::Length);
+    let widths = [6, 10, 8, 12, 10, 10, 8, 8, 8, 10].map(Constraint::Length);
     let title = format!(" processes (1) · hosts: {} ", hosts.join(", "));
     f.render_widget(Table::new(rows, widths).header(header).block(Block::default().borders(Borders::ALL).title(title)), area);
 }
@@ -349,11 +357,15 @@ mod tests {
             ],
             "hosts": [{"host": 0, "present": true, "joins": 1, "leaves": 0}, {"host": 1, "present": true, "joins": 2, "leaves": 1}]
         });
-        let snap = Snapshot { run_id: "r".into(), stats: Ok(stats), curve: vec![[20000.0, 5.0, 0.1, 0.0, 0.0], [40000.0, 9.0, 0.5, 0.0, 0.0]], world: "cartpole".into(), algorithm: "a2c".into(), hosts: vec!["a".into(), "b".into()] };
+        let restarts = [("learner".to_string(), 3u64), ("actor-1".to_string(), 9)].into();
+        let snap = Snapshot { run_id: "r".into(), stats: Ok(stats), curve: vec![[20000.0, 5.0, 0.1, 0.0, 0.0], [40000.0, 9.0, 0.5, 0.0, 0.0]], restarts, world: "cartpole".into(), algorithm: "a2c".into(), hosts: vec!["a".into(), "b".into()] };
         let text = render_text(&snap, View::All, 140, 40).unwrap();
         for want in ["run r", "cartpole · a2c", "actor-1", "learner", "123456", "b present (joined 2, left 1)", "40 / 80", "█████·····", "inserts 3.5/s", "learning curve", "0.04 M env steps"] {
             assert!(text.contains(want), "{want:?} missing:\n{text}");
         }
+        let tokens = |who: &str| text.lines().find(|l| l.contains(who)).unwrap().split_whitespace().map(str::to_string).collect::<Vec<_>>();
+        assert_eq!(tokens("learner")[8], "3", "the learner's restarts: {:?}", tokens("learner"));
+        assert_eq!(tokens("actor-1")[7], "–", "actor-1 runs on host b, whose supervisor this folder does not hear: {:?}", tokens("actor-1"));
         let replay_only = render_text(&snap, View::Replay, 140, 40).unwrap();
         assert!(replay_only.contains("40 / 80") && !replay_only.contains("actor-1"), "{replay_only}");
     }
