@@ -611,11 +611,12 @@ fn opr_keeps_earlier_targets_that_sequential_a3c_forgets() {
     let _ = std::fs::remove_dir_all(&out_dir);
 }
 
-/// Issue 9's short Table I: A2C, DQN and ACER on pointgoal, two seeds, 300 k env steps each, through
-/// the real service (`opr experiment` starts `opr up` for each run). Each run's final weights,
-/// evaluated greedily on 100 episodes, must complete clearly more of them than random actions on
-/// the same episodes, and ACER (no curriculum) must have replayed episodes.
-/// Measured (an earlier build, A2C at lr 7e-4): A2C 61 / 65 %, DQN 50 / 43 %, random 0 %.
+/// Issue 9's short Table I: A2C, DQN and ACER on pointgoal, two seeds, 300 k env steps each (DQN
+/// 500 k), through the real service (`opr experiment` starts `opr up` for each run). Each run's
+/// final weights, evaluated greedily on 100 episodes, must complete clearly more of them than
+/// random actions on the same episodes, and ACER (no curriculum) must have replayed episodes.
+/// Measured: A2C 66 / 67 %, ACER 62 / 65 %, DQN at 300 k 45 / 25 %, at 500 k 61 / 65 % and
+/// 76 / 14 % (two sweeps); random 0 %.
 #[test]
 fn a2c_and_dqn_on_pointgoal_beat_a_random_policy_clearly() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
