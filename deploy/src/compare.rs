@@ -137,10 +137,7 @@ struct Outcome {
 pub fn run(args: &ExperimentArgs) -> Result<()> {
     let (c, text, base, runs) = load(&args.sweep)?;
     let dir = args.sweep.parent().map(Path::to_path_buf).unwrap_or_default();
-    let name = args.sweep.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "comparison".into());
-    let out = args.out.clone().unwrap_or_else(|| base.run.runs_dir.join(&name));
-    std::fs::create_dir_all(out.join("runs")).with_context(|| format!("creating {}", out.display()))?;
-    std::fs::write(out.join("sweep.toml"), &text)?;
+    let out = crate::experiment::output_folder(args, &base, &text)?;
     let started = std::time::Instant::now();
     let random = evaluate_random(&base.run.world, 0, c.eval_episodes, c.eval_max_steps, EVAL_SEED)?;
 

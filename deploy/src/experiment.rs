@@ -293,6 +293,16 @@ pub(crate) fn train_run(base: &Path, overrides: &[String], run_dir: &Path, finis
     Ok(())
 }
 
+/// The sweep's output folder (`--out`, else `<runs_dir of the base config>/<sweep file name>`),
+/// with its `runs/` and a copy of the sweep file.
+pub(crate) fn output_folder(args: &ExperimentArgs, base: &crate::config::RunConfig, text: &str) -> Result<PathBuf> {
+    let name = args.sweep.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "experiment".into());
+    let out = args.out.clone().unwrap_or_else(|| base.run.runs_dir.join(&name));
+    std::fs::create_dir_all(out.join("runs")).with_context(|| format!("creating {}", out.display()))?;
+    std::fs::write(out.join("sweep.toml"), text).with_context(|| format!("writing {}/sweep.toml", out.display()))?;
+    Ok(out)
+}
+
 /// A sweep file's text, parsed as `T`, and its folder (the base config is relative to it).
 pub(crate) fn read_sweep_file<T: serde::de::DeserializeOwned>(path: &Path) -> Result<(T, String, PathBuf)> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read sweep {}", path.display()))?;
@@ -322,10 +332,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     }
     let (sweep, text, base, runs) = load_sweep(&args.sweep)?;
     let sweep_dir = args.sweep.parent().map(Path::to_path_buf).unwrap_or_default();
-    let name = args.sweep.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "experiment".into());
-    let out = args.out.clone().unwrap_or_else(|| base.run.runs_dir.join(&name));
-    std::fs::create_dir_all(out.join("runs")).with_context(|| format!("creating {}", out.display()))?;
-    std::fs::write(out.join("sweep.toml"), &text)?;
+    let out = output_folder(&args, &base, &text)?;
     let order = base.learner.curriculum.targets.clone();
     let started = std::time::Instant::now();
 
