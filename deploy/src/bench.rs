@@ -438,7 +438,91 @@ fn bench_replay(seconds: f64, set: &[String]) -> Result<Value> {
     let _ = server.wait();
     remove_run_files(&run_id);
     let _ = std::fs::remove_dir_all(&runs_dir);
-    result
+    let mut result = result?;
+    for (k, v) in bench_episode_log(seconds)? {
+        result[k] = v;
+    }
+    Ok(result)
+}
+
+/// 50-step objnav episodes of real camera frames, a random walk with random μ and Q (so they
+/// compress as a run's do, not as constant bytes would).
+fn objnav_episodes(n: usize) -> Result<Vec<opr_proto::AlignedBuf>> {
+    let mut world = opr_actor::world::make_world("objnav").map_err(anyhow::Error::msg)?;
+    let spec = world.spec();
+    let shape = TrajShape { agents: 1, steps: 50, obs_len: spec.obs_len, obs_dtype: spec.obs_dtype, num_actions: spec.num_actions };
+    let mut rng = 11u64;
+    let mut uniform = || {
+        rng = opr_actor::world::mix_seed(rng, 1);
+        (rng >> 40) as f32 / (1u64 << 24) as f32
+    };
+    let mut obs = vec![0u8; spec.obs_bytes()];
+    let mut out = Vec::with_capacity(n);
+    for e in 0..n {
+        world.reset(e as u64, 0);
+        let mut buf = opr_proto::AlignedBuf::zeroed(shape.total_len());
+        let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Episode, shape).map_err(|r| anyhow::anyhow!("{r}"))?;
+        w.set_meta(0, 0, e as u64);
+        w.set_agent_ids(&[0]);
+        let mut ret = 0.0;
+        for t in 0..50 {
+            world.observe(&mut obs);
+            let raw: Vec<f32> = (0..spec.num_actions).map(|_| 0.1 + uniform()).collect();
+            let sum: f32 = raw.iter().sum();
+            let mu: Vec<f32> = raw.iter().map(|x| x / sum).collect();
+            let q: Vec<f32> = (0..spec.num_actions).map(|_| uniform() - 0.5).collect();
+            let action = (uniform() * spec.num_actions as f32) as u8 % spec.num_actions as u8;
+            let reward = world.step(action).reward;
+            ret += reward;
+            let flags = if t == 49 { opr_proto::traj::FLAG_TRUNCATED } else { 0 };
+            w.set_step(t, 0, e as u32, &obs, action, reward, flags, &mu, &q);
+        }
+        world.observe(&mut obs);
+        w.set_bootstrap_obs(0, &obs);
+        w.set_episode_summary(ret, 50.0, false);
+        out.push(buf);
+    }
+    Ok(out)
+}
+
+/// The episode log alone, in this process: objnav episodes appended and committed (fdatasync)
+/// 256 at a time, as the replay server's log thread does, into a segment on this disk; 256
+/// distinct episodes (more than a 4 MiB chunk holds, so zstd cannot match whole repeats).
+fn bench_episode_log(seconds: f64) -> Result<Vec<(&'static str, Value)>> {
+    use opr_replay::store::StoreEvent;
+    let episodes = objnav_episodes(256)?;
+    let dir = tempfile_dir("bench-episode-log")?;
+    let mut log = opr_replay::persist::EpisodeLog::create(&dir)?;
+    log.append(&StoreEvent::TargetAdded(0), None)?;
+    let (t0, mut n, mut raw) = (Instant::now(), 0u64, 0u64);
+    while t0.elapsed().as_secs_f64() < seconds {
+        for _ in 0..256 {
+            let ep = &episodes[n as usize % episodes.len()];
+            log.append(&StoreEvent::Stored { seq: n, key: (n, 0), target: 0 }, Some(ep.as_bytes()))?;
+            raw += ep.as_bytes().len() as u64;
+            n += 1;
+        }
+        log.commit()?;
+    }
+    let dt = t0.elapsed().as_secs_f64();
+    let path = log.path().to_path_buf();
+    log.finish()?;
+    let file = std::fs::metadata(&path)?.len();
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(vec![
+        ("log_episodes_per_s", json!(n as f64 / dt)),
+        ("log_mb_per_s", json!(raw as f64 / dt / 1e6)),
+        ("log_bytes_per_episode", json!(file as f64 / n as f64)),
+        ("log_episode_bytes", json!(episodes[0].as_bytes().len())),
+    ])
+}
+
+/// A fresh folder under the system's temporary directory.
+fn tempfile_dir(prefix: &str) -> Result<std::path::PathBuf> {
+    let dir = std::env::temp_dir().join(format!("{prefix}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    Ok(dir)
 }
 
 /// Random-action steps/s of one world on this thread, observation included.
