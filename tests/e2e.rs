@@ -309,6 +309,54 @@ fn episodes_json(run_dir: &Path) -> Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
+/// The Python that has examples/requirements.txt: `$OPR_PYTHON` (`.ci/run` makes a venv), else
+/// `python3`; a clear failure where it lacks the packages.
+fn python_with_example_packages() -> String {
+    let python = std::env::var("OPR_PYTHON").unwrap_or_else(|_| "python3".into());
+    let ok = Command::new(&python).args(["-c", "import mcap, mcap_protobuf, numpy"]).stderr(Stdio::null()).status().is_ok_and(|s| s.success());
+    assert!(
+        ok,
+        "{python} cannot import mcap, mcap_protobuf and numpy: python3 -m venv /var/tmp/opr-venv && /var/tmp/opr-venv/bin/pip install -r examples/requirements.txt, then OPR_PYTHON=/var/tmp/opr-venv/bin/python (.ci/run does this)"
+    );
+    python
+}
+
+#[test]
+fn episodes_read_with_the_mcap_package_alone_are_the_ones_opr_episodes_lists() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let python = python_with_example_packages();
+    let dir = tempfile::tempdir().unwrap();
+    // CartPole (f32 observations) and objnav (u8 camera), fifo tables that evict.
+    for (world, obs_dtype, obs_len) in [("cartpole", "float32", 4), ("objnav", "uint8", 769)] {
+        let run_dir = dir.path().join(world);
+        let world_key = format!("run.world=\"{world}\"");
+        let args = ["--set", &world_key, "--set", "learner.max_env_steps=6000", "--set", "replay.retention=\"fifo\"", "--set", "replay.capacity=30"];
+        summary_of(&finish(spawn_up(&run_dir, &args)));
+        let listed = episodes_json(&run_dir);
+        let out = Command::new(&python).arg(concat!(env!("CARGO_MANIFEST_DIR"), "/../examples/read_episodes.py")).arg(&run_dir).arg("--json").output().unwrap();
+        assert!(out.status.success(), "read_episodes.py failed: {}", String::from_utf8_lossy(&out.stderr));
+        let read: Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(read["notes"], serde_json::json!([]), "{world}");
+        let key = |e: &Value| (e["seq"].as_u64().unwrap(), e["target"].as_u64().unwrap(), e["length"].as_u64().unwrap(), e["success"].as_bool().unwrap(), format!("{:.4}", e["return"].as_f64().unwrap()));
+        let mut want: Vec<_> = listed["episodes"].as_array().unwrap().iter().map(key).collect();
+        let mut got: Vec<_> = read["episodes"].as_array().unwrap().iter().map(key).collect();
+        want.sort_by_key(|k| k.0);
+        got.sort_by_key(|k| k.0);
+        assert_eq!(want.len(), 30, "{world}: {listed}");
+        assert_eq!(got, want, "{world}");
+        for e in read["episodes"].as_array().unwrap() {
+            let t = e["length"].as_u64().unwrap();
+            // The arrays hold what the summary says: rewards add up to the return, T + 1
+            // observations of the world's size, a distribution per step, an episode end last.
+            assert!((e["reward_sum"].as_f64().unwrap() - e["return"].as_f64().unwrap()).abs() < 1e-3, "{world}: {e}");
+            assert_eq!(e["observations_shape"], serde_json::json!([t + 1, obs_len]), "{world}: {e}");
+            assert_eq!(e["observations_dtype"], obs_dtype, "{world}");
+            assert!(e["mu_row_sum_error"].as_f64().unwrap() < 1e-3, "{world}: {e}");
+            assert_ne!(e["last_flags"].as_u64().unwrap() & 3, 0, "{world}: the last step ends the episode: {e}");
+        }
+    }
+}
+
 #[test]
 fn a_killed_replay_server_resumes_with_nothing_acknowledged_lost() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
@@ -499,7 +547,7 @@ fn fuzzing_every_decoder_finds_no_panic() {
     let out = opr().args(["fuzz", "--inputs", "20000", "--json"]).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
-    for d in ["traj_chunk", "traj_episode", "params", "sample_reply", "control", "sample_request", "stats_request", "mcap_recovery"] {
+    for d in ["traj_chunk", "traj_episode", "params", "sample_reply", "control", "sample_request", "stats_request", "episode_record", "mcap_recovery"] {
         assert_eq!(v[d]["panics"], 0, "{d}: {v}");
         assert!(v[d]["rejected"].as_u64().unwrap() > 0, "{d}: mutations were all accepted: {v}");
     }

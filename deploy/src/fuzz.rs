@@ -1,6 +1,7 @@
 //! `opr fuzz`: every decoder on mutated messages (bit flips, byte writes, header fields set to edge
 //! values, truncation, extension, random bytes), in this process; a panic is a failure. The MCAP
-//! recovery path gets the same treatment on a real episode log. Prints inputs, accepted and
+//! recovery path gets the same treatment on a real episode log, and the protobuf episode record
+//! inside it on its own (a chunk's CRC stops most damage before it reaches that decoder). Prints inputs, accepted and
 //! rejected counts per decoder.
 
 use anyhow::{bail, Result};
@@ -110,6 +111,8 @@ pub fn run(a: FuzzArgs) -> Result<ExitCode> {
     let sample_req = typed_bytes(&SampleRequest::new(3, 8, 1));
     let stats_req = typed_bytes(&StatsRequest::new());
     let mcap_seed = mcap_log_seed()?;
+    let mut record = Vec::new();
+    opr_replay::episode_record::encode(7, (3, 9), &TrajView::parse(episode.as_bytes(), &Expect::any())?, &mut record);
 
     type Decoder<'a> = (&'a str, Vec<u8>, Box<dyn Fn(&[u8]) -> bool + 'a>);
     let decoders: Vec<Decoder> = vec![
@@ -120,6 +123,7 @@ pub fn run(a: FuzzArgs) -> Result<ExitCode> {
         ("control", control, Box::new(|b| typed_from::<Control>(b).is_some_and(|c| c.validate(4).is_ok()))),
         ("sample_request", sample_req, Box::new(|b| typed_from::<SampleRequest>(b).is_some_and(|r| r.validate().is_ok()))),
         ("stats_request", stats_req, Box::new(|b| typed_from::<StatsRequest>(b).is_some_and(|r| r.validate().is_ok()))),
+        ("episode_record", record, Box::new(|b| opr_replay::episode_record::decode(b).is_ok())),
         ("mcap_recovery", mcap_seed, Box::new(|b| {
             let mut recs = Vec::new();
             let mut rep = opr_replay::persist::SegmentReport::default();

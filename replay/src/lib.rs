@@ -4,6 +4,7 @@
 //! a total budget split m/n over the targets seen; [`server`] is the process around it (the only
 //! module here that knows iceoryx2).
 
+pub mod episode_record;
 mod log_thread;
 pub mod persist;
 pub mod server;

@@ -6,8 +6,11 @@
 //! Channels (zstd chunks):
 //! * `/replay/targets` — JSON `{"target": t}` when a target gets a quota (quotas follow from the
 //!   order targets were added);
-//! * `/replay/episodes` — schema `opr.StoredEpisode`: 24 bytes `seq u64 | key u64 | key u64`
-//!   (native endian) then the episode exactly as it travelled (`opr_proto::traj`, layout version 1);
+//! * `/replay/episodes` — protobuf `opr.StoredEpisode` ([`crate::episode_record`],
+//!   `proto/opr/episode.proto`; the schema record holds its FileDescriptorSet, so any MCAP tool with
+//!   a protobuf decoder reads the episodes). Files written before that hold, on channel 2 with
+//!   message encoding `opr-traj-v1`, 24 bytes `seq u64 | key u64 | key u64` (native endian) then
+//!   the episode exactly as it travelled (`opr_proto::traj`, layout version 1); both are read;
 //! * `/replay/evictions` — JSON `{"seq": s, "target": t}`.
 //!
 //! **Acknowledged** means: [`EpisodeLog::commit`] returned — the chunk holding the episode is closed
@@ -34,6 +37,8 @@ pub enum PersistError {
     Mcap { path: PathBuf, err: mcap::McapError },
     #[error("{path}: stored episode {seq} has no bytes to log")]
     MissingBytes { path: PathBuf, seq: u64 },
+    #[error("{path}: stored episode {seq} is not an episode message: {reason}")]
+    NotAnEpisode { path: PathBuf, seq: u64, reason: opr_proto::reject::Reject },
 }
 
 impl PersistError {
@@ -64,16 +69,23 @@ pub fn io_error_is_permanent(err: &std::io::Error) -> bool {
     matches!(err.kind(), StorageFull | QuotaExceeded | ReadOnlyFilesystem) || (cfg!(target_os = "linux") && err.raw_os_error().is_some_and(|c| LINUX_CODES.contains(&c)))
 }
 
-pub const SCHEMA_TEXT: &str = "opr.StoredEpisode: seq u64 | key.0 u64 | key.1 u64 | opr_proto::traj episode message (MsgHeader magic OPR1, layout version 1)";
-const RECORD_HEADER: usize = 24;
+/// The 24-byte header of an episode record in the first format (`opr-traj-v1`), before the
+/// trajectory message.
+const V1_RECORD_HEADER: usize = 24;
+const V1_ENCODING: &str = "opr-traj-v1";
+const PROTOBUF: &str = "protobuf";
 
 const TARGETS_TOPIC: &str = "/replay/targets";
 const EPISODES_TOPIC: &str = "/replay/episodes";
 const EVICTIONS_TOPIC: &str = "/replay/evictions";
-/// The channel ids [`EpisodeLog`] gives its channels (mcap's allocator gave the same before they
-/// were fixed). The writer puts Channel records only into a segment's first chunk (and the summary
-/// of a finished file), so recovery falls back to these when that chunk is lost.
-const OUR_CHANNELS: [(u16, &str); 3] = [(1, TARGETS_TOPIC), (2, EPISODES_TOPIC), (3, EVICTIONS_TOPIC)];
+/// Every channel id [`EpisodeLog`] gives or gave its channels, with topic and message encoding.
+/// The writer puts Channel records only into a segment's first chunk (and the summary of a
+/// finished file), so recovery falls back to these when that chunk is lost. Ids 1–3 are the ones
+/// mcap's allocator gave before they were fixed; protobuf episodes got a new id (4) so that a
+/// file whose Channel records are lost still says which format its episodes are in.
+const OUR_CHANNELS: [(u16, &str, &str); 4] = [(1, TARGETS_TOPIC, "json"), (2, EPISODES_TOPIC, V1_ENCODING), (3, EVICTIONS_TOPIC, "json"), (4, EPISODES_TOPIC, PROTOBUF)];
+/// The channels a new file gets: targets, protobuf episodes, evictions.
+const WRITTEN_CHANNELS: [usize; 3] = [0, 3, 2];
 
 /// One logged change.
 #[derive(Clone, Debug, PartialEq)]
@@ -94,6 +106,8 @@ pub struct EpisodeLog {
     sequence: u32,
     uncommitted: usize,
     pub committed_episodes: u64,
+    /// The encoding buffer, kept between episodes.
+    record: Vec<u8>,
     /// Chunks closed in this file: the writer keeps an index entry per chunk in memory until
     /// `finish`, so the server starts a new segment every `replay.segment_chunks` commits.
     pub chunks: u64,
@@ -101,6 +115,24 @@ pub struct EpisodeLog {
 
 fn now_ns() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
+}
+
+/// Runs `f` on the episode message `bytes` (the store's own, already validated copy: only its
+/// layout is checked); copied first where it is not 8-aligned.
+fn episode_view<R>(bytes: &[u8], f: impl FnOnce(&opr_proto::traj::TrajView) -> R) -> Result<R, opr_proto::reject::Reject> {
+    use opr_proto::traj::{Expect, TrajKind, TrajView};
+    let aligned;
+    let bytes = if bytes.as_ptr() as usize % 8 == 0 {
+        bytes
+    } else {
+        aligned = opr_proto::AlignedBuf::from_bytes(bytes);
+        aligned.as_bytes()
+    };
+    let view = TrajView::parse_layout(bytes, &Expect::any())?;
+    if view.kind != TrajKind::Episode {
+        return Err(opr_proto::reject::Reject::new(opr_proto::reject::RejectReason::BadShape, "a rollout chunk, not an episode"));
+    }
+    Ok(f(&view))
 }
 
 /// Segment files of a run's episode folder, in order.
@@ -157,13 +189,16 @@ impl EpisodeLog {
             .create(BufWriter::with_capacity(1 << 20, file))
             .map_err(mcap)?;
         let json = writer.add_schema("opr.Json", "jsonschema", br#"{"type":"object"}"#).map_err(mcap)?;
-        let ep = writer.add_schema("opr.StoredEpisode", "opr-traj", SCHEMA_TEXT.as_bytes()).map_err(mcap)?;
+        let ep = writer.add_schema(crate::episode_record::SCHEMA_NAME, PROTOBUF, crate::episode_record::DESCRIPTOR_SET).map_err(mcap)?;
         let meta = BTreeMap::new();
-        let [(t, _), (e, _), (v, _)] = OUR_CHANNELS;
-        let ch_targets = writer.add_channel_with_id(t, json, TARGETS_TOPIC, "json", &meta).map_err(mcap)?;
-        let ch_episodes = writer.add_channel_with_id(e, ep, EPISODES_TOPIC, "opr-traj-v1", &meta).map_err(mcap)?;
-        let ch_evictions = writer.add_channel_with_id(v, json, EVICTIONS_TOPIC, "json", &meta).map_err(mcap)?;
-        let mut log = Self { path: path.into(), writer, sync, ch_targets, ch_episodes, ch_evictions, sequence: 0, uncommitted: 0, committed_episodes: 0, chunks: 0 };
+        let mut ids = [0u16; 3];
+        for (id, i) in ids.iter_mut().zip(WRITTEN_CHANNELS) {
+            let (channel, topic, encoding) = OUR_CHANNELS[i];
+            let schema = if encoding == PROTOBUF { ep } else { json };
+            *id = writer.add_channel_with_id(channel, schema, topic, encoding, &meta).map_err(mcap)?;
+        }
+        let [ch_targets, ch_episodes, ch_evictions] = ids;
+        let mut log = Self { path: path.into(), writer, sync, ch_targets, ch_episodes, ch_evictions, sequence: 0, uncommitted: 0, committed_episodes: 0, chunks: 0, record: Vec::new() };
         log.commit()?;
         Ok(log)
     }
@@ -186,13 +221,16 @@ impl EpisodeLog {
             StoreEvent::Evicted { seq, target } => self.write(self.ch_evictions, format!("{{\"seq\":{seq},\"target\":{target}}}").as_bytes()),
             StoreEvent::Stored { seq, key, .. } => {
                 let bytes = bytes.ok_or_else(|| PersistError::MissingBytes { path: self.path.clone(), seq })?;
-                let mut data = Vec::with_capacity(RECORD_HEADER + bytes.len());
-                data.extend_from_slice(&seq.to_ne_bytes());
-                data.extend_from_slice(&key.0.to_ne_bytes());
-                data.extend_from_slice(&key.1.to_ne_bytes());
-                data.extend_from_slice(bytes);
-                self.uncommitted += 1;
-                self.write(self.ch_episodes, &data)
+                let mut record = std::mem::take(&mut self.record);
+                record.clear();
+                let encoded = episode_view(bytes, |view| crate::episode_record::encode(seq, key, view, &mut record));
+                let written = match encoded {
+                    Ok(()) => self.write(self.ch_episodes, &record),
+                    Err(reason) => Err(PersistError::NotAnEpisode { path: self.path.clone(), seq, reason }),
+                };
+                self.record = record;
+                self.uncommitted += written.is_ok() as usize;
+                written
             }
         }
     }
@@ -593,7 +631,20 @@ struct IndexedChunk {
 struct Summary {
     start: usize,
     chunks: Vec<IndexedChunk>,
-    channels: HashMap<u16, String>,
+    channels: HashMap<u16, ChannelInfo>,
+}
+
+/// A channel's topic and message encoding, as its Channel record gives them.
+#[derive(Clone, Debug)]
+struct ChannelInfo {
+    topic: String,
+    encoding: String,
+}
+
+impl From<mcap::records::Channel> for ChannelInfo {
+    fn from(c: mcap::records::Channel) -> Self {
+        Self { topic: c.topic, encoding: c.message_encoding }
+    }
 }
 
 fn read_summary(buf: &[u8]) -> Option<Summary> {
@@ -617,7 +668,7 @@ fn read_summary(buf: &[u8]) -> Option<Summary> {
         match opcode {
             op::CHANNEL => match mcap::parse_record(opcode, &buf[body.clone()]).ok()? {
                 Record::Channel(c) => {
-                    summary.channels.insert(c.id, c.topic);
+                    summary.channels.insert(c.id, c.into());
                 }
                 _ => return None,
             },
@@ -681,7 +732,7 @@ struct Reader<'a> {
     /// Where the data section's records end: the summary's start, or the end of the file.
     end: usize,
     summary: Option<Summary>,
-    topics: HashMap<u16, String>,
+    channels: HashMap<u16, ChannelInfo>,
     /// Starts of the chunks read.
     chunks_read: HashSet<usize>,
     regions: Vec<Region>,
@@ -718,9 +769,9 @@ impl ChunkMessages {
 
 impl<'a> Reader<'a> {
     fn new(buf: &'a [u8], summary: Option<Summary>) -> Self {
-        let topics = summary.as_ref().map(|s| s.channels.clone()).unwrap_or_default();
+        let channels = summary.as_ref().map(|s| s.channels.clone()).unwrap_or_default();
         let end = summary.as_ref().map_or(buf.len(), |s| s.start);
-        Self { buf, end, summary, topics, chunks_read: HashSet::new(), regions: Vec::new(), pending: None, last_chunk: None, saw_message_index: false, torn: None }
+        Self { buf, end, summary, channels, chunks_read: HashSet::new(), regions: Vec::new(), pending: None, last_chunk: None, saw_message_index: false, torn: None }
     }
 
     fn walk(&mut self, records: &mut Vec<LogRecord>, report: &mut SegmentReport) {
@@ -810,7 +861,7 @@ impl<'a> Reader<'a> {
             let (opcode, body) = frame(plain, at, plain.len()).ok_or("a record runs past the end of its chunk")?;
             match mcap::parse_record(opcode, &plain[body.clone()]).map_err(|e| format!("a record in the chunk does not parse: {e}"))? {
                 Record::Channel(c) => {
-                    self.topics.insert(c.id, c.topic);
+                    self.channels.insert(c.id, c.into());
                 }
                 Record::Schema { .. } => {}
                 Record::Message { header, data } => {
@@ -824,20 +875,33 @@ impl<'a> Reader<'a> {
         Ok(messages)
     }
 
+    /// A channel's topic and message encoding: from its Channel record, else from our fixed ids.
+    fn channel(&self, channel: u16) -> Option<(&str, &str)> {
+        match self.channels.get(&channel) {
+            Some(c) => Some((c.topic.as_str(), c.encoding.as_str())),
+            None => OUR_CHANNELS.iter().find(|(id, ..)| *id == channel).map(|&(_, t, e)| (t, e)),
+        }
+    }
+
     fn topic(&self, channel: u16) -> Option<&str> {
-        self.topics.get(&channel).map(String::as_str).or_else(|| OUR_CHANNELS.iter().find(|(id, _)| *id == channel).map(|(_, t)| *t))
+        self.channel(channel).map(|(topic, _)| topic)
     }
 
     fn message(&self, channel: u16, data: &[u8]) -> Result<LogRecord, String> {
-        match self.topic(channel) {
-            Some(EPISODES_TOPIC) => {
-                if data.len() < RECORD_HEADER {
+        match self.channel(channel) {
+            Some((EPISODES_TOPIC, PROTOBUF)) => {
+                let e = crate::episode_record::decode(data).map_err(|e| e.to_string())?;
+                Ok(LogRecord::Episode { seq: e.seq, key: e.key, bytes: e.message.as_bytes().to_vec() })
+            }
+            Some((EPISODES_TOPIC, V1_ENCODING)) => {
+                if data.len() < V1_RECORD_HEADER {
                     return Err("an episode record is shorter than its 24-byte header".into());
                 }
                 let word = |i: usize| u64::from_ne_bytes(std::array::from_fn(|k| data[i * 8 + k]));
-                Ok(LogRecord::Episode { seq: word(0), key: (word(1), word(2)), bytes: data[RECORD_HEADER..].to_vec() })
+                Ok(LogRecord::Episode { seq: word(0), key: (word(1), word(2)), bytes: data[V1_RECORD_HEADER..].to_vec() })
             }
-            Some(TARGETS_TOPIC | EVICTIONS_TOPIC) => {
+            Some((EPISODES_TOPIC, other)) => Err(format!("episodes in message encoding {other:?}, which this version does not read")),
+            Some((TARGETS_TOPIC | EVICTIONS_TOPIC, _)) => {
                 let v = serde_json::from_slice::<serde_json::Value>(data).map_err(|_| "a JSON record does not parse".to_string())?;
                 match (v["target"].as_u64(), v["seq"].as_u64()) {
                     (Some(t), Some(seq)) if t <= u32::MAX as u64 => Ok(LogRecord::Eviction { seq, target: t as u32 }),
@@ -845,7 +909,7 @@ impl<'a> Reader<'a> {
                     _ => Err("a JSON record lacks its fields".into()),
                 }
             }
-            Some(other) => Err(format!("unexpected record on {other:?}")),
+            Some((other, _)) => Err(format!("unexpected record on {other:?}")),
             None => Err(format!("message on unknown channel {channel}")),
         }
     }
@@ -1055,7 +1119,7 @@ mod tests {
         let ep = w.add_schema("opr.StoredEpisode", "opr-traj", b"").unwrap();
         let meta = BTreeMap::new();
         let ids = [(json, TARGETS_TOPIC), (ep, EPISODES_TOPIC), (json, EVICTIONS_TOPIC)].map(|(schema, topic)| (w.add_channel(schema, topic, "json", &meta).unwrap(), topic));
-        assert_eq!(ids, OUR_CHANNELS);
+        assert_eq!(ids.to_vec(), OUR_CHANNELS[..3].iter().map(|&(id, topic, _)| (id, topic)).collect::<Vec<_>>());
     }
 
     #[test]

@@ -335,3 +335,66 @@ fn garbage_and_tiny_files_do_not_panic() {
     }
     assert_eq!(read(b"").1.torn_tail.as_deref(), Some("the file is empty"));
 }
+
+/// A segment the first format's server wrote (`opr-traj-v1` records on channel 2), with what that
+/// server's `opr episodes --json --all` printed about it.
+fn first_format_fixture() -> (std::path::PathBuf, serde_json::Value) {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/opr-traj-v1");
+    let expected = serde_json::from_slice(&std::fs::read(dir.join("expected.json")).unwrap()).unwrap();
+    (dir.join("episodes"), expected)
+}
+
+fn restored(records: &[LogRecord]) -> opr_replay::store::EpisodeStore {
+    let mut store = opr_replay::store::EpisodeStore::new(opr_replay::store::Retention::Fifo, 40, 1);
+    store.restore(records).unwrap();
+    store
+}
+
+fn summary(store: &opr_replay::store::EpisodeStore) -> Vec<serde_json::Value> {
+    store.tables.iter().flat_map(|t| t.iter_best_first()).map(|e| serde_json::json!({"seq": e.seq, "target": e.target, "return": e.episode_return, "length": e.len, "success": e.success})).collect()
+}
+
+#[test]
+fn a_segment_in_the_first_format_reads_as_the_server_that_wrote_it_stored_it() {
+    let (dir, expected) = first_format_fixture();
+    let (records, reports) = recover(&dir).unwrap();
+    assert_eq!(reports.len(), 1);
+    assert!(reports[0].damaged.is_empty() && reports[0].torn_tail.is_none(), "{reports:?}");
+    assert_eq!((reports[0].records as u64, reports[0].episodes as u64), (expected["records"].as_u64().unwrap(), expected["logged_episodes"].as_u64().unwrap()));
+    let store = restored(&records);
+    assert_eq!(store.len() as u64, expected["stored_total"].as_u64().unwrap());
+    assert_eq!(serde_json::Value::from(summary(&store)), expected["episodes"]);
+    assert_eq!(store.tables[0].evictions, expected["targets"][0]["evictions"].as_u64().unwrap());
+}
+
+#[test]
+fn a_log_of_old_and_new_segments_resumes_whole_and_the_new_format_keeps_every_byte() {
+    let (old_dir, expected) = first_format_fixture();
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::copy(old_dir.join("segment-0001.mcap"), dir.path().join("segment-0001.mcap")).unwrap();
+    let (old_records, _) = recover(dir.path()).unwrap();
+    let old_store = restored(&old_records);
+    // A restarted server appends a protobuf segment after the old one.
+    let mut log = EpisodeLog::create(dir.path()).unwrap();
+    assert!(log.path().ends_with("segment-0002.mcap"));
+    let mut rng = StdRng::seed_from_u64(5);
+    let bytes = episode(&mut rng, 0);
+    log.append(&StoreEvent::Stored { seq: 1000, key: (1000, 0), target: 0 }, Some(&bytes)).unwrap();
+    log.append(&StoreEvent::Evicted { seq: expected["episodes"][39]["seq"].as_u64().unwrap(), target: 0 }, None).unwrap();
+    log.finish().unwrap();
+    let (records, reports) = recover(dir.path()).unwrap();
+    assert_eq!(reports.len(), 2);
+    assert_eq!(&records[..old_records.len()], &old_records[..]);
+    assert_eq!(records[old_records.len()..], [LogRecord::Episode { seq: 1000, key: (1000, 0), bytes: bytes.clone() }, LogRecord::Eviction { seq: expected["episodes"][39]["seq"].as_u64().unwrap(), target: 0 }]);
+    let store = restored(&records);
+    assert_eq!(store.len(), 40);
+    assert_eq!(summary(&store)[0]["seq"], 1000);
+    // Every old episode written again in the new format comes back byte for byte.
+    let export = tempfile::tempdir().unwrap();
+    opr_replay::persist::export(&old_store, &export.path().join("segment-0001.mcap")).unwrap();
+    let (again, _) = recover(export.path()).unwrap();
+    let episodes = |rs: &[LogRecord]| rs.iter().filter_map(|r| if let LogRecord::Episode { seq, key, bytes } = r { Some((*seq, *key, bytes.clone())) } else { None }).collect::<std::collections::BTreeSet<_>>();
+    let live: std::collections::BTreeSet<_> = episodes(&old_records).into_iter().filter(|(seq, ..)| old_store.tables[0].get_seq(*seq).is_some()).collect();
+    assert_eq!(live.len(), 40);
+    assert_eq!(episodes(&again), live);
+}
