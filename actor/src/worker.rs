@@ -126,12 +126,17 @@ impl Inflight {
             self.sent = consumed;
         }
         self.consumed = consumed;
+        if c.writes_off() {
+            // The link to the learner's host was lost and is back: what was in flight is gone.
+            self.write_off();
+        }
     }
     fn count(&self) -> u64 {
         self.sent.saturating_sub(self.consumed)
     }
-    /// After waiting `max_wait_ms` in vain: the chunks not consumed yet are written off (lost with
-    /// a restarted learner or a broken link), so one loss does not slow every later chunk.
+    /// After waiting `max_wait_ms` in vain, or at once when credits say so: the chunks not consumed
+    /// yet are written off (lost with a restarted learner or a broken link), so one loss does not
+    /// slow every later chunk.
     fn write_off(&mut self) {
         self.sent = self.sent.min(self.consumed);
     }
@@ -185,13 +190,13 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
             *tick_steps = 0;
         }
     };
-    while !stop.load(Ordering::Relaxed) {
-        heartbeat(&pool, policy.version, &rejects, episodes_sent, last_return, &mut tick_steps);
+    // The learner's newest word: phase, target, whether episodes are stored.
+    let read_control = |pool: &mut AgentPool, phase: &mut Phase, store: &mut bool, rejects: &mut RejectCounts| {
         while let Ok(Some(c)) = control.receive() {
             match c.validate(spec.num_targets) {
                 Ok(p) => {
-                    phase = p;
-                    store = c.stores_episodes();
+                    *phase = p;
+                    *store = c.stores_episodes();
                     pool.set_target(c.target_id);
                 }
                 Err(r) => {
@@ -200,6 +205,10 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
                 }
             }
         }
+    };
+    while !stop.load(Ordering::Relaxed) {
+        heartbeat(&pool, policy.version, &rejects, episodes_sent, last_return, &mut tick_steps);
+        read_control(&mut pool, &mut phase, &mut store, &mut rejects);
         if phase == Phase::Stop {
             break;
         }
@@ -229,8 +238,10 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
                 }
             }
             heartbeat(&pool, policy.version, &rejects, episodes_sent, last_return, &mut tick_steps);
+            // A stop (or a switch to collection) must not wait for credits that may never come.
+            read_control(&mut pool, &mut phase, &mut store, &mut rejects);
             let ready = loaded && inflight.count() < cfg.max_inflight;
-            if ready || stop.load(Ordering::Relaxed) {
+            if ready || phase != Phase::Train || stop.load(Ordering::Relaxed) {
                 break;
             }
             if loaded && waited.elapsed() >= Duration::from_millis(cfg.max_wait_ms) {
@@ -239,7 +250,7 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
             }
             wait_for(&wake, Duration::from_millis(20));
         }
-        if !loaded || stop.load(Ordering::Relaxed) {
+        if !loaded || phase != Phase::Train || stop.load(Ordering::Relaxed) {
             continue;
         }
 
@@ -275,4 +286,42 @@ fn send_finished(pool: &mut AgentPool, episodes: &opr_proto::bus::BytesPublisher
         pool.recycle(ep);
     }
     Ok(sent)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn credits(incarnation: u64, consumed: u64, flags: u16) -> Credits {
+        let mut c = Credits::new(incarnation);
+        c.consumed[3] = consumed;
+        c.flags = flags;
+        c
+    }
+
+    #[test]
+    fn in_flight_chunks_are_written_off_at_once_when_the_credits_say_the_link_was_lost() {
+        let mut f = Inflight::default();
+        f.update(&credits(7, 10, 0), 3);
+        f.sent += 2;
+        assert_eq!(f.count(), 2);
+        // Credits without the flag: still two in flight (the actor would wait).
+        f.update(&credits(7, 10, 0), 3);
+        assert_eq!(f.count(), 2);
+        // The learner's host came back: nothing is counted in flight any more.
+        f.update(&credits(7, 10, Credits::WRITE_OFF), 3);
+        assert_eq!(f.count(), 0);
+        // Chunks sent later count again; a chunk of the old session arriving late cannot make the
+        // count negative.
+        f.sent += 1;
+        assert_eq!(f.count(), 1);
+        f.update(&credits(7, 13, 0), 3);
+        assert_eq!(f.count(), 0);
+    }
+
+    #[test]
+    fn credits_with_unknown_flags_are_refused() {
+        assert!(credits(1, 0, Credits::WRITE_OFF).validate().is_ok());
+        assert!(credits(1, 0, 2).validate().unwrap_err().to_string().contains("flags"));
+    }
 }

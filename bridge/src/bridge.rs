@@ -12,6 +12,7 @@ use opr_proto::status::{rss_bytes, ProcessStatus, Role};
 use opr_proto::traj::{Expect, TrajKind, TrajView};
 use opr_proto::{RejectCounts, RejectReason};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::time::{Duration, Instant};
 use zenoh::qos::CongestionControl;
@@ -214,6 +215,8 @@ pub fn run(plan: &BridgePlan, stop: &AtomicBool) -> Result<(), BridgeError> {
     let traffic = Traffic::default();
     let mut heartbeat = BridgeStatus { publisher: bus.status_publisher()?, status: ProcessStatus { host: host_index, ..ProcessStatus::new(Role::Bridge, 0) }, rejects: RejectCounts::default(), bytes_before: 0, since: Instant::now() };
     let mut present: std::collections::BTreeSet<String> = Default::default();
+    // Actor hosts: set when chunks have a route to the learner's host again ([`relay_credits`]).
+    let chunks_routed_again = Arc::new(AtomicBool::new(false));
     let mut each_pass = |rejects_now: &RejectCounts| {
         while let Ok(Some(s)) = hosts.try_recv() {
             if let Some((name, joined)) = note_host(&mut present, &s) {
@@ -229,7 +232,7 @@ pub fn run(plan: &BridgePlan, stop: &AtomicBool) -> Result<(), BridgeError> {
         let outbound = scope.spawn(|| {
             watched(stop, &failed, || match plan.side {
                 Side::Main => main_outbound(plan, &session, stop, &failed, &traffic),
-                Side::Actors => actor_outbound(plan, &session, stop, &traffic),
+                Side::Actors => actor_outbound(plan, &session, stop, &traffic, chunks_routed_again.clone()),
             })
         });
         let replay = scope.spawn(|| {
@@ -243,7 +246,7 @@ pub fn run(plan: &BridgePlan, stop: &AtomicBool) -> Result<(), BridgeError> {
         });
         let inbound = watched(stop, &failed, || match plan.side {
             Side::Main => main_inbound(plan, &bus, &session, stop, &traffic, &mut each_pass),
-            Side::Actors => actor_inbound(plan, &bus, &session, stop, &traffic, &mut each_pass),
+            Side::Actors => actor_inbound(plan, &bus, &session, stop, &traffic, &chunks_routed_again, &mut each_pass),
         });
         let joined = |t: std::thread::ScopedJoinHandle<'_, Result<(), BridgeError>>, name: &str| t.join().unwrap_or_else(|_| Err(BridgeError::Zenoh(format!("the {name} thread panicked"))));
         let (outbound, replay) = (joined(outbound, "outbound"), joined(replay, "replay"));
@@ -531,8 +534,10 @@ fn ask_remote(session: &zenoh::Session, run: &str, topic: &str, payload: Vec<u8>
 }
 
 /// Actor host, inbound: params, control and credits from the main host, validated onto this
-/// host's topics (actors woken).
-fn actor_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &AtomicBool, traffic: &Traffic, tick: &mut Tick) -> Result<(), BridgeError> {
+/// host's topics (actors woken). The first credits after chunks found a route to the learner's
+/// host again carry [`Credits::WRITE_OFF`] ([`relay_credits`]).
+#[allow(clippy::too_many_arguments)]
+fn actor_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &AtomicBool, traffic: &Traffic, chunks_routed_again: &AtomicBool, tick: &mut Tick) -> Result<(), BridgeError> {
     let run = plan.run_id.as_str();
     let (tx, rx) = sync_channel(INBOUND_QUEUE);
     let _subscribers = [subscribe(session, run, "params", &tx)?, subscribe(session, run, "control", &tx)?, subscribe(session, run, "credits", &tx)?];
@@ -564,7 +569,7 @@ fn actor_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &
                 },
                 _ => match Credits::from_bytes(&bytes).map(|c| (c, c.validate())) {
                     Some((c, Ok(()))) => {
-                        let _ = credits.send_copy(c);
+                        let _ = credits.send_copy(relay_credits(c, chunks_routed_again));
                         Ok(())
                     }
                     Some((_, Err(r))) => Err(r.reason),
@@ -593,14 +598,35 @@ fn actor_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &
     Ok(())
 }
 
+/// Credits as this host's actors get them: flagged [`Credits::WRITE_OFF`] when they are the first
+/// since chunks have a route to the learner's host again. Chunks put while there was none (the
+/// link or the learner host's bridge was down) were dropped, and those in flight went with the old
+/// session: the actors stop waiting for them. At the bridge's start the flag is harmless (actors
+/// count from a learner's first credits anyway). Flags that came over the network are dropped:
+/// only this bridge knows when its route was lost.
+fn relay_credits(mut c: Credits, chunks_routed_again: &AtomicBool) -> Credits {
+    c.flags = if chunks_routed_again.swap(false, Ordering::Relaxed) { Credits::WRITE_OFF } else { 0 };
+    c
+}
+
 /// Actor host, outbound: every chunk, reliably and in order (back-pressure). Actors wake this
 /// thread as they send chunks.
-fn actor_outbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool, traffic: &Traffic) -> Result<(), BridgeError> {
+/// `chunks_routed_again` is set each time the learner host's subscriber matches again.
+fn actor_outbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool, traffic: &Traffic, chunks_routed_again: Arc<AtomicBool>) -> Result<(), BridgeError> {
     let run = plan.run_id.as_str();
     let bus = Bus::open(run, &format!("bridge-{}-out", plan.cluster.host))?;
     let traj = bus.traj_subscriber()?;
     let wake = bus.listener(topic::WAKE_LEARNER)?;
     let z_traj = publisher(session, run, "traj", CongestionControl::Block)?;
+    let _routes = z_traj
+        .matching_listener()
+        .callback(move |m| {
+            if m.matching() {
+                chunks_routed_again.store(true, Ordering::Relaxed);
+            }
+        })
+        .wait()
+        .map_err(z)?;
     let mut batch = BatchWriter::default();
     while !stop.load(Ordering::Relaxed) {
         if !send_batched(&traj, &z_traj, &mut batch, traffic)? {
@@ -699,4 +725,21 @@ fn send_batched(from: &opr_proto::bus::BytesSubscriber, to: &zenoh::pubsub::Publ
         to.put(batch.take()).wait().map_err(z)?;
     }
     Ok(any)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_the_first_credits_after_chunks_are_routed_again_write_off_and_remote_flags_are_dropped() {
+        let appeared = AtomicBool::new(false);
+        let mut remote = Credits::new(3);
+        remote.flags = Credits::WRITE_OFF;
+        assert!(!relay_credits(remote, &appeared).writes_off(), "a remote host cannot make actors write off");
+        appeared.store(true, Ordering::Relaxed);
+        let c = relay_credits(Credits::new(3), &appeared);
+        assert!(c.writes_off() && c.validate().is_ok());
+        assert!(!relay_credits(Credits::new(3), &appeared).writes_off());
+    }
 }

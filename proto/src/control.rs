@@ -83,16 +83,29 @@ pub const MAX_ACTOR_PROCS: usize = 256;
 pub struct Credits {
     pub magic: u32,
     pub version: u16,
-    pub _pad: u16,
+    /// [`Credits::WRITE_OFF`] or 0.
+    pub flags: u16,
     pub incarnation: u64,
     pub consumed: [u64; MAX_ACTOR_PROCS],
 }
 
 impl Credits {
+    /// Set by an actor host's bridge on the first credits after the learner's host (re)appeared:
+    /// chunks sent before were lost with the old session, so actors write off what is in flight at
+    /// once instead of after `actor.max_wait_ms`.
+    pub const WRITE_OFF: u16 = 1;
+
     pub fn new(incarnation: u64) -> Self {
-        Self { magic: MAGIC, version: LAYOUT_VERSION, _pad: 0, incarnation, consumed: [0; MAX_ACTOR_PROCS] }
+        Self { magic: MAGIC, version: LAYOUT_VERSION, flags: 0, incarnation, consumed: [0; MAX_ACTOR_PROCS] }
     }
     pub fn validate(&self) -> Result<(), Reject> {
-        check_magic_version(self.magic, self.version)
+        check_magic_version(self.magic, self.version)?;
+        if self.flags & !Self::WRITE_OFF != 0 {
+            return Err(Reject::new(RejectReason::BadField, format!("credits flags {:#x}", self.flags)));
+        }
+        Ok(())
+    }
+    pub fn writes_off(&self) -> bool {
+        self.flags & Self::WRITE_OFF != 0
     }
 }
