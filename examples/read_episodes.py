@@ -5,8 +5,10 @@ protobuf decoder only (no OPR code).
 The server logs every change to its store in `RUN_DIR/episodes/segment-NNNN.mcap`: targets on
 `/replay/targets` (JSON), stored episodes on `/replay/episodes` (protobuf `opr.StoredEpisode`, its
 schema inside the file; see replay/proto/opr/episode.proto) and evictions on `/replay/evictions`
-(JSON). Replaying the segments in order gives the episodes the store holds, as
-`opr episodes RUN_DIR --json --all` lists them.
+(JSON). Replaying the segments in order (episodes minus evictions) gives the episodes the store
+holds, as `opr episodes RUN_DIR --json --all` lists them for an undamaged log in the protobuf
+format. (`opr episodes` also reads the first log format, recovers what follows a damaged chunk,
+and shrinks a table a lost eviction left over its quota; this script notes those cases.)
 
     pip install -r examples/requirements.txt
     python examples/read_episodes.py runs/<id>            # a table per target
@@ -21,6 +23,7 @@ In your own code:
     ep.observations   # (T + 1, obs_len), uint8 or float32; the last row is the final state
     ep.actions        # (T,) uint8;   ep.rewards (T,) float32;   ep.flags (T,) uint8
     ep.mu, ep.q       # (T, num_actions) float32: the behaviour policy and the actor's Q
+    # (u8 observations are read-only views of the decoded bytes: np.array(...) to modify)
 """
 
 from __future__ import annotations
@@ -114,20 +117,27 @@ class Log:
 
 
 def read_log(run_dir: str | Path) -> Log:
-    log, decoders = Log(), DecoderFactory()
+    log = Log()
     files = segments(Path(run_dir))
     if not files:
         raise FileNotFoundError(f"{run_dir} is no .mcap file, and neither it nor its episodes/ holds a segment-*.mcap (was replay.persist off?)")
     for path in files:
-        read, old_format = 0, 0
+        read, old_format, bad = 0, 0, 0
+        # One decoder factory per file: it caches message types by schema id, which files share.
+        decoders = DecoderFactory()
         with open(path, "rb") as f:
             try:
                 # In file order: an eviction follows the episode it removes.
                 for schema, channel, message in NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False):
                     read += 1
                     if channel.topic == EPISODES and channel.message_encoding == "protobuf":
-                        ep = episode_from_message(decoders.decoder_for("protobuf", schema)(message.data))
-                        log.episodes[ep.seq] = ep
+                        try:
+                            ep = episode_from_message(decoders.decoder_for("protobuf", schema)(message.data))
+                        except ValueError:  # arrays that do not fit the shape the record declares
+                            bad += 1
+                            continue
+                        # A segment copied beside itself logs an episode twice: keep the first.
+                        log.episodes.setdefault(ep.seq, ep)
                     elif channel.topic == EPISODES:
                         old_format += 1
                     elif channel.topic == TARGETS:
@@ -138,6 +148,8 @@ def read_log(run_dir: str | Path) -> Log:
                         log.episodes.pop(json.loads(message.data)["seq"], None)
             except Exception as e:  # a killed server's torn last chunk, or damage
                 log.notes.append(f"{path.name}: reading stopped after {read} records: {type(e).__name__} {e} (opr episodes recovers what follows a damaged chunk)")
+        if bad:
+            log.notes.append(f"{path.name}: {bad} episode records whose arrays do not fit their shape, skipped")
         if old_format:
             log.notes.append(f"{path.name}: {old_format} episodes in the first log format (opr-traj-v1), skipped; `opr episodes RUN_DIR --export FILE.mcap` rewrites the run's episodes as protobuf, then read FILE.mcap")
     return log

@@ -486,12 +486,16 @@ fn objnav_episodes(n: usize) -> Result<Vec<opr_proto::AlignedBuf>> {
 }
 
 /// The episode log alone, in this process: objnav episodes appended and committed (fdatasync)
-/// 256 at a time, as the replay server's log thread does, into a segment on this disk; 256
+/// 256 at a time, as the replay server's log thread does, into a segment under `runs/`; 256
 /// distinct episodes (more than a 4 MiB chunk holds, so zstd cannot match whole repeats).
 fn bench_episode_log(seconds: f64) -> Result<Vec<(&'static str, Value)>> {
     use opr_replay::store::StoreEvent;
     let episodes = objnav_episodes(256)?;
-    let dir = tempfile_dir("bench-episode-log")?;
+    // In the runs folder, where a run's log goes: the system's temporary folder may be a tmpfs,
+    // where fdatasync costs nothing.
+    let dir = std::path::Path::new("runs").join(format!(".bench-episode-log-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let mut log = opr_replay::persist::EpisodeLog::create(&dir)?;
     log.append(&StoreEvent::TargetAdded(0), None)?;
     let (t0, mut n, mut raw) = (Instant::now(), 0u64, 0u64);
@@ -515,14 +519,6 @@ fn bench_episode_log(seconds: f64) -> Result<Vec<(&'static str, Value)>> {
         ("log_bytes_per_episode", json!(file as f64 / n as f64)),
         ("log_episode_bytes", json!(episodes[0].as_bytes().len())),
     ])
-}
-
-/// A fresh folder under the system's temporary directory.
-fn tempfile_dir(prefix: &str) -> Result<std::path::PathBuf> {
-    let dir = std::env::temp_dir().join(format!("{prefix}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    Ok(dir)
 }
 
 /// Random-action steps/s of one world on this thread, observation included.
