@@ -261,10 +261,12 @@ fn a_lost_host_is_reported_gone_the_run_goes_on_and_its_actors_resume_when_it_re
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Env steps of host `host`'s actor processes, as the main host's `opr stats` last heard them.
+/// Env steps of host `host`'s actor processes, as the main host's `opr stats` last heard them
+/// (`None` until it heard one).
 fn actor_steps_of_host(main_pid: u32, run_id: &str, host: u64) -> Option<u64> {
     let v = stats_on(main_pid, run_id)?;
-    Some(v["processes"].as_array()?.iter().filter(|p| p["role"] == "actor" && p["host"] == host).filter_map(|p| p["env_steps"].as_u64()).sum())
+    let steps: Vec<u64> = v["processes"].as_array()?.iter().filter(|p| p["role"] == "actor" && p["host"] == host).filter_map(|p| p["env_steps"].as_u64()).collect();
+    (!steps.is_empty()).then(|| steps.iter().sum())
 }
 
 #[test]
@@ -272,20 +274,25 @@ fn the_learner_hosts_bridge_killed_is_restarted_and_host_bs_actors_resume_at_onc
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let hosts = new_hosts("rejoin");
     let dir = tmp("rejoin");
-    // Actors that would wait ten minutes for credits of chunks lost in flight: only the write-off
-    // b's bridge signals when the learner's host reappears lets them go on.
-    let budget = ["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=200000000", "--set", "run.hang_restart_s=0", "--set", "actor.max_wait_ms=600000"];
+    // Actors that would wait ten minutes for credits of chunks lost in flight, one chunk in flight
+    // each (so a single lost chunk stalls an actor): only the write-off that b's bridge signals
+    // when its chunks are routed to the learner's host again lets them go on. (Without it the
+    // test failed 1 of 3 runs, whenever a chunk was in flight at the kill.)
+    let budget = ["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=200000000", "--set", "run.hang_restart_s=0", "--set", "actor.max_wait_ms=600000", "--set", "actor.max_inflight=1"];
     let main = Running(Some(opr_on(&hosts, 0, &cluster_args(&hosts, "cl-rejoin", &dir.join("a"), 0, &budget)).spawn().unwrap()));
     let b = Running(Some(opr_on(&hosts, 1, &cluster_args(&hosts, "cl-rejoin", &dir.join("b"), 1, &budget)).spawn().unwrap()));
     wait_for_chunks_from_b(&main, "cl-rejoin");
+    let mut steps = 0;
+    wait_for("host b's actors heard stepping", Duration::from_secs(30), &mut || {
+        steps = actor_steps_of_host(main.id(), "cl-rejoin", 1).unwrap_or(0);
+        steps > 0
+    });
     let bridge = pids_of(main.id(), "bridge");
     assert_eq!(bridge.len(), 1, "{bridge:?}");
     unsafe { libc::kill(bridge[0], libc::SIGKILL) };
     let t0 = Instant::now();
     wait_for("the main host's bridge restarted", Duration::from_secs(30), &mut || pids_of(main.id(), "bridge").iter().any(|&p| p != bridge[0]));
     let restarted = t0.elapsed();
-    // What b's actors had made when the bridge died (their statuses stop with it).
-    let steps = actor_steps_of_host(main.id(), "cl-rejoin", 1).unwrap_or(0);
     wait_for("host b's actors stepping again", Duration::from_secs(40), &mut || actor_steps_of_host(main.id(), "cl-rejoin", 1).is_some_and(|n| n > steps + 20_000));
     eprintln!("main host's bridge killed: restarted after {:.1} s; b's actors made 20 k more steps {:.1} s after that", restarted.as_secs_f64(), (t0.elapsed() - restarted).as_secs_f64());
     unsafe { libc::kill(main.id() as i32, libc::SIGINT) };

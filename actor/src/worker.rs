@@ -113,6 +113,8 @@ fn newest_params(sub: &BytesSubscriber, arch: u32, loaded: &mut bool, policy: &m
 #[derive(Debug, Default)]
 struct Inflight {
     incarnation: Option<u64>,
+    /// The route epoch of the last credits ([`Credits::link_epoch`]).
+    link_epoch: Option<u16>,
     sent: u64,
     consumed: u64,
 }
@@ -126,10 +128,11 @@ impl Inflight {
             self.sent = consumed;
         }
         self.consumed = consumed;
-        if c.writes_off() {
-            // The link to the learner's host was lost and is back: what was in flight is gone.
+        if self.link_epoch.is_some_and(|e| e != c.link_epoch) {
+            // The route to the learner's host was lost and is back: what was in flight is gone.
             self.write_off();
         }
+        self.link_epoch = Some(c.link_epoch);
     }
     fn count(&self) -> u64 {
         self.sent.saturating_sub(self.consumed)
@@ -292,36 +295,32 @@ fn send_finished(pool: &mut AgentPool, episodes: &opr_proto::bus::BytesPublisher
 mod tests {
     use super::*;
 
-    fn credits(incarnation: u64, consumed: u64, flags: u16) -> Credits {
+    fn credits(incarnation: u64, consumed: u64, link_epoch: u16) -> Credits {
         let mut c = Credits::new(incarnation);
         c.consumed[3] = consumed;
-        c.flags = flags;
+        c.link_epoch = link_epoch;
         c
     }
 
     #[test]
-    fn in_flight_chunks_are_written_off_at_once_when_the_credits_say_the_link_was_lost() {
+    fn in_flight_chunks_are_written_off_at_once_when_the_route_epoch_changes() {
         let mut f = Inflight::default();
-        f.update(&credits(7, 10, 0), 3);
+        f.update(&credits(7, 10, 40), 3);
         f.sent += 2;
         assert_eq!(f.count(), 2);
-        // Credits without the flag: still two in flight (the actor would wait).
-        f.update(&credits(7, 10, 0), 3);
+        // The same epoch, however often: still two in flight (the actor would wait).
+        f.update(&credits(7, 10, 40), 3);
+        f.update(&credits(7, 10, 40), 3);
         assert_eq!(f.count(), 2);
-        // The learner's host came back: nothing is counted in flight any more.
-        f.update(&credits(7, 10, Credits::WRITE_OFF), 3);
+        // The route to the learner's host was lost and is back: nothing counts in flight any more,
+        // and later credits of that epoch (the flag is sticky, not one message) change nothing.
+        f.update(&credits(7, 10, 41), 3);
         assert_eq!(f.count(), 0);
-        // Chunks sent later count again; a chunk of the old session arriving late cannot make the
-        // count negative.
         f.sent += 1;
+        f.update(&credits(7, 10, 41), 3);
         assert_eq!(f.count(), 1);
-        f.update(&credits(7, 13, 0), 3);
+        // A chunk of the old session arriving late cannot make the count negative.
+        f.update(&credits(7, 13, 41), 3);
         assert_eq!(f.count(), 0);
-    }
-
-    #[test]
-    fn credits_with_unknown_flags_are_refused() {
-        assert!(credits(1, 0, Credits::WRITE_OFF).validate().is_ok());
-        assert!(credits(1, 0, 2).validate().unwrap_err().to_string().contains("flags"));
     }
 }

@@ -11,7 +11,7 @@ use opr_proto::stats::{StatsReply, StatsRequest};
 use opr_proto::status::{rss_bytes, ProcessStatus, Role};
 use opr_proto::traj::{Expect, TrajKind, TrajView};
 use opr_proto::{RejectCounts, RejectReason};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU16, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::time::{Duration, Instant};
@@ -215,8 +215,8 @@ pub fn run(plan: &BridgePlan, stop: &AtomicBool) -> Result<(), BridgeError> {
     let traffic = Traffic::default();
     let mut heartbeat = BridgeStatus { publisher: bus.status_publisher()?, status: ProcessStatus { host: host_index, ..ProcessStatus::new(Role::Bridge, 0) }, rejects: RejectCounts::default(), bytes_before: 0, since: Instant::now() };
     let mut present: std::collections::BTreeSet<String> = Default::default();
-    // Actor hosts: set when chunks have a route to the learner's host again ([`relay_credits`]).
-    let chunks_routed_again = Arc::new(AtomicBool::new(false));
+    // Actor hosts: changes each time chunks find a route to the learner's host ([`relay_credits`]).
+    let route_epoch = Arc::new(AtomicU16::new(first_route_epoch()));
     let mut each_pass = |rejects_now: &RejectCounts| {
         while let Ok(Some(s)) = hosts.try_recv() {
             if let Some((name, joined)) = note_host(&mut present, &s) {
@@ -232,7 +232,7 @@ pub fn run(plan: &BridgePlan, stop: &AtomicBool) -> Result<(), BridgeError> {
         let outbound = scope.spawn(|| {
             watched(stop, &failed, || match plan.side {
                 Side::Main => main_outbound(plan, &session, stop, &failed, &traffic),
-                Side::Actors => actor_outbound(plan, &session, stop, &traffic, chunks_routed_again.clone()),
+                Side::Actors => actor_outbound(plan, &session, stop, &traffic, route_epoch.clone()),
             })
         });
         let replay = scope.spawn(|| {
@@ -246,7 +246,7 @@ pub fn run(plan: &BridgePlan, stop: &AtomicBool) -> Result<(), BridgeError> {
         });
         let inbound = watched(stop, &failed, || match plan.side {
             Side::Main => main_inbound(plan, &bus, &session, stop, &traffic, &mut each_pass),
-            Side::Actors => actor_inbound(plan, &bus, &session, stop, &traffic, &chunks_routed_again, &mut each_pass),
+            Side::Actors => actor_inbound(plan, &bus, &session, stop, &traffic, &route_epoch, &mut each_pass),
         });
         let joined = |t: std::thread::ScopedJoinHandle<'_, Result<(), BridgeError>>, name: &str| t.join().unwrap_or_else(|_| Err(BridgeError::Zenoh(format!("the {name} thread panicked"))));
         let (outbound, replay) = (joined(outbound, "outbound"), joined(replay, "replay"));
@@ -534,10 +534,9 @@ fn ask_remote(session: &zenoh::Session, run: &str, topic: &str, payload: Vec<u8>
 }
 
 /// Actor host, inbound: params, control and credits from the main host, validated onto this
-/// host's topics (actors woken). The first credits after chunks found a route to the learner's
-/// host again carry [`Credits::WRITE_OFF`] ([`relay_credits`]).
+/// host's topics (actors woken). Credits carry this bridge's route epoch ([`relay_credits`]).
 #[allow(clippy::too_many_arguments)]
-fn actor_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &AtomicBool, traffic: &Traffic, chunks_routed_again: &AtomicBool, tick: &mut Tick) -> Result<(), BridgeError> {
+fn actor_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &AtomicBool, traffic: &Traffic, route_epoch: &AtomicU16, tick: &mut Tick) -> Result<(), BridgeError> {
     let run = plan.run_id.as_str();
     let (tx, rx) = sync_channel(INBOUND_QUEUE);
     let _subscribers = [subscribe(session, run, "params", &tx)?, subscribe(session, run, "control", &tx)?, subscribe(session, run, "credits", &tx)?];
@@ -569,7 +568,7 @@ fn actor_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &
                 },
                 _ => match Credits::from_bytes(&bytes).map(|c| (c, c.validate())) {
                     Some((c, Ok(()))) => {
-                        let _ = credits.send_copy(relay_credits(c, chunks_routed_again));
+                        let _ = credits.send_copy(relay_credits(c, route_epoch));
                         Ok(())
                     }
                     Some((_, Err(r))) => Err(r.reason),
@@ -598,21 +597,27 @@ fn actor_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &
     Ok(())
 }
 
-/// Credits as this host's actors get them: flagged [`Credits::WRITE_OFF`] when they are the first
-/// since chunks have a route to the learner's host again. Chunks put while there was none (the
-/// link or the learner host's bridge was down) were dropped, and those in flight went with the old
-/// session: the actors stop waiting for them. At the bridge's start the flag is harmless (actors
-/// count from a learner's first credits anyway). Flags that came over the network are dropped:
-/// only this bridge knows when its route was lost.
-fn relay_credits(mut c: Credits, chunks_routed_again: &AtomicBool) -> Credits {
-    c.flags = if chunks_routed_again.swap(false, Ordering::Relaxed) { Credits::WRITE_OFF } else { 0 };
+/// Credits as this host's actors get them: stamped with this bridge's route epoch, which changes
+/// each time chunks find a route to the learner's host again. Chunks put while there was none (the
+/// link or the learner host's bridge was down) were dropped and those in flight went with the old
+/// session: an actor that sees the epoch change stops waiting for them. Every relayed credit
+/// carries the epoch, so one overwritten message (the topic keeps only the latest) loses nothing.
+/// The value that came over the network is replaced: only this bridge knows its route.
+fn relay_credits(mut c: Credits, route_epoch: &AtomicU16) -> Credits {
+    c.link_epoch = route_epoch.load(Ordering::Relaxed);
     c
+}
+
+/// A restarted bridge must not repeat its predecessor's epoch (its actors would miss the change):
+/// start from the clock (the same value again has a 1 in 65 536 chance; then `max_wait_ms` rules).
+fn first_route_epoch() -> u16 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| (d.as_nanos() >> 10) as u16)
 }
 
 /// Actor host, outbound: every chunk, reliably and in order (back-pressure). Actors wake this
 /// thread as they send chunks.
-/// `chunks_routed_again` is set each time the learner host's subscriber matches again.
-fn actor_outbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool, traffic: &Traffic, chunks_routed_again: Arc<AtomicBool>) -> Result<(), BridgeError> {
+/// `route_epoch` moves on each time the learner host's subscriber matches again.
+fn actor_outbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool, traffic: &Traffic, route_epoch: Arc<AtomicU16>) -> Result<(), BridgeError> {
     let run = plan.run_id.as_str();
     let bus = Bus::open(run, &format!("bridge-{}-out", plan.cluster.host))?;
     let traj = bus.traj_subscriber()?;
@@ -622,7 +627,7 @@ fn actor_outbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool
         .matching_listener()
         .callback(move |m| {
             if m.matching() {
-                chunks_routed_again.store(true, Ordering::Relaxed);
+                route_epoch.fetch_add(1, Ordering::Relaxed);
             }
         })
         .wait()
@@ -732,14 +737,15 @@ mod tests {
     use super::*;
 
     #[test]
-    fn only_the_first_credits_after_chunks_are_routed_again_write_off_and_remote_flags_are_dropped() {
-        let appeared = AtomicBool::new(false);
+    fn every_relayed_credit_carries_this_bridges_route_epoch_not_the_remote_value() {
+        let epoch = AtomicU16::new(7);
         let mut remote = Credits::new(3);
-        remote.flags = Credits::WRITE_OFF;
-        assert!(!relay_credits(remote, &appeared).writes_off(), "a remote host cannot make actors write off");
-        appeared.store(true, Ordering::Relaxed);
-        let c = relay_credits(Credits::new(3), &appeared);
-        assert!(c.writes_off() && c.validate().is_ok());
-        assert!(!relay_credits(Credits::new(3), &appeared).writes_off());
+        remote.link_epoch = 99;
+        assert_eq!(relay_credits(remote, &epoch).link_epoch, 7, "a remote host cannot make actors write off");
+        assert_eq!(relay_credits(Credits::new(3), &epoch).link_epoch, 7);
+        epoch.fetch_add(1, Ordering::Relaxed);
+        let c = relay_credits(Credits::new(3), &epoch);
+        assert!(c.link_epoch == 8 && c.validate().is_ok());
+        assert_eq!(relay_credits(Credits::new(3), &epoch).link_epoch, 8);
     }
 }

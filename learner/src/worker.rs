@@ -216,7 +216,15 @@ struct Shell<'p> {
     row_steps: u64,
     collection: Option<Collection>,
     finish: Option<Finish>,
+    /// Since when a started batch has had nothing new ([`STARVED`]).
+    starved_since: Option<Instant>,
 }
+
+/// How long a started batch may go without a chunk before the learner credits what it consumed:
+/// its actors may all be waiting for credits of the chunks the batch holds (a batch larger than
+/// the agents' `max_inflight` rollouts can give, or a chunk lost on the way), and credits come
+/// otherwise only with the update the batch waits for.
+const STARVED: Duration = Duration::from_millis(50);
 
 /// Runs until the stop condition (budget, solved, or the curriculum's last stage) or until `stop`
 /// is set. Returns the summary; a non-finite loss or weight stops the run with
@@ -274,6 +282,7 @@ impl<'p> Shell<'p> {
             row_steps: 0,
             collection: None,
             finish: None,
+            starved_since: None,
         })
     }
 
@@ -301,9 +310,16 @@ impl<'p> Shell<'p> {
                 self.ports.send_credits();
             }
             if training && self.batch.rollouts >= self.plan.config.rollouts_per_update {
+                self.starved_since = None;
                 self.update()?;
             } else if !got {
+                if training && self.batch.rollouts > 0 && self.starved_since.get_or_insert_with(Instant::now).elapsed() >= STARVED {
+                    self.ports.send_credits();
+                    self.starved_since = None;
+                }
                 self.ports.idle(training);
+            } else {
+                self.starved_since = None;
             }
             self.poll_collection()?;
             self.finish = self.learner.finished();

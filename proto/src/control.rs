@@ -83,29 +83,21 @@ pub const MAX_ACTOR_PROCS: usize = 256;
 pub struct Credits {
     pub magic: u32,
     pub version: u16,
-    /// [`Credits::WRITE_OFF`] or 0.
-    pub flags: u16,
+    /// 0 from the learner. An actor host's bridge stamps its route epoch on the credits it relays:
+    /// a value of its own, changed each time its chunks find a route to the learner's host again
+    /// (after a broken link, or a restart of either bridge). Chunks put while there was no route
+    /// were dropped and those in flight went with the old session, so an actor that sees the
+    /// epoch change writes off what it counts in flight at once, not after `actor.max_wait_ms`.
+    pub link_epoch: u16,
     pub incarnation: u64,
     pub consumed: [u64; MAX_ACTOR_PROCS],
 }
 
 impl Credits {
-    /// Set by an actor host's bridge on the first credits after the learner's host (re)appeared:
-    /// chunks sent before were lost with the old session, so actors write off what is in flight at
-    /// once instead of after `actor.max_wait_ms`.
-    pub const WRITE_OFF: u16 = 1;
-
     pub fn new(incarnation: u64) -> Self {
-        Self { magic: MAGIC, version: LAYOUT_VERSION, flags: 0, incarnation, consumed: [0; MAX_ACTOR_PROCS] }
+        Self { magic: MAGIC, version: LAYOUT_VERSION, link_epoch: 0, incarnation, consumed: [0; MAX_ACTOR_PROCS] }
     }
     pub fn validate(&self) -> Result<(), Reject> {
-        check_magic_version(self.magic, self.version)?;
-        if self.flags & !Self::WRITE_OFF != 0 {
-            return Err(Reject::new(RejectReason::BadField, format!("credits flags {:#x}", self.flags)));
-        }
-        Ok(())
-    }
-    pub fn writes_off(&self) -> bool {
-        self.flags & Self::WRITE_OFF != 0
+        check_magic_version(self.magic, self.version)
     }
 }
