@@ -179,8 +179,9 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
 
     // Once a second, wherever the loop is (also while it waits for parameters or credits): the
     // supervisor reads a silent process as hung.
-    let mut heartbeat = |pool: &AgentPool, version: u64, rejects: &RejectCounts, episodes_sent: u64, last_return: f64, tick_steps: &mut u64| {
-        if tick.elapsed() >= Duration::from_secs(1) {
+    // `last`: the final one, sent however soon (a short run's steps are counted too).
+    let mut heartbeat = |pool: &AgentPool, version: u64, rejects: &RejectCounts, episodes_sent: u64, last_return: f64, tick_steps: &mut u64, last: bool| {
+        if last || tick.elapsed() >= Duration::from_secs(1) {
             status.env_steps = pool.env_steps;
             status.episodes = episodes_sent;
             status.policy_version = version;
@@ -210,7 +211,7 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
         }
     };
     while !stop.load(Ordering::Relaxed) {
-        heartbeat(&pool, policy.version, &rejects, episodes_sent, last_return, &mut tick_steps);
+        heartbeat(&pool, policy.version, &rejects, episodes_sent, last_return, &mut tick_steps, false);
         read_control(&mut pool, &mut phase, &mut store, &mut rejects);
         if phase == Phase::Stop {
             break;
@@ -240,7 +241,7 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
                     Err(r) => rejects.count(r.reason),
                 }
             }
-            heartbeat(&pool, policy.version, &rejects, episodes_sent, last_return, &mut tick_steps);
+            heartbeat(&pool, policy.version, &rejects, episodes_sent, last_return, &mut tick_steps, false);
             // A stop (or a switch to collection) must not wait for credits that may never come.
             read_control(&mut pool, &mut phase, &mut store, &mut rejects);
             let ready = loaded && inflight.count() < cfg.max_inflight;
@@ -273,6 +274,7 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
         }
 
     }
+    heartbeat(&pool, policy.version, &rejects, episodes_sent, last_return, &mut tick_steps, true);
     Ok(())
 }
 

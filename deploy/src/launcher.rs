@@ -470,6 +470,12 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
     }
     bar.finish_and_clear();
     terminate(&mut procs, Duration::from_secs(5));
+    // The last statuses the processes sent as they stopped (an actor's final steps, say).
+    while let Ok(Some(s)) = status_sub.receive() {
+        if s.validate().is_ok() && s.host == this_host {
+            latest.insert((s.role, s.index), *s);
+        }
+    }
     drop(status_sub);
     drop(bus);
     // Not unconditionally: a process of the run started by hand may still use them.
