@@ -261,6 +261,41 @@ fn a_lost_host_is_reported_gone_the_run_goes_on_and_its_actors_resume_when_it_re
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+#[test]
+fn opr_top_on_the_main_host_shows_every_hosts_processes_and_presence() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let hosts = new_hosts("top");
+    let dir = tmp("top");
+    let budget = ["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=200000000", "--set", "run.hang_restart_s=0"];
+    let main = Running(Some(opr_on(&hosts, 0, &cluster_args(&hosts, "cl-top", &dir.join("a"), 0, &budget)).spawn().unwrap()));
+    let b = Running(Some(opr_on(&hosts, 1, &cluster_args(&hosts, "cl-top", &dir.join("b"), 1, &budget)).spawn().unwrap()));
+    wait_for_chunks_from_b(&main, "cl-top");
+    let run_dir = dir.join("a").display().to_string();
+    let mut frame = String::new();
+    // Until the replay server has heard b's actor (its statuses cross with the chunks).
+    let t0 = Instant::now();
+    while !frame.lines().any(|l| l.starts_with("│b ") && l.contains("actor-32")) {
+        assert!(t0.elapsed() < Duration::from_secs(30), "opr top does not list host b's actor:\n{frame}");
+        std::thread::sleep(Duration::from_millis(200));
+        let out = opr_beside(main.id(), &["top", "--once", "--run-dir", &run_dir, "--width", "160", "--height", "40"]);
+        frame = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    }
+    let row = |host: &str, process: &str| frame.lines().find(|l| l.starts_with(&format!("│{host} ")) && l.split_whitespace().nth(1) == Some(process)).unwrap_or_else(|| panic!("no {process} on {host}:\n{frame}")).to_string();
+    for (host, process) in [("a", "learner"), ("a", "replay"), ("a", "actor-0"), ("a", "bridge"), ("b", "actor-32"), ("b", "bridge")] {
+        row(host, process);
+    }
+    assert!(frame.contains("hosts: a present (joined 1, left 0), b present (joined 1, left 0)"), "{frame}");
+    // b's actor has made steps; its restarts are b's supervisor's to count (not heard on a).
+    let b_actor: Vec<String> = row("b", "actor-32").trim_matches('│').split_whitespace().map(str::to_string).collect();
+    assert!(b_actor[3].parse::<u64>().is_ok_and(|n| n > 0), "{b_actor:?}");
+    // (An actor's policy-lag cell is empty, so its restarts are the eighth word.)
+    assert_eq!(b_actor[7], "–", "{b_actor:?}");
+    unsafe { libc::kill(main.id() as i32, libc::SIGINT) };
+    let _ = finish_within(main.take(), Duration::from_secs(60));
+    assert!(finish_within(b.take(), Duration::from_secs(60)).status.success());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// Env steps of host `host`'s actor processes, as the main host's `opr stats` last heard them
 /// (`None` until it heard one).
 fn actor_steps_of_host(main_pid: u32, run_id: &str, host: u64) -> Option<u64> {

@@ -25,7 +25,8 @@ pub struct TopArgs {
     /// Folder of run folders, to find the run.
     #[arg(long, default_value = "runs")]
     runs_dir: PathBuf,
-    /// The run folder itself (instead of --runs-dir/--run-id).
+    /// The run folder itself (instead of --runs-dir/--run-id); its run id is read from its
+    /// config.toml.
     #[arg(long)]
     run_dir: Option<PathBuf>,
     /// Seconds between refreshes.
@@ -111,7 +112,12 @@ impl Snapshot {
 
 pub fn run(args: TopArgs) -> Result<()> {
     let (run_id, run_dir) = match (&args.run_dir, &args.run_id) {
-        (Some(dir), _) => (dir.file_name().context("--run-dir names no folder")?.to_string_lossy().to_string(), dir.clone()),
+        (Some(dir), Some(id)) => (id.clone(), dir.clone()),
+        // The id the run was started with (a folder named by `opr up --run-dir` need not be it).
+        (Some(dir), None) => match crate::config::RunConfig::load(Some(&dir.join("config.toml")), &[]).map(|c| c.run.id) {
+            Ok(id) if !id.is_empty() => (id, dir.clone()),
+            _ => (dir.file_name().context("--run-dir names no folder")?.to_string_lossy().to_string(), dir.clone()),
+        },
         (None, Some(id)) => (id.clone(), args.runs_dir.join(id)),
         (None, None) => {
             let id = crate::stats::newest_run(&args.runs_dir)?;
