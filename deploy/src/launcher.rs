@@ -383,14 +383,7 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
     write_restarts(&run_dir, &procs);
 
     'run: while !stop.load(Ordering::Relaxed) {
-        while let Ok(Some(s)) = status_sub.receive() {
-            // Statuses of other hosts' processes (carried here by the bridge, to the replay
-            // server) are not ours to watch.
-            if s.validate().is_ok() && s.host == this_host {
-                latest.insert((s.role, s.index), *s);
-                heard.insert(s.pid, Instant::now());
-            }
-        }
+        take_statuses(&status_sub, this_host, &mut latest, &mut heard);
         while let Some(Ok(Some(c))) = control_sub.as_ref().map(|c| c.receive()) {
             if c.payload().validate(usize::MAX).is_ok_and(|p| p == opr_proto::control::Phase::Stop) {
                 break 'run;
@@ -471,11 +464,7 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
     bar.finish_and_clear();
     terminate(&mut procs, Duration::from_secs(5));
     // The last statuses the processes sent as they stopped (an actor's final steps, say).
-    while let Ok(Some(s)) = status_sub.receive() {
-        if s.validate().is_ok() && s.host == this_host {
-            latest.insert((s.role, s.index), *s);
-        }
-    }
+    take_statuses(&status_sub, this_host, &mut latest, &mut heard);
     drop(status_sub);
     drop(bus);
     // Not unconditionally: a process of the run started by hand may still use them.
@@ -525,4 +514,16 @@ fn name_hosts(by_index: &mut serde_json::Value, cfg: &RunConfig) {
         cfg.cluster.hosts.get(i).map_or_else(|| if i == 0 { "main".to_string() } else { format!("host{i}") }, |h| h.name.clone())
     };
     *by_index = serde_json::Value::Object(map.iter().map(|(k, v)| (name(k), v.clone())).collect());
+}
+
+/// Notes every status that arrived from this host's processes: the latest per process, and when
+/// each pid was last heard. Statuses of other hosts' processes (carried here by the bridge, to the
+/// replay server) are not ours to watch.
+fn take_statuses(sub: &iceoryx2::port::subscriber::Subscriber<opr_proto::bus::Ipc, ProcessStatus, ()>, this_host: u32, latest: &mut HashMap<(u32, u32), ProcessStatus>, heard: &mut HashMap<u32, Instant>) {
+    while let Ok(Some(s)) = sub.receive() {
+        if s.validate().is_ok() && s.host == this_host {
+            latest.insert((s.role, s.index), *s);
+            heard.insert(s.pid, Instant::now());
+        }
+    }
 }
