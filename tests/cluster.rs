@@ -17,7 +17,8 @@ fn opr_on(hosts: &Hosts, host: usize, args: &[String]) -> Command {
     let mut c = hosts.command(host, Path::new(env!("CARGO_BIN_EXE_opr")));
     c.args(args)
         .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
-        .env("OPR_LOG", "info")
+        // OPR_LOG=info,zenoh_transport=debug cargo test … shows zenoh's sessions in the run folders' logs.
+        .env("OPR_LOG", std::env::var("OPR_LOG").unwrap_or("info".into()))
         .stdout(Stdio::piped())
         .stderr(Stdio::from(stderr_file(&format!("{}-{host}", hosts.ns(host)))));
     c
@@ -507,8 +508,9 @@ fn secured_args(hosts: &Hosts, run_id: &str, run_dir: &Path, host: usize, scheme
     a
 }
 
-/// Host b runs for a few seconds: did any of its chunks reach the main host?
-fn b_gets_through(hosts: &Hosts, main: &Running, run_id: &str, args: Vec<String>) -> bool {
+/// Host b runs for a few seconds: did any of its chunks reach the main host? When they did, b's
+/// row in the main host's hosts table 3 s later (how often it joined and left).
+fn b_gets_through(hosts: &Hosts, main: &Running, run_id: &str, args: Vec<String>) -> Option<Value> {
     let before = received_by_main_bridge(main.id(), run_id).unwrap_or(0);
     let b = Running(Some(opr_on(&hosts, 1, &args).spawn().unwrap()));
     let t0 = Instant::now();
@@ -517,8 +519,13 @@ fn b_gets_through(hosts: &Hosts, main: &Running, run_id: &str, args: Vec<String>
         through = received_by_main_bridge(main.id(), run_id).is_some_and(|n| n > before + 50);
         std::thread::sleep(Duration::from_millis(300));
     }
+    if !through {
+        return None;
+    }
+    std::thread::sleep(Duration::from_secs(3));
+    let row = host_row(main.id(), run_id, 1);
     drop(b);
-    through
+    Some(row.unwrap_or(Value::Null))
 }
 
 #[test]
@@ -534,8 +541,12 @@ fn a_host_with_a_certificate_of_another_ca_is_refused() {
     };
     let main = Running(Some(opr_on(&hosts, 0, &secured_args(&hosts, "cl-tls", &dir.join("a"), 0, "tls", &tls("ca1", "a"))).spawn().unwrap()));
     wait_for("the main host", Duration::from_secs(60), &mut || received_by_main_bridge(main.id(), "cl-tls").is_some());
-    assert!(!b_gets_through(&hosts, &main, "cl-tls", secured_args(&hosts, "cl-tls", &dir.join("evil"), 1, "tls", &tls("ca2", "evil"))), "a host with another CA's certificate got through");
-    assert!(b_gets_through(&hosts, &main, "cl-tls", secured_args(&hosts, "cl-tls", &dir.join("b"), 1, "tls", &tls("ca1", "b"))), "the host with a certificate of the cluster's CA did not get through");
+    assert!(b_gets_through(&hosts, &main, "cl-tls", secured_args(&hosts, "cl-tls", &dir.join("evil"), 1, "tls", &tls("ca2", "evil"))).is_none(), "a host with another CA's certificate got through");
+    let row = b_gets_through(&hosts, &main, "cl-tls", secured_args(&hosts, "cl-tls", &dir.join("b"), 1, "tls", &tls("ca1", "b")));
+    let row = row.expect("the host with a certificate of the cluster's CA did not get through");
+    // One session that stays (zenoh-link-tls 1.10.2 unpatched dropped and reopened it 2-3 times
+    // in its first second: vendor/zenoh-link-tls/OPR-PATCH.md).
+    assert!(row["present"] == true && row["joins"] == 1 && row["leaves"] == 0, "host b over TLS: {row}");
     drop(main);
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -564,8 +575,8 @@ fn a_host_outside_the_access_control_list_cannot_publish() {
     let main = Running(Some(opr_on(&hosts, 0, &secured_args(&hosts, "cl-acl", &dir.join("a"), 0, "tcp", &main_sets)).spawn().unwrap()));
     wait_for("the main host", Duration::from_secs(60), &mut || received_by_main_bridge(main.id(), "cl-acl").is_some());
     let login = |user: &str| vec![format!("cluster.user={user:?}"), format!("cluster.password=\"secret-{user}\"")];
-    assert!(!b_gets_through(&hosts, &main, "cl-acl", secured_args(&hosts, "cl-acl", &dir.join("c"), 1, "tcp", &login("c"))), "a user outside the ACL published");
-    assert!(b_gets_through(&hosts, &main, "cl-acl", secured_args(&hosts, "cl-acl", &dir.join("b"), 1, "tcp", &login("b"))), "the user in the ACL could not publish");
+    assert!(b_gets_through(&hosts, &main, "cl-acl", secured_args(&hosts, "cl-acl", &dir.join("c"), 1, "tcp", &login("c"))).is_none(), "a user outside the ACL published");
+    assert!(b_gets_through(&hosts, &main, "cl-acl", secured_args(&hosts, "cl-acl", &dir.join("b"), 1, "tcp", &login("b"))).is_some(), "the user in the ACL could not publish");
     drop(main);
     let _ = std::fs::remove_dir_all(&dir);
 }
