@@ -321,6 +321,78 @@ fn python_with_example_packages() -> String {
     python
 }
 
+/// The Python with OPR's gymnasium worker (`pip install ./python`): `$OPR_PYTHON`, else `python3`;
+/// a clear failure where it lacks it.
+fn python_with_the_gym_worker() -> String {
+    let python = std::env::var("OPR_PYTHON").unwrap_or_else(|_| "python3".into());
+    let ok = Command::new(&python).args(["-c", "import opr_gym, gymnasium, iceoryx2"]).stderr(Stdio::null()).status().is_ok_and(|s| s.success());
+    assert!(ok, "{python} cannot import opr_gym, gymnasium and iceoryx2: /var/tmp/opr-venv/bin/pip install ./python, then OPR_PYTHON=/var/tmp/opr-venv/bin/python (.ci/run does this)");
+    python
+}
+
+/// Pids of the gymnasium workers the actor process `actor` started (its private namespace's prefix).
+fn gym_workers_of(actor: i32) -> Vec<i32> {
+    let prefix = opr_proto::bus::run_prefix(&format!("gym-{actor}-"));
+    let mut out = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else { continue };
+        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+        if cmd.contains("opr_gym worker") && cmd.contains(prefix.trim_end_matches('_')) {
+            out.push(pid);
+        }
+    }
+    out
+}
+
+#[test]
+fn gymnasium_cartpole_in_python_workers_is_solved_and_a_killed_worker_is_restarted_with_its_actor() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let python = python_with_the_gym_worker();
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("gym");
+    let mut a = up_args(&run_dir, &[]);
+    a[1] = "deploy/gym-cartpole.toml".into();
+    let child = opr().args(&a).env("OPR_PYTHON", &python).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    // One actor's worker killed as soon as it steps: that actor fails, the supervisor restarts it
+    // and it starts a new worker; the run goes on to solve the task.
+    let mut killed = None;
+    wait_until("a gymnasium worker", Duration::from_secs(60), || {
+        killed = pids_with(&run_dir, "actor").into_iter().find_map(|actor| gym_workers_of(actor).first().map(|&w| (actor, w)));
+        killed.is_some()
+    });
+    let (actor, worker) = killed.unwrap();
+    // Killed once its environments step (the actors have sent chunks).
+    wait_until("the actors' first steps", Duration::from_secs(60), || {
+        let out = opr().args(["stats", "--json", "--run-id", "gym", "--timeout-s", "1"]).output().unwrap();
+        let v: Value = serde_json::from_slice(&out.stdout).unwrap_or(Value::Null);
+        v["processes"].as_array().is_some_and(|ps| ps.iter().any(|p| p["role"] == "actor" && p["env_steps"].as_u64() > Some(0)))
+    });
+    unsafe { libc::kill(worker, libc::SIGKILL) };
+    let s = summary_of(&finish(child));
+    assert_eq!(s["solved"], true, "{s}");
+    assert!(s["mean_return_last20"].as_f64().unwrap() >= 475.0, "{s}");
+    assert!(s["restarts"].as_u64().unwrap() >= 1, "the actor whose worker died was restarted: {s}");
+    let config = std::fs::read_to_string(run_dir.join("config.toml")).unwrap();
+    assert!(config.contains("gym:CartPole-v1:obs=4:actions=2:steps=500"), "the run folder holds the resolved world: {config}");
+    let log = std::fs::read_to_string(run_dir.join("logs").join("actor-0.log")).unwrap() + &std::fs::read_to_string(run_dir.join("logs").join("actor-1.log")).unwrap();
+    assert!(log.contains(&format!("the worker (pid {worker}) exited")), "the actor (pid {actor}) said its worker died: {log}");
+    // No worker outlives the run.
+    wait_until("the workers to exit", Duration::from_secs(10), || gym_workers_of(actor).is_empty());
+}
+
+#[test]
+fn a_gymnasium_world_opr_cannot_train_is_refused_naming_why() {
+    let python = python_with_the_gym_worker();
+    let dir = tempfile::tempdir().unwrap();
+    for (world, why) in [("gym:MountainCarContinuous-v0", "choose among Discrete actions"), ("gym:NoSuchEnv-v0", "doesn't exist"), ("gym:CartPole-v1:obs=4:actions=99:steps=500", "1 to 16")] {
+        let key = format!("run.world={world:?}");
+        let out = opr().args(up_args(&dir.path().join("x"), &["--set", &key])).env("OPR_PYTHON", &python).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(why), "{world}: {err}");
+    }
+}
+
 #[test]
 fn episodes_read_with_the_mcap_package_alone_are_the_ones_opr_episodes_lists() {
     let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());

@@ -50,39 +50,47 @@ type ChooseActions<'a> = dyn FnMut(&[f32], &[u32], &mut [u8]) -> candle_core::Re
 
 fn evaluate(world: &WorldName, target: u32, episodes: usize, max_steps: usize, seed: u64, choose: &mut ChooseActions) -> candle_core::Result<EvalResult> {
     let lanes = episodes.clamp(1, 32);
-    let mut worlds = world.build_many(lanes);
-    let spec = worlds[0].spec();
+    let world_err = |e: crate::world::WorldError| candle_core::Error::Msg(e.to_string());
+    let mut worlds = world.open(lanes).map_err(world_err)?;
+    worlds.set_episode_limit(max_steps);
+    let spec = worlds.spec();
     let (ob, o) = (spec.obs_bytes(), spec.obs_len);
     let mut wire = vec![0u8; lanes * ob];
     let mut obs = vec![0f32; lanes * o];
     let mut actions = vec![0u8; lanes];
-    // Per lane: the steps of the episode it runs (None: idle).
+    let mut outcomes = vec![crate::world::StepOutcome::default(); lanes];
+    // Per lane: the steps of the episode it runs (None: idle, stepped but not counted).
     let mut running: Vec<Option<usize>> = vec![None; lanes];
+    let episode_seed = |k: usize| mix_seed(seed, 0xe7a1_0000 ^ k as u64);
     let mut next = 0usize;
     let (mut done, mut successes, mut spl_sum, mut len_sum, mut reward_sum) = (0usize, 0usize, 0.0f64, 0usize, 0.0f64);
-    let start = |w: &mut Box<dyn crate::world::World>, k: usize| {
-        w.set_episode_limit(max_steps);
-        w.reset(mix_seed(seed, 0xe7a1_0000 ^ k as u64), target);
-    };
-    for (lane, w) in worlds.iter_mut().enumerate() {
-        start(w, next);
-        running[lane] = Some(0);
+    for (lane, run) in running.iter_mut().enumerate() {
+        worlds.reset(lane, episode_seed(next), target).map_err(world_err)?;
+        *run = Some(0);
         next += 1;
     }
     let targets = vec![target; lanes];
     while done < episodes {
-        for (lane, w) in worlds.iter().enumerate() {
-            w.observe(&mut wire[lane * ob..(lane + 1) * ob]);
+        for lane in 0..lanes {
+            worlds.observe(lane, &mut wire[lane * ob..(lane + 1) * ob]);
             decode_obs(spec.obs_dtype, &wire[lane * ob..(lane + 1) * ob], &mut obs[lane * o..(lane + 1) * o]);
         }
         choose(&obs, &targets, &mut actions)?;
+        // The first lane to end this step starts episode `next` (the others reset explicitly).
+        let reset_seeds = vec![episode_seed(next); lanes];
+        worlds.step_all(&actions, &reset_seeds, &mut outcomes).map_err(world_err)?;
         for lane in 0..lanes {
-            let Some(steps) = running[lane] else { continue };
-            let out = worlds[lane].step(actions[lane]);
+            let out = outcomes[lane];
+            let Some(steps) = running[lane] else {
+                if out.ended() {
+                    worlds.reset(lane, episode_seed(episodes + lane), target).map_err(world_err)?;
+                }
+                continue;
+            };
             reward_sum += out.reward as f64;
             let steps = steps + 1;
             if out.ended() || steps >= max_steps {
-                let info = worlds[lane].episode_info();
+                let info = worlds.episode_info(lane);
                 done += 1;
                 len_sum += steps;
                 if info.success {
@@ -91,10 +99,12 @@ fn evaluate(world: &WorldName, target: u32, episodes: usize, max_steps: usize, s
                     spl_sum += if shortest <= 0.0 { 1.0 } else { shortest / (info.path_length as f64).max(shortest) };
                 }
                 if next < episodes {
-                    start(&mut worlds[lane], next);
+                    worlds.reset(lane, episode_seed(next), target).map_err(world_err)?;
                     running[lane] = Some(0);
                     next += 1;
                 } else {
+                    // Idle from now on: a fresh episode, so stepping it on is harmless.
+                    worlds.reset(lane, episode_seed(episodes + lane), target).map_err(world_err)?;
                     running[lane] = None;
                 }
             } else {

@@ -8,6 +8,7 @@
 
 pub mod cartpole;
 pub mod evaluate;
+pub mod gym;
 pub mod objnav;
 pub mod pointgoal;
 pub mod pool;

@@ -4,7 +4,7 @@
 //! shared-memory sample) through a [`TrajWriter`]; finished episodes are kept per agent and handed
 //! out as [`FinishedEpisode`]s for the replay server.
 
-use crate::world::{decode_obs, mix_seed, World, WorldSpec};
+use crate::world::{decode_obs, mix_seed, StepOutcome, WorldError, WorldSpec, Worlds};
 use candle_core::Result;
 use opr_policy::net::{argmax, Model};
 use opr_proto::params::Behaviour;
@@ -107,8 +107,17 @@ impl Policy {
     }
 }
 
+/// Why a rollout stopped: the policy network failed, or the worlds did.
+#[derive(Debug, thiserror::Error)]
+pub enum RolloutError {
+    #[error("network: {0}")]
+    Network(#[from] candle_core::Error),
+    #[error(transparent)]
+    World(#[from] WorldError),
+}
+
 pub struct AgentPool {
-    worlds: Vec<Box<dyn World>>,
+    worlds: Box<dyn Worlds>,
     spec: WorldSpec,
     agent_ids: Vec<u32>,
     episode_ids: Vec<u32>,
@@ -123,12 +132,17 @@ pub struct AgentPool {
     /// Keep per-agent episode buffers for the replay server.
     pub record_episodes: bool,
     pub env_steps: u64,
+    // One step's actions, behaviour probabilities, next-episode seeds and outcomes, for all agents.
+    actions: Vec<u8>,
+    probs: Vec<f32>,
+    reset_seeds: Vec<u64>,
+    outcomes: Vec<StepOutcome>,
 }
 
 impl AgentPool {
     /// `agent_ids` are the run-wide ids of this pool's agents; `seed` is the run seed.
-    pub fn new(worlds: Vec<Box<dyn World>>, agent_ids: Vec<u32>, seed: u64, target: u32) -> Self {
-        let spec = worlds[0].spec();
+    pub fn new(worlds: Box<dyn Worlds>, agent_ids: Vec<u32>, seed: u64, target: u32) -> std::result::Result<Self, WorldError> {
+        let spec = worlds.spec();
         let n = worlds.len();
         let mut pool = Self {
             worlds,
@@ -145,43 +159,54 @@ impl AgentPool {
             record_episodes: true,
             env_steps: 0,
             agent_ids,
+            actions: vec![0; n],
+            probs: vec![0.0; n * spec.num_actions],
+            reset_seeds: vec![0; n],
+            outcomes: vec![StepOutcome::default(); n],
         };
         for a in 0..n {
-            pool.reset_agent(a);
+            pool.reset_agent(a)?;
         }
-        pool
+        Ok(pool)
     }
 
     pub fn spec(&self) -> WorldSpec {
         self.spec
     }
     pub fn agents(&self) -> usize {
-        self.worlds.len()
+        self.agent_ids.len()
     }
     pub fn agent_ids(&self) -> &[u32] {
         &self.agent_ids
     }
 
     /// Switches target: every agent starts a new episode on it (the unfinished ones are dropped).
-    pub fn set_target(&mut self, target: u32) {
+    pub fn set_target(&mut self, target: u32) -> std::result::Result<(), WorldError> {
         if target != self.target {
             self.target = target;
             for a in 0..self.agents() {
                 self.current[a].clear();
-                self.reset_agent(a);
+                self.reset_agent(a)?;
             }
         }
+        Ok(())
     }
 
-    fn reset_agent(&mut self, a: usize) {
+    /// The seed of agent `a`'s episode after its current one.
+    fn next_seed(&self, a: usize) -> u64 {
+        mix_seed(mix_seed(self.seed, self.agent_ids[a] as u64), self.episode_ids[a].wrapping_add(1) as u64)
+    }
+
+    fn reset_agent(&mut self, a: usize) -> std::result::Result<(), WorldError> {
+        let seed = self.next_seed(a);
         self.episode_ids[a] = self.episode_ids[a].wrapping_add(1);
-        let seed = mix_seed(mix_seed(self.seed, self.agent_ids[a] as u64), self.episode_ids[a] as u64);
-        self.worlds[a].reset(seed, self.target);
+        self.worlds.reset(a, seed, self.target)?;
         let b = self.spec.obs_bytes();
-        self.worlds[a].observe(&mut self.obs_wire[a * b..(a + 1) * b]);
+        self.worlds.observe(a, &mut self.obs_wire[a * b..(a + 1) * b]);
         self.current[a].agent_id = self.agent_ids[a];
         self.current[a].episode_id = self.episode_ids[a];
         self.current[a].target_id = self.target;
+        Ok(())
     }
 
     fn decode_all(&mut self) {
@@ -198,7 +223,7 @@ impl AgentPool {
 
     /// Runs `writer.shape().steps` lockstep steps, writing each into `writer`. Finished episodes
     /// collect in [`AgentPool::take_finished`].
-    pub fn rollout(&mut self, policy: &Policy, writer: &mut TrajWriter, actor_id: u32) -> Result<()> {
+    pub fn rollout(&mut self, policy: &Policy, writer: &mut TrajWriter, actor_id: u32) -> std::result::Result<(), RolloutError> {
         let (n_act, ob) = (self.spec.num_actions, self.spec.obs_bytes());
         let steps = writer.shape().steps;
         writer.set_meta(self.target, actor_id, policy.version);
@@ -210,11 +235,17 @@ impl AgentPool {
             let (pi, q) = policy.act(&self.obs_f32, &targets)?;
             for a in 0..self.agents() {
                 let probs = policy.behaviour_probs(&pi[a * n_act..(a + 1) * n_act], &q[a * n_act..(a + 1) * n_act], &mut greedy_mix);
-                let action = sample(&mut self.rng, probs);
+                self.actions[a] = sample(&mut self.rng, probs);
+                self.probs[a * n_act..(a + 1) * n_act].copy_from_slice(probs);
+                self.reset_seeds[a] = self.next_seed(a);
+            }
+            self.worlds.step_all(&self.actions, &self.reset_seeds, &mut self.outcomes)?;
+            for a in 0..self.agents() {
+                let (action, out) = (self.actions[a], self.outcomes[a]);
+                let probs = &self.probs[a * n_act..(a + 1) * n_act];
                 let obs = &self.obs_wire[a * ob..(a + 1) * ob];
-                let out = self.worlds[a].step(action);
                 let mut flags = if out.terminal { FLAG_DONE } else if out.truncated { FLAG_TRUNCATED } else { 0 };
-                if out.ended() && self.worlds[a].episode_info().success {
+                if out.ended() && self.worlds.episode_info(a).success {
                     flags |= FLAG_SUCCESS;
                 }
                 let qa = &q[a * n_act..(a + 1) * n_act];
@@ -229,9 +260,9 @@ impl AgentPool {
                     ep.q.extend_from_slice(qa);
                 }
                 self.current[a].episode_return += out.reward;
-                self.worlds[a].observe(&mut self.obs_wire[a * ob..(a + 1) * ob]);
+                self.worlds.observe(a, &mut self.obs_wire[a * ob..(a + 1) * ob]);
                 if out.ended() {
-                    self.finish_episode(a, policy.version);
+                    self.finish_episode(a, policy.version)?;
                 }
             }
             self.env_steps += self.agents() as u64;
@@ -242,9 +273,9 @@ impl AgentPool {
         Ok(())
     }
 
-    fn finish_episode(&mut self, a: usize, version: u64) {
+    fn finish_episode(&mut self, a: usize, version: u64) -> std::result::Result<(), WorldError> {
         let ob = self.spec.obs_bytes();
-        let info = self.worlds[a].episode_info();
+        let info = self.worlds.episode_info(a);
         let mut done = std::mem::replace(&mut self.current[a], self.spare.pop().unwrap_or_default());
         self.current[a].clear();
         done.obs.extend_from_slice(&self.obs_wire[a * ob..(a + 1) * ob]);
@@ -252,7 +283,7 @@ impl AgentPool {
         done.path_length = info.path_length;
         done.success = info.success;
         self.finished.push(done);
-        self.reset_agent(a);
+        self.reset_agent(a)
     }
 
     /// Episodes finished since the last call.

@@ -76,6 +76,10 @@ pub enum ActorError {
     Config(String),
     #[error("iceoryx2 {0}")]
     Send(String),
+    #[error(transparent)]
+    World(#[from] crate::world::WorldError),
+    #[error(transparent)]
+    Rollout(#[from] crate::pool::RolloutError),
 }
 
 /// Loads the newest valid parameters on the topic if they are newer than the policy's (or the
@@ -148,8 +152,8 @@ impl Inflight {
 /// Runs until the learner says stop or `stop` is set.
 pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
     let cfg = &plan.config;
-    let worlds = plan.world.build_many(plan.agent_ids.len());
-    let mut pool = AgentPool::new(worlds, plan.agent_ids.clone(), plan.seed, 0);
+    let worlds = plan.world.open(plan.agent_ids.len())?;
+    let mut pool = AgentPool::new(worlds, plan.agent_ids.clone(), plan.seed, 0)?;
     pool.record_episodes = cfg.send_episodes;
     let spec = pool.spec();
     let shape = pool.chunk_shape(cfg.t_max);
@@ -195,13 +199,13 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
         }
     };
     // The learner's newest word: phase, target, whether episodes are stored.
-    let read_control = |pool: &mut AgentPool, phase: &mut Phase, store: &mut bool, rejects: &mut RejectCounts| {
+    let read_control = |pool: &mut AgentPool, phase: &mut Phase, store: &mut bool, rejects: &mut RejectCounts| -> Result<(), ActorError> {
         while let Ok(Some(c)) = control.receive() {
             match c.validate(spec.num_targets) {
                 Ok(p) => {
                     *phase = p;
                     *store = c.stores_episodes();
-                    pool.set_target(c.target_id);
+                    pool.set_target(c.target_id)?;
                 }
                 Err(r) => {
                     rejects.count(r.reason);
@@ -209,10 +213,11 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
                 }
             }
         }
+        Ok(())
     };
     while !stop.load(Ordering::Relaxed) {
         heartbeat(&pool, policy.version, &rejects, episodes_sent, last_return, &mut tick_steps, false);
-        read_control(&mut pool, &mut phase, &mut store, &mut rejects);
+        read_control(&mut pool, &mut phase, &mut store, &mut rejects)?;
         if phase == Phase::Stop {
             break;
         }
@@ -243,7 +248,7 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
             }
             heartbeat(&pool, policy.version, &rejects, episodes_sent, last_return, &mut tick_steps, false);
             // A stop (or a switch to collection) must not wait for credits that may never come.
-            read_control(&mut pool, &mut phase, &mut store, &mut rejects);
+            read_control(&mut pool, &mut phase, &mut store, &mut rejects)?;
             let ready = loaded && inflight.count() < cfg.max_inflight;
             if ready || phase != Phase::Train || stop.load(Ordering::Relaxed) {
                 break;

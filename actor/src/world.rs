@@ -60,6 +60,60 @@ pub trait World: Send {
     fn set_episode_limit(&mut self, _steps: usize) {}
 }
 
+/// A world could not be stepped (a gymnasium worker failed or went away).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{0}")]
+pub struct WorldError(pub String);
+
+/// The worlds of one process's agents, stepped together: a world in another process (a gymnasium
+/// worker, [`crate::gym`]) steps all of them in one round trip. Agents are indexed 0..len.
+pub trait Worlds {
+    fn spec(&self) -> WorldSpec;
+    fn len(&self) -> usize;
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Starts agent `a`'s next episode for `target`.
+    fn reset(&mut self, a: usize, seed: u64, target: u32) -> Result<(), WorldError>;
+    /// Steps every agent with its action. `reset_seeds[a]` is the seed agent `a`'s next episode
+    /// starts with if this one ends now (a batched world resets it at once; [`Worlds::reset`]
+    /// with that seed then costs nothing).
+    fn step_all(&mut self, actions: &[u8], reset_seeds: &[u64], out: &mut [StepOutcome]) -> Result<(), WorldError>;
+    /// Agent `a`'s current observation (where its last step ended, until it is reset).
+    fn observe(&self, a: usize, out: &mut [u8]);
+    fn episode_info(&self, a: usize) -> EpisodeInfo;
+    fn set_episode_limit(&mut self, steps: usize);
+}
+
+/// Worlds of this process, stepped one after another.
+impl Worlds for Vec<Box<dyn World>> {
+    fn spec(&self) -> WorldSpec {
+        self[0].spec()
+    }
+    fn len(&self) -> usize {
+        <[Box<dyn World>]>::len(self)
+    }
+    fn reset(&mut self, a: usize, seed: u64, target: u32) -> Result<(), WorldError> {
+        self[a].reset(seed, target);
+        Ok(())
+    }
+    fn step_all(&mut self, actions: &[u8], _reset_seeds: &[u64], out: &mut [StepOutcome]) -> Result<(), WorldError> {
+        for ((w, &a), o) in self.iter_mut().zip(actions).zip(out) {
+            *o = w.step(a);
+        }
+        Ok(())
+    }
+    fn observe(&self, a: usize, out: &mut [u8]) {
+        self[a].observe(out)
+    }
+    fn episode_info(&self, a: usize) -> EpisodeInfo {
+        self[a].episode_info()
+    }
+    fn set_episode_limit(&mut self, steps: usize) {
+        self.iter_mut().for_each(|w| w.set_episode_limit(steps));
+    }
+}
+
 /// Decodes one wire observation to the network's f32 input (u8 → [0, 1]).
 pub fn decode_obs(dtype: ObsDtype, bytes: &[u8], out: &mut [f32]) {
     match dtype {
@@ -82,22 +136,31 @@ pub enum WorldName {
     CartPole,
     PointGoal(crate::pointgoal::PointGoalParams),
     ObjNav(crate::objnav::ObjNavParams),
+    /// A gymnasium environment, stepped by a Python worker ([`crate::gym`]).
+    Gym(crate::gym::GymParams),
 }
 
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("unknown world {0:?} (available: cartpole, pointgoal[:shaping=<0..1>][:progress=<0..100>], objnav, objnav:<scene>[:random][:reach=<0.25..5 m>])")]
-pub struct UnknownWorld(pub String);
+pub enum UnknownWorld {
+    #[error("unknown world {0:?} (available: cartpole, pointgoal[:shaping=<0..1>][:progress=<0..100>], objnav, objnav:<scene>[:random][:reach=<0.25..5 m>], gym:<gymnasium id>)")]
+    Name(String),
+    #[error("{0}")]
+    Gym(String),
+}
 
 impl std::str::FromStr for WorldName {
     type Err = UnknownWorld;
 
     fn from_str(name: &str) -> Result<Self, UnknownWorld> {
+        if let Some(gym) = name.strip_prefix("gym:") {
+            return crate::gym::GymParams::parse(gym).map(Self::Gym).map_err(UnknownWorld::Gym);
+        }
         match name {
             "cartpole" => Ok(Self::CartPole),
             other => pointgoal_params(other)
                 .map(Self::PointGoal)
                 .or_else(|| objnav_params(other).map(Self::ObjNav))
-                .ok_or_else(|| UnknownWorld(other.to_string())),
+                .ok_or_else(|| UnknownWorld::Name(other.to_string())),
         }
     }
 }
@@ -141,6 +204,7 @@ impl std::fmt::Display for WorldName {
                 }
                 Ok(())
             }
+            Self::Gym(p) => write!(f, "gym:{p}"),
         }
     }
 }
@@ -157,27 +221,39 @@ impl WorldName {
             Self::CartPole => crate::cartpole::CartPole::SPEC,
             Self::PointGoal(p) => p.spec(),
             Self::ObjNav(p) => p.spec(),
+            Self::Gym(p) => p.spec(),
         }
     }
 
-    /// One world, to be stepped.
-    pub fn build(&self) -> Box<dyn World> {
-        match self {
+    /// One world of this process, to be stepped (not a gymnasium world: those live in a worker,
+    /// see [`WorldName::open`]).
+    pub fn build(&self) -> Result<Box<dyn World>, WorldError> {
+        Ok(match self {
             Self::CartPole => Box::new(crate::cartpole::CartPole::new()),
             Self::PointGoal(p) => Box::new(crate::pointgoal::PointGoal::new(*p)),
             Self::ObjNav(p) => Box::new(crate::objnav::ObjNav::new(*p)),
-        }
+            Self::Gym(p) => return Err(WorldError(format!("gym:{}: a gymnasium world steps in a Python worker; this tool takes only the built-in worlds", p.id()))),
+        })
     }
 
-    /// `n` worlds for the agents of one process. Worlds with a fixed layout share one scene, so
-    /// each camera view is ray cast once per process rather than once per agent.
-    pub fn build_many(&self, n: usize) -> Vec<Box<dyn World>> {
+    /// `n` worlds of this process for the agents of one process (see [`WorldName::build`]).
+    /// Worlds with a fixed layout share one scene, so each camera view is ray cast once per
+    /// process rather than once per agent.
+    pub fn build_many(&self, n: usize) -> Result<Vec<Box<dyn World>>, WorldError> {
         match self {
             Self::ObjNav(p) if !p.randomize_objects => {
                 let scene = std::sync::Arc::new(crate::objnav::Scene::build(*p, 0));
-                (0..n).map(|_| Box::new(crate::objnav::ObjNav::with_scene(scene.clone())) as Box<dyn World>).collect()
+                Ok((0..n).map(|_| Box::new(crate::objnav::ObjNav::with_scene(scene.clone())) as Box<dyn World>).collect())
             }
             _ => (0..n).map(|_| self.build()).collect(),
+        }
+    }
+
+    /// The worlds of `n` agents, ready to step: built here, or a gymnasium worker started for them.
+    pub fn open(&self, n: usize) -> Result<Box<dyn Worlds>, WorldError> {
+        match self {
+            Self::Gym(p) => Ok(Box::new(crate::gym::GymWorlds::start(*p, n)?)),
+            _ => Ok(Box::new(self.build_many(n)?)),
         }
     }
 }
@@ -217,14 +293,14 @@ fn objnav_params(name: &str) -> Option<crate::objnav::ObjNavParams> {
     Some(p)
 }
 
-/// Builds a world by name (parses it; see [`WorldName`]).
-pub fn make_world(name: &str) -> Result<Box<dyn World>, UnknownWorld> {
-    Ok(name.parse::<WorldName>()?.build())
+/// Builds a built-in world by name (parses it; see [`WorldName`]).
+pub fn make_world(name: &str) -> Result<Box<dyn World>, WorldError> {
+    name.parse::<WorldName>().map_err(|e| WorldError(e.to_string()))?.build()
 }
 
-/// `n` worlds by name (see [`WorldName::build_many`]).
-pub fn make_worlds(name: &str, n: usize) -> Result<Vec<Box<dyn World>>, UnknownWorld> {
-    Ok(name.parse::<WorldName>()?.build_many(n))
+/// `n` built-in worlds by name (see [`WorldName::build_many`]).
+pub fn make_worlds(name: &str, n: usize) -> Result<Vec<Box<dyn World>>, WorldError> {
+    name.parse::<WorldName>().map_err(|e| WorldError(e.to_string()))?.build_many(n)
 }
 
 /// Mixes seeds (splitmix64), so per-agent and per-episode seeds are independent.
@@ -245,7 +321,7 @@ mod tests {
             let w: WorldName = name.parse().unwrap();
             assert_eq!(w.to_string(), name);
             assert_eq!(w.to_string().parse::<WorldName>().unwrap(), w);
-            assert_eq!(w.spec(), w.build().spec(), "{name}");
+            assert_eq!(w.spec(), w.build().unwrap().spec(), "{name}");
             assert!(w.slug().bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-'), "{}", w.slug());
         }
         assert_eq!("objnav".parse::<WorldName>().unwrap().to_string(), "objnav:0");

@@ -13,8 +13,8 @@ fn a2c_learns_cartpole_in_one_process() {
     let seed = 7;
     let agents = 32;
     let steps = 20;
-    let worlds = (0..agents).map(|_| make_world("cartpole").unwrap()).collect();
-    let mut pool = AgentPool::new(worlds, (0..agents as u32).collect(), seed, 0);
+    let worlds: Vec<Box<dyn opr_actor::world::World>> = (0..agents).map(|_| make_world("cartpole").unwrap()).collect();
+    let mut pool = AgentPool::new(Box::new(worlds), (0..agents as u32).collect(), seed, 0).unwrap();
     let spec = pool.spec();
     let cfg = NetConfig::mlp(spec.obs_len, spec.num_actions, 1, 64);
     let model = Model::new(cfg, seed).unwrap();

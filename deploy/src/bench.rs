@@ -301,8 +301,8 @@ fn bench_learner(seconds: f64, set: &[String], algo: Option<AlgoArg>) -> Result<
         cfg.learner.algorithm = a.kind();
     }
     let net = cfg.net();
-    let worlds = cfg.run.world.build_many(32);
-    let mut pool = AgentPool::new(worlds, (0..32).collect(), 1, 0);
+    let worlds = cfg.run.world.open(32)?;
+    let mut pool = AgentPool::new(worlds, (0..32).collect(), 1, 0)?;
     let policy = Policy::new(Model::new(net, 1)?);
     let shape = pool.chunk_shape(cfg.actor.t_max);
     let mut buf = opr_proto::AlignedBuf::zeroed(shape.total_len());
@@ -567,7 +567,84 @@ fn bench_worlds(seconds: f64) -> Result<Value> {
     out.insert("objnav_rays_per_view".into(), json!(rays));
     out.insert("objnav_ray_ns".into(), json!(per_view * 1e9 / rays as f64));
     out.insert("objnav_uncached_steps_per_s_per_core".into(), json!(1.0 / per_view));
+    match gym_steps_per_s("CartPole-v1", GYM_BENCH_ENVS, seconds) {
+        Ok(figures) => out.extend(figures),
+        Err(e) => {
+            eprintln!("opr bench worlds: gym:CartPole-v1 not measured: {e:#}");
+            out.insert("gym_cartpole_error".into(), json!(format!("{e:#}")));
+        }
+    }
     Ok(Value::Object(out))
+}
+
+/// A default actor process's agents on two cores (32 agents, 2 processes).
+const GYM_BENCH_ENVS: usize = 16;
+
+/// CPU seconds this thread has run.
+fn thread_cpu_s() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
+/// CPU seconds process `pid` has run (utime + stime from /proc).
+fn process_cpu_s(pid: u32) -> Result<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat"))?;
+    let fields: Vec<&str> = stat.rsplit_once(')').map(|(_, rest)| rest.split_whitespace().collect()).unwrap_or_default();
+    let ticks = |i: usize| fields.get(i).and_then(|f| f.parse::<f64>().ok()).ok_or_else(|| anyhow::anyhow!("/proc/{pid}/stat has no field {i}"));
+    Ok((ticks(11)? + ticks(12)?) / unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64)
+}
+
+/// `envs` environments of `id` in a gymnasium worker, stepped with random actions as an actor
+/// steps them (one request per step of all): steps per wall second, and per CPU second of the
+/// worker and this thread together (what one core does); and gymnasium's own `env.step` loop in
+/// the same Python for comparison.
+fn gym_steps_per_s(id: &str, envs: usize, seconds: f64) -> Result<Vec<(String, Value)>> {
+    use opr_actor::world::Worlds;
+    let params = opr_actor::gym::GymParams::parse(id).map_err(anyhow::Error::msg)?;
+    let mut worlds = opr_actor::gym::GymWorlds::start(params, envs)?;
+    let n_act = params.num_actions as u64;
+    let mut obs = vec![0u8; params.spec().obs_bytes()];
+    let (mut actions, mut outcomes) = (vec![0u8; envs], vec![opr_actor::world::StepOutcome::default(); envs]);
+    let mut seeds: Vec<u64> = (0..envs as u64).collect();
+    for a in 0..envs {
+        worlds.reset(a, seeds[a], 0)?;
+    }
+    let (mut rng, mut steps) = (7u64, 0u64);
+    let (t0, cpu0, worker0) = (Instant::now(), thread_cpu_s(), process_cpu_s(worlds.worker_pid())?);
+    while t0.elapsed().as_secs_f64() < seconds {
+        for a in actions.iter_mut() {
+            rng = opr_actor::world::mix_seed(rng, steps);
+            *a = (rng % n_act) as u8;
+        }
+        for s in seeds.iter_mut() {
+            *s += envs as u64;
+        }
+        worlds.step_all(&actions, &seeds, &mut outcomes)?;
+        for (a, o) in outcomes.iter().enumerate() {
+            worlds.observe(a, &mut obs);
+            if o.ended() {
+                worlds.reset(a, seeds[a], 0)?;
+            }
+        }
+        steps += envs as u64;
+    }
+    let wall = t0.elapsed().as_secs_f64();
+    let cpu = thread_cpu_s() - cpu0 + process_cpu_s(worlds.worker_pid())? - worker0;
+    drop(worlds);
+    let script = format!(
+        "import time, gymnasium as g\nenv = g.make({id:?}); env.reset(seed=0); n = 0; t0 = time.perf_counter()\n\
+         while time.perf_counter() - t0 < {seconds}:\n    for _ in range(1000):\n        o, r, te, tr, _ = env.step(env.action_space.sample()); n += 1\n        if te or tr: env.reset()\n\
+         print(n / (time.perf_counter() - t0))"
+    );
+    let out = std::process::Command::new(opr_actor::gym::python()).args(["-c", &script]).output()?;
+    let python_loop: Option<f64> = String::from_utf8_lossy(&out.stdout).trim().parse().ok();
+    Ok(vec![
+        ("gym_cartpole_steps_per_s".into(), json!(steps as f64 / wall)),
+        ("gym_cartpole_steps_per_cpu_s".into(), json!(steps as f64 / cpu)),
+        ("gym_cartpole_envs".into(), json!(envs)),
+        ("gym_cartpole_python_loop_steps_per_s".into(), json!(python_loop)),
+    ])
 }
 
 fn wait_for_stats(run_id: &str) -> Result<Value> {

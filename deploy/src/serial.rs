@@ -73,7 +73,7 @@ pub fn run(cfg: &RunConfig, eval_episodes: usize, eval_max_steps: usize) -> Resu
     let net = cfg.net();
     let mut learner = Learner::new(net, cfg.learner.clone(), seed)?;
     let agents = cfg.run.agents;
-    let mut pool = AgentPool::new(cfg.run.world.build_many(agents), (0..agents as u32).collect(), seed, learner.target());
+    let mut pool = AgentPool::new(cfg.run.world.open(agents)?, (0..agents as u32).collect(), seed, learner.target())?;
     let spec = pool.spec();
     let mut policy = Policy::new(Model::new(net, seed)?);
     let mut store = EpisodeStore::new(cfg.replay.retention, cfg.replay.capacity, seed);
@@ -89,7 +89,7 @@ pub fn run(cfg: &RunConfig, eval_episodes: usize, eval_max_steps: usize) -> Resu
     let mut collecting_since: Option<std::time::Instant> = None;
     while learner.finished().is_none() {
         let phase = learner.progress().phase;
-        pool.set_target(learner.target());
+        pool.set_target(learner.target())?;
         let mut w = TrajWriter::new(chunk.as_mut_bytes(), TrajKind::Chunk, shape)?;
         pool.rollout(&policy, &mut w, 0)?;
         offer_finished(&mut pool, &mut store, cfg.actor.send_episodes && (store_in_training || phase != StagePhase::Training))?;

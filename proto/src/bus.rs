@@ -25,6 +25,7 @@ pub type SampleClient = Client<Ipc, SampleRequest, (), [u8], ()>;
 pub type SampleServer = Server<Ipc, SampleRequest, (), [u8], ()>;
 pub type StatsClient = Client<Ipc, StatsRequest, (), StatsReply, ()>;
 pub type StatsServer = Server<Ipc, StatsRequest, (), StatsReply, ()>;
+pub type GymClient = Client<Ipc, [u8], (), [u8], ()>;
 
 /// The most processes of one run that can hold a port on one service (actors, restarts, tools).
 const MAX_PORTS: usize = 256;
@@ -76,6 +77,10 @@ pub mod topic {
     pub const WAKE_LEARNER: &str = "opr/wake/learner";
     pub const WAKE_REPLAY: &str = "opr/wake/replay";
     pub const WAKE_ACTORS: &str = "opr/wake/actors";
+    /// An actor's gymnasium worker (`python/opr_gym`): requests, and the events waking each side.
+    pub const GYM: &str = "opr/gym";
+    pub const GYM_WAKE_WORKER: &str = "opr/gym/wake-worker";
+    pub const GYM_WAKE_ACTOR: &str = "opr/gym/wake-actor";
     /// The replay server notifies after answering requests, so clients block instead of polling.
     pub const WAKE_CLIENTS: &str = "opr/wake/clients";
     /// Benchmarks' own topics (same QoS as `traj`).
@@ -321,6 +326,30 @@ impl Bus {
     }
     pub fn listener(&self, topic: &str) -> Result<Listener<Ipc>, BusError> {
         self.event(topic, true)?.listener_builder().create().map_err(ice("create listener"))
+    }
+
+    /// The request-response service between an actor and its gymnasium worker ([`crate::gym`]),
+    /// and the events that wake each side. iceoryx2's default limits, which the worker (Python,
+    /// opening with the same defaults) can meet; the actor creates them before it starts the worker.
+    pub fn gym_client(&self) -> Result<(GymClient, Notifier<Ipc>, Listener<Ipc>), BusError> {
+        let align = Alignment::new(8).expect("8 is a power of two");
+        let client = self
+            .node
+            .service_builder(&Self::name(topic::GYM)?)
+            .request_response::<[u8], [u8]>()
+            .request_payload_alignment(align)
+            .response_payload_alignment(align)
+            .open_or_create()
+            .map_err(ice("open gym service"))?
+            .client_builder()
+            .initial_max_slice_len(4096)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .create()
+            .map_err(ice("create gym client"))?;
+        let event = |name: &str| self.node.service_builder(&Self::name(name)?).event().open_or_create().map_err(ice("open gym event"));
+        let wake_worker = event(topic::GYM_WAKE_WORKER)?.notifier_builder().create().map_err(ice("create notifier"))?;
+        let wake_actor = event(topic::GYM_WAKE_ACTOR)?.listener_builder().create().map_err(ice("create listener"))?;
+        Ok((client, wake_worker, wake_actor))
     }
 
     /// Removes resources of dead nodes of this run (a killed process's ports and segments).

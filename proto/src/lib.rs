@@ -16,6 +16,7 @@
 //! | `sample`         | [`sample::SampleRequest`] → sample reply bytes | learner/bench → replay | request-response        |
 //! | `stats`          | [`stats::StatsRequest`] → [`stats::StatsReply`] | `opr stats` → replay | request-response        |
 //! | `status`         | [`status::ProcessStatus`]     | every process → supervisor | history 1 per process, lossy          |
+//! | `opr/gym`        | [`gym`] request → reply bytes | actor ⇄ its gym worker     | request-response, in the actor's own namespace |
 //!
 //! The byte layouts are native-endian: iceoryx2 never leaves the host, and the zenoh bridge
 //! (DESIGN.md §6) carries the same bytes between hosts of one endianness.
@@ -33,6 +34,7 @@
 
 pub mod bus;
 pub mod control;
+pub mod gym;
 pub mod header;
 pub mod params;
 pub mod plain;

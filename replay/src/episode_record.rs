@@ -196,7 +196,7 @@ mod tests {
         assert_eq!(fields.len(), 22);
         assert!(fields.contains(&(15, "observations_u8")) && fields.contains(&(20, "mu")) && fields.contains(&(1, "seq")), "{fields:?}");
         // Every field the encoder writes for a full record is one the schema declares.
-        let mut data = encoded(&episode(ObsDtype::F32, 3)).as_slice().to_vec();
+        let data = encoded(&episode(ObsDtype::F32, 3)).as_slice().to_vec();
         let mut tags = Vec::new();
         let mut buf = &mut data.as_slice();
         while !buf.is_empty() {
