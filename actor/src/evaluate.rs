@@ -59,7 +59,7 @@ fn evaluate(world: &WorldName, target: u32, episodes: usize, max_steps: usize, s
     let mut obs = vec![0f32; lanes * o];
     let mut actions = vec![0u8; lanes];
     let mut outcomes = vec![crate::world::StepOutcome::default(); lanes];
-    // Per lane: the steps of the episode it runs (None: idle, stepped but not counted).
+    // Per lane: the steps of the episode it runs (None: idle, not counted).
     let mut running: Vec<Option<usize>> = vec![None; lanes];
     let episode_seed = |k: usize| mix_seed(seed, 0xe7a1_0000 ^ k as u64);
     let mut next = 0usize;
@@ -78,15 +78,11 @@ fn evaluate(world: &WorldName, target: u32, episodes: usize, max_steps: usize, s
         choose(&obs, &targets, &mut actions)?;
         // The first lane to end this step starts episode `next` (the others reset explicitly).
         let reset_seeds = vec![episode_seed(next); lanes];
-        worlds.step_all(&actions, &reset_seeds, &mut outcomes).map_err(world_err)?;
+        let active: Vec<bool> = running.iter().map(Option::is_some).collect();
+        worlds.step_active(&actions, &reset_seeds, &active, &mut outcomes).map_err(world_err)?;
         for lane in 0..lanes {
             let out = outcomes[lane];
-            let Some(steps) = running[lane] else {
-                if out.ended() {
-                    worlds.reset(lane, episode_seed(episodes + lane), target).map_err(world_err)?;
-                }
-                continue;
-            };
+            let Some(steps) = running[lane] else { continue };
             reward_sum += out.reward as f64;
             let steps = steps + 1;
             if out.ended() || steps >= max_steps {
@@ -103,8 +99,6 @@ fn evaluate(world: &WorldName, target: u32, episodes: usize, max_steps: usize, s
                     running[lane] = Some(0);
                     next += 1;
                 } else {
-                    // Idle from now on: a fresh episode, so stepping it on is harmless.
-                    worlds.reset(lane, episode_seed(episodes + lane), target).map_err(world_err)?;
                     running[lane] = None;
                 }
             } else {

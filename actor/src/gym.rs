@@ -94,7 +94,9 @@ impl GymParams {
             let hint = if err.contains("No module named") { format!("; {INSTALL}") } else { String::new() };
             return Err(format!("{}{hint}", err.trim().lines().last().unwrap_or("the spec command failed")));
         }
-        let v: serde_json::Value = serde_json::from_slice(&out.stdout).map_err(|e| format!("gym:{}: the spec command printed no JSON: {e}", self.id()))?;
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        let last = stdout.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or_default();
+        let v: serde_json::Value = serde_json::from_str(last).map_err(|e| format!("gym:{}: the spec command printed no JSON ({e}): {stdout}", self.id()))?;
         let id = self.id().to_string();
         let field = |k: &str| v[k].as_u64().and_then(|n| u32::try_from(n).ok()).ok_or_else(|| format!("gym:{id}: the spec has no {k}"));
         self.obs_len = field("obs_len")?;
@@ -115,9 +117,9 @@ pub struct GymWorlds {
     params: GymParams,
     spec: WorldSpec,
     worker: Child,
-    client: GymClient,
-    wake_worker: iceoryx2::port::notifier::Notifier<Ipc>,
-    wake_actor: iceoryx2::port::listener::Listener<Ipc>,
+    /// The namespace's ports and node; taken in `drop` so its files can be removed after them.
+    ports: Option<Ports>,
+    private: String,
     /// What each agent acts on next (a new episode's first observation once one ended).
     obs: Vec<f32>,
     /// Where each agent's last step ended.
@@ -130,8 +132,39 @@ pub struct GymWorlds {
     request: Vec<u8>,
     seeds: Vec<u64>,
     values: Vec<u32>,
+}
+
+struct Ports {
+    client: GymClient,
+    wake_worker: iceoryx2::port::notifier::Notifier<Ipc>,
+    wake_actor: iceoryx2::port::listener::Listener<Ipc>,
     // Last: the node outlives its ports.
     _bus: Bus,
+}
+
+/// A private namespace's id: `gym-<actor pid>-<n>`.
+fn private_id(pid: u32, n: u32) -> String {
+    format!("gym-{pid}-{n}")
+}
+
+/// Removes the files of gym namespaces whose actor is dead (killed before it could clean up).
+fn sweep_dead_namespaces() {
+    let prefix = opr_proto::bus::run_prefix("gym-");
+    let prefix = prefix.trim_end_matches('_');
+    let Ok(entries) = std::fs::read_dir("/dev/shm") else { return };
+    let mut dead = std::collections::BTreeSet::new();
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().to_string();
+        let Some(rest) = name.strip_prefix(prefix) else { continue };
+        let mut parts = rest.splitn(3, ['-', '_']);
+        let (Some(pid), Some(n)) = (parts.next().and_then(|p| p.parse::<u32>().ok()), parts.next().and_then(|n| n.parse::<u32>().ok())) else { continue };
+        if !std::path::Path::new(&format!("/proc/{pid}")).exists() {
+            dead.insert(private_id(pid, n));
+        }
+    }
+    for id in dead {
+        opr_proto::bus::remove_run_files(&id);
+    }
 }
 
 static WORKERS: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
@@ -143,12 +176,13 @@ impl GymWorlds {
     /// Starts a worker with `n` environments, in an iceoryx2 namespace of this process's own.
     pub fn start(params: GymParams, n: usize) -> Result<Self, WorldError> {
         let err = |what: &str, e: &dyn std::fmt::Display| WorldError(format!("gym:{}: {what}: {e}", params.id()));
-        let private = format!("gym-{}-{}", std::process::id(), WORKERS.fetch_add(1, std::sync::atomic::Ordering::Relaxed));
+        sweep_dead_namespaces();
+        let private = private_id(std::process::id(), WORKERS.fetch_add(1, std::sync::atomic::Ordering::Relaxed));
         let bus = Bus::open(&private, "actor").map_err(|e| err("shared memory", &e))?;
-        bus.cleanup_dead_nodes();
         let (client, wake_worker, wake_actor) = bus.gym_client().map_err(|e| err("shared memory", &e))?;
         let mut cmd = Command::new(python());
-        cmd.args(["-m", "opr_gym", "worker", "--env", params.id(), "--envs", &n.to_string(), "--prefix", &opr_proto::bus::run_prefix(&private), "--service", opr_proto::bus::topic::GYM]);
+        let parent = std::process::id().to_string();
+        cmd.args(["-m", "opr_gym", "worker", "--env", params.id(), "--envs", &n.to_string(), "--prefix", &opr_proto::bus::run_prefix(&private), "--service", opr_proto::bus::topic::GYM, "--parent", &parent]);
         cmd.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::inherit());
         #[cfg(target_os = "linux")]
         unsafe {
@@ -159,7 +193,13 @@ impl GymWorlds {
             });
         }
         let mut worker = cmd.spawn().map_err(|e| err(&format!("could not start {}", python()), &format!("{e}; {INSTALL}")))?;
-        wait_ready(&mut worker, params.obs_len).map_err(|e| err("the worker did not start", &e))?;
+        if let Err(e) = wait_ready(&mut worker, params.obs_len) {
+            let _ = worker.kill();
+            let _ = worker.wait();
+            drop((client, wake_worker, wake_actor, bus));
+            opr_proto::bus::remove_run_files(&private);
+            return Err(err("the worker did not start", &e));
+        }
         tracing::info!("gym:{}: worker pid {} steps {n} environments", params.id(), worker.id());
         let o = params.obs_len as usize;
         let spec = params.spec();
@@ -167,9 +207,8 @@ impl GymWorlds {
             params,
             spec,
             worker,
-            client,
-            wake_worker,
-            wake_actor,
+            ports: Some(Ports { client, wake_worker, wake_actor, _bus: bus }),
+            private,
             obs: vec![0.0; n * o],
             final_obs: vec![0.0; n * o],
             auto_reset: vec![None; n],
@@ -179,7 +218,6 @@ impl GymWorlds {
             request: Vec::new(),
             seeds: Vec::new(),
             values: Vec::new(),
-            _bus: bus,
         })
     }
 
@@ -194,9 +232,10 @@ impl GymWorlds {
         let fail = |what: String| WorldError(format!("gym:{id}: {what}"));
         self.request.resize(gym::request_len(self.seeds.len()), 0);
         gym::write_request(&mut self.request, op, &self.seeds, &self.values);
-        let loan = self.client.loan_slice_uninit(self.request.len()).map_err(|e| fail(format!("loan: {e:?}")))?;
+        let ports = self.ports.as_ref().expect("ports are taken only in drop");
+        let loan = ports.client.loan_slice_uninit(self.request.len()).map_err(|e| fail(format!("loan: {e:?}")))?;
         let pending = loan.write_from_slice(&self.request).send().map_err(|e| fail(format!("send: {e:?}")))?;
-        let _ = self.wake_worker.notify();
+        let _ = ports.wake_worker.notify();
         let t0 = Instant::now();
         loop {
             if let Some(reply) = pending.receive().map_err(|e| fail(format!("receive: {e:?}")))? {
@@ -210,35 +249,53 @@ impl GymWorlds {
             if t0.elapsed() > REPLY_TIMEOUT {
                 return Err(fail(format!("no reply from the worker (pid {}) in {} s", self.worker.id(), REPLY_TIMEOUT.as_secs())));
             }
-            opr_proto::bus::wait_for(&self.wake_actor, Duration::from_millis(50));
+            opr_proto::bus::wait_for(&ports.wake_actor, Duration::from_millis(50));
         }
     }
 }
 
-/// Waits for the worker's "ready <obs_len>" line (it has made its environments and opened the services).
+/// How long a worker may take to make its environments (under the supervisor's hang limit).
+const READY_TIMEOUT: Duration = Duration::from_secs(45);
+
+/// Waits for the worker's "ready <obs_len>" line (it has made its environments and opened the
+/// services). Its stdout is read to the end on a thread of its own, so the pipe stays open;
+/// any other line there is passed on to stderr (the worker sends everything else to stderr).
 fn wait_ready(worker: &mut Child, obs_len: u32) -> Result<(), String> {
     let stdout = worker.stdout.take().ok_or("no stdout")?;
     let (tx, rx) = std::sync::mpsc::channel();
     std::thread::spawn(move || {
-        let mut line = String::new();
-        let _ = std::io::BufReader::new(stdout).read_line(&mut line);
-        let _ = tx.send(line);
+        for line in std::io::BufReader::new(stdout).lines().map_while(Result::ok) {
+            match line.trim().strip_prefix("ready ") {
+                Some(n) => {
+                    let _ = tx.send(n.to_string());
+                }
+                None => eprintln!("{line}"),
+            }
+        }
     });
-    let line = rx.recv_timeout(Duration::from_secs(120)).map_err(|_| "no ready line in 120 s".to_string())?;
-    match line.trim().strip_prefix("ready ") {
-        Some(n) if n.parse() == Ok(obs_len) => Ok(()),
-        Some(n) => Err(format!("its environment has {n} observation values, the run's spec says {obs_len}")),
-        None => Err(match worker.wait() {
-            Ok(s) => format!("it exited ({s}) before it was ready; its error is in the log above"),
-            Err(e) => e.to_string(),
-        }),
+    let t0 = Instant::now();
+    loop {
+        match rx.recv_timeout(Duration::from_millis(100)) {
+            Ok(n) if n.parse() == Ok(obs_len) => return Ok(()),
+            Ok(n) => return Err(format!("its environment has {n} observation values, the run's spec says {obs_len}")),
+            Err(_) => {}
+        }
+        if let Ok(Some(status)) = worker.try_wait() {
+            return Err(format!("it exited ({status}) before it was ready; its error is in the log above"));
+        }
+        if t0.elapsed() > READY_TIMEOUT {
+            return Err(format!("no ready line in {} s", READY_TIMEOUT.as_secs()));
+        }
     }
 }
 
 impl Drop for GymWorlds {
+    /// Stops the worker, then removes the private namespace's files once nothing holds them.
     fn drop(&mut self) {
         let _ = self.worker.kill();
         let _ = self.worker.wait();
+        drop(self.ports.take());
+        opr_proto::bus::remove_run_files(&self.private);
     }
 }
 

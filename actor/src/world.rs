@@ -79,6 +79,12 @@ pub trait Worlds {
     /// starts with if this one ends now (a batched world resets it at once; [`Worlds::reset`]
     /// with that seed then costs nothing).
     fn step_all(&mut self, actions: &[u8], reset_seeds: &[u64], out: &mut [StepOutcome]) -> Result<(), WorldError>;
+    /// [`Worlds::step_all`] where only the `active` agents' outcomes matter: worlds of this
+    /// process leave the others unstepped (a batched world steps them all anyway).
+    fn step_active(&mut self, actions: &[u8], reset_seeds: &[u64], active: &[bool], out: &mut [StepOutcome]) -> Result<(), WorldError> {
+        let _ = active;
+        self.step_all(actions, reset_seeds, out)
+    }
     /// Agent `a`'s current observation (where its last step ended, until it is reset).
     fn observe(&self, a: usize, out: &mut [u8]);
     fn episode_info(&self, a: usize) -> EpisodeInfo;
@@ -100,6 +106,12 @@ impl Worlds for Vec<Box<dyn World>> {
     fn step_all(&mut self, actions: &[u8], _reset_seeds: &[u64], out: &mut [StepOutcome]) -> Result<(), WorldError> {
         for ((w, &a), o) in self.iter_mut().zip(actions).zip(out) {
             *o = w.step(a);
+        }
+        Ok(())
+    }
+    fn step_active(&mut self, actions: &[u8], _reset_seeds: &[u64], active: &[bool], out: &mut [StepOutcome]) -> Result<(), WorldError> {
+        for (((w, &a), &on), o) in self.iter_mut().zip(actions).zip(active).zip(out) {
+            *o = if on { w.step(a) } else { StepOutcome::default() };
         }
         Ok(())
     }

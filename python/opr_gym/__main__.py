@@ -7,16 +7,18 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     if not argv or argv[0] in ("-h", "--help"):
         print("usage: python -m opr_gym spec ENV_ID    (prints the spec OPR needs, as JSON)\n"
-              "       python -m opr_gym worker --env ENV_ID --envs N --prefix P --service S    (started by an OPR actor)")
+              "       python -m opr_gym worker --env ENV_ID --envs N --prefix P --service S --parent PID    (started by an OPR actor)")
         return 0 if argv else 2
     if argv[0] == "spec":
         if len(argv) != 2:
             print("usage: python -m opr_gym spec ENV_ID", file=sys.stderr)
             return 2
         from .spaces import UnsupportedSpace, spec_json
+        from .worker import protocol_stdout
 
+        out = protocol_stdout()
         try:
-            print(spec_json(argv[1]))
+            print(spec_json(argv[1]), file=out)
         except UnsupportedSpace as e:
             print(f"gym:{argv[1]}: {e}", file=sys.stderr)
             return 3

@@ -52,7 +52,10 @@ class Envs:
                     f |= p.SUCCESS
                 self.encode(o, final[i])
                 o, _ = env.reset(seed=int(seeds[i]))
-            self.encode(o, obs[i])
+                self.encode(o, obs[i])
+            else:
+                self.encode(o, obs[i])
+                final[i] = obs[i]
             flags[i] = f
 
 
@@ -89,17 +92,37 @@ def _send(request, data_len, fill):
     response.assume_init().send()
 
 
-def serve(env_id, count, prefix, service):
+def protocol_stdout():
+    """The real stdout, for the lines the actor reads; what anything else prints (an environment,
+    a library's banner) goes to stderr, the actor's log, and cannot be taken for them."""
+    sys.stdout.flush()
+    out = os.fdopen(os.dup(1), "w", buffering=1)
+    os.dup2(2, 1)
+    return out
+
+
+def _alive(pid):
+    try:
+        os.kill(pid, 0)
+        return True
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+
+
+def serve(env_id, count, prefix, service, parent):
     import iceoryx2 as iox2
 
     _die_with_parent()
-    parent = os.getppid()
+    out = protocol_stdout()
     envs = Envs(env_id, count)
     node, server, listener, notifier = _open(prefix, service, f"gym-{os.getpid()}")
     # Ready: the actor waits for this line before its first request.
-    print(f"ready {envs.obs_len}", flush=True)
+    print(f"ready {envs.obs_len}", file=out, flush=True)
     wait = iox2.Duration.from_millis(200)
-    while os.getppid() == parent:
+    # The actor is gone (and its parent-death signal was missed): stop.
+    while _alive(parent) and os.getppid() != 1:
         listener.timed_wait(wait)
         while True:
             request = server.receive()
@@ -140,9 +163,10 @@ def main(argv):
     ap.add_argument("--envs", type=int, required=True, help="environments (the actor's agents)")
     ap.add_argument("--prefix", required=True, help="iceoryx2 prefix of the actor's private services")
     ap.add_argument("--service", required=True, help="the request-response service to serve")
+    ap.add_argument("--parent", type=int, required=True, help="the actor's pid: the worker ends when it does")
     a = ap.parse_args(argv)
     try:
-        serve(a.env, a.envs, a.prefix, a.service)
+        serve(a.env, a.envs, a.prefix, a.service, a.parent)
     except KeyboardInterrupt:
         pass
     return 0
