@@ -286,11 +286,27 @@ fn opr_top_on_the_main_host_shows_every_hosts_processes_and_presence() {
         row(host, process);
     }
     assert!(frame.contains("hosts: a present (joined 1, left 0), b present (joined 1, left 0)"), "{frame}");
-    // b's actor has made steps; its restarts are b's supervisor's to count (not heard on a).
-    let b_actor: Vec<String> = row("b", "actor-32").trim_matches('│').split_whitespace().map(str::to_string).collect();
+    // b's actor has made steps and was not restarted. (An actor's policy-lag cell is empty, so its
+    // restarts are the eighth word.)
+    let words = |line: String| -> Vec<String> { line.trim_matches('│').split_whitespace().map(str::to_string).collect() };
+    let b_actor = words(row("b", "actor-32"));
     assert!(b_actor[3].parse::<u64>().is_ok_and(|n| n > 0), "{b_actor:?}");
-    // (An actor's policy-lag cell is empty, so its restarts are the eighth word.)
-    assert_eq!(b_actor[7], "–", "{b_actor:?}");
+    assert_eq!(b_actor[7], "0", "{b_actor:?}");
+    // b's actor killed: b's supervisor restarts it, and the main host's dashboard counts that
+    // restart (it travels in the actor's status, not in a's run folder).
+    let b_actors = pids_of(b.id(), "actor");
+    assert_eq!(b_actors.len(), 1, "{b_actors:?}");
+    unsafe { libc::kill(b_actors[0], libc::SIGKILL) };
+    let t0 = Instant::now();
+    loop {
+        let out = opr_beside(main.id(), &["top", "--once", "--run-dir", &run_dir, "--width", "160", "--height", "40"]);
+        frame = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        if frame.lines().any(|l| l.starts_with("│b ") && l.split_whitespace().nth(1) == Some("actor-32") && words(l.to_string()).get(7).map(String::as_str) == Some("1")) {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(40), "the main host's opr top does not count b's actor's restart:\n{frame}");
+        std::thread::sleep(Duration::from_millis(300));
+    }
     unsafe { libc::kill(main.id() as i32, libc::SIGINT) };
     let _ = finish_within(main.take(), Duration::from_secs(60));
     assert!(finish_within(b.take(), Duration::from_secs(60)).status.success());

@@ -72,7 +72,7 @@ pub fn to_json(run_id: &str, r: &StatsReply, procs: &[(ProcessStatus, u32)]) -> 
                 "role": Role::from_u32(p.role).map(Role::as_str).unwrap_or("?"), "index": p.index, "pid": p.pid, "host": p.host,
                 "env_steps": p.env_steps, "updates": p.updates, "episodes": p.episodes, "frames_per_s": p.frames_per_s,
                 "mean_return": p.mean_return, "policy_lag": p.policy_lag, "rss_mb": p.rss_bytes as f64 / 1048576.0,
-                "rejected": rejects_json(&counts), "heartbeat_age_s": *age_ms as f64 / 1000.0,
+                "rejected": rejects_json(&counts), "heartbeat_age_s": *age_ms as f64 / 1000.0, "restarts": p.restarts,
             })
         })
         .collect();

@@ -242,8 +242,10 @@ fn processes(f: &mut Frame, area: Rect, snap: &Snapshot, v: &Value) {
             let rejected: u64 = p["rejected"].as_object().into_iter().flatten().map(|(_, n)| n.as_u64().unwrap_or(0)).sum();
             let age = num(&p["heartbeat_age_s"]);
             let style = if age > 5.0 { Style::default().fg(Color::Red) } else { Style::default() };
-            // The supervisor's count is known for the processes of the run folder's host (0).
-            let restarts = snap.restarts.get(&name).filter(|_| p["host"].as_u64() == Some(0)).map_or_else(|| "–".to_string(), u64::to_string);
+            // Each process's status carries its supervisor's count (any host's); the run folder's
+            // `restarts.json` has this host's before the restarted process is heard.
+            let local = snap.restarts.get(&name).filter(|_| p["host"].as_u64() == Some(0)).copied();
+            let restarts = p["restarts"].as_u64().max(local).map_or_else(|| "–".to_string(), |n| n.to_string());
             Row::new([
                 snap.host_name(p["host"].as_u64().unwrap_or(0)),
                 name,

@@ -46,13 +46,18 @@ impl Role {
     }
 }
 
+/// The environment variable a supervisor sets to a process's restart count ([`ProcessStatus::restarts`]).
+pub const RESTARTS_ENV: &str = "OPR_RESTARTS";
+
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
 #[type_name("opr::ProcessStatus")]
 pub struct ProcessStatus {
     pub magic: u32,
     pub version: u16,
-    pub _pad: u16,
+    /// How often this host's supervisor restarted this process before this start (it says so in
+    /// `OPR_RESTARTS`), so every host's restarts are seen wherever the statuses are.
+    pub restarts: u16,
     pub role: u32,
     /// Actor process index; 0 for the others.
     pub index: u32,
@@ -85,7 +90,7 @@ impl ProcessStatus {
         Self {
             magic: MAGIC,
             version: LAYOUT_VERSION,
-            _pad: 0,
+            restarts: std::env::var(RESTARTS_ENV).ok().and_then(|v| v.parse().ok()).unwrap_or(0),
             role: role as u32,
             index,
             pid: std::process::id(),
