@@ -324,7 +324,7 @@ fn bench_learner(seconds: f64, set: &[String], algo: Option<AlgoArg>) -> Result<
     let unguarded = |_: &str, _: f32| Ok(());
     let no_penalty = || Ok(None);
     // An algorithm that learns from replayed transitions (DQN) trains on a sample of its batch size.
-    let transitions = match algorithm.transition_plan(batch.samples(), u64::MAX) {
+    let transitions = match algorithm.transition_plan(batch.samples(), &mut || u64::MAX) {
         Some((count, _)) => {
             let mut table = opr_replay::transitions::TransitionTable::new(1 << 20);
             table.push(&TrajView::parse(buf.as_bytes(), &Expect::any())?);

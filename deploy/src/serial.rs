@@ -34,6 +34,10 @@ impl ReplaySource for StoreReplay<'_> {
         self.store.tables.get(target as usize).map(|t| t.offered)
     }
 
+    fn stored_transitions(&mut self) -> Option<u64> {
+        self.transitions.map(|t| t.steps() as u64)
+    }
+
     fn sample_transitions(&mut self, mask: u64, count: u32, seed: u64) -> Option<RolloutBatch> {
         transition_batch(self.transitions?, mask, count, seed)
     }

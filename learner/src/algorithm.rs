@@ -71,9 +71,10 @@ pub trait Algorithm: Send {
     }
 
     /// Where it learns from replayed transitions instead of fresh rollouts (DQN): transitions per
-    /// gradient step, and the gradient steps an update that received `fresh` env steps takes when
-    /// `env_steps` have been trained on (0 while the replay fills). None: it learns from rollouts.
-    fn transition_plan(&self, _fresh: usize, _env_steps: u64) -> Option<(u32, u32)> {
+    /// gradient step, and the gradient steps an update that received `fresh` env steps takes
+    /// while the replay holds `stored()` transitions (0 while it fills; asked only by an algorithm
+    /// that replays). None: it learns from rollouts.
+    fn transition_plan(&self, _fresh: usize, _stored: &mut dyn FnMut() -> u64) -> Option<(u32, u32)> {
         None
     }
 

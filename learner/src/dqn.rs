@@ -46,7 +46,8 @@ pub struct DqnConfig {
     pub epsilon_start: f32,
     pub epsilon_end: f32,
     pub epsilon_fraction: f32,
-    /// Env steps trained on before the first gradient step (the replay fills meanwhile).
+    /// Transitions the replay must hold before gradient steps are taken (it fills meanwhile, and
+    /// again after a replay server restart: its transitions are kept in memory only).
     pub learning_starts: u64,
 }
 
@@ -146,8 +147,8 @@ impl Algorithm for Dqn {
         Err(LearnerError::Usage("dqn learns from replayed transitions (transition_update)".into()))
     }
 
-    fn transition_plan(&self, fresh_steps: usize, env_steps: u64) -> Option<(u32, u32)> {
-        let steps = if env_steps >= self.config.learning_starts { self.steps_for(fresh_steps) } else { 0 };
+    fn transition_plan(&self, fresh_steps: usize, stored: &mut dyn FnMut() -> u64) -> Option<(u32, u32)> {
+        let steps = if stored() >= self.config.learning_starts { self.steps_for(fresh_steps) } else { 0 };
         Some((self.config.batch_size, steps))
     }
 
@@ -219,6 +220,19 @@ mod tests {
         assert!((epsilon(&c, 250, 1000) - 0.55).abs() < 1e-6);
         assert!((epsilon(&c, 500, 1000) - 0.1).abs() < 1e-6);
         assert!((epsilon(&c, 900, 1000) - 0.1).abs() < 1e-6);
+    }
+
+    #[test]
+    fn no_gradient_steps_until_the_replay_holds_learning_starts_transitions() {
+        let net = crate::net::NetConfig::mlp(2, 2, 1, 4);
+        let model = Model::new(net, 3).unwrap();
+        let a2c = A2c::new(&model, crate::a2c::A2cConfig::default()).unwrap();
+        let dqn = Dqn::new(a2c, DqnConfig { batch_size: 64, replay_ratio: 4.0, learning_starts: 1000, ..Default::default() }, &model, 100).unwrap();
+        // 640 fresh steps at ratio 4 and batch 64: 40 gradient steps, once the replay is full enough.
+        assert_eq!(dqn.transition_plan(640, &mut || 999), Some((64, 0)));
+        assert_eq!(dqn.transition_plan(640, &mut || 1000), Some((64, 40)));
+        // A replay server restarted mid-run holds few transitions again, however long the run.
+        assert_eq!(dqn.transition_plan(640, &mut || 12), Some((64, 0)));
     }
 
     #[test]

@@ -33,6 +33,10 @@ pub trait ReplaySource {
     fn offered(&mut self, _target: u32) -> Option<u64> {
         None
     }
+    /// Transitions the store holds now (None: unknown, or it does not answer).
+    fn stored_transitions(&mut self) -> Option<u64> {
+        None
+    }
     /// `count` transitions of the targets in `mask`, uniformly over the stored steps, as one-step
     /// rollouts (rows s and s′); None when none are stored or the store does not answer.
     fn sample_transitions(&mut self, _mask: u64, _count: u32, _seed: u64) -> Option<RolloutBatch> {
@@ -306,7 +310,10 @@ impl Learner {
         }
         let update = self.progress.updates + 1;
         let mut rng = StdRng::seed_from_u64(splitmix64(self.seed ^ RNG_SALT) ^ splitmix64(update));
-        let stats = match self.algorithm.transition_plan(batch.samples(), self.progress.env_steps) {
+        // A store that cannot say how full it is: the env steps trained on stand in.
+        let env_steps = self.progress.env_steps;
+        let plan = self.algorithm.transition_plan(batch.samples(), &mut || replay.stored_transitions().unwrap_or(env_steps));
+        let stats = match plan {
             Some((count, steps)) => self.transition_steps(count, steps, &mut rng, replay, update)?,
             None => self.on_policy_step(batch, update)?,
         };

@@ -128,6 +128,18 @@ impl ReplaySource for BusReplay {
 
     /// None: no answer in 1 s.
     fn offered(&mut self, target: u32) -> Option<u64> {
+        self.stats()?.targets.get(target as usize).map(|t| t.offered)
+    }
+
+    /// None: no answer in 1 s.
+    fn stored_transitions(&mut self) -> Option<u64> {
+        self.stats().map(|s| s.transitions_stored)
+    }
+}
+
+impl BusReplay {
+    /// The replay server's stats, validated; None: no valid answer in 1 s.
+    fn stats(&mut self) -> Option<opr_proto::stats::StatsReply> {
         let pending = self.stats.send_copy(opr_proto::stats::StatsRequest::new()).ok()?;
         let _ = self.wake.notify();
         let deadline = Instant::now() + Duration::from_secs(1);
@@ -135,7 +147,7 @@ impl ReplaySource for BusReplay {
             if let Ok(Some(r)) = pending.receive() {
                 let reply = *r.payload();
                 reply.validate().ok()?;
-                return reply.targets.get(target as usize).map(|t| t.offered);
+                return Some(reply);
             }
             std::thread::sleep(Duration::from_micros(200));
         }
