@@ -382,6 +382,38 @@ fn gymnasium_cartpole_in_python_workers_is_solved_and_a_killed_worker_is_restart
 }
 
 #[test]
+fn opr_tune_tries_packings_and_writes_the_fastest_into_the_config() {
+    let _g = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("cartpole.toml");
+    let original = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/cartpole.toml")).unwrap();
+    std::fs::write(&config, &original).unwrap();
+    let out = opr().arg("tune").arg(&config).args(["--seconds", "2", "--apply", "--json"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let trials = v["trials"].as_array().unwrap();
+    // The config's own packing, other process counts, batches and learner threads, each measured.
+    assert!(trials.len() >= 4, "{v}");
+    assert!(trials.iter().all(|t| t["frames_per_s"].as_f64().unwrap() > 1000.0 && t["env_steps"].as_u64().unwrap() > 0), "{v}");
+    let key = |t: &Value| (t["actor_procs"].as_u64().unwrap(), t["rollouts_per_update"].as_u64().unwrap(), t["learner_threads"].as_u64().unwrap());
+    let keys: std::collections::BTreeSet<_> = trials.iter().map(key).collect();
+    assert_eq!(keys.len(), trials.len(), "each packing once: {v}");
+    // The best is the fastest within the lag limit.
+    let best = &v["best"];
+    let limit = v["lag_limit"].as_f64().unwrap();
+    let fastest = trials.iter().filter(|t| t["policy_lag"].as_f64().unwrap() <= limit).map(|t| t["frames_per_s"].as_f64().unwrap()).fold(0.0, f64::max);
+    assert_eq!(best["frames_per_s"].as_f64().unwrap(), fastest, "{v}");
+    // --apply: written into the config itself, its other keys and comments kept, and it loads.
+    let tuned = std::fs::read_to_string(&config).unwrap();
+    assert!(tuned.starts_with("# opr tune: ") && tuned.contains("[learner.a2c]") && tuned.contains("# CartPole end to end"), "{tuned}");
+    let (procs, rollouts, threads) = key(best);
+    for line in [format!("actor_procs = {procs}"), format!("rollouts_per_update = {rollouts}"), format!("learner_threads = {threads}")] {
+        assert!(tuned.contains(&line), "{line} in {tuned}");
+    }
+    summary_of(&opr().args(["up", &config.display().to_string(), "--quiet", "--run-dir"]).arg(dir.path().join("run")).args(["--set", "learner.max_env_steps=50000"]).output().unwrap());
+}
+
+#[test]
 fn a_gymnasium_world_opr_cannot_train_is_refused_naming_why() {
     let python = python_with_the_gym_worker();
     let dir = tempfile::tempdir().unwrap();

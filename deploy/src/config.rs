@@ -33,6 +33,8 @@ pub struct RunSection {
     pub agents: usize,
     /// Actor processes the agents are packed into; 0 = one per core.
     pub actor_procs: usize,
+    /// Threads of the learner's tensor library (the other processes run one each).
+    pub learner_threads: usize,
     /// Restarts of one process (any role: actor, learner, replay server) before the run gives up.
     pub max_restarts: u32,
     /// The supervisor reports a process that has sent no heartbeat (status) for this long.
@@ -53,6 +55,7 @@ impl Default for RunSection {
             world: opr_actor::world::WorldName::CartPole,
             agents: 32,
             actor_procs: 0,
+            learner_threads: 1,
             max_restarts: 20,
             heartbeat_warn_s: 5.0,
             hang_restart_s: 60.0,
@@ -151,6 +154,9 @@ impl RunConfig {
         }
         if r.agents > MAX_AGENTS {
             bail!("key `run.agents`: {} is more than {MAX_AGENTS}", r.agents);
+        }
+        if !(1..=64).contains(&r.learner_threads) {
+            bail!("key `run.learner_threads`: {} (1 to 64)", r.learner_threads);
         }
         if r.actor_procs > MAX_PER_HOST {
             bail!("key `run.actor_procs`: {} is more than {MAX_PER_HOST} per host", r.actor_procs);

@@ -69,7 +69,7 @@ impl StderrTee {
 
 /// Starts one process of the run. `resume`: the replay server rebuilds from its log and the learner
 /// continues from its checkpoint (after a crash, or for `opr up --resume`).
-fn spawn(run_dir: &Path, role: Role, index: usize, resume: bool, restarts: u32) -> Result<(Child, StderrTee)> {
+fn spawn(run_dir: &Path, role: Role, index: usize, resume: bool, restarts: u32, threads: usize) -> Result<(Child, StderrTee)> {
     let config = run_dir.join("config.toml");
     let name = proc_name(role, index);
     let log_path = run_dir.join("logs").join(format!("{name}.log"));
@@ -96,11 +96,21 @@ fn spawn(run_dir: &Path, role: Role, index: usize, resume: bool, restarts: u32) 
     } else if resume && matches!(role, Role::Replay | Role::Learner) {
         cmd.arg("--resume");
     }
-    // Small networks: one thread per process beats a thread pool fighting the other processes.
-    cmd.env("RAYON_NUM_THREADS", "1").env(opr_proto::status::RESTARTS_ENV, restarts.to_string()).stdin(Stdio::null()).stdout(log.try_clone()?).stderr(Stdio::piped());
+    // Small networks: one thread per process beats a thread pool fighting the other processes
+    // (the learner's `run.learner_threads`, 1 unless tuned).
+    cmd.env("RAYON_NUM_THREADS", threads.to_string()).env(opr_proto::status::RESTARTS_ENV, restarts.to_string()).stdin(Stdio::null()).stdout(log.try_clone()?).stderr(Stdio::piped());
     let mut child = cmd.spawn().with_context(|| format!("cannot start {name}"))?;
     let stderr = child.stderr.take().expect("stderr is piped");
     Ok((child, StderrTee::start(stderr, log)))
+}
+
+/// The tensor library's threads of a process of `role`.
+fn threads_of(cfg: &RunConfig, role: Role) -> usize {
+    if role == Role::Learner {
+        cfg.run.learner_threads
+    } else {
+        1
+    }
 }
 
 /// Reports a process that has sent no heartbeat for `heartbeat_warn_s` (and when it is heard again);
@@ -348,7 +358,7 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
 
     let mut procs = Supervised(Vec::new());
     let mut start = |role, index| -> Result<()> {
-        let (child, stderr) = spawn(&run_dir, role, index, resume, 0)?;
+        let (child, stderr) = spawn(&run_dir, role, index, resume, 0, threads_of(cfg, role))?;
         procs.push(Proc { name: proc_name(role, index), role, index, child, stderr, restarts: 0, peak_rss_kb: 0, started: Instant::now(), silent_reported: false, killed_because: None });
         Ok(())
     };
@@ -446,7 +456,7 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
             bar.suspend(|| eprintln!("opr: {} exited ({why}); restarting in {delay:?} (restart #{})", p.name, p.restarts + 1));
             std::thread::sleep(delay);
             // The replay server and the learner come back from their log and checkpoint.
-            match spawn(&run_dir, p.role, p.index, p.role != Role::Actor, p.restarts + 1) {
+            match spawn(&run_dir, p.role, p.index, p.role != Role::Actor, p.restarts + 1, threads_of(cfg, p.role)) {
                 Ok((child, stderr)) => (p.child, p.stderr) = (child, stderr),
                 Err(e) => {
                     // Stop the others too: never leave a half-run behind.

@@ -14,6 +14,7 @@ mod render;
 mod serial;
 mod stats;
 mod top;
+mod tune;
 
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand};
@@ -177,6 +178,11 @@ enum Cmd {
     Experiment(experiment::ExperimentArgs),
     /// Benchmarks: transport, learner, e2e, replay, worlds.
     Bench(bench::BenchArgs),
+    /// Find the fastest packing of a run on this machine: tries actor processes (agents per
+    /// process), rollouts per learner update and learner threads, one at a time, each for a short
+    /// real run; prints frames/s and policy lag per packing and writes the fastest whose policy lag
+    /// stays within 1.25x the config's own (at least 1.5 updates) into a config (--apply: into CONFIG).
+    Tune(tune::TuneArgs),
     /// Feed every decoder (and MCAP recovery) mutated messages; fails if any panics.
     Fuzz(fuzz::FuzzArgs),
     /// Draw an objnav scene and an episode's path top-down to PNG, with the camera's rays.
@@ -380,6 +386,7 @@ fn run() -> Result<ExitCode> {
         Cmd::Fuzz(args) => fuzz::run(args),
         Cmd::Experiment(args) => experiment::run(args).map(|()| ExitCode::SUCCESS),
         Cmd::Bench(args) => bench::run(args),
+        Cmd::Tune(args) => tune::run(args).map(|()| ExitCode::SUCCESS),
         Cmd::Render(args) => {
             render::run(args)?;
             Ok(ExitCode::SUCCESS)
