@@ -401,7 +401,7 @@ fn opr_tune_tries_packings_and_writes_the_fastest_into_the_config() {
     // The best is the fastest within the lag limit.
     let best = &v["best"];
     let limit = v["lag_limit"].as_f64().unwrap();
-    let fastest = trials.iter().filter(|t| t["policy_lag"].as_f64().unwrap() <= limit).map(|t| t["frames_per_s"].as_f64().unwrap()).fold(0.0, f64::max);
+    let fastest = trials.iter().filter(|t| t["lag_rounds"].as_f64().unwrap() <= limit).map(|t| t["frames_per_s"].as_f64().unwrap()).fold(0.0, f64::max);
     assert_eq!(best["frames_per_s"].as_f64().unwrap(), fastest, "{v}");
     // --apply: written into the config itself, its other keys and comments kept, and it loads.
     let tuned = std::fs::read_to_string(&config).unwrap();

@@ -386,7 +386,7 @@ fn run() -> Result<ExitCode> {
         Cmd::Fuzz(args) => fuzz::run(args),
         Cmd::Experiment(args) => experiment::run(args).map(|()| ExitCode::SUCCESS),
         Cmd::Bench(args) => bench::run(args),
-        Cmd::Tune(args) => tune::run(args).map(|()| ExitCode::SUCCESS),
+        Cmd::Tune(args) => tune::run(args, &install_stop()).map(|()| ExitCode::SUCCESS),
         Cmd::Render(args) => {
             render::run(args)?;
             Ok(ExitCode::SUCCESS)

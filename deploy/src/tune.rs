@@ -20,8 +20,9 @@ pub struct TuneArgs {
     /// Seconds each packing trains.
     #[arg(long, default_value_t = 8.0)]
     pub seconds: f64,
-    /// Where to write the config with the best packing (default: CONFIG's name with -tuned, beside
-    /// it; tuned.toml without a CONFIG).
+    /// Where to write the config with the best packing (default: the config's name with -tuned,
+    /// beside it — deploy/cartpole-tuned.toml for the default config — or tuned.toml with built-in
+    /// defaults). The --set keys are written too.
     #[arg(long, conflicts_with = "apply")]
     pub out: Option<PathBuf>,
     /// Write the best packing into CONFIG itself (its comments and other keys are kept).
@@ -49,21 +50,40 @@ impl Packing {
 #[derive(Clone, Debug)]
 pub struct Trial {
     pub packing: Packing,
+    /// Env steps trained per second after the first quarter of the trial (start-up left out).
     pub frames_per_s: f64,
+    /// In learner updates.
     pub policy_lag: f64,
+    /// The lag in rounds of every agent's rollout (updates × rollouts per update / agents): a
+    /// smaller batch makes more updates of the same data, so its lag in updates is not staler.
+    pub lag_rounds: f64,
     pub env_steps: u64,
 }
 
-/// A trial's policy lag may exceed the config's own packing's by a quarter (or reach 1.5 updates):
+/// A trial's lag (in rounds) may exceed the config's own packing's by a quarter (or reach 1.5):
 /// faster at the price of staler data is not better.
 fn lag_limit(baseline: &Trial) -> f64 {
-    (baseline.policy_lag * 1.25).max(1.5)
+    (baseline.lag_rounds * 1.25).max(1.5)
 }
 
 /// The fastest trial whose lag is within the limit (the baseline always is).
 pub fn best(trials: &[Trial]) -> &Trial {
     let limit = lag_limit(&trials[0]);
-    trials.iter().filter(|t| t.policy_lag <= limit).max_by(|a, b| a.frames_per_s.total_cmp(&b.frames_per_s)).unwrap_or(&trials[0])
+    trials.iter().filter(|t| t.lag_rounds <= limit).max_by(|a, b| a.frames_per_s.total_cmp(&b.frames_per_s)).unwrap_or(&trials[0])
+}
+
+/// Env steps per second over `metrics.csv`'s rows after `warmup_s` of the run (None: too few rows).
+fn steady_rate(run_dir: &Path, warmup_s: f64) -> Option<f64> {
+    let text = std::fs::read_to_string(run_dir.join("metrics.csv")).ok()?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next()?.split(',').collect();
+    let (w, e) = (header.iter().position(|h| *h == "wall_s")?, header.iter().position(|h| *h == "env_steps")?);
+    let rows: Vec<(f64, f64)> = lines.filter_map(|l| {
+        let f: Vec<&str> = l.split(',').collect();
+        Some((f.get(w)?.parse().ok()?, f.get(e)?.parse().ok()?))
+    }).filter(|&(wall, _)| wall >= warmup_s).collect();
+    let (first, last) = (rows.first()?, rows.last()?);
+    (last.0 - first.0 > 0.5).then(|| (last.1 - first.1) / (last.0 - first.0))
 }
 
 fn dedup(mut v: Vec<usize>) -> Vec<usize> {
@@ -73,7 +93,7 @@ fn dedup(mut v: Vec<usize>) -> Vec<usize> {
 }
 
 /// Runs the packing for `seconds` (a fresh run in a temporary folder) and reads its summary.
-fn trial(file: Option<&Path>, set: &[String], p: Packing, seconds: f64, n: usize) -> Result<Trial> {
+fn trial(file: Option<&Path>, set: &[String], p: Packing, seconds: f64, n: usize, interrupted: &AtomicBool) -> Result<Trial> {
     let dir = std::env::temp_dir().join(format!("opr-tune-{}", std::process::id()));
     let mut overrides = set.to_vec();
     overrides.extend([
@@ -81,6 +101,7 @@ fn trial(file: Option<&Path>, set: &[String], p: Packing, seconds: f64, n: usize
         format!("run.id=\"tune-{}-{n}\"", std::process::id()),
         "learner.solve_return=0".into(),
         "learner.max_env_steps=1000000000000".into(),
+        "run.dir=\"\"".into(),
     ]);
     overrides.extend(p.overrides());
     let cfg = RunConfig::load(file, &overrides)?;
@@ -88,7 +109,7 @@ fn trial(file: Option<&Path>, set: &[String], p: Packing, seconds: f64, n: usize
     let ran = std::thread::scope(|s| {
         s.spawn(|| {
             let t0 = std::time::Instant::now();
-            while !stop.load(Ordering::Relaxed) && t0.elapsed().as_secs_f64() < seconds {
+            while !stop.load(Ordering::Relaxed) && !interrupted.load(Ordering::Relaxed) && t0.elapsed().as_secs_f64() < seconds {
                 std::thread::sleep(Duration::from_millis(50));
             }
             timed_out.store(!stop.swap(true, Ordering::Relaxed), Ordering::Relaxed);
@@ -103,43 +124,82 @@ fn trial(file: Option<&Path>, set: &[String], p: Packing, seconds: f64, n: usize
         Err(e) if timed_out.load(Ordering::Relaxed) => std::fs::read_to_string(cfg.run_dir().join("summary.json")).map_err(|_| e).and_then(|t| serde_json::from_str::<Value>(&t).map_err(anyhow::Error::from)),
         Err(e) => Err(e),
     };
+    let steady = steady_rate(&cfg.run_dir(), seconds / 4.0);
     let _ = std::fs::remove_dir_all(&dir);
+    if interrupted.load(Ordering::Relaxed) {
+        bail!("interrupted");
+    }
     let summary = summary?;
     let num = |k: &str| summary[k].as_f64().with_context(|| format!("the run's summary has no {k}: {summary}"));
-    Ok(Trial { packing: p, frames_per_s: num("frames_per_s")?, policy_lag: num("mean_policy_lag")?, env_steps: summary["env_steps"].as_u64().unwrap_or(0) })
+    let policy_lag = num("mean_policy_lag")?;
+    let frames_per_s = steady.unwrap_or(num("frames_per_s")?);
+    Ok(Trial { packing: p, frames_per_s, policy_lag, lag_rounds: policy_lag * p.rollouts_per_update as f64 / cfg.run.agents as f64, env_steps: summary["env_steps"].as_u64().unwrap_or(0) })
 }
 
-/// The config file written: `file`'s text (or an empty one) with the packing's keys set.
-fn tuned_toml(file: Option<&Path>, p: &Packing, note: &str) -> Result<String> {
+const NOTE: &str = "# opr tune: ";
+
+/// The config file written: `file`'s text (or an empty one) with the `--set` keys and the
+/// packing's keys set, and a first line saying what was measured (replacing an earlier tune's).
+fn tuned_toml(file: Option<&Path>, set: &[String], p: &Packing, note: &str) -> Result<String> {
     let text = match file {
         Some(f) => std::fs::read_to_string(f).with_context(|| format!("cannot read {}", f.display()))?,
         None => String::new(),
     };
+    let text = match text.strip_prefix(NOTE) {
+        Some(rest) => rest.split_once('\n').map_or("", |(_, r)| r).to_string(),
+        None => text,
+    };
     let mut doc: toml_edit::DocumentMut = text.parse().with_context(|| format!("{} is not TOML", file.map_or("the config".into(), |f| f.display().to_string())))?;
-    let mut set = |table: &str, key: &str, value: usize| {
-        if !doc.contains_table(table) {
-            doc[table] = toml_edit::table();
+    let mut put = |path: &[&str], mut v: toml_edit::Value| -> Result<()> {
+        let (key, tables) = path.split_last().context("an empty key")?;
+        let mut item = doc.as_item_mut();
+        for t in tables {
+            if item.get(t).is_none_or(|i| !i.is_table_like()) {
+                item[t] = toml_edit::table();
+            }
+            item = &mut item[t];
         }
         // The line's own comment stays (`actor_procs = 0  # one per core` keeps its note).
-        let mut v = toml_edit::Value::from(value as i64);
-        if let Some(decor) = doc[table].get(key).and_then(toml_edit::Item::as_value).map(|old| old.decor().clone()) {
+        if let Some(decor) = item.get(key).and_then(toml_edit::Item::as_value).map(|old| old.decor().clone()) {
             *v.decor_mut() = decor;
         }
-        doc[table][key] = toml_edit::Item::Value(v);
+        item[key] = toml_edit::Item::Value(v);
+        Ok(())
     };
-    set("run", "actor_procs", p.actor_procs);
-    set("run", "learner_threads", p.learner_threads);
-    set("learner", "rollouts_per_update", p.rollouts_per_update);
-    Ok(format!("# {note}\n{doc}"))
+    for kv in set {
+        let (key, value) = kv.split_once('=').with_context(|| format!("--set {kv:?}: expected key=value"))?;
+        let v = value.trim().parse::<toml_edit::Value>().unwrap_or_else(|_| toml_edit::Value::from(value.trim()));
+        put(&key.trim().split('.').collect::<Vec<_>>(), v)?;
+    }
+    put(&["run", "actor_procs"], (p.actor_procs as i64).into())?;
+    put(&["run", "learner_threads"], (p.learner_threads as i64).into())?;
+    put(&["learner", "rollouts_per_update"], (p.rollouts_per_update as i64).into())?;
+    Ok(format!("{NOTE}{note}\n{doc}"))
 }
 
-pub fn run(args: TuneArgs) -> Result<()> {
+/// Writes `text` to `out` only once it loads as a config: a temporary file beside it, checked,
+/// then renamed over `out` (the user's config is never left half-written or invalid).
+fn write_checked(out: &Path, text: &str) -> Result<()> {
+    let tmp = out.with_extension("toml.tune-tmp");
+    std::fs::write(&tmp, text).with_context(|| format!("cannot write {}", tmp.display()))?;
+    if let Err(e) = RunConfig::load(Some(&tmp), &[]) {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e.context(format!("the tuned config for {} does not load", out.display())));
+    }
+    std::fs::rename(&tmp, out).with_context(|| format!("cannot write {}", out.display()))
+}
+
+/// `interrupted`: Ctrl-C (the trial under way stops and cleans up, then the tune ends).
+pub fn run(args: TuneArgs, interrupted: &AtomicBool) -> Result<()> {
     let default = PathBuf::from("deploy/cartpole.toml");
     let file = args.config.clone().or_else(|| (!args.apply && default.exists()).then_some(default));
     if args.seconds < 1.0 {
         bail!("--seconds {}: give each packing at least 1 s", args.seconds);
     }
     let base = RunConfig::load(file.as_deref(), &args.set)?;
+    if base.cluster.enabled() {
+        bail!("opr tune packs one host's run; this config has a [cluster] (tune a copy without it on one of its hosts)");
+    }
     let (agents, cores) = (base.run.agents, std::thread::available_parallelism().map_or(1, |n| n.get()));
     let baseline = Packing { actor_procs: base.actor_procs(), rollouts_per_update: base.learner.rollouts_per_update, learner_threads: base.run.learner_threads };
     let bar = indicatif::ProgressBar::new(0).with_style(indicatif::ProgressStyle::with_template("opr tune [{bar:20}] {pos}/{len} {msg}").expect("template"));
@@ -149,8 +209,10 @@ pub fn run(args: TuneArgs) -> Result<()> {
             return Ok(());
         }
         bar.set_message(format!("{} actor processes, {} rollouts per update, {} learner threads", p.actor_procs, p.rollouts_per_update, p.learner_threads));
-        match trial(file.as_deref(), &args.set, p, args.seconds, trials.len()) {
+        match trial(file.as_deref(), &args.set, p, args.seconds, trials.len(), interrupted) {
+            Ok(t) if trials.is_empty() && t.frames_per_s <= 0.0 => bail!("the config's own packing trained no frames in {} s: give it more --seconds", args.seconds),
             Ok(t) => trials.push(t),
+            Err(e) if interrupted.load(Ordering::Relaxed) => return Err(e),
             // A packing the config refuses (more processes than agents, say) is skipped, not fatal.
             Err(e) if trials.is_empty() => return Err(e.context("the config's own packing did not run")),
             Err(e) => bar.suspend(|| eprintln!("opr tune: {p:?} skipped: {e:#}")),
@@ -181,28 +243,26 @@ pub fn run(args: TuneArgs) -> Result<()> {
         (None, _, None) => PathBuf::from("tuned.toml"),
     };
     let note = format!(
-        "opr tune: {:.0} frames/s, policy lag {:.2} ({:.2}x the config's own packing, {:.0} frames/s), {} s per packing on {cores} cores",
+        "{:.0} frames/s, policy lag {:.2} ({:.2}x the config's own packing, {:.0} frames/s), {} s per packing on {cores} cores",
         won.frames_per_s,
         won.policy_lag,
         won.frames_per_s / first.frames_per_s,
         first.frames_per_s,
         args.seconds
     );
-    std::fs::write(&out, tuned_toml(file.as_deref(), &won.packing, &note)?).with_context(|| format!("cannot write {}", out.display()))?;
-    // What was written must be a config `opr up` takes.
-    RunConfig::load(Some(&out), &args.set).with_context(|| format!("the tuned config {} does not load", out.display()))?;
+    write_checked(&out, &tuned_toml(file.as_deref(), &args.set, &won.packing, &note)?)?;
     if args.json {
-        let row = |t: &Trial| json!({"actor_procs": t.packing.actor_procs, "agents_per_process": agents.div_ceil(t.packing.actor_procs), "rollouts_per_update": t.packing.rollouts_per_update, "learner_threads": t.packing.learner_threads, "frames_per_s": t.frames_per_s, "policy_lag": t.policy_lag, "env_steps": t.env_steps});
+        let row = |t: &Trial| json!({"actor_procs": t.packing.actor_procs, "agents_per_process": agents.div_ceil(t.packing.actor_procs), "rollouts_per_update": t.packing.rollouts_per_update, "learner_threads": t.packing.learner_threads, "frames_per_s": t.frames_per_s, "policy_lag": t.policy_lag, "lag_rounds": t.lag_rounds, "env_steps": t.env_steps});
         let v: Value = json!({"trials": trials.iter().map(row).collect::<Vec<_>>(), "best": row(&won), "lag_limit": lag_limit(&first), "written": out.display().to_string(), "seconds_per_packing": args.seconds, "cores": cores});
         println!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
     }
-    println!("{:>14} {:>10} {:>18} {:>15} {:>10} {:>10} {:>8}", "actor procs", "agents/proc", "rollouts/update", "learner threads", "frames/s", "policy lag", "vs own");
+    println!("{:>11} {:>11} {:>15} {:>15} {:>10} {:>10} {:>10} {:>8}", "actor procs", "agents/proc", "rollouts/update", "learner threads", "frames/s", "lag (upd)", "lag (rnd)", "vs own");
     for t in &trials {
-        let mark = if t.packing == won.packing { "  ← best" } else if t.policy_lag > lag_limit(&first) { "  (lag too high)" } else { "" };
-        println!("{:>14} {:>10} {:>18} {:>15} {:>10.0} {:>10.2} {:>7.2}x{mark}", t.packing.actor_procs, agents.div_ceil(t.packing.actor_procs), t.packing.rollouts_per_update, t.packing.learner_threads, t.frames_per_s, t.policy_lag, t.frames_per_s / first.frames_per_s);
+        let mark = if t.packing == won.packing { "  ← best" } else if t.lag_rounds > lag_limit(&first) { "  (lag too high)" } else { "" };
+        println!("{:>11} {:>11} {:>15} {:>15} {:>10.0} {:>10.2} {:>10.2} {:>7.2}x{mark}", t.packing.actor_procs, agents.div_ceil(t.packing.actor_procs), t.packing.rollouts_per_update, t.packing.learner_threads, t.frames_per_s, t.policy_lag, t.lag_rounds, t.frames_per_s / first.frames_per_s);
     }
-    println!("first row: the config's own packing; best: the most frames/s with policy lag ≤ {:.2}\nwrote {}", lag_limit(&first), out.display());
+    println!("first row: the config's own packing; frames/s after the first quarter of each run; lag in updates and in rounds of all agents' rollouts\nbest: the most frames/s with a lag of at most {:.2} rounds\nwrote {}", lag_limit(&first), out.display());
     Ok(())
 }
 
@@ -211,7 +271,7 @@ mod tests {
     use super::*;
 
     fn t(procs: usize, fps: f64, lag: f64) -> Trial {
-        Trial { packing: Packing { actor_procs: procs, rollouts_per_update: 32, learner_threads: 1 }, frames_per_s: fps, policy_lag: lag, env_steps: 0 }
+        Trial { packing: Packing { actor_procs: procs, rollouts_per_update: 32, learner_threads: 1 }, frames_per_s: fps, policy_lag: lag, lag_rounds: lag, env_steps: 0 }
     }
 
     #[test]
@@ -232,15 +292,20 @@ mod tests {
         let f = dir.path().join("c.toml");
         std::fs::write(&f, "# my run\n[run]\nagents = 32 # A3C\nactor_procs = 0   # per core\n\n[learner]\nhidden = 64\n").unwrap();
         let p = Packing { actor_procs: 4, rollouts_per_update: 16, learner_threads: 2 };
-        let text = tuned_toml(Some(&f), &p, "note").unwrap();
-        assert!(text.starts_with("# note\n# my run\n") && text.contains("agents = 32 # A3C") && text.contains("hidden = 64"), "{text}");
+        let text = tuned_toml(Some(&f), &["run.seed=7".into(), "learner.a2c.lr=0.01".into()], &p, "note").unwrap();
+        assert!(text.starts_with("# opr tune: note\n# my run\n") && text.contains("agents = 32 # A3C") && text.contains("hidden = 64"), "{text}");
         assert!(text.contains("actor_procs = 4   # per core"), "{text}");
         let out = dir.path().join("tuned.toml");
         std::fs::write(&out, &text).unwrap();
         let cfg = RunConfig::load(Some(&out), &[]).unwrap();
         assert_eq!((cfg.run.actor_procs, cfg.learner.rollouts_per_update, cfg.run.learner_threads, cfg.run.agents), (4, 16, 2, 32));
+        // The --set keys the trials ran with are in it too.
+        assert_eq!((cfg.run.seed, cfg.learner.a2c.lr), (7, 0.01));
+        // A second tune replaces the first one's note.
+        let again = tuned_toml(Some(&out), &[], &p, "second").unwrap();
+        assert!(again.starts_with("# opr tune: second\n# my run\n"), "{again}");
         // Without a config: only the packing's keys.
-        let bare = tuned_toml(None, &p, "n").unwrap();
+        let bare = tuned_toml(None, &[], &p, "n").unwrap();
         std::fs::write(&out, &bare).unwrap();
         assert_eq!(RunConfig::load(Some(&out), &[]).unwrap().run.actor_procs, 4);
     }

@@ -131,9 +131,10 @@ impl ReplaySource for BusReplay {
         self.stats()?.targets.get(target as usize).map(|t| t.offered)
     }
 
-    /// None: no answer in 1 s.
+    /// A server that does not answer (down, or rebuilding from its log) counts as empty: no
+    /// gradient steps on transitions it cannot serve.
     fn stored_transitions(&mut self) -> Option<u64> {
-        self.stats().map(|s| s.transitions_stored)
+        Some(self.stats().map_or(0, |s| s.transitions_stored))
     }
 }
 

@@ -90,7 +90,7 @@ impl ProcessStatus {
         Self {
             magic: MAGIC,
             version: LAYOUT_VERSION,
-            restarts: std::env::var(RESTARTS_ENV).ok().and_then(|v| v.parse().ok()).unwrap_or(0),
+            restarts: std::env::var(RESTARTS_ENV).ok().and_then(|v| v.parse::<u64>().ok()).map_or(0, |n| n.min(u16::MAX as u64) as u16),
             role: role as u32,
             index,
             pid: std::process::id(),
