@@ -560,8 +560,8 @@ fn a_host_with_a_certificate_of_another_ca_is_refused() {
     assert!(b_gets_through(&hosts, &main, "cl-tls", secured_args(&hosts, "cl-tls", &dir.join("evil"), 1, "tls", &tls("ca2", "evil"))).is_none(), "a host with another CA's certificate got through");
     let row = b_gets_through(&hosts, &main, "cl-tls", secured_args(&hosts, "cl-tls", &dir.join("b"), 1, "tls", &tls("ca1", "b")));
     let row = row.expect("the host with a certificate of the cluster's CA did not get through");
-    // One session that stays (zenoh-link-tls 1.10.2 unpatched dropped and reopened it 2-3 times
-    // in its first second: vendor/zenoh-link-tls/OPR-PATCH.md).
+    // One session that stays (zenoh-link-tls 1.10.2 unpatched dropped and reopened it 1-5 times
+    // in its first seconds: vendor/zenoh-link-tls/OPR-PATCH.md).
     assert!(row["present"] == true && row["joins"] == 1 && row["leaves"] == 0, "host b over TLS: {row}");
     drop(main);
     let _ = std::fs::remove_dir_all(&dir);
