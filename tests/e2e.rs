@@ -309,25 +309,21 @@ fn episodes_json(run_dir: &Path) -> Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
-/// The Python that has examples/requirements.txt: `$OPR_PYTHON` (`.ci/run` makes a venv), else
-/// `python3`; a clear failure where it lacks the packages.
-fn python_with_example_packages() -> String {
+/// `$OPR_PYTHON` (`.ci/run` makes a venv with examples/requirements.txt and ./python), else
+/// `python3`, checked to import `modules`; a clear failure saying `install` where it cannot.
+fn python_that_imports(modules: &str, install: &str) -> String {
     let python = std::env::var("OPR_PYTHON").unwrap_or_else(|_| "python3".into());
-    let ok = Command::new(&python).args(["-c", "import mcap, mcap_protobuf, numpy"]).stderr(Stdio::null()).status().is_ok_and(|s| s.success());
-    assert!(
-        ok,
-        "{python} cannot import mcap, mcap_protobuf and numpy: python3 -m venv /var/tmp/opr-venv && /var/tmp/opr-venv/bin/pip install -r examples/requirements.txt, then OPR_PYTHON=/var/tmp/opr-venv/bin/python (.ci/run does this)"
-    );
+    let ok = Command::new(&python).args(["-c", &format!("import {modules}")]).stderr(Stdio::null()).status().is_ok_and(|s| s.success());
+    assert!(ok, "{python} cannot import {modules}: {install}, then OPR_PYTHON=/var/tmp/opr-venv/bin/python (.ci/run does this)");
     python
 }
 
-/// The Python with OPR's gymnasium worker (`pip install ./python`): `$OPR_PYTHON`, else `python3`;
-/// a clear failure where it lacks it.
+fn python_with_example_packages() -> String {
+    python_that_imports("mcap, mcap_protobuf, numpy", "python3 -m venv /var/tmp/opr-venv && /var/tmp/opr-venv/bin/pip install -r examples/requirements.txt")
+}
+
 fn python_with_the_gym_worker() -> String {
-    let python = std::env::var("OPR_PYTHON").unwrap_or_else(|_| "python3".into());
-    let ok = Command::new(&python).args(["-c", "import opr_gym, gymnasium, iceoryx2"]).stderr(Stdio::null()).status().is_ok_and(|s| s.success());
-    assert!(ok, "{python} cannot import opr_gym, gymnasium and iceoryx2: /var/tmp/opr-venv/bin/pip install ./python, then OPR_PYTHON=/var/tmp/opr-venv/bin/python (.ci/run does this)");
-    python
+    python_that_imports("opr_gym, gymnasium, iceoryx2", "/var/tmp/opr-venv/bin/pip install ./python")
 }
 
 /// Pids of the gymnasium workers the actor process `actor` started (its private namespace's prefix).

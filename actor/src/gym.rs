@@ -193,11 +193,9 @@ impl GymWorlds {
             });
         }
         let mut worker = cmd.spawn().map_err(|e| err(&format!("could not start {}", python()), &format!("{e}; {INSTALL}")))?;
+        let ports = Ports { client, wake_worker, wake_actor, _bus: bus };
         if let Err(e) = wait_ready(&mut worker, params.obs_len) {
-            let _ = worker.kill();
-            let _ = worker.wait();
-            drop((client, wake_worker, wake_actor, bus));
-            opr_proto::bus::remove_run_files(&private);
+            stop_worker(&mut worker, Some(ports), &private);
             return Err(err("the worker did not start", &e));
         }
         tracing::info!("gym:{}: worker pid {} steps {n} environments", params.id(), worker.id());
@@ -207,7 +205,7 @@ impl GymWorlds {
             params,
             spec,
             worker,
-            ports: Some(Ports { client, wake_worker, wake_actor, _bus: bus }),
+            ports: Some(ports),
             private,
             obs: vec![0.0; n * o],
             final_obs: vec![0.0; n * o],
@@ -289,13 +287,17 @@ fn wait_ready(worker: &mut Child, obs_len: u32) -> Result<(), String> {
     }
 }
 
+/// Stops the worker, then removes the private namespace's files once nothing holds them.
+fn stop_worker(worker: &mut Child, ports: Option<Ports>, private: &str) {
+    let _ = worker.kill();
+    let _ = worker.wait();
+    drop(ports);
+    opr_proto::bus::remove_run_files(private);
+}
+
 impl Drop for GymWorlds {
-    /// Stops the worker, then removes the private namespace's files once nothing holds them.
     fn drop(&mut self) {
-        let _ = self.worker.kill();
-        let _ = self.worker.wait();
-        drop(self.ports.take());
-        opr_proto::bus::remove_run_files(&self.private);
+        stop_worker(&mut self.worker, self.ports.take(), &self.private);
     }
 }
 
