@@ -1,9 +1,46 @@
-//! Greedy evaluation: a policy's success rate and SPL on one target, over fixed-seed episodes.
-//! Used by `opr experiment` on the learner's snapshots and final weights; in-process, no transport.
+//! Evaluation: a policy's success rate and SPL on one target, over fixed-seed episodes, its
+//! actions greedy or sampled ([`EvalPolicy`]). Used by `opr experiment` and `opr serial` on the
+//! learner's snapshots and final weights; in-process, no transport.
 
-use crate::pool::Policy;
+use crate::pool::{sample, Policy};
 use crate::world::{decode_obs, mix_seed, WorldName};
-use serde::Serialize;
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+
+/// How an evaluation picks each action.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EvalPolicy {
+    /// The most likely action: argmax π, or argmax Q for a value-based learner.
+    #[default]
+    Greedy,
+    /// Drawn from the distribution the actors draw from (π, or ε-greedy on Q), from a fixed seed:
+    /// the policy as it was trained. A memoryless policy in a partially observed world can need
+    /// its randomness (Singh, Jaakkola & Jordan 1994): on objnav its argmax loops where the
+    /// camera image does not change (a blocked MoveAhead is chosen again and again) while
+    /// sampling walks on.
+    Sampled,
+}
+
+impl EvalPolicy {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Greedy => "greedy",
+            Self::Sampled => "sampled",
+        }
+    }
+}
+
+impl std::str::FromStr for EvalPolicy {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "greedy" => Ok(Self::Greedy),
+            "sampled" => Ok(Self::Sampled),
+            _ => Err(format!("unknown evaluation policy {s:?} (greedy or sampled)")),
+        }
+    }
+}
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
 pub struct EvalResult {
@@ -16,24 +53,34 @@ pub struct EvalResult {
     pub mean_length: f64,
     /// Reward per step over all the episodes' steps (seed 001's "average score").
     pub mean_reward: f64,
+    /// How the actions were picked.
+    pub policy: EvalPolicy,
 }
 
-/// Runs `episodes` greedy episodes ([`Policy::greedy`]: argmax π, or argmax Q for a value-based
-/// learner's policy) of `policy` on `target`, at most `max_steps` steps
-/// each, up to 32 in lockstep. Episode k starts from seed `mix_seed(seed, k)`, so every policy
-/// evaluated with one seed meets the same start states. O(episodes · steps · network).
-pub fn evaluate_greedy(world: &WorldName, policy: &Policy, target: u32, episodes: usize, max_steps: usize, seed: u64) -> candle_core::Result<EvalResult> {
+/// Runs `episodes` episodes of `policy` on `target`, its actions picked as `how` says
+/// ([`Policy::greedy`], or drawn from [`Policy::behaviour_probs`] with a generator seeded from
+/// `seed`), at most `max_steps` steps each, up to 32 in lockstep. Episode k starts from seed
+/// `mix_seed(seed, k)`, so every policy evaluated with one seed meets the same start states; the
+/// result is the same on every call. O(episodes · steps · network).
+pub fn evaluate_policy(world: &WorldName, policy: &Policy, how: EvalPolicy, target: u32, episodes: usize, max_steps: usize, seed: u64) -> candle_core::Result<EvalResult> {
     let n = world.spec().obs.num_actions;
-    evaluate(world, target, episodes, max_steps, seed, &mut |obs, targets, actions| {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(mix_seed(seed, 0x5a3d));
+    let mut probs = vec![0f32; n];
+    let r = evaluate(world, target, episodes, max_steps, seed, &mut |obs, targets, actions| {
         let (pi, q) = policy.act(obs, targets)?;
         for (lane, a) in actions.iter_mut().enumerate() {
-            *a = policy.greedy(&pi[lane * n..(lane + 1) * n], &q[lane * n..(lane + 1) * n]) as u8;
+            let (pi, q) = (&pi[lane * n..(lane + 1) * n], &q[lane * n..(lane + 1) * n]);
+            *a = match how {
+                EvalPolicy::Greedy => policy.greedy(pi, q) as u8,
+                EvalPolicy::Sampled => sample(&mut rng, policy.behaviour_probs(pi, q, &mut probs)),
+            };
         }
         Ok(())
-    })
+    })?;
+    Ok(EvalResult { policy: how, ..r })
 }
 
-/// The same episodes as [`evaluate_greedy`] with uniformly random actions: the baseline a learned
+/// The same episodes as [`evaluate_policy`] with uniformly random actions: the baseline a learned
 /// policy must beat.
 pub fn evaluate_random(world: &WorldName, target: u32, episodes: usize, max_steps: usize, seed: u64) -> candle_core::Result<EvalResult> {
     use rand::{Rng, SeedableRng};
@@ -107,7 +154,7 @@ fn evaluate(world: &WorldName, target: u32, episodes: usize, max_steps: usize, s
         }
     }
     let e = episodes.max(1) as f64;
-    Ok(EvalResult { target, episodes, success: successes as f64 / e, spl: spl_sum / e, mean_length: len_sum as f64 / e, mean_reward: reward_sum / len_sum.max(1) as f64 })
+    Ok(EvalResult { target, episodes, success: successes as f64 / e, spl: spl_sum / e, mean_length: len_sum as f64 / e, mean_reward: reward_sum / len_sum.max(1) as f64, policy: EvalPolicy::Sampled })
 }
 
 #[cfg(test)]
@@ -115,30 +162,53 @@ mod tests {
     use super::*;
     use opr_policy::net::{Model, NetConfig};
 
+    /// A model on objnav whose policy head's bias for each action is `bias[a]` (all weights of
+    /// the policy layer otherwise as initialised: small next to these biases).
+    fn biased_policy(world: &crate::world::WorldName, bias: [f32; 6]) -> Policy {
+        let net = NetConfig::new(&world.spec(), 8);
+        let model = Model::new(net, 1).unwrap();
+        let mut w = model.flat_params().unwrap();
+        let mut at = 0;
+        for (name, v) in &model.sorted_vars() {
+            if name == "policy.bias" {
+                w[at..at + 6].copy_from_slice(&bias);
+            }
+            at += v.elem_count();
+        }
+        model.load_flat(&w).unwrap();
+        Policy::new(model)
+    }
+
     #[test]
     fn a_policy_that_always_says_done_succeeds_only_where_it_starts_in_reach() {
         // Bias the policy head to Done: every episode is one step long, and succeeds only when
         // the start pose already sees the target — rare, so success is low but the count is exact.
         let world: crate::world::WorldName = "objnav:0".parse().unwrap();
-        let net = NetConfig::new(&world.spec(), 8);
-        let model = Model::new(net, 1).unwrap();
-        let mut w = model.flat_params().unwrap();
-        let vars = model.sorted_vars();
-        let mut at = 0;
-        for (name, v) in &vars {
-            if name == "policy.bias" {
-                w[at + 5] = 50.0;
-            }
-            at += v.elem_count();
+        let policy = biased_policy(&world, [0.0, 0.0, 0.0, 0.0, 0.0, 50.0]);
+        for how in [EvalPolicy::Greedy, EvalPolicy::Sampled] {
+            let r = evaluate_policy(&world, &policy, how, 9, 40, 200, 7).unwrap();
+            assert_eq!((r.episodes, r.policy), (40, how));
+            assert!((r.mean_length - 1.0).abs() < 1e-9, "{r:?}");
+            assert!(r.success < 0.5, "{r:?}");
+            let again = evaluate_policy(&world, &policy, how, 9, 40, 200, 7).unwrap();
+            assert_eq!(r, again, "fixed seeds give the same result");
         }
-        model.load_flat(&w).unwrap();
-        let policy = Policy::new(model);
-        let r = evaluate_greedy(&world, &policy, 9, 40, 200, 7).unwrap();
-        assert_eq!(r.episodes, 40);
-        assert!((r.mean_length - 1.0).abs() < 1e-9, "{r:?}");
-        assert!(r.success < 0.5, "{r:?}");
-        let again = evaluate_greedy(&world, &policy, 9, 40, 200, 7).unwrap();
-        assert_eq!(r, again, "fixed seeds give the same result");
+    }
+
+    #[test]
+    fn a_greedy_policy_loops_where_the_same_policy_sampled_ends_its_episodes() {
+        // MoveAhead most likely, Done one time in ~12: greedy walks into the first wall and pushes
+        // against it until the step limit; sampled, it says Done within a few steps.
+        let world: crate::world::WorldName = "objnav:0".parse().unwrap();
+        let policy = biased_policy(&world, [3.0, 0.0, 0.0, 0.0, 0.0, 0.6]);
+        let greedy = evaluate_policy(&world, &policy, EvalPolicy::Greedy, 0, 32, 200, 7).unwrap();
+        assert_eq!((greedy.mean_length, greedy.success), (200.0, 0.0), "{greedy:?}");
+        let sampled = evaluate_policy(&world, &policy, EvalPolicy::Sampled, 0, 32, 200, 7).unwrap();
+        assert!(sampled.mean_length < 40.0, "{sampled:?}");
+        assert_eq!(sampled, evaluate_policy(&world, &policy, EvalPolicy::Sampled, 0, 32, 200, 7).unwrap(), "one seed, one result");
+        assert_ne!(sampled, evaluate_policy(&world, &policy, EvalPolicy::Sampled, 0, 32, 200, 8).unwrap(), "another seed, other draws");
+        assert_eq!("sampled".parse::<EvalPolicy>(), Ok(EvalPolicy::Sampled));
+        assert!("argmax".parse::<EvalPolicy>().unwrap_err().contains("greedy or sampled"));
     }
 
     #[test]

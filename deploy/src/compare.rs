@@ -1,6 +1,6 @@
 //! `opr experiment <sweep>.toml` with a `[comparison]` section: algorithms × seeds of one run
 //! config, seed 001's Table I. Every run is an `opr up` child process; its final weights (the
-//! learner's last checkpoint) are evaluated greedily on the same fixed-seed episodes, beside a
+//! learner's last checkpoint) are evaluated (greedily, unless `eval_policy` says sampled) on the same fixed-seed episodes, beside a
 //! uniformly random policy on those episodes. Writes `results.csv` (a row per run and one for the
 //! random policy), `table.md`
 //! (the paper's four columns, and completed as mean ± std over seeds) and `curves.png` (training
@@ -12,7 +12,7 @@
 use crate::experiment::{read_eval_cache, train_run, write_eval_cache, ExperimentArgs};
 use crate::plot::{register_font, FONT, PALETTE};
 use anyhow::{bail, Context, Result};
-use opr_actor::evaluate::{evaluate_greedy, evaluate_random, EvalResult};
+use opr_actor::evaluate::{evaluate_policy, evaluate_random, EvalPolicy, EvalResult};
 use opr_learner::algorithm::AlgorithmKind;
 use opr_learner::net::Model;
 use opr_learner::worker::Summary;
@@ -42,9 +42,13 @@ pub struct Comparison {
     algorithms: Vec<AlgorithmKind>,
     #[serde(default = "default_seeds")]
     seeds: Vec<u64>,
-    /// Greedy evaluation episodes of each run's final weights (and of the random policy).
+    /// Evaluation episodes of each run's final weights (and of the random policy).
     #[serde(default = "default_eval")]
     eval_episodes: usize,
+    /// How evaluation picks actions: "greedy" (default, as seed 001 evaluates: argmax π, argmax
+    /// Q for DQN) or "sampled" (from π; DQN's ε is 0 at evaluation, so it stays greedy).
+    #[serde(default)]
+    eval_policy: EvalPolicy,
     /// Step limit of an evaluation episode.
     #[serde(default = "default_eval_steps")]
     eval_max_steps: usize,
@@ -190,7 +194,7 @@ fn outcome(run: &Run, run_dir: &Path, c: &Comparison) -> Result<Option<Outcome>>
     Ok(Some(Outcome { run: *run, summary, eval, curve }))
 }
 
-/// The run's final weights, evaluated greedily (argmax Q for DQN); cached in `eval.csv`.
+/// The run's final weights, evaluated as `eval_policy` says; cached in `eval.csv`.
 fn evaluate_final(run_dir: &Path, c: &Comparison) -> Result<EvalResult> {
     let cfg = crate::config::RunConfig::load(Some(&run_dir.join("config.toml")), &[])?;
     let model = Model::new(cfg.net(), 0)?;
@@ -199,11 +203,11 @@ fn evaluate_final(run_dir: &Path, c: &Comparison) -> Result<EvalResult> {
     let mut cache = read_eval_cache(&cache_path)?;
     // The step limit is part of what was evaluated (the episodes' seed is EVAL_SEED, fixed).
     let key = (format!("{}@{}", meta.tensors, c.eval_max_steps), 0);
-    if let Some(r) = cache.get(&key).filter(|r| r.episodes == c.eval_episodes) {
+    if let Some(r) = cache.get(&key).filter(|r| r.episodes == c.eval_episodes && r.policy == c.eval_policy) {
         return Ok(*r);
     }
-    let policy = crate::experiment::greedy_policy(model, cfg.learner.algorithm);
-    let r = evaluate_greedy(&cfg.run.world, &policy, 0, c.eval_episodes, c.eval_max_steps, EVAL_SEED)?;
+    let policy = crate::experiment::evaluated_policy(model, cfg.learner.algorithm);
+    let r = evaluate_policy(&cfg.run.world, &policy, c.eval_policy, 0, c.eval_episodes, c.eval_max_steps, EVAL_SEED)?;
     cache.insert(key, r);
     write_eval_cache(&cache_path, &cache)?;
     Ok(r)
@@ -250,8 +254,8 @@ fn write_table(path: &Path, outcomes: &[Outcome], failed: &[String], c: &Compari
     let _ = writeln!(s, "# Algorithms on `{}`: seed 001's Table I\n", base.run.world);
     let _ = writeln!(
         s,
-        "{} agents, {} env steps per run, seeds {:?}. Each run's final weights are evaluated greedily on the same {} episodes (≤ {} steps); a uniformly random policy completes {:.0} % of them (average score {:.3}). Reliability: share of seeds completing ≥ {:.0} % of the evaluation episodes. Average score: reward per evaluation step. Std: over seeds (n − 1). Wall clock (training + evaluation, this machine): {:.0} s.\n",
-        base.run.agents, base.learner.max_env_steps, c.seeds, c.eval_episodes, c.eval_max_steps, random.success * 100.0, random.mean_reward, c.reliable_completed * 100.0, wall_s
+        "{} agents, {} env steps per run, seeds {:?}. Each run's final weights are evaluated ({}) on the same {} episodes (≤ {} steps); a uniformly random policy completes {:.0} % of them (average score {:.3}). Reliability: share of seeds completing ≥ {:.0} % of the evaluation episodes. Average score: reward per evaluation step. Std: over seeds (n − 1). Wall clock (training + evaluation, this machine): {:.0} s.\n",
+        base.run.agents, base.learner.max_env_steps, c.seeds, c.eval_policy.name(), c.eval_episodes, c.eval_max_steps, random.success * 100.0, random.mean_reward, c.reliable_completed * 100.0, wall_s
     );
     let _ = writeln!(s, "| algorithm | reliability | time per 1 M steps (s) | avg. score (best seed) | completed (best seed) | completed, mean ± std over seeds |");
     let _ = writeln!(s, "|---|---|---|---|---|---|");

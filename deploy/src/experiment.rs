@@ -1,5 +1,5 @@
 //! `opr experiment <sweep>.toml`: runs methods × memory sizes × seeds of a curriculum config,
-//! evaluates every weight snapshot greedily on every learned target, and writes the success matrix
+//! evaluates every weight snapshot (π sampled, or greedy) on every learned target, writes the success matrix
 //! (`matrix.csv`), a Markdown table in the shape of seed 000's Table I (`table.md`), and plots:
 //! per run, success per target over training with the current target shaded (`curves-<run>.png`,
 //! like the paper's Figs. 2–3), and AS against stage per method (`as.png`).
@@ -11,7 +11,7 @@
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use opr_actor::evaluate::{evaluate_greedy, EvalResult};
+use opr_actor::evaluate::{evaluate_policy, EvalPolicy, EvalResult};
 use opr_actor::pool::Policy;
 use opr_learner::net::Model;
 use opr_learner::worker::{load_snapshot, SnapshotEntry, Summary};
@@ -52,15 +52,19 @@ pub struct Sweep {
     memory: Vec<usize>,
     #[serde(default = "default_seeds")]
     seeds: Vec<u64>,
-    /// Greedy episodes per target at the end of each stage (the matrix).
+    /// Evaluation episodes per target at the end of each stage (the matrix).
     #[serde(default = "default_eval")]
     eval_episodes: usize,
-    /// Greedy episodes per target at the other snapshots (the curves).
+    /// Evaluation episodes per target at the other snapshots (the curves).
     #[serde(default = "default_curve")]
     curve_episodes: usize,
     /// Step limit of an evaluation episode.
     #[serde(default = "default_eval_steps")]
     eval_max_steps: usize,
+    /// How evaluation picks actions: "sampled" (default: from π, the policy as trained; a
+    /// memoryless navigation policy's argmax loops, see [`EvalPolicy`]) or "greedy" (argmax π).
+    #[serde(default = "default_eval_policy")]
+    eval_policy: EvalPolicy,
     /// Overrides for every run (`key=value`, as with --set).
     #[serde(default)]
     set: Vec<String>,
@@ -80,6 +84,9 @@ fn default_curve() -> usize {
 }
 fn default_eval_steps() -> usize {
     200
+}
+fn default_eval_policy() -> EvalPolicy {
+    EvalPolicy::Sampled
 }
 
 /// One run of the sweep.
@@ -166,7 +173,7 @@ fn evaluate_run(run_dir: &Path, cfg: &crate::config::RunConfig, sweep: &Sweep, b
     let per_stage = cfg.learner.curriculum.snapshots_per_target;
     let cache_path = run_dir.join("eval.csv");
     let mut cache = read_eval_cache(&cache_path)?;
-    let mut policy = greedy_policy(Model::new(cfg.net(), 0)?, cfg.learner.algorithm);
+    let mut policy = evaluated_policy(Model::new(cfg.net(), 0)?, cfg.learner.algorithm);
     let mut points = Vec::new();
     for snap in snaps {
         let last = snap.point == per_stage;
@@ -174,7 +181,7 @@ fn evaluate_run(run_dir: &Path, cfg: &crate::config::RunConfig, sweep: &Sweep, b
         let mut loaded = false;
         for &target in &order[..=snap.stage.min(order.len() - 1)] {
             let key = (snap.file.clone(), target);
-            let result = match cache.get(&key).filter(|r| r.episodes == episodes) {
+            let result = match cache.get(&key).filter(|r| r.episodes == episodes && r.policy == sweep.eval_policy) {
                 Some(r) => *r,
                 None => {
                     if !loaded {
@@ -182,7 +189,7 @@ fn evaluate_run(run_dir: &Path, cfg: &crate::config::RunConfig, sweep: &Sweep, b
                         policy.version = snap.env_steps;
                         loaded = true;
                     }
-                    let r = evaluate_greedy(&cfg.run.world, &policy, target, episodes, sweep.eval_max_steps, 0x5eed ^ cfg.run.seed)?;
+                    let r = evaluate_policy(&cfg.run.world, &policy, sweep.eval_policy, target, episodes, sweep.eval_max_steps, 0x5eed ^ cfg.run.seed)?;
                     cache.insert(key, r);
                     r
                 }
@@ -195,8 +202,8 @@ fn evaluate_run(run_dir: &Path, cfg: &crate::config::RunConfig, sweep: &Sweep, b
     Ok(points)
 }
 
-/// The policy that evaluates `model` greedily: argmax π, or argmax Q for a value-based learner.
-pub(crate) fn greedy_policy(model: Model, algorithm: opr_learner::algorithm::AlgorithmKind) -> Policy {
+/// The policy that evaluates `model`: π, or for a value-based learner ε-greedy on Q with ε = 0.
+pub(crate) fn evaluated_policy(model: Model, algorithm: opr_learner::algorithm::AlgorithmKind) -> Policy {
     let mut policy = Policy::new(model);
     if algorithm == opr_learner::algorithm::AlgorithmKind::Dqn {
         policy.behaviour = opr_proto::params::Behaviour::EpsilonGreedy(0.0);
@@ -204,7 +211,7 @@ pub(crate) fn greedy_policy(model: Model, algorithm: opr_learner::algorithm::Alg
     policy
 }
 
-/// A run's greedy evaluations, by (weights file, target): `eval.csv` in the run's folder.
+/// A run's evaluations, by (weights file, target): `eval.csv` in the run's folder.
 pub(crate) type EvalCache = BTreeMap<(String, u32), EvalResult>;
 
 /// Reads an [`EvalCache`] (none is empty); rows of older builds, without `mean_reward`, read as 0.
@@ -213,7 +220,7 @@ pub(crate) fn read_eval_cache(path: &Path) -> Result<EvalCache> {
     let Ok(text) = std::fs::read_to_string(path) else { return Ok(cache) };
     for line in text.lines().skip(1) {
         let f: Vec<&str> = line.split(',').collect();
-        if f.len() == 6 || f.len() == 7 {
+        if (6..=8).contains(&f.len()) {
             let bad = || format!("{}: bad line {line:?}", path.display());
             let r = EvalResult {
                 target: f[1].parse().with_context(bad)?,
@@ -222,6 +229,7 @@ pub(crate) fn read_eval_cache(path: &Path) -> Result<EvalCache> {
                 spl: f[4].parse().with_context(bad)?,
                 mean_length: f[5].parse().with_context(bad)?,
                 mean_reward: f.get(6).map_or(Ok(0.0), |v| v.parse()).with_context(bad)?,
+                policy: f.get(7).map_or(Ok(EvalPolicy::Greedy), |v| v.parse()).map_err(anyhow::Error::msg).with_context(bad)?,
             };
             cache.insert((f[0].to_string(), r.target), r);
         }
@@ -230,9 +238,9 @@ pub(crate) fn read_eval_cache(path: &Path) -> Result<EvalCache> {
 }
 
 pub(crate) fn write_eval_cache(path: &Path, cache: &EvalCache) -> Result<()> {
-    let mut out = String::from("file,target,episodes,success,spl,mean_length,mean_reward\n");
+    let mut out = String::from("file,target,episodes,success,spl,mean_length,mean_reward,policy\n");
     for ((file, _), r) in cache {
-        let _ = writeln!(out, "{file},{},{},{},{},{},{}", r.target, r.episodes, r.success, r.spl, r.mean_length, r.mean_reward);
+        let _ = writeln!(out, "{file},{},{},{},{},{},{},{}", r.target, r.episodes, r.success, r.spl, r.mean_length, r.mean_reward, r.policy.name());
     }
     std::fs::write(path, out).with_context(|| format!("writing {}", path.display()))
 }
@@ -354,7 +362,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         bar.set_message(spec.dir_name());
         let points = evaluate_run(&run_dir, &cfg, &sweep, &bar)?;
         bar.finish_and_clear();
-        plot_curves(&out.join(format!("curves-{}.png", spec.dir_name())), &curves_title(spec), &points, &order, cfg.learner.curriculum.steps_per_target)?;
+        plot_curves(&out.join(format!("curves-{}.png", spec.dir_name())), &curves_title(spec, &points), &points, &order, cfg.learner.curriculum.steps_per_target)?;
         results.push((spec.clone(), points, summary));
     }
     write_matrix(&out.join("matrix.csv"), &results, &order)?;
@@ -371,12 +379,12 @@ fn target_name(t: u32) -> String {
 }
 
 fn write_matrix(path: &Path, results: &[(RunSpec, Vec<Point>, Summary)], order: &[u32]) -> Result<()> {
-    let mut s = String::from("method,memory,seed,stage,stage_target,point,env_steps,eval_target,episodes,success,spl,mean_length,stage_end\n");
+    let mut s = String::from("method,memory,seed,stage,stage_target,point,env_steps,eval_target,episodes,success,spl,mean_length,stage_end,policy\n");
     for (spec, points, _) in results {
         for p in points {
             let _ = writeln!(
                 s,
-                "{},{},{},{},{},{},{},{},{},{:.4},{:.4},{:.2},{}",
+                "{},{},{},{},{},{},{},{},{},{:.4},{:.4},{:.2},{},{}",
                 spec.method.name(),
                 spec.memory.map(|m| m.to_string()).unwrap_or_default(),
                 spec.seed,
@@ -389,7 +397,8 @@ fn write_matrix(path: &Path, results: &[(RunSpec, Vec<Point>, Summary)], order: 
                 p.result.success,
                 p.result.spl,
                 p.result.mean_length,
-                p.last as u8
+                p.last as u8,
+                p.result.policy.name()
             );
         }
     }
@@ -424,8 +433,8 @@ fn write_table(path: &Path, results: &[(RunSpec, Vec<Point>, Summary)], order: &
     let _ = writeln!(s, "# Target-incremental objnav: average success (AS) after each stage\n");
     let _ = writeln!(
         s,
-        "World `{}`, {} agents, {} env steps per target, replay ratio {} ({} episodes per off-policy update), {} collected episodes per target (OPR), greedy evaluation: {} episodes per target at each stage's end (≤ {} steps), seeds {:?}. Wall clock for this table (training + evaluation, 2 cores): {:.0} s.\n",
-        base.run.world, base.run.agents, cur.steps_per_target, cur.replay_ratio, cur.replay_batch, cur.collect_episodes, sweep.eval_episodes, sweep.eval_max_steps, sweep.seeds, wall_s
+        "World `{}`, {} agents, {} env steps per target, replay ratio {} ({} episodes per off-policy update), {} collected episodes per target (OPR), {} evaluation: {} episodes per target at each stage's end (≤ {} steps), seeds {:?}. Wall clock for this table (training + evaluation, 2 cores): {:.0} s.\n",
+        base.run.world, base.run.agents, cur.steps_per_target, cur.replay_ratio, cur.replay_batch, cur.collect_episodes, sweep.eval_policy.name(), sweep.eval_episodes, sweep.eval_max_steps, sweep.seeds, wall_s
     );
     let _ = write!(s, "| method |");
     for &t in order {
@@ -480,7 +489,7 @@ fn plot_curves(path: &Path, title: &str, points: &[Point], order: &[u32], steps_
     let root = BitMapBackend::new(path, (1100, 440)).into_drawing_area();
     root.fill(&WHITE)?;
     let mut chart = ChartBuilder::on(&root).caption(title, (FONT, 20)).margin(14).x_label_area_size(40).y_label_area_size(55).build_cartesian_2d(0.0..total, 0.0..1.02)?;
-    chart.configure_mesh().x_desc("env steps (millions); shaded: the target being trained").y_desc("greedy success").label_style((FONT, 13)).axis_desc_style((FONT, 14)).draw()?;
+    chart.configure_mesh().x_desc("env steps (millions); shaded: the target being trained").y_desc(format!("{} success", policy_of(points).name())).label_style((FONT, 13)).axis_desc_style((FONT, 14)).draw()?;
     let stage_len = steps_per_target as f64 / 1e6;
     for st in 0..order.len() {
         let c = PALETTE[st % PALETTE.len()];
@@ -511,7 +520,7 @@ fn plot_as(path: &Path, runs: &[(RunSpec, Vec<Point>)], order: &[u32]) -> Result
         .x_labels(order.len())
         .x_label_formatter(&|x| names.get(x.round() as usize).filter(|_| (x - x.round()).abs() < 0.01).cloned().unwrap_or_default())
         .x_desc("after the stage of target")
-        .y_desc("AS (greedy success, mean over targets so far)")
+        .y_desc(format!("AS ({} success, mean over targets so far)", runs.first().map_or(EvalPolicy::default(), |(_, p)| policy_of(p)).name()))
         .label_style((FONT, 12))
         .axis_desc_style((FONT, 14))
         .draw()?;
@@ -545,7 +554,8 @@ pub fn replot(dir: &Path) -> Result<Vec<PathBuf>> {
     let mut order: Vec<u32> = Vec::new();
     for line in text.lines().skip(1).filter(|l| !l.trim().is_empty()) {
         let f: Vec<&str> = line.split(',').collect();
-        anyhow::ensure!(f.len() == 13, "{}: bad line {line:?}", path.display());
+        // 13 fields: a sweep of a build before `policy` (its evaluation was greedy).
+        anyhow::ensure!(f.len() == 13 || f.len() == 14, "{}: bad line {line:?}", path.display());
         let bad = || format!("{}: bad line {line:?}", path.display());
         let spec = RunSpec { method: parse_method(f[0])?, memory: if f[1].is_empty() { None } else { Some(f[1].parse().with_context(bad)?) }, seed: f[2].parse().with_context(bad)? };
         let stage: usize = f[3].parse().with_context(bad)?;
@@ -555,7 +565,7 @@ pub fn replot(dir: &Path) -> Result<Vec<PathBuf>> {
         }
         order[stage] = stage_target;
         let snap = SnapshotEntry { stage, target: stage_target, point: f[5].parse().with_context(bad)?, env_steps: f[6].parse().with_context(bad)?, stage_steps: 0, file: String::new() };
-        let result = EvalResult { target: target_id(f[7])?, episodes: f[8].parse().with_context(bad)?, success: f[9].parse().with_context(bad)?, spl: f[10].parse().with_context(bad)?, mean_length: f[11].parse().with_context(bad)?, mean_reward: 0.0 };
+        let result = EvalResult { target: target_id(f[7])?, episodes: f[8].parse().with_context(bad)?, success: f[9].parse().with_context(bad)?, spl: f[10].parse().with_context(bad)?, mean_length: f[11].parse().with_context(bad)?, mean_reward: 0.0, policy: f.get(13).map_or(Ok(EvalPolicy::Greedy), |v| v.parse()).map_err(anyhow::Error::msg).with_context(bad)? };
         let point = Point { snap, result, last: f[12] == "1" };
         match runs.iter_mut().find(|(s, _)| s.dir_name() == spec.dir_name()) {
             Some((_, points)) => points.push(point),
@@ -567,7 +577,7 @@ pub fn replot(dir: &Path) -> Result<Vec<PathBuf>> {
     let mut written = Vec::new();
     for (spec, points) in &runs {
         let file = dir.join(format!("curves-{}.png", spec.dir_name()));
-        plot_curves(&file, &curves_title(spec), points, &order, steps_per_target)?;
+        plot_curves(&file, &curves_title(spec, points), points, &order, steps_per_target)?;
         written.push(file);
     }
     plot_as(&dir.join("as.png"), &runs, &order)?;
@@ -575,6 +585,37 @@ pub fn replot(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(written)
 }
 
-fn curves_title(spec: &RunSpec) -> String {
-    format!("{}, seed {}: greedy success per target over training", spec.label(), spec.seed)
+fn curves_title(spec: &RunSpec, points: &[Point]) -> String {
+    format!("{}, seed {}: {} success per target over training", spec.label(), spec.seed, policy_of(points).name())
+}
+
+/// How a run's points were evaluated (one sweep evaluates all alike).
+fn policy_of(points: &[Point]) -> EvalPolicy {
+    points.first().map_or(EvalPolicy::default(), |p| p.result.policy)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_eval_cache_keeps_how_each_result_was_evaluated_and_reads_older_rows_as_greedy() {
+        let dir = std::env::temp_dir().join(format!("opr-eval-cache-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("eval.csv");
+        let r = |target, policy| EvalResult { target, episodes: 50, success: 0.96, spl: 0.5, mean_length: 21.5, mean_reward: 0.2, policy };
+        let mut cache = EvalCache::new();
+        cache.insert(("stage-00-04.safetensors".into(), 0), r(0, EvalPolicy::Sampled));
+        cache.insert(("stage-01-04.safetensors".into(), 9), r(9, EvalPolicy::Greedy));
+        write_eval_cache(&path, &cache).unwrap();
+        assert_eq!(read_eval_cache(&path).unwrap(), cache);
+        // A row of a build before `policy` (and one before `mean_reward`): greedy, as it was.
+        std::fs::write(&path, "file,target,episodes,success,spl,mean_length,mean_reward\na,0,50,0.5,0.25,80,0.01\nb,9,16,0.5,0.25,80\n").unwrap();
+        let old = read_eval_cache(&path).unwrap();
+        assert!(old.values().all(|r| r.policy == EvalPolicy::Greedy) && old.len() == 2, "{old:?}");
+        std::fs::write(&path, "file,target,episodes,success,spl,mean_length,mean_reward,policy\na,0,50,0.5,0.25,80,0.01,argmax\n").unwrap();
+        let err = read_eval_cache(&path).unwrap_err();
+        assert!(format!("{err:#}").contains("greedy or sampled"), "{err:#}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

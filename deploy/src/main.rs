@@ -108,13 +108,17 @@ enum Cmd {
     },
     /// The whole run in this one process and thread, no transport: actors' agents, learner core
     /// and replay store moved by a plain loop. Deterministic for its seed; slower than `opr up`.
-    /// Prints greedy success on every learned target after each stage, as JSON.
+    /// Prints success on every learned target after each stage, as JSON.
     Serial {
         #[command(flatten)]
         cfg: ConfigArgs,
-        /// Greedy evaluation episodes per learned target after each stage.
+        /// Evaluation episodes per learned target after each stage.
         #[arg(long, default_value_t = 100)]
         eval_episodes: usize,
+        /// How evaluation picks actions: sampled (from π, the policy as trained) or greedy
+        /// (argmax π; a memoryless objnav policy's argmax can loop against a wall).
+        #[arg(long, default_value = "sampled")]
+        eval_policy: opr_actor::evaluate::EvalPolicy,
         /// Step limit of an evaluation episode.
         #[arg(long, default_value_t = 200)]
         eval_max_steps: usize,
@@ -172,7 +176,7 @@ enum Cmd {
     /// learning curve so far, the replay server's tables and rates. Keys: 1 processes, 2 curve,
     /// 3 replay, 0 all, tab, q quit. `--once` prints one frame as text.
     Top(top::TopArgs),
-    /// Run a sweep, evaluate it greedily and write its tables and plots: curriculum runs (methods ×
+    /// Run a sweep, evaluate it and write its tables and plots: curriculum runs (methods ×
     /// memory sizes × seeds: matrix.csv, table.md) or algorithms compared on one task (seed 001's
     /// Table I: results.csv, table.md, curves.png).
     Experiment(experiment::ExperimentArgs),
@@ -274,11 +278,11 @@ fn run() -> Result<ExitCode> {
             println!("{}", serde_json::to_string_pretty(&summary)?);
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Serial { cfg, eval_episodes, eval_max_steps } => {
+        Cmd::Serial { cfg, eval_episodes, eval_policy, eval_max_steps } => {
             let config = cfg.load(&[])?;
-            let out = serial::run(&config, eval_episodes, eval_max_steps)?;
+            let out = serial::run(&config, eval_policy, eval_episodes, eval_max_steps)?;
             let evals: Vec<_> = out.evals.iter().map(|e| serde_json::json!({"stage": e.stage, "success": e.success.iter().map(|(t, s)| serde_json::json!({"target": t, "success": s})).collect::<Vec<_>>()})).collect();
-            println!("{}", serde_json::to_string_pretty(&serde_json::json!({"evals": evals, "env_steps": out.env_steps, "off_policy_updates": out.off_policy_updates, "stop_reason": out.stop_reason}))?);
+            println!("{}", serde_json::to_string_pretty(&serde_json::json!({"evals": evals, "eval_policy": eval_policy.name(), "env_steps": out.env_steps, "off_policy_updates": out.off_policy_updates, "stop_reason": out.stop_reason}))?);
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Replay { cfg, resume } => {

@@ -5,7 +5,7 @@
 
 use crate::config::RunConfig;
 use anyhow::{Context, Result};
-use opr_actor::evaluate::evaluate_greedy;
+use opr_actor::evaluate::{evaluate_policy, EvalPolicy};
 use opr_actor::pool::{AgentPool, Policy};
 use opr_learner::a2c::RolloutBatch;
 use opr_learner::acer::StoredEpisodeBatch;
@@ -71,8 +71,9 @@ pub struct SerialOutcome {
 }
 
 /// Runs `cfg` (resolved: agents, rollouts per update) to its end; after each stage's training,
-/// `eval_episodes` greedy episodes of at most `eval_max_steps` on every learned target.
-pub fn run(cfg: &RunConfig, eval_episodes: usize, eval_max_steps: usize) -> Result<SerialOutcome> {
+/// `eval_episodes` episodes (actions picked as `how` says) of at most `eval_max_steps` on every
+/// learned target.
+pub fn run(cfg: &RunConfig, how: EvalPolicy, eval_episodes: usize, eval_max_steps: usize) -> Result<SerialOutcome> {
     let seed = cfg.run.seed;
     let net = cfg.net();
     let mut learner = Learner::new(net, cfg.learner.clone(), seed)?;
@@ -122,7 +123,7 @@ pub fn run(cfg: &RunConfig, eval_episodes: usize, eval_max_steps: usize) -> Resu
                     tracing::info!("{} env steps: mean return {mean_return:.1}, success {success:.2}, loss {:.4}, actors {:?}", learner.progress().env_steps, outcome.stats.loss, policy.behaviour);
                 }
                 if outcome.stage_ended() {
-                    evals.push(evaluate(cfg, &learner.order()[..=stage], stage, &policy, eval_episodes, eval_max_steps)?);
+                    evals.push(evaluate(cfg, &learner.order()[..=stage], stage, &policy, how, eval_episodes, eval_max_steps)?);
                 }
             }
             StagePhase::Collecting { offered0 } => {
@@ -160,10 +161,10 @@ fn offer_finished(pool: &mut AgentPool, store: &mut EpisodeStore, send: bool) ->
     Ok(())
 }
 
-fn evaluate(cfg: &RunConfig, learned: &[u32], stage: usize, policy: &Policy, episodes: usize, max_steps: usize) -> Result<StageEval> {
+fn evaluate(cfg: &RunConfig, learned: &[u32], stage: usize, policy: &Policy, how: EvalPolicy, episodes: usize, max_steps: usize) -> Result<StageEval> {
     let mut success = Vec::new();
     for &target in learned {
-        let r = evaluate_greedy(&cfg.run.world, policy, target, episodes, max_steps, 0x5eed ^ cfg.run.seed)?;
+        let r = evaluate_policy(&cfg.run.world, policy, how, target, episodes, max_steps, 0x5eed ^ cfg.run.seed)?;
         success.push((target, r.success));
     }
     Ok(StageEval { stage, success })
@@ -179,10 +180,10 @@ mod tests {
         let base = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("objnav-opr.toml");
         let sets = [format!("run.seed={seed}"), "learner.curriculum.targets=[0, 5]".into(), "learner.curriculum.steps_per_target=300000".into()];
         let cfg = RunConfig::load(Some(&base), &sets).unwrap();
-        run(&cfg, 50, 200).unwrap()
+        run(&cfg, EvalPolicy::Sampled, 50, 200).unwrap()
     }
 
-    /// Learns: some target reaches 0.5 greedy success by the end of its stage. Keeps: every target
+    /// Learns: some target reaches 0.5 success (sampled) by the end of its stage. Keeps: every target
     /// that did is, at the end of the run, within 0.2 of it. Seeds 1 and 2 (the shipped config's
     /// and the next), side by side on two threads.
     #[test]

@@ -23,6 +23,14 @@ pub struct A2cConfig {
     pub gamma: f32,
     /// Entropy bonus β.
     pub entropy_coef: f32,
+    /// Entropy floor in nats (0: none). While the batch's mean entropy is below it, an extra
+    /// entropy weight λ grows by dual ascent, λ ← clamp(λ + `entropy_floor_rate`·(floor − H), 0, 1)
+    /// after each update, and shrinks back to 0 once the entropy is above: a policy that sharpens
+    /// past the floor is pushed back before it collapses into a deterministic one that cannot
+    /// recover (seen on objnav with β 0.01), while above the floor the update is β's alone.
+    pub entropy_floor: f32,
+    /// The dual step of λ per update and nat below the floor.
+    pub entropy_floor_rate: f32,
     /// Weight of the critic loss ½(R − Q(s,a))².
     pub value_coef: f32,
     /// Global gradient-norm clip.
@@ -31,7 +39,7 @@ pub struct A2cConfig {
 
 impl Default for A2cConfig {
     fn default() -> Self {
-        Self { lr: 4e-3, gamma: 0.99, entropy_coef: 0.01, value_coef: 0.5, max_grad_norm: 0.5 }
+        Self { lr: 4e-3, gamma: 0.99, entropy_coef: 0.01, entropy_floor: 0.0, entropy_floor_rate: 0.05, value_coef: 0.5, max_grad_norm: 0.5 }
     }
 }
 
@@ -149,6 +157,8 @@ pub struct UpdateStats {
     pub policy_loss: f32,
     pub value_loss: f32,
     pub entropy: f32,
+    /// The entropy weight of this update: β plus the floor's λ.
+    pub entropy_weight: f32,
     /// Mean of the truncated importance weights min(1, π/μ) (1.0 when actors are on-policy).
     pub mean_rho: f32,
     pub grad_norm: f32,
@@ -223,13 +233,29 @@ pub struct A2c {
     pub config: A2cConfig,
     pub opt: Adam,
     vars: Vec<candle_core::Var>,
+    /// The entropy floor's extra weight λ (0 without a floor); checkpointed.
+    pub entropy_extra: f32,
 }
 
 impl A2c {
     pub fn new(model: &Model, config: A2cConfig) -> Result<Self> {
         let opt = Adam::new(model, config.lr)?;
         let vars = opt.state.iter().map(|(_, v, _, _)| v.clone()).collect();
-        Ok(Self { config, opt, vars })
+        Ok(Self { config, opt, vars, entropy_extra: 0.0 })
+    }
+
+    /// The entropy weight of the next update: β plus the floor's λ.
+    pub fn entropy_weight(&self) -> f32 {
+        self.config.entropy_coef + self.entropy_extra
+    }
+
+    /// Moves the floor's λ after an update whose batch had mean entropy `entropy` (dual ascent on
+    /// the constraint H ≥ floor). O(1).
+    pub fn track_entropy(&mut self, entropy: f32) {
+        let c = &self.config;
+        if c.entropy_floor > 0.0 && entropy.is_finite() {
+            self.entropy_extra = (self.entropy_extra + c.entropy_floor_rate * (c.entropy_floor - entropy)).clamp(0.0, 1.0);
+        }
     }
 
     /// One clipped Adam step on `loss` (plus `penalty`, e.g. EWC's). Returns the gradient norm.
@@ -247,6 +273,7 @@ impl A2c {
     pub fn update(&mut self, model: &Model, batch: &RolloutBatch, penalty: Option<Tensor>) -> Result<UpdateStats> {
         let (loss, mut stats) = self.loss(model, batch)?;
         stats.grad_norm = self.step(&loss, penalty)?;
+        self.track_entropy(stats.entropy);
         Ok(stats)
     }
 
@@ -285,13 +312,15 @@ impl A2c {
         let policy_loss = (log_pi_a * weighted_adv)?.mean_all()?.neg()?;
         let entropy = (pi * log_pi)?.sum(D::Minus1)?.mean_all()?.neg()?;
         let value_loss = ((returns_t - q_a)?.sqr()?.mean_all()? * 0.5)?;
-        let loss = ((&policy_loss + (&value_loss * self.config.value_coef as f64)?)? - (&entropy * self.config.entropy_coef as f64)?)?;
+        let beta = self.entropy_weight();
+        let loss = ((&policy_loss + (&value_loss * self.config.value_coef as f64)?)? - (&entropy * beta as f64)?)?;
 
         let stats = UpdateStats {
             loss: loss.to_scalar()?,
             policy_loss: policy_loss.to_scalar()?,
             value_loss: value_loss.to_scalar()?,
             entropy: entropy.to_scalar()?,
+            entropy_weight: beta,
             mean_rho: rho.iter().sum::<f32>() / n.max(1) as f32,
             grad_norm: 0.0,
             samples: n,
@@ -310,6 +339,7 @@ impl Algorithm for A2c {
         let (loss, mut stats) = self.loss(model, batch)?;
         guard("on-policy loss", stats.loss)?;
         stats.grad_norm = self.step(&loss, penalty)?;
+        self.track_entropy(stats.entropy);
         Ok(stats)
     }
 
@@ -320,9 +350,11 @@ impl Algorithm for A2c {
     fn save(&self, tensors: &mut HashMap<String, Tensor>, meta: &mut CheckpointMeta) {
         tensors.extend(crate::checkpoint::adam_tensors(&self.opt));
         meta.adam_t = self.opt.t;
+        meta.entropy_extra = self.entropy_extra;
     }
 
     fn load(&mut self, tensors: &CheckpointTensors, meta: &CheckpointMeta, _model: &Model) -> std::result::Result<(), LearnerError> {
+        self.entropy_extra = meta.entropy_extra;
         Ok(crate::checkpoint::restore_adam(tensors, &mut self.opt, meta.adam_t)?)
     }
 }
@@ -330,6 +362,32 @@ impl Algorithm for A2c {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_entropy_floor_weight_grows_below_the_floor_and_returns_to_zero_above_it() {
+        let model = Model::new(crate::net::NetConfig::mlp(4, 2, 1, 8), 1).unwrap();
+        let mut a2c = A2c::new(&model, A2cConfig { entropy_floor: 0.3, entropy_floor_rate: 0.05, ..Default::default() }).unwrap();
+        assert_eq!(a2c.entropy_weight(), 0.01);
+        a2c.track_entropy(0.1); // 0.2 nats below: λ = 0.05 · 0.2
+        assert!((a2c.entropy_extra - 0.01).abs() < 1e-7 && (a2c.entropy_weight() - 0.02).abs() < 1e-7);
+        a2c.track_entropy(0.1);
+        assert!((a2c.entropy_extra - 0.02).abs() < 1e-7);
+        a2c.track_entropy(0.5); // 0.2 above: back by 0.01
+        assert!((a2c.entropy_extra - 0.01).abs() < 1e-7);
+        for _ in 0..10 {
+            a2c.track_entropy(1.0);
+        }
+        assert_eq!(a2c.entropy_extra, 0.0, "never below 0: above the floor the update is β's alone");
+        for _ in 0..1000 {
+            a2c.track_entropy(0.0);
+        }
+        assert_eq!(a2c.entropy_extra, 1.0, "at most 1");
+        a2c.track_entropy(f32::NAN);
+        assert_eq!(a2c.entropy_extra, 1.0, "a non-finite entropy moves nothing");
+        let mut off = A2c::new(&model, A2cConfig::default()).unwrap();
+        off.track_entropy(0.0);
+        assert_eq!((off.entropy_extra, off.entropy_weight()), (0.0, 0.01), "no floor, no λ");
+    }
 
     #[test]
     fn n_step_returns_by_hand() {

@@ -51,6 +51,10 @@ pub struct CheckpointMeta {
     /// `learner.algorithm` of the learner that wrote it (empty: an older learner, ACER's state).
     #[serde(default)]
     pub algorithm: String,
+    /// The on-policy update's entropy-floor weight λ (`learner.a2c.entropy_floor`; 0: none, or an
+    /// older learner).
+    #[serde(default)]
+    pub entropy_extra: f32,
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -100,6 +100,8 @@ fn validate_a2c(c: &A2cConfig) -> Result<(), ConfigError> {
     in_range("learner.a2c.lr", c.lr, Open(0.0), Closed(MAX_LR), d.lr)?;
     in_range("learner.a2c.gamma", c.gamma, Open(0.0), Closed(1.0), d.gamma)?;
     non_negative("learner.a2c.entropy_coef", c.entropy_coef, d.entropy_coef)?;
+    non_negative("learner.a2c.entropy_floor", c.entropy_floor, d.entropy_floor)?;
+    non_negative("learner.a2c.entropy_floor_rate", c.entropy_floor_rate, d.entropy_floor_rate)?;
     non_negative("learner.a2c.value_coef", c.value_coef, d.value_coef)?;
     positive("learner.a2c.max_grad_norm", c.max_grad_norm, d.max_grad_norm)
 }

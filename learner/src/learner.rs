@@ -564,6 +564,7 @@ impl Learner {
             ewc_anchors: self.ewc_anchors(),
             tracker: Some(self.tracker.clone()),
             algorithm: self.algorithm.kind().name().into(),
+            entropy_extra: 0.0,
         };
         self.algorithm.save(&mut tensors, &mut meta);
         Ok(checkpoint::save(run_dir, &tensors, meta)?)

@@ -109,6 +109,7 @@ impl Ppo {
             policy_loss: policy_loss.to_scalar()?,
             value_loss: value_loss.to_scalar()?,
             entropy: entropy.to_scalar()?,
+            entropy_weight: self.config.entropy_coef,
             mean_rho: ratio.mean_all()?.to_scalar()?,
             grad_norm: 0.0,
             samples: n,

@@ -251,6 +251,16 @@ fn resume_a2c_alone_which_trains_as_the_acer_learner_does_when_nothing_is_replay
 }
 
 #[test]
+fn resume_the_entropy_floors_weight() {
+    // A floor above any entropy of two actions (ln 2 ≈ 0.69): λ grows at every update, so a
+    // resumed learner that lost it would weigh entropy differently and step elsewhere.
+    let base = config(Method::None, false);
+    let a2c = opr_learner::a2c::A2cConfig { entropy_floor: 1.0, entropy_floor_rate: 0.5, ..base.a2c };
+    let floored = every_stop_point_of(&LearnerConfig { algorithm: AlgorithmKind::A2c, a2c, ..base.clone() });
+    assert_ne!(floored, every_stop_point_of(&LearnerConfig { algorithm: AlgorithmKind::A2c, ..base }), "the floor changed the updates");
+}
+
+#[test]
 fn resume_ppo() {
     // Epochs of shuffled minibatches: the shuffle follows the optimiser's step count.
     let s = every_stop_point_of(&LearnerConfig { algorithm: AlgorithmKind::Ppo, ..config(Method::None, false) });
