@@ -736,7 +736,9 @@ fn opr_keeps_earlier_targets_that_sequential_a3c_forgets() {
     let (none, opr_as) = (final_as("none"), final_as("opr"));
     // One seed alone is not enough: in 300 k steps a target is learned in some runs and not in
     // others (one run of 1 seed measured OPR 0.293 against 0.333, because OPR missed the last target
-    // that no replay happened to learn); over three seeds, measured 0.518 against 0.109.
+    // that no replay happened to learn); over three seeds, measured 0.518 against 0.109 (greedy,
+    // entropy 0.01), and with sampled evaluation, entropy 0.02 and its 0.3-nat floor 0.638 against
+    // 0.093 (README, "Reliable first stages").
     assert!(opr_as > none + 0.05, "final AS over seeds {seeds:?}: OPR {opr_as:.3} vs no replay {none:.3}\n{stdout}");
     for f in ["table.md", "as.png", "curves-none-s1.png", "curves-opr-m2000-s1.png"] {
         assert!(std::fs::metadata(out_dir.join(f)).map(|m| m.len() > 0).unwrap_or(false), "{f} missing");
