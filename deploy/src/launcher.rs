@@ -180,7 +180,8 @@ fn terminate(procs: &mut [Proc], grace: Duration) {
             if let Ok(Some(_)) = p.child.try_wait() {
                 break;
             }
-            std::thread::sleep(Duration::from_millis(20));
+            // Short: a run's end waits on this for each process in turn.
+            std::thread::sleep(Duration::from_millis(2));
         }
         if let Ok(None) = p.child.try_wait() {
             let _ = p.child.kill();
@@ -469,7 +470,9 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
             total_restarts += 1;
             write_restarts(&run_dir, &procs);
         }
-        std::thread::sleep(Duration::from_millis(50));
+        // 10 ms: the run's end is noticed at most this late (a short run's wall clock is mostly
+        // its start and end); a pass costs microseconds.
+        std::thread::sleep(Duration::from_millis(10));
     }
     bar.finish_and_clear();
     terminate(&mut procs, Duration::from_secs(5));
