@@ -83,6 +83,14 @@ impl Drop for Running {
     }
 }
 
+/// Stops a running `opr up` as Ctrl-C does and waits for it (at most 60 s), so its learner writes
+/// its last summary before the test removes the run folder: a SIGKILLed `opr up` leaves its
+/// learner to write one into a folder the test already removed.
+fn stop_run(main: Running) -> Output {
+    unsafe { libc::kill(main.id() as i32, libc::SIGINT) };
+    finish_within(main.take(), Duration::from_secs(60))
+}
+
 fn finish_within(mut child: Child, timeout: Duration) -> Output {
     let t0 = Instant::now();
     while child.try_wait().unwrap().is_none() {
@@ -213,8 +221,7 @@ fn traffic_crosses_only_through_the_bridge() {
     // Back: host b's chunks flow again.
     unsafe { libc::kill(bridge_b[0], libc::SIGCONT) };
     wait("chunks again after the bridge resumed", &mut || received_by_main_bridge(main.id(), "cl-cross").is_some_and(|n| n > during + 100));
-    unsafe { libc::kill(main.id() as i32, libc::SIGINT) };
-    let _ = finish_within(main.take(), Duration::from_secs(60));
+    let _ = stop_run(main);
     let b = finish_within(actors.take(), Duration::from_secs(60));
     assert!(b.status.success(), "host b ends when the main host stops the run: {}", String::from_utf8_lossy(&b.stderr));
     let _ = std::fs::remove_dir_all(&dir);
@@ -252,8 +259,7 @@ fn a_lost_host_is_reported_gone_the_run_goes_on_and_its_actors_resume_when_it_re
     wait_for("host b's chunks after it returned", Duration::from_secs(60), &mut || received_by_main_bridge(main.id(), "cl-lost").is_some_and(|n| n > before + 100));
     let row = host_row(main.id(), "cl-lost", 1).unwrap();
     assert!(row["present"] == true && row["joins"] == 2 && row["leaves"] == 1, "{row}");
-    unsafe { libc::kill(main.id() as i32, libc::SIGINT) };
-    let out = finish_within(main.take(), Duration::from_secs(60));
+    let out = stop_run(main);
     // Stopped by Ctrl-C, the main host still leaves its (partial) summary, lag per host included.
     let m: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("a/summary.json")).unwrap()).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stderr)));
     let lag = &m["policy_lag_by_host"];
@@ -307,8 +313,7 @@ fn opr_top_on_the_main_host_shows_every_hosts_processes_and_presence() {
         assert!(t0.elapsed() < Duration::from_secs(40), "the main host's opr top does not count b's actor's restart:\n{frame}");
         std::thread::sleep(Duration::from_millis(300));
     }
-    unsafe { libc::kill(main.id() as i32, libc::SIGINT) };
-    let _ = finish_within(main.take(), Duration::from_secs(60));
+    let _ = stop_run(main);
     assert!(finish_within(b.take(), Duration::from_secs(60)).status.success());
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -347,8 +352,7 @@ fn the_learner_hosts_bridge_killed_is_restarted_and_host_bs_actors_resume_at_onc
     let restarted = t0.elapsed();
     wait_for("host b's actors stepping again", Duration::from_secs(40), &mut || actor_steps_of_host(main.id(), "cl-rejoin", 1).is_some_and(|n| n > steps + 20_000));
     eprintln!("main host's bridge killed: restarted after {:.1} s; b's actors made 20 k more steps {:.1} s after that", restarted.as_secs_f64(), (t0.elapsed() - restarted).as_secs_f64());
-    unsafe { libc::kill(main.id() as i32, libc::SIGINT) };
-    let _ = finish_within(main.take(), Duration::from_secs(60));
+    let _ = stop_run(main);
     assert!(finish_within(b.take(), Duration::from_secs(60)).status.success());
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -563,7 +567,7 @@ fn a_host_with_a_certificate_of_another_ca_is_refused() {
     // One session that stays (zenoh-link-tls 1.10.2 unpatched dropped and reopened it 1-5 times
     // in its first seconds: vendor/zenoh-link-tls/OPR-PATCH.md).
     assert!(row["present"] == true && row["joins"] == 1 && row["leaves"] == 0, "host b over TLS: {row}");
-    drop(main);
+    let _ = stop_run(main);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -593,6 +597,6 @@ fn a_host_outside_the_access_control_list_cannot_publish() {
     let login = |user: &str| vec![format!("cluster.user={user:?}"), format!("cluster.password=\"secret-{user}\"")];
     assert!(b_gets_through(&hosts, &main, "cl-acl", secured_args(&hosts, "cl-acl", &dir.join("c"), 1, "tcp", &login("c"))).is_none(), "a user outside the ACL published");
     assert!(b_gets_through(&hosts, &main, "cl-acl", secured_args(&hosts, "cl-acl", &dir.join("b"), 1, "tcp", &login("b"))).is_some(), "the user in the ACL could not publish");
-    drop(main);
+    let _ = stop_run(main);
     let _ = std::fs::remove_dir_all(&dir);
 }

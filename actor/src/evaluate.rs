@@ -14,8 +14,8 @@ pub enum EvalPolicy {
     /// The most likely action: argmax π, or argmax Q for a value-based learner.
     #[default]
     Greedy,
-    /// Drawn from the distribution the actors draw from (π, or ε-greedy on Q), from a fixed seed:
-    /// the policy as it was trained. A memoryless policy in a partially observed world can need
+    /// Drawn from [`Policy::behaviour_probs`] (π; for a value-based learner ε-greedy on Q, and
+    /// evaluation sets ε = 0, so argmax Q), from a fixed seed: the policy as it was trained. A memoryless policy in a partially observed world can need
     /// its randomness (Singh, Jaakkola & Jordan 1994): on objnav its argmax loops where the
     /// camera image does not change (a blocked MoveAhead is chosen again and again) while
     /// sampling walks on.
@@ -53,7 +53,7 @@ pub struct EvalResult {
     pub mean_length: f64,
     /// Reward per step over all the episodes' steps (seed 001's "average score").
     pub mean_reward: f64,
-    /// How the actions were picked.
+    /// How the actions were picked (the random baseline's: `Sampled`, uniformly).
     pub policy: EvalPolicy,
 }
 

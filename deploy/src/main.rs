@@ -177,8 +177,9 @@ enum Cmd {
     /// 3 replay, 0 all, tab, q quit. `--once` prints one frame as text.
     Top(top::TopArgs),
     /// Run a sweep, evaluate it and write its tables and plots: curriculum runs (methods ×
-    /// memory sizes × seeds: matrix.csv, table.md) or algorithms compared on one task (seed 001's
-    /// Table I: results.csv, table.md, curves.png).
+    /// memory sizes × seeds: matrix.csv, table.md; evaluated with π sampled unless the sweep's
+    /// eval_policy = "greedy") or algorithms compared on one task (seed 001's Table I:
+    /// results.csv, table.md, curves.png; greedy unless eval_policy = "sampled").
     Experiment(experiment::ExperimentArgs),
     /// Benchmarks: transport, learner, e2e, replay, worlds.
     Bench(bench::BenchArgs),

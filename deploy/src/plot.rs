@@ -39,7 +39,9 @@ pub fn read_columns(path: &std::path::Path, names: &[&str]) -> anyhow::Result<Ve
     let mut rows = Vec::with_capacity(lines.len());
     for (k, l) in lines.iter().enumerate() {
         let f: Vec<&str> = l.split(',').collect();
-        let row: Option<Vec<f64>> = (f.len() == header.len()).then(|| cols.iter().map(|&i| f[i].parse::<f64>().ok()).collect()).flatten();
+        // More fields than the header names: a newer build appended columns to an older run's
+        // file (a resumed run keeps the header it was started with); the named ones still read.
+        let row: Option<Vec<f64>> = (f.len() >= header.len()).then(|| cols.iter().map(|&i| f[i].parse::<f64>().ok()).collect()).flatten();
         match row {
             Some(r) => rows.push(r),
             None if k + 1 == lines.len() => {}
@@ -129,4 +131,22 @@ pub fn run_curves(run_dir: &std::path::Path) -> anyhow::Result<std::path::PathBu
     }
     root.present()?;
     Ok(run_dir.join("curves.png"))
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn columns_read_by_name_also_from_rows_a_newer_build_appended_to() {
+        let dir = std::env::temp_dir().join(format!("opr-read-columns-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("metrics.csv");
+        // An older run's header, a row of its build, a row of a newer build (one more column), and
+        // a torn last line (a process killed mid-write).
+        std::fs::write(&path, "wall_s,env_steps,entropy\n1.0,100,0.5\n2.0,200,0.4,0.02\n3.0,3").unwrap();
+        assert_eq!(super::read_columns(&path, &["env_steps", "entropy"]).unwrap(), vec![vec![100.0, 0.5], vec![200.0, 0.4]]);
+        std::fs::write(&path, "wall_s,env_steps,entropy\n1.0,100\n2.0,200,0.4\n").unwrap();
+        assert!(super::read_columns(&path, &["env_steps"]).unwrap_err().to_string().contains("bad line"));
+        assert!(super::read_columns(&path, &["nope"]).unwrap_err().to_string().contains("no column nope"));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
