@@ -109,7 +109,13 @@ pub fn make(kind: AlgorithmKind, model: &Model, config: &crate::config::LearnerC
     Ok(match kind {
         AlgorithmKind::A2c => Box::new(a2c),
         AlgorithmKind::Acer => Box::new(crate::acer::Acer::new(a2c, config.curriculum.acer, model.net.config, seed)?),
-        AlgorithmKind::Ppo => Box::new(crate::ppo::Ppo::new(a2c, config.ppo, seed)),
+        AlgorithmKind::Ppo => {
+            let mut a2c = a2c;
+            if config.ppo.lr > 0.0 {
+                (a2c.config.lr, a2c.opt.lr) = (config.ppo.lr, config.ppo.lr);
+            }
+            Box::new(crate::ppo::Ppo::new(a2c, config.ppo, seed))
+        }
         AlgorithmKind::Dqn => Box::new(crate::dqn::Dqn::new(a2c, config.dqn, model, config.env_step_budget())?),
         AlgorithmKind::Acktr => Box::new(crate::acktr::Acktr::new(a2c, config.acktr, model)?),
     })

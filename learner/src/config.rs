@@ -134,7 +134,8 @@ fn validate_ppo(c: &PpoConfig) -> Result<(), ConfigError> {
     in_range("learner.ppo.gae_lambda", c.gae_lambda, Closed(0.0), Closed(1.0), d.gae_lambda)?;
     count("learner.ppo.epochs", c.epochs, 1, 100)?;
     count("learner.ppo.minibatches", c.minibatches, 1, 4096)?;
-    non_negative("learner.ppo.entropy_coef", c.entropy_coef, d.entropy_coef)
+    non_negative("learner.ppo.entropy_coef", c.entropy_coef, d.entropy_coef)?;
+    in_range("learner.ppo.lr", c.lr, Closed(0.0), Closed(MAX_LR), d.lr)
 }
 
 /// The `[learner.curriculum.acer]` keys.
@@ -258,6 +259,8 @@ mod tests {
             ("learner.a2c.value_coef", Box::new(|c| c.a2c.value_coef = f32::NAN)),
             ("learner.a2c.max_grad_norm", Box::new(|c| c.a2c.max_grad_norm = 0.0)),
             ("learner.curriculum.replay_ratio", Box::new(|c| c.curriculum.replay_ratio = f64::NAN)),
+            ("learner.ppo.lr", Box::new(|c| c.ppo.lr = -1e-3)),
+            ("learner.a2c.entropy_floor", Box::new(|c| c.a2c.entropy_floor = -0.1)),
             ("learner.curriculum.replay_ratio", Box::new(|c| c.curriculum.replay_ratio = -1.0)),
             ("learner.curriculum.collect_timeout_s", Box::new(|c| c.curriculum.collect_timeout_s = -1.0)),
             ("learner.curriculum.ewc_lambda", Box::new(|c| c.curriculum.ewc_lambda = f64::NEG_INFINITY)),

@@ -30,11 +30,14 @@ pub struct PpoConfig {
     pub entropy_coef: f32,
     /// Advantages to mean 0, standard deviation 1 over the batch.
     pub normalize_advantages: bool,
+    /// Adam's learning rate for PPO (0: `learner.a2c.lr`, which A2C and ACER use): PPO takes
+    /// several steps per batch, so a rate tuned for A2C's one can be too large for it.
+    pub lr: f64,
 }
 
 impl Default for PpoConfig {
     fn default() -> Self {
-        Self { clip: 0.2, gae_lambda: 0.95, epochs: 4, minibatches: 4, entropy_coef: 0.03, normalize_advantages: true }
+        Self { clip: 0.2, gae_lambda: 0.95, epochs: 4, minibatches: 4, entropy_coef: 0.03, normalize_advantages: true, lr: 0.0 }
     }
 }
 
