@@ -600,9 +600,8 @@ mod tests {
 
     #[test]
     fn the_eval_cache_keeps_how_each_result_was_evaluated_and_reads_older_rows_as_greedy() {
-        let dir = std::env::temp_dir().join(format!("opr-eval-cache-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("eval.csv");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("eval.csv");
         let r = |target, policy| EvalResult { target, episodes: 50, success: 0.96, spl: 0.5, mean_length: 21.5, mean_reward: 0.2, policy };
         let mut cache = EvalCache::new();
         cache.insert(("stage-00-04.safetensors".into(), 0), r(0, EvalPolicy::Sampled));
@@ -616,6 +615,5 @@ mod tests {
         std::fs::write(&path, "file,target,episodes,success,spl,mean_length,mean_reward,policy\na,0,50,0.5,0.25,80,0.01,argmax\n").unwrap();
         let err = read_eval_cache(&path).unwrap_err();
         assert!(format!("{err:#}").contains("greedy or sampled"), "{err:#}");
-        let _ = std::fs::remove_dir_all(&dir);
     }
 }

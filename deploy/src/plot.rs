@@ -137,9 +137,8 @@ pub fn run_curves(run_dir: &std::path::Path) -> anyhow::Result<std::path::PathBu
 mod tests {
     #[test]
     fn columns_read_by_name_also_from_rows_a_newer_build_appended_to() {
-        let dir = std::env::temp_dir().join(format!("opr-read-columns-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("metrics.csv");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("metrics.csv");
         // An older run's header, a row of its build, a row of a newer build (one more column), and
         // a torn last line (a process killed mid-write).
         std::fs::write(&path, "wall_s,env_steps,entropy\n1.0,100,0.5\n2.0,200,0.4,0.02\n3.0,3").unwrap();
@@ -147,6 +146,5 @@ mod tests {
         std::fs::write(&path, "wall_s,env_steps,entropy\n1.0,100\n2.0,200,0.4\n").unwrap();
         assert!(super::read_columns(&path, &["env_steps"]).unwrap_err().to_string().contains("bad line"));
         assert!(super::read_columns(&path, &["nope"]).unwrap_err().to_string().contains("no column nope"));
-        let _ = std::fs::remove_dir_all(&dir);
     }
 }
