@@ -473,6 +473,33 @@ fn frame(buf: &[u8], at: usize, end: usize) -> Option<(u8, std::ops::Range<usize
     Some((buf[at], body..body + len))
 }
 
+/// Whether a record that runs past the end of the file can be a write cut short there: its
+/// opcode is one the writer puts in the data section, and the sizes inside it that made it to
+/// the file agree with its length field. Else a damaged length (or opcode) makes it look cut, and
+/// that is damage, with what it held lost, not a torn tail.
+fn cut_plausible(buf: &[u8], at: usize) -> bool {
+    let opcode = buf[at];
+    let Some(len) = u64_at(buf, at + 1) else {
+        return matches!(opcode, op::CHUNK | op::MESSAGE_INDEX | op::DATA_END) || (opcode == op::HEADER && at == MAGIC.len());
+    };
+    let body = at + 9;
+    match opcode {
+        op::CHUNK => {
+            // Start and end time, uncompressed size, CRC, then the compression name and the
+            // compressed size: the record's length is those 40 bytes, the name and the data.
+            // The writer streams a chunk after a placeholder header (sizes all ones) and patches
+            // it when the chunk closes: a kill before that leaves the placeholder.
+            let Some(name_len) = u32_at(buf, body + 28) else { return true };
+            let agrees = |data: u64| if len == u64::MAX { data == u64::MAX } else { (40 + name_len as u64).checked_add(data) == Some(len) };
+            name_len <= 16 && u64_at(buf, body + 32 + name_len as usize).is_none_or(agrees)
+        }
+        op::MESSAGE_INDEX => u32_at(buf, body + 2).is_none_or(|bytes| bytes as u64 + 6 == len),
+        op::DATA_END => len == 4,
+        op::HEADER => at == MAGIC.len(),
+        _ => false,
+    }
+}
+
 /// Why [`frame`] found no record at `at`.
 fn cut_short(buf: &[u8], at: usize, end: usize) -> String {
     match u64_at(buf, at + 1).filter(|_| at + 9 <= end.min(buf.len())) {
@@ -647,13 +674,18 @@ impl From<mcap::records::Channel> for ChannelInfo {
     }
 }
 
+/// The Footer record: opcode, length 20, summary start, summary offset start, CRC.
+const FOOTER_RECORD: usize = 9 + 20;
+
+/// Where the Footer record starts, if `buf` ends in one and the magic.
+fn footer_at(buf: &[u8]) -> Option<usize> {
+    let footer_at = buf.len().checked_sub(MAGIC.len() + FOOTER_RECORD)?;
+    (footer_at >= MAGIC.len() && buf[buf.len() - MAGIC.len()..] == *MAGIC && buf[footer_at] == op::FOOTER && u64_at(buf, footer_at + 1)? == 20).then_some(footer_at)
+}
+
 fn read_summary(buf: &[u8]) -> Option<Summary> {
     use mcap::records::Record;
-    const FOOTER_RECORD: usize = 9 + 20;
-    let footer_at = buf.len().checked_sub(MAGIC.len() + FOOTER_RECORD)?;
-    if footer_at < MAGIC.len() || buf[buf.len() - MAGIC.len()..] != *MAGIC || buf[footer_at] != op::FOOTER || u64_at(buf, footer_at + 1)? != 20 {
-        return None;
-    }
+    let footer_at = footer_at(buf)?;
     let fields = footer_at + 9;
     let start = usize::try_from(u64_at(buf, fields)?).ok()?;
     let crc = u32_at(buf, fields + 16)?;
@@ -792,7 +824,7 @@ impl<'a> Reader<'a> {
                     break;
                 }
                 Ok((false, next)) => at = next,
-                Err(fault) => at = self.damaged(at, fault),
+                Err(fault) => at = self.reframed_chunk(at, records, report).unwrap_or_else(|| self.damaged(at, fault)),
             }
         }
         self.settle_pending(true);
@@ -845,6 +877,23 @@ impl<'a> Reader<'a> {
             }
             other => Err(format!("unexpected record (opcode {other:#04x}) in the data section")),
         }
+    }
+
+    /// A chunk whose record length alone is damaged: its header's own sizes still frame it up to
+    /// the next record, and its contents check out by their CRC. Reads it, notes the damage (no
+    /// record lost) and returns where to go on.
+    fn reframed_chunk(&mut self, at: usize, records: &mut Vec<LogRecord>, report: &mut SegmentReport) -> Option<usize> {
+        let buf = self.buf;
+        if buf[at] != op::CHUNK {
+            return None;
+        }
+        let end = chunk_end_by_header(buf, at + 9).filter(|&e| e <= self.end && self.boundary(e))?;
+        if frame(buf, at, self.end).is_some_and(|(_, body)| body.end == end) {
+            return None; // the length is right: the damage is inside
+        }
+        self.record(at, op::CHUNK, &buf[at + 9..end], records, report).ok()?;
+        self.damage_without_loss(at, at + 9, "the chunk's record length is damaged; its contents were read by its header's sizes".into());
+        Some(end)
     }
 
     /// Damage at `at..end` that cost no record.
@@ -956,7 +1005,7 @@ impl<'a> Reader<'a> {
             return self.lost_chunk(at, e, error);
         }
         let next_chunk = find_chunk(buf, at + 1, self.end);
-        if cut && next_chunk.is_none() {
+        if cut && next_chunk.is_none() && cut_plausible(buf, at) {
             self.torn = Some(error);
             return self.end;
         }
@@ -1016,12 +1065,19 @@ impl<'a> Reader<'a> {
         let buf = self.buf;
         let mut at = after;
         loop {
-            if buf[at..] == *MAGIC {
+            // A file that ends in a footer and the magic was written to its end: what does not
+            // read before them is damage, not a cut.
+            if buf[at..] == *MAGIC || footer_at(buf).is_some() && frame(buf, at, buf.len()).is_none_or(|(_, body)| body.end >= buf.len()) {
                 let error = "the summary section or footer is damaged".into();
                 self.regions.push(Region { offset: after, end: buf.len(), error, lost: Lost::Known(BTreeMap::new()) });
                 return;
             }
             match frame(buf, at, buf.len()) {
+                // After a whole Footer record only the magic is left to write.
+                Some((op::FOOTER, body)) if body.len() == 20 && buf.len() - body.end >= MAGIC.len() && buf[body.end..] != *MAGIC => {
+                    self.regions.push(Region { offset: body.end, end: buf.len(), error: "the MCAP magic at the end is damaged".into(), lost: Lost::Known(BTreeMap::new()) });
+                    return;
+                }
                 Some((_, body)) if body.end < buf.len() => at = body.end,
                 _ => {
                     self.torn = Some(format!("the summary section is cut short at byte {at}"));

@@ -138,12 +138,13 @@ fn check_damage(seg: &Segment, damage: Range<usize>, corrupt: impl Fn(&mut [u8])
     for &i in &missing {
         let c = &seg.chunks[i];
         assert!(overlaps(&c.bytes, &damage), "{what}: chunk {i} ({:?}) lost though the damage is at {damage:?}; {report:?}", c.bytes);
-        // Named by the report: a damaged region over it, or the torn tail when it is the last chunk
-        // (a length that now runs past the end of the file, with no chunk after it, reads as a tear).
+        // Named by the report: a damaged region over it.
         let named = report.damaged.iter().any(|d| d.loses_records() && overlaps(&(d.offset as usize..(d.offset + d.len) as usize), &c.record));
-        let torn_last = report.torn_tail.is_some() && (i..seg.chunks.len()).all(|j| !present[j]);
-        assert!(named || torn_last, "{what}: chunk {i} ({:?}) lost but not reported: {:?}", c.bytes, report);
+        assert!(named, "{what}: chunk {i} ({:?}) lost but not reported: {:?}", c.bytes, report);
     }
+    // The file was whole to its end: damage never passes for a write cut short, not even in the
+    // last record (a length that now runs past the end of the file).
+    assert_eq!(report.torn_tail, None, "{what}: {report:?}");
     // Where the report gives a count, it is the count of what was lost there.
     for d in &report.damaged {
         let region = d.offset as usize..(d.offset + d.len) as usize;
@@ -155,7 +156,7 @@ fn check_damage(seg: &Segment, damage: Range<usize>, corrupt: impl Fn(&mut [u8])
             assert_eq!(n, lost.iter().map(|c| episodes_in(&c.records)).sum::<usize>(), "{what}: {d}");
         }
     }
-    if !missing.is_empty() && report.torn_tail.is_none() {
+    if !missing.is_empty() {
         assert!(report.lost_records(), "{what}: records lost, none reported: {report:?}");
     }
     // No damage goes unreported, though it cost nothing (an index entry, a chunk's time range),
@@ -165,7 +166,7 @@ fn check_damage(seg: &Segment, damage: Range<usize>, corrupt: impl Fn(&mut [u8])
     let header_len = u64::from_le_bytes(seg.file[9..17].try_into().unwrap()) as usize;
     let unprotected = !seg.finished && damage.start >= 8 && damage.end <= 17 + header_len;
     let invisible = decodes_alike(&seg.file, &buf, &damage);
-    assert!(!report.damaged.is_empty() || report.torn_tail.is_some() || unprotected || invisible, "{what}: the damage is not reported: {report:?}");
+    assert!(!report.damaged.is_empty() || unprotected || invisible, "{what}: the damage is not reported: {report:?}");
 }
 
 /// Whether `damage` lies inside the compressed data of one chunk record whose damaged frame
@@ -263,6 +264,79 @@ fn sixteen_flipped_bytes_in_the_middle_lose_one_chunk_and_say_how_many_episodes(
     assert_eq!(d.episodes_lost, Some(episodes_in(&seg.chunks[hit].records)));
     assert_eq!(d.offset as usize, seg.chunks[hit].bytes.start);
     assert!(d.error.contains("CRC") || d.error.contains("decompress"), "{d}");
+}
+
+#[test]
+fn a_kill_before_the_writer_patched_its_chunk_header_is_a_torn_tail() {
+    for finished in [false, true] {
+        let dir = tempfile::tempdir().unwrap();
+        let seg = write_segment(dir.path(), 10, finished, 23);
+        let last = &seg.chunks[seg.chunks.len() - 1];
+        // The mcap writer streams a chunk after a placeholder: length and sizes all ones, no times.
+        let mut buf = seg.file[..last.record.end].to_vec();
+        let body = last.record.start + 9;
+        let name_len = u32::from_le_bytes(buf[body + 28..body + 32].try_into().unwrap()) as usize;
+        // Length; start and end time; uncompressed size and CRC.
+        let placeholder: Vec<u8> = [&[0xff; 8][..], &[0; 16], &[0xff; 12]].concat();
+        buf[last.record.start + 1..body + 28].copy_from_slice(&placeholder);
+        buf[body + 32 + name_len..body + 40 + name_len].fill(0xff);
+        for cut in [buf.len(), (body + buf.len()) / 2] {
+            let (records, report) = read(&buf[..cut]);
+            let present = present_chunks(&seg, &records, "placeholder");
+            assert!(present[..seg.chunks.len() - 1].iter().all(|&p| p), "cut at {cut}: {report:?}");
+            assert!(report.torn_tail.is_some() && report.damaged.is_empty(), "cut at {cut}: {report:?}");
+        }
+    }
+}
+
+/// Flips 16 bytes over the record length of chunk `hit` (and `also`, bytes of its data).
+fn flip_length(seg: &Segment, hit: usize, also: Option<usize>) -> Vec<u8> {
+    let at = seg.chunks[hit].bytes.start;
+    let mut buf = seg.file.clone();
+    buf[at + 1..at + 17].iter_mut().for_each(|b| *b ^= 0xff);
+    if let Some(x) = also {
+        buf[x] ^= 0x5a;
+    }
+    buf
+}
+
+#[test]
+fn a_damaged_length_in_the_last_chunk_is_damage_not_a_torn_tail() {
+    for finished in [false, true] {
+        let dir = tempfile::tempdir().unwrap();
+        let seg = write_segment(dir.path(), 12, finished, 21);
+        let last = seg.chunks.len() - 1;
+        // Only the length (and the times after it) hit: the chunk's header still frames it, its
+        // CRC checks out, nothing is lost, and the damage is named.
+        let (records, report) = read(&flip_length(&seg, last, None));
+        assert!(present_chunks(&seg, &records, "length hit").iter().all(|&p| p), "{report:?}");
+        assert_eq!(report.torn_tail, None, "{report:?}");
+        assert!(!report.damaged.is_empty() && !report.lost_records(), "{report:?}");
+        // The length and the data hit: the chunk is lost, counted by the index after it.
+        let data = (seg.chunks[last].record.start + seg.chunks[last].record.end) / 2;
+        let (records, report) = read(&flip_length(&seg, last, Some(data)));
+        let present = present_chunks(&seg, &records, "length and data hit");
+        assert!(!present[last] && present[..last].iter().all(|&p| p), "{report:?}");
+        assert_eq!(report.torn_tail, None, "{report:?}");
+        assert_eq!(report.damaged.len(), 1, "{report:?}");
+        assert_eq!(report.damaged[0].records_lost, Some(seg.chunks[last].records.len()), "{report:?}");
+        assert_eq!(report.damaged[0].episodes_lost, Some(episodes_in(&seg.chunks[last].records)), "{report:?}");
+    }
+}
+
+#[test]
+fn a_damaged_length_in_the_middle_keeps_the_chunk_it_framed() {
+    for finished in [false, true] {
+        let dir = tempfile::tempdir().unwrap();
+        let seg = write_segment(dir.path(), 30, finished, 22);
+        for hit in [1, 15, seg.chunks.len() - 2] {
+            let (records, report) = read(&flip_length(&seg, hit, None));
+            assert!(present_chunks(&seg, &records, "length hit").iter().all(|&p| p), "chunk {hit}: {report:?}");
+            assert_eq!((report.torn_tail.as_deref(), report.lost_records()), (None, false), "chunk {hit}: {report:?}");
+            // The length and the start time after it: both named, at the chunk.
+            assert!(!report.damaged.is_empty() && report.damaged.iter().all(|d| d.offset as usize == seg.chunks[hit].bytes.start), "chunk {hit}: {report:?}");
+        }
+    }
 }
 
 #[test]
