@@ -14,6 +14,18 @@ use candle_core::{DType, Device, Module, Result, Tensor, Var, D};
 use candle_nn::{linear, Linear, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
+/// What the torso remembers between steps.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Memory {
+    /// Two dense layers: each step sees only its own observation.
+    #[default]
+    None,
+    /// A GRU cell in place of the second dense layer: its state (`hidden` floats per agent) is
+    /// carried from step to step and zeroed at each episode's start.
+    Gru,
+}
+
 /// Architecture of the actor-critic network.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -37,6 +49,8 @@ pub struct NetConfig {
     /// The observation ends with the previous action id (`num_actions` = none), fed one-hot.
     #[serde(default)]
     pub prev_action: bool,
+    #[serde(default)]
+    pub memory: Memory,
 }
 
 impl NetConfig {
@@ -51,12 +65,21 @@ impl NetConfig {
             camera_rows: obs.camera_rows,
             camera_classes: obs.camera_classes,
             prev_action: obs.prev_action,
+            memory: Memory::None,
         }
     }
 
     /// A plain MLP over `obs_len` features.
     pub fn mlp(obs_len: usize, num_actions: usize, num_targets: usize, hidden: usize) -> Self {
-        Self { obs_len, num_actions, num_targets, hidden, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false }
+        Self { obs_len, num_actions, num_targets, hidden, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false, memory: Memory::None }
+    }
+
+    /// The recurrent state's floats per agent (0 without memory).
+    pub fn state_len(&self) -> usize {
+        match self.memory {
+            Memory::None => 0,
+            Memory::Gru => self.hidden,
+        }
     }
 
     fn target_len(&self) -> usize {
@@ -97,7 +120,12 @@ impl NetConfig {
     /// Identifies the architecture on the params topic (FNV-1a of the dimensions).
     pub fn arch_hash(&self) -> u32 {
         let mut h: u32 = 0x811c_9dc5;
-        for v in [self.obs_len, self.num_actions, self.num_targets, self.hidden, self.camera_cols, self.camera_rows, self.camera_classes, self.prev_action as usize] {
+        // A network without memory keeps the hash it had before memory existed.
+        let memory = match self.memory {
+            Memory::None => None,
+            Memory::Gru => Some(1),
+        };
+        for v in [self.obs_len, self.num_actions, self.num_targets, self.hidden, self.camera_cols, self.camera_rows, self.camera_classes, self.prev_action as usize].into_iter().chain(memory) {
             for b in (v as u64).to_le_bytes() {
                 h = (h ^ b as u32).wrapping_mul(0x0100_0193);
             }
@@ -123,10 +151,61 @@ impl Heads {
     }
 }
 
+/// The torso's second stage: a dense layer, or a GRU cell with its state.
+enum Torso2 {
+    Dense(Linear),
+    Gru(GruCell),
+}
+
+/// A GRU cell as PyTorch's: r = σ(W_ir x + W_hr h), z = σ(W_iz x + W_hz h),
+/// n = tanh(W_in x + r ⊙ (W_hn h)), h' = (1 − z) ⊙ n + z ⊙ h (each W with its bias).
+struct GruCell {
+    /// x → [r | z | n], 3H wide.
+    ih: Linear,
+    /// h → [r | z | n], 3H wide.
+    hh: Linear,
+}
+
+impl GruCell {
+    /// One step for B rows: `gi` = ih(x) [B, 3H], `h` [B, H] → h' [B, H].
+    fn step(&self, gi: &Tensor, h: &Tensor) -> Result<Tensor> {
+        let hidden = h.dim(1)?;
+        let gh = self.hh.forward(h)?;
+        let part = |t: &Tensor, i: usize| t.narrow(1, i * hidden, hidden);
+        let r = candle_nn::ops::sigmoid(&(part(gi, 0)? + part(&gh, 0)?)?)?;
+        let z = candle_nn::ops::sigmoid(&(part(gi, 1)? + part(&gh, 1)?)?)?;
+        let n = (part(gi, 2)? + (r * part(&gh, 2)?)?)?.tanh()?;
+        // (1 − z) ⊙ n + z ⊙ h = n + z ⊙ (h − n)
+        &n + (z * (h - &n)?)?
+    }
+}
+
+/// How the rows of a recurrent forward pass form sequences: consecutive rows, `lens[s]` of them
+/// for sequence s, in order; `resets[r]`: the state is zeroed before row r (an episode starts
+/// there); `h0`: each sequence's state before its first row (S × state_len, empty: zeros).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Sequences {
+    pub lens: Vec<usize>,
+    pub resets: Vec<bool>,
+    pub h0: Vec<f32>,
+}
+
+impl Sequences {
+    /// Whole episodes of `lens` rows each, every one from a zero state.
+    pub fn episodes(lens: Vec<usize>) -> Self {
+        let rows = lens.iter().sum();
+        Self { lens, resets: vec![false; rows], h0: Vec::new() }
+    }
+
+    pub fn rows(&self) -> usize {
+        self.lens.iter().sum()
+    }
+}
+
 pub struct ActorCritic {
     pub config: NetConfig,
     fc1: Linear,
-    fc2: Linear,
+    torso2: Torso2,
     policy: Linear,
     q: Linear,
 }
@@ -134,18 +213,86 @@ pub struct ActorCritic {
 impl ActorCritic {
     pub fn new(config: NetConfig, vb: VarBuilder) -> Result<Self> {
         let h = config.hidden;
+        let torso2 = match config.memory {
+            Memory::None => Torso2::Dense(linear(h, h, vb.pp("torso.fc2"))?),
+            Memory::Gru => Torso2::Gru(GruCell { ih: linear(h, 3 * h, vb.pp("torso.gru.ih"))?, hh: linear(h, 3 * h, vb.pp("torso.gru.hh"))? }),
+        };
         Ok(Self {
             config,
             fc1: linear(config.input_len(), h, vb.pp("torso.fc1"))?,
-            fc2: linear(h, h, vb.pp("torso.fc2"))?,
+            torso2,
             policy: linear(h, config.num_actions, vb.pp("policy"))?,
             q: linear(h, config.num_actions, vb.pp("q"))?,
         })
     }
 
-    /// `x`: [B, input_len], built by [`Model::input`].
+    pub fn is_recurrent(&self) -> bool {
+        matches!(self.torso2, Torso2::Gru(_))
+    }
+
+    /// `x`: [B, input_len], built by [`Model::input`]. A recurrent network needs its state: use
+    /// [`ActorCritic::step`] or [`ActorCritic::forward_sequences`].
     pub fn forward(&self, x: &Tensor) -> Result<Heads> {
+        if self.is_recurrent() {
+            candle_core::bail!("a recurrent network runs with its state (step or forward_sequences), not row by row");
+        }
         Ok(self.forward_inner(x, None)?.0)
+    }
+
+    /// The forward pass over rows that may form sequences: [`ActorCritic::forward`] without
+    /// memory, [`ActorCritic::forward_sequences`] with it.
+    pub fn forward_rows(&self, x: &Tensor, seqs: &Sequences) -> Result<Heads> {
+        if self.is_recurrent() {
+            self.forward_sequences(x, seqs)
+        } else {
+            self.forward(x)
+        }
+    }
+
+    /// One step of B agents: `x` [B, input_len], `h` [B, state_len] → the heads and the next
+    /// state. Without memory the state is ignored (and returned as it came).
+    pub fn step(&self, x: &Tensor, h: &Tensor) -> Result<(Heads, Tensor)> {
+        let Torso2::Gru(gru) = &self.torso2 else { return Ok((self.forward(x)?, h.clone())) };
+        let gi = gru.ih.forward(&self.fc1.forward(x)?.tanh()?)?;
+        let h = gru.step(&gi, h)?;
+        Ok((self.heads(&h)?, h))
+    }
+
+    /// The recurrent forward pass over `seqs` (rows of `x` in sequence order), unrolled in time:
+    /// all sequences advance together, one GRU step per time index (a shorter sequence's last
+    /// row repeats; its outputs there are not used). The heads come back in the rows' order.
+    pub fn forward_sequences(&self, x: &Tensor, seqs: &Sequences) -> Result<Heads> {
+        let Torso2::Gru(gru) = &self.torso2 else { return self.forward(x) };
+        let (rows, h_n, s_n) = (x.dim(0)?, self.config.hidden, seqs.lens.len());
+        if seqs.rows() != rows || seqs.resets.len() != rows || !(seqs.h0.is_empty() || seqs.h0.len() == s_n * h_n) || seqs.lens.contains(&0) {
+            candle_core::bail!("{rows} rows do not form the sequences given ({} rows in {s_n} sequences, {} resets, {} state values)", seqs.rows(), seqs.resets.len(), seqs.h0.len());
+        }
+        let dev = x.device();
+        // Everything that does not depend on the state, for all rows at once.
+        let gi = gru.ih.forward(&self.fc1.forward(x)?.tanh()?)?;
+        let starts: Vec<usize> = seqs.lens.iter().scan(0, |at, &l| Some(std::mem::replace(at, *at + l))).collect();
+        let t_max = seqs.lens.iter().copied().max().unwrap_or(0);
+        let mut h = if seqs.h0.is_empty() { Tensor::zeros((s_n, h_n), DType::F32, dev)? } else { Tensor::from_slice(&seqs.h0, (s_n, h_n), dev)? };
+        let mut outputs = Vec::with_capacity(t_max);
+        for t in 0..t_max {
+            let at: Vec<u32> = starts.iter().zip(&seqs.lens).map(|(&s, &l)| (s + t.min(l - 1)) as u32).collect();
+            if t > 0 && at.iter().any(|&r| seqs.resets[r as usize]) {
+                let keep: Vec<f32> = at.iter().map(|&r| if seqs.resets[r as usize] { 0.0 } else { 1.0 }).collect();
+                h = h.broadcast_mul(&Tensor::from_vec(keep, (s_n, 1), dev)?)?;
+            }
+            h = gru.step(&gi.index_select(&Tensor::from_vec(at, s_n, dev)?, 0)?, &h)?;
+            outputs.push(h.clone());
+        }
+        // Output (t, s) is row t·S + s of the stacked states; row r of sequence s at time t reads it.
+        let back: Vec<u32> = starts.iter().zip(&seqs.lens).enumerate().flat_map(|(s, (_, &l))| (0..l).map(move |t| (t * s_n + s) as u32)).collect();
+        let states = Tensor::cat(&outputs, 0)?.index_select(&Tensor::from_vec(back, rows, dev)?, 0)?;
+        self.heads(&states)
+    }
+
+    /// The policy and Q heads over the torso's output.
+    fn heads(&self, h2: &Tensor) -> Result<Heads> {
+        let log_pi = candle_nn::ops::log_softmax(&self.policy.forward(h2)?, D::Minus1)?;
+        Ok(Heads { pi: log_pi.exp()?, log_pi, q: self.q.forward(h2)? })
     }
 
     /// [`ActorCritic::forward`] with a zero "tap" added to the output of each linear layer (fc1, fc2,
@@ -165,8 +312,9 @@ impl ActorCritic {
             Some(t) => s + t[i].as_tensor(),
             None => Ok(s),
         };
+        let Torso2::Dense(fc2) = &self.torso2 else { candle_core::bail!("a recurrent network runs with its state, not row by row") };
         let h1 = tapped(self.fc1.forward(x)?, 0)?.tanh()?;
-        let h2 = tapped(self.fc2.forward(&h1)?, 1)?.tanh()?;
+        let h2 = tapped(fc2.forward(&h1)?, 1)?.tanh()?;
         let logits = tapped(self.policy.forward(&h2)?, 2)?;
         let log_pi = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
         let pi = log_pi.exp()?;
@@ -315,7 +463,7 @@ mod tests {
     #[test]
     fn camera_input_pools_cells_and_adds_the_previous_action_and_target() {
         // A 4×2 camera (2 cells), 4 classes, previous action byte, 2 targets.
-        let c = NetConfig { obs_len: 17, num_actions: 2, num_targets: 2, hidden: 8, camera_cols: 4, camera_rows: 2, camera_classes: 4, prev_action: true };
+        let c = NetConfig { obs_len: 17, num_actions: 2, num_targets: 2, hidden: 8, camera_cols: 4, camera_rows: 2, camera_classes: 4, prev_action: true, memory: Memory::None };
         let m = Model::new(c, 1).unwrap();
         let depth = [10u8, 20, 30, 40, 50, 60, 70, 80];
         let class = [1u8, 1, 3, 9, 0, 2, 3, 3];
@@ -345,6 +493,73 @@ mod tests {
         c.load_flat(&a.flat_params().unwrap()).unwrap();
         assert_eq!(a.flat_params().unwrap(), c.flat_params().unwrap());
         assert!(a.load_flat(&[0.0; 3]).is_err());
+    }
+
+    /// What an actor runs: one step at a time, the state zeroed where an episode starts.
+    fn step_by_step(m: &Model, x: &[Vec<f32>], seqs: &Sequences) -> Vec<Vec<f32>> {
+        let h_n = m.net.config.state_len();
+        let mut out = Vec::new();
+        let mut row = 0;
+        for (s, &len) in seqs.lens.iter().enumerate() {
+            let mut h = if seqs.h0.is_empty() { vec![0.0; h_n] } else { seqs.h0[s * h_n..(s + 1) * h_n].to_vec() };
+            for _ in 0..len {
+                if seqs.resets[row] {
+                    h.fill(0.0);
+                }
+                let xt = Tensor::from_slice(&x[row], (1, x[row].len()), &m.device).unwrap();
+                let (heads, next) = m.net.step(&xt, &Tensor::from_slice(&h, (1, h_n), &m.device).unwrap()).unwrap();
+                h = next.flatten_all().unwrap().to_vec1().unwrap();
+                out.push(heads.pi.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+                row += 1;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn the_unrolled_forward_equals_the_step_by_step_forward_the_actor_ran() {
+        let cfg = NetConfig { memory: Memory::Gru, ..NetConfig::mlp(3, 4, 1, 6) };
+        let m = Model::new(cfg, 5).unwrap();
+        // Three sequences of unequal length, one with an episode starting inside it, one from a
+        // carried state.
+        let lens = vec![4, 7, 2];
+        let rows: usize = lens.iter().sum();
+        let x: Vec<Vec<f32>> = (0..rows).map(|r| (0..3).map(|i| ((r * 3 + i) as f32 * 0.37).sin()).collect()).collect();
+        let mut resets = vec![false; rows];
+        resets[4 + 3] = true;
+        let h0: Vec<f32> = (0..3 * 6).map(|i| (i as f32 * 0.21).cos() * 0.5).collect();
+        let seqs = Sequences { lens, resets, h0 };
+        let flat: Vec<f32> = x.concat();
+        let heads = m.net.forward_sequences(&Tensor::from_vec(flat, (rows, 3), &m.device).unwrap(), &seqs).unwrap();
+        let unrolled = heads.pi.to_vec2::<f32>().unwrap();
+        let stepped = step_by_step(&m, &x, &seqs);
+        for (r, (a, b)) in unrolled.iter().zip(&stepped).enumerate() {
+            for (u, v) in a.iter().zip(b) {
+                assert!((u - v).abs() < 1e-5, "row {r}: {a:?} against {b:?}");
+            }
+        }
+        // The state matters: the same rows from zero states differ where h0 was not zero.
+        let zero = Sequences { h0: Vec::new(), ..seqs.clone() };
+        let from_zero = m.net.forward_sequences(&Tensor::from_vec(x.concat(), (rows, 3), &m.device).unwrap(), &zero).unwrap().pi.to_vec2::<f32>().unwrap();
+        assert!((from_zero[0][0] - unrolled[0][0]).abs() > 1e-4);
+        // A recurrent network refuses to run row by row.
+        assert!(m.net.forward(&Tensor::zeros((2, 3), DType::F32, &m.device).unwrap()).is_err());
+    }
+
+    #[test]
+    fn gradients_flow_back_through_time_into_the_recurrent_weights() {
+        let cfg = NetConfig { memory: Memory::Gru, ..NetConfig::mlp(2, 2, 1, 4) };
+        let m = Model::new(cfg, 2).unwrap();
+        // The loss reads only the last row: the first row reaches it only through the state.
+        let x = Tensor::from_vec(vec![1.0f32, -1.0, 0.0, 0.0, 0.0, 0.0], (3, 2), &m.device).unwrap();
+        let heads = m.net.forward_sequences(&x, &Sequences::episodes(vec![3])).unwrap();
+        let loss = heads.q.narrow(0, 2, 1).unwrap().sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        let vars = m.sorted_vars();
+        let grad_of = |name: &str| grads.get(vars.iter().find(|(n, _)| n == name).unwrap().1.as_tensor()).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(grad_of("torso.gru.hh.weight") > 0.0);
+        assert!(grad_of("torso.fc1.weight") > 0.0, "the first row's input reaches the last row's loss");
+        assert_ne!(cfg.arch_hash(), NetConfig::mlp(2, 2, 1, 4).arch_hash());
     }
 
     #[test]
