@@ -122,6 +122,23 @@ fn ppo_solves_cartpole_with_32_agents_for_every_seed_tried() {
 }
 
 #[test]
+fn the_recall_task_is_solved_with_a_recurrent_state_and_not_without() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    // A GRU whose state travels with each chunk: a mean return of 0.9 over 100 episodes.
+    learns_for_every_seed_tried("deploy/recall.toml", "a2c", &[], 0.9);
+    // The same run without memory sees the same "go" whatever the cue was: chance (a mean of 0)
+    // for 10× the steps the recurrent runs needed.
+    let tmp = tempfile::tempdir().unwrap();
+    let mut args = up_args(&tmp.path().join("no-memory"), &["--set", "learner.memory=\"none\"", "--set", "learner.max_env_steps=300000"]);
+    args[1] = "deploy/recall.toml".into();
+    let s = summary_of(&opr().args(args).output().unwrap());
+    assert!(s["solved"] == false && s["env_steps"].as_u64().unwrap() >= 300_000, "{s}");
+    // A recurrent network with an algorithm that cannot train one is refused by name.
+    let out = opr().args(["up", "deploy/recall.toml", "--set", "learner.algorithm=\"ppo\""]).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("learner.memory"), "{}", String::from_utf8_lossy(&out.stderr));
+}
+
+#[test]
 fn acktr_solves_cartpole_with_32_agents_for_every_seed_tried() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     learns_for_every_seed_tried("deploy/cartpole.toml", "acktr", &["--set", "learner.algorithm=\"acktr\""], 475.0);
@@ -161,7 +178,7 @@ fn a_killed_actor_is_restarted_and_the_run_goes_on() {
 }
 
 fn chunk(edit: impl FnOnce(&mut [u8], &TrajShape)) -> AlignedBuf {
-    let shape = TrajShape { agents: 1, steps: 20, obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2 };
+    let shape = TrajShape { agents: 1, steps: 20, obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2, state_len: 0 };
     let mut buf = AlignedBuf::zeroed(shape.total_len());
     let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Chunk, shape).unwrap();
     for t in 0..20 {
@@ -189,7 +206,7 @@ fn malformed_messages_on_every_topic_are_rejected_counted_and_harmless() {
     let episodes = bus.episode_publisher(4096).unwrap();
     let params = bus.params_publisher(4096).unwrap();
     let control = bus.control_publisher().unwrap();
-    let l = TrajShape { agents: 1, steps: 20, obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2 }.layout();
+    let l = TrajShape { agents: 1, steps: 20, obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2, state_len: 0 }.layout();
     // traj → learner
     publish(&traj, chunk(|b, _| b[0] ^= 0xff).as_bytes());
     publish(&traj, chunk(|b, _| b[l.rewards..l.rewards + 4].copy_from_slice(&f32::NAN.to_ne_bytes())).as_bytes());

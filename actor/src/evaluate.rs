@@ -66,8 +66,14 @@ pub fn evaluate_policy(world: &WorldName, policy: &Policy, how: EvalPolicy, targ
     let n = world.spec().obs.num_actions;
     let mut rng = rand::rngs::StdRng::seed_from_u64(mix_seed(seed, 0x5a3d));
     let mut probs = vec![0f32; n];
-    let r = evaluate(world, target, episodes, max_steps, seed, &mut |obs, targets, actions| {
-        let (pi, q) = policy.act(obs, targets)?;
+    let mut state = Vec::new();
+    let r = evaluate(world, target, episodes, max_steps, seed, &mut |obs, targets, fresh, actions| {
+        // A recurrent policy's state: per lane, zeroed where the lane's episode starts.
+        state.resize(fresh.len() * policy.state_len(), 0.0);
+        for (lane, _) in fresh.iter().enumerate().filter(|(_, &f)| f) {
+            state[lane * policy.state_len()..(lane + 1) * policy.state_len()].fill(0.0);
+        }
+        let (pi, q) = policy.act(obs, targets, &mut state)?;
         for (lane, a) in actions.iter_mut().enumerate() {
             let (pi, q) = (&pi[lane * n..(lane + 1) * n], &q[lane * n..(lane + 1) * n]);
             *a = match how {
@@ -86,14 +92,15 @@ pub fn evaluate_random(world: &WorldName, target: u32, episodes: usize, max_step
     use rand::{Rng, SeedableRng};
     let n = world.spec().obs.num_actions;
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    evaluate(world, target, episodes, max_steps, seed, &mut |_, _, actions| {
+    evaluate(world, target, episodes, max_steps, seed, &mut |_, _, _, actions| {
         actions.iter_mut().for_each(|a| *a = rng.random_range(0..n) as u8);
         Ok(())
     })
 }
 
-/// Chooses every lane's action from the lanes' observations and targets.
-type ChooseActions<'a> = dyn FnMut(&[f32], &[u32], &mut [u8]) -> candle_core::Result<()> + 'a;
+/// Chooses every lane's action from the lanes' observations, targets, and whether each lane's
+/// episode starts at this step.
+type ChooseActions<'a> = dyn FnMut(&[f32], &[u32], &[bool], &mut [u8]) -> candle_core::Result<()> + 'a;
 
 fn evaluate(world: &WorldName, target: u32, episodes: usize, max_steps: usize, seed: u64, choose: &mut ChooseActions) -> candle_core::Result<EvalResult> {
     let lanes = episodes.clamp(1, 32);
@@ -108,6 +115,7 @@ fn evaluate(world: &WorldName, target: u32, episodes: usize, max_steps: usize, s
     let mut outcomes = vec![crate::world::StepOutcome::default(); lanes];
     // Per lane: the steps of the episode it runs (None: idle, not counted).
     let mut running: Vec<Option<usize>> = vec![None; lanes];
+    let mut fresh = vec![true; lanes];
     let episode_seed = |k: usize| mix_seed(seed, 0xe7a1_0000 ^ k as u64);
     let mut next = 0usize;
     let (mut done, mut successes, mut spl_sum, mut len_sum, mut reward_sum) = (0usize, 0usize, 0.0f64, 0usize, 0.0f64);
@@ -122,7 +130,8 @@ fn evaluate(world: &WorldName, target: u32, episodes: usize, max_steps: usize, s
             worlds.observe(lane, &mut wire[lane * ob..(lane + 1) * ob]);
             decode_obs(spec.obs_dtype, &wire[lane * ob..(lane + 1) * ob], &mut obs[lane * o..(lane + 1) * o]);
         }
-        choose(&obs, &targets, &mut actions)?;
+        choose(&obs, &targets, &fresh, &mut actions)?;
+        fresh.fill(false);
         // The first lane to end this step starts episode `next` (the others reset explicitly).
         let reset_seeds = vec![episode_seed(next); lanes];
         let active: Vec<bool> = running.iter().map(Option::is_some).collect();
@@ -144,6 +153,7 @@ fn evaluate(world: &WorldName, target: u32, episodes: usize, max_steps: usize, s
                 if next < episodes {
                     worlds.reset(lane, episode_seed(next), target).map_err(world_err)?;
                     running[lane] = Some(0);
+                    fresh[lane] = true;
                     next += 1;
                 } else {
                     running[lane] = None;

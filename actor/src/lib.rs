@@ -11,6 +11,7 @@ pub mod evaluate;
 pub mod gym;
 pub mod objnav;
 pub mod pointgoal;
+pub mod recall;
 pub mod pool;
 pub mod worker;
 pub mod world;

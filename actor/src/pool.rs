@@ -5,7 +5,7 @@
 //! out as [`FinishedEpisode`]s for the replay server.
 
 use crate::world::{decode_obs, mix_seed, StepOutcome, WorldError, WorldSpec, Worlds};
-use candle_core::Result;
+use candle_core::{Result, Tensor};
 use opr_policy::net::{argmax, Model};
 use opr_proto::params::Behaviour;
 use opr_proto::traj::{TrajKind, TrajShape, TrajWriter, FLAG_DONE, FLAG_SUCCESS, FLAG_TRUNCATED};
@@ -39,7 +39,7 @@ impl FinishedEpisode {
     }
 
     pub fn shape(&self, spec: &WorldSpec) -> TrajShape {
-        TrajShape { agents: 1, steps: self.len(), obs_len: spec.obs_len, obs_dtype: spec.obs_dtype, num_actions: spec.num_actions }
+        TrajShape { agents: 1, steps: self.len(), obs_len: spec.obs_len, obs_dtype: spec.obs_dtype, num_actions: spec.num_actions, state_len: 0 }
     }
 
     /// Writes the episode message into `buf` (exactly `shape().total_len()` bytes).
@@ -100,9 +100,23 @@ impl Policy {
         }
     }
 
-    /// Returns (π, Q), each [A × N] row-major.
-    pub fn act(&self, obs: &[f32], targets: &[u32]) -> Result<(Vec<f32>, Vec<f32>)> {
-        let heads = self.model.net.forward(&self.model.input(obs, targets)?)?;
+    /// The recurrent state's floats per agent (0 without memory).
+    pub fn state_len(&self) -> usize {
+        self.model.net.config.state_len()
+    }
+
+    /// Returns (π, Q), each [A × N] row-major. A recurrent policy reads each agent's state from
+    /// `state` ([A × state_len]) and leaves the next one there; without memory it is empty.
+    pub fn act(&self, obs: &[f32], targets: &[u32], state: &mut [f32]) -> Result<(Vec<f32>, Vec<f32>)> {
+        let x = self.model.input(obs, targets)?;
+        let heads = if self.model.net.is_recurrent() {
+            let h = Tensor::from_slice(state, (targets.len(), self.state_len()), &self.model.device)?;
+            let (heads, next) = self.model.net.step(&x, &h)?;
+            state.copy_from_slice(&next.flatten_all()?.to_vec1::<f32>()?);
+            heads
+        } else {
+            self.model.net.forward(&x)?
+        };
         Ok((heads.pi.flatten_all()?.to_vec1()?, heads.q.flatten_all()?.to_vec1()?))
     }
 }
@@ -114,6 +128,8 @@ pub enum RolloutError {
     Network(#[from] candle_core::Error),
     #[error(transparent)]
     World(#[from] WorldError),
+    #[error("the chunk carries {chunk} recurrent state floats per agent, the policy {policy}")]
+    StateSize { chunk: usize, policy: usize },
 }
 
 pub struct AgentPool {
@@ -137,6 +153,8 @@ pub struct AgentPool {
     probs: Vec<f32>,
     reset_seeds: Vec<u64>,
     outcomes: Vec<StepOutcome>,
+    /// A recurrent policy's state per agent ([A × state_len]), zeroed as its episode starts.
+    state: Vec<f32>,
 }
 
 impl AgentPool {
@@ -163,6 +181,7 @@ impl AgentPool {
             probs: vec![0.0; n * spec.num_actions],
             reset_seeds: vec![0; n],
             outcomes: vec![StepOutcome::default(); n],
+            state: Vec::new(),
         };
         for a in 0..n {
             pool.reset_agent(a)?;
@@ -198,6 +217,8 @@ impl AgentPool {
     }
 
     fn reset_agent(&mut self, a: usize) -> std::result::Result<(), WorldError> {
+        let s = self.state.len() / self.agents();
+        self.state[a * s..(a + 1) * s].fill(0.0);
         let seed = self.next_seed(a);
         self.episode_ids[a] = self.episode_ids[a].wrapping_add(1);
         self.worlds.reset(a, seed, self.target)?;
@@ -216,23 +237,31 @@ impl AgentPool {
         }
     }
 
-    /// The chunk shape of a rollout of `steps`.
-    pub fn chunk_shape(&self, steps: usize) -> TrajShape {
-        TrajShape { agents: self.agents(), steps, obs_len: self.spec.obs_len, obs_dtype: self.spec.obs_dtype, num_actions: self.spec.num_actions }
+    /// The chunk shape of a rollout of `steps` by a policy with `state_len` recurrent floats per agent.
+    pub fn chunk_shape(&self, steps: usize, state_len: usize) -> TrajShape {
+        TrajShape { agents: self.agents(), steps, obs_len: self.spec.obs_len, obs_dtype: self.spec.obs_dtype, num_actions: self.spec.num_actions, state_len }
     }
 
     /// Runs `writer.shape().steps` lockstep steps, writing each into `writer`. Finished episodes
     /// collect in [`AgentPool::take_finished`].
     pub fn rollout(&mut self, policy: &Policy, writer: &mut TrajWriter, actor_id: u32) -> std::result::Result<(), RolloutError> {
         let (n_act, ob) = (self.spec.num_actions, self.spec.obs_bytes());
-        let steps = writer.shape().steps;
+        let (steps, s) = (writer.shape().steps, policy.state_len());
+        if writer.shape().state_len != s {
+            return Err(RolloutError::StateSize { chunk: writer.shape().state_len, policy: s });
+        }
+        // The state each agent's episode is in travels with the chunk: the learner unrolls from it.
+        self.state.resize(self.agents() * s, 0.0);
         writer.set_meta(self.target, actor_id, policy.version);
         writer.set_agent_ids(&self.agent_ids);
+        for a in 0..self.agents() {
+            writer.set_initial_state(a, &self.state[a * s..(a + 1) * s]);
+        }
         let targets = vec![self.target; self.agents()];
         let mut greedy_mix = vec![0.0f32; n_act];
         for t in 0..steps {
             self.decode_all();
-            let (pi, q) = policy.act(&self.obs_f32, &targets)?;
+            let (pi, q) = policy.act(&self.obs_f32, &targets, &mut self.state)?;
             for a in 0..self.agents() {
                 let probs = policy.behaviour_probs(&pi[a * n_act..(a + 1) * n_act], &q[a * n_act..(a + 1) * n_act], &mut greedy_mix);
                 self.actions[a] = sample(&mut self.rng, probs);

@@ -156,7 +156,7 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
     let mut pool = AgentPool::new(worlds, plan.agent_ids.clone(), plan.seed, 0)?;
     pool.record_episodes = cfg.send_episodes;
     let spec = pool.spec();
-    let shape = pool.chunk_shape(cfg.t_max);
+    let shape = pool.chunk_shape(cfg.t_max, plan.net.state_len());
     let bus = Bus::open(&plan.run_id, &format!("actor-{}", plan.index))?;
     bus.cleanup_dead_nodes();
     let traj = bus.traj_publisher(shape.total_len())?;

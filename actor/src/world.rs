@@ -150,11 +150,13 @@ pub enum WorldName {
     ObjNav(crate::objnav::ObjNavParams),
     /// A gymnasium environment, stepped by a Python worker ([`crate::gym`]).
     Gym(crate::gym::GymParams),
+    /// The memory task [`crate::recall`]: the cue, then this many steps before "go".
+    Recall(u32),
 }
 
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum UnknownWorld {
-    #[error("unknown world {0:?} (available: cartpole, pointgoal[:shaping=<0..1>][:progress=<0..100>], objnav, objnav:<scene>[:random][:reach=<0.25..5 m>], gym:<gymnasium id>)")]
+    #[error("unknown world {0:?} (available: cartpole, pointgoal[:shaping=<0..1>][:progress=<0..100>], objnav, objnav:<scene>[:random][:reach=<0.25..5 m>], recall[:<delay 1..1000>], gym:<gymnasium id>)")]
     Name(String),
     #[error("{0}")]
     Gym(String),
@@ -169,6 +171,11 @@ impl std::str::FromStr for WorldName {
         }
         match name {
             "cartpole" => Ok(Self::CartPole),
+            "recall" => Ok(Self::Recall(crate::recall::DEFAULT_DELAY)),
+            other if other.starts_with("recall:") => match other["recall:".len()..].parse::<u32>() {
+                Ok(d) if (1..=crate::recall::MAX_DELAY).contains(&d) => Ok(Self::Recall(d)),
+                _ => Err(UnknownWorld::Name(other.to_string())),
+            },
             other => pointgoal_params(other)
                 .map(Self::PointGoal)
                 .or_else(|| objnav_params(other).map(Self::ObjNav))
@@ -217,6 +224,8 @@ impl std::fmt::Display for WorldName {
                 Ok(())
             }
             Self::Gym(p) => write!(f, "gym:{p}"),
+            Self::Recall(d) if *d == crate::recall::DEFAULT_DELAY => write!(f, "recall"),
+            Self::Recall(d) => write!(f, "recall:{d}"),
         }
     }
 }
@@ -234,6 +243,7 @@ impl WorldName {
             Self::PointGoal(p) => p.spec(),
             Self::ObjNav(p) => p.spec(),
             Self::Gym(p) => p.spec(),
+            Self::Recall(d) => crate::recall::Recall::spec(*d),
         }
     }
 
@@ -244,6 +254,7 @@ impl WorldName {
             Self::CartPole => Box::new(crate::cartpole::CartPole::new()),
             Self::PointGoal(p) => Box::new(crate::pointgoal::PointGoal::new(*p)),
             Self::ObjNav(p) => Box::new(crate::objnav::ObjNav::new(*p)),
+            Self::Recall(d) => Box::new(crate::recall::Recall::new(*d)),
             Self::Gym(p) => return Err(WorldError(format!("gym:{}: a gymnasium world steps in a Python worker; this tool takes only the built-in worlds", p.id()))),
         })
     }
@@ -329,7 +340,7 @@ mod tests {
 
     #[test]
     fn a_world_name_round_trips_and_its_spec_is_the_built_worlds() {
-        for name in ["cartpole", "pointgoal", "pointgoal:shaping=0.01", "pointgoal:shaping=1:progress=0", "objnav:0", "objnav:3:random", "objnav:1:reach=1.5", "objnav:2:random:reach=0.5"] {
+        for name in ["cartpole", "recall", "recall:30", "pointgoal", "pointgoal:shaping=0.01", "pointgoal:shaping=1:progress=0", "objnav:0", "objnav:3:random", "objnav:1:reach=1.5", "objnav:2:random:reach=0.5"] {
             let w: WorldName = name.parse().unwrap();
             assert_eq!(w.to_string(), name);
             assert_eq!(w.to_string().parse::<WorldName>().unwrap(), w);

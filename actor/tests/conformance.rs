@@ -5,7 +5,7 @@ use opr_actor::world::{make_world, World};
 use opr_proto::traj::ObsDtype;
 use proptest::prelude::*;
 
-const WORLDS: [&str; 3] = ["cartpole", "pointgoal", "objnav"];
+const WORLDS: [&str; 4] = ["cartpole", "pointgoal", "objnav", "recall"];
 
 fn obs_of(w: &dyn World) -> Vec<u8> {
     let mut o = vec![0u8; w.spec().obs_bytes()];
@@ -50,8 +50,8 @@ fn same_seed_same_episode_and_other_seed_differs() {
         let a = trace(name, 11, &actions, 60);
         let b = trace(name, 11, &actions, 60);
         assert_eq!(a, b, "{name} is not deterministic");
-        let c = trace(name, 12, &actions, 60);
-        assert_ne!(a.0[0], c.0[0], "{name}: seeds 11 and 12 start alike");
+        // Other seeds start elsewhere (recall has only two starts: one of a few seeds differs).
+        assert!((12..20).any(|s| trace(name, s, &actions, 60).0[0] != a.0[0]), "{name}: seeds 12..20 all start as 11 does");
     }
 }
 

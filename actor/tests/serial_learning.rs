@@ -21,7 +21,7 @@ fn a2c_learns_cartpole_in_one_process() {
     let mut a2c = A2c::new(&model, A2cConfig::default()).unwrap();
     let policy_model = Model::new(cfg, seed).unwrap();
     let mut policy = Policy::new(policy_model);
-    let shape = pool.chunk_shape(steps);
+    let shape = pool.chunk_shape(steps, cfg.state_len());
     let mut buf = AlignedBuf::zeroed(shape.total_len());
     let mut returns: Vec<f32> = Vec::new();
     let mut batch = RolloutBatch::default();

@@ -36,7 +36,7 @@ pub fn publish_junk(cluster: &ClusterConfig, run_id: &str, obs_len: usize, num_a
     let episodes = crate::bridge::publisher(&session, run_id, "episodes", CongestionControl::Block)?;
     // Declarations take a moment to reach the other side.
     std::thread::sleep(Duration::from_secs(2));
-    let shape = TrajShape { agents: 1, steps: 20, obs_len, obs_dtype: ObsDtype::F32, num_actions };
+    let shape = TrajShape { agents: 1, steps: 20, obs_len, obs_dtype: ObsDtype::F32, num_actions, state_len: 0 };
     let layout = shape.layout();
     let good = valid_chunk(shape);
     let mut sent = 0;

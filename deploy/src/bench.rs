@@ -110,7 +110,7 @@ pub struct PeerArgs {
 /// A CartPole chunk (4 f32 observations, 2 actions, 20 steps) with as many agents as fit in
 /// `size` bytes (at least one): what the bridge validates against a CartPole run.
 pub fn cartpole_chunk_shape(size: usize) -> TrajShape {
-    let shape = |agents| TrajShape { agents, steps: 20, obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2 };
+    let shape = |agents| TrajShape { agents, steps: 20, obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2, state_len: 0 };
     let per_agent = shape(2).total_len() - shape(1).total_len();
     let agents = 1 + size.saturating_sub(shape(1).total_len()) / per_agent.max(1);
     (1..=agents).rev().map(shape).find(|s| s.total_len() <= size).unwrap_or(shape(1))
@@ -304,7 +304,7 @@ fn bench_learner(seconds: f64, set: &[String], algo: Option<AlgoArg>) -> Result<
     let worlds = cfg.run.world.open(32)?;
     let mut pool = AgentPool::new(worlds, (0..32).collect(), 1, 0)?;
     let policy = Policy::new(Model::new(net, 1)?);
-    let shape = pool.chunk_shape(cfg.actor.t_max);
+    let shape = pool.chunk_shape(cfg.actor.t_max, net.state_len());
     let mut buf = opr_proto::AlignedBuf::zeroed(shape.total_len());
     // Roll out until 16 episodes finished (for the off-policy figure); the last chunk is the batch.
     let mut finished = Vec::new();
@@ -428,7 +428,7 @@ fn bench_replay(seconds: f64, set: &[String]) -> Result<Value> {
             "episodes_inserted_per_s": d("inserts_total") / dt,
             "steps_sampled_per_s": d("sampled_steps_total") / dt,
             "episodes_sampled_per_s": d("samples_total") / dt,
-            "episode_bytes": TrajShape { agents: 1, steps: 50, obs_len: OBJNAV_OBS, obs_dtype: ObsDtype::U8, num_actions: OBJNAV_ACTIONS }.total_len(),
+            "episode_bytes": TrajShape { agents: 1, steps: 50, obs_len: OBJNAV_OBS, obs_dtype: ObsDtype::U8, num_actions: OBJNAV_ACTIONS, state_len: 0 }.total_len(),
             "stored": after["stored_total"],
             "acknowledged": after["acknowledged_total"],
             "rejected_total": after["rejected_total"],
@@ -450,7 +450,7 @@ fn bench_replay(seconds: f64, set: &[String]) -> Result<Value> {
 fn objnav_episodes(n: usize) -> Result<Vec<opr_proto::AlignedBuf>> {
     let mut world = opr_actor::world::make_world("objnav").map_err(anyhow::Error::msg)?;
     let spec = world.spec();
-    let shape = TrajShape { agents: 1, steps: 50, obs_len: spec.obs_len, obs_dtype: spec.obs_dtype, num_actions: spec.num_actions };
+    let shape = TrajShape { agents: 1, steps: 50, obs_len: spec.obs_len, obs_dtype: spec.obs_dtype, num_actions: spec.num_actions, state_len: 0 };
     let mut rng = 11u64;
     let mut uniform = || {
         rng = opr_actor::world::mix_seed(rng, 1);
@@ -721,7 +721,7 @@ pub fn peer(args: PeerArgs) -> Result<ExitCode> {
         PeerMode::Insert => {
             let publisher = bus.episode_publisher(64 * 1024)?;
             let wake = bus.notifier(topic::WAKE_REPLAY)?;
-            let shape = TrajShape { agents: 1, steps: 50, obs_len: OBJNAV_OBS, obs_dtype: ObsDtype::U8, num_actions: OBJNAV_ACTIONS };
+            let shape = TrajShape { agents: 1, steps: 50, obs_len: OBJNAV_OBS, obs_dtype: ObsDtype::U8, num_actions: OBJNAV_ACTIONS, state_len: 0 };
             let mu = [1.0 / OBJNAV_ACTIONS as f32; OBJNAV_ACTIONS];
             let q = [0.0f32; OBJNAV_ACTIONS];
             let obs = vec![7u8; OBJNAV_OBS];

@@ -207,7 +207,7 @@ fn bytes_per_env_step() -> Result<serde_json::Map<String, Value>> {
     let mut out = serde_json::Map::new();
     for name in ["cartpole", "pointgoal", "objnav"] {
         let spec = name.parse::<opr_actor::world::WorldName>()?.spec();
-        let shape = opr_proto::traj::TrajShape { agents: 16, steps: 20, obs_len: spec.obs_len, obs_dtype: spec.obs_dtype, num_actions: spec.num_actions };
+        let shape = opr_proto::traj::TrajShape { agents: 16, steps: 20, obs_len: spec.obs_len, obs_dtype: spec.obs_dtype, num_actions: spec.num_actions, state_len: 0 };
         out.insert(format!("bytes_per_env_step_{name}"), json!(shape.total_len() as f64 / (16.0 * 20.0)));
     }
     Ok(out)

@@ -76,7 +76,7 @@ fn mutate(rng: &mut Rng, seed: &[u8]) -> Vec<u8> {
 }
 
 fn traj_seed(kind: TrajKind) -> AlignedBuf {
-    let shape = TrajShape { agents: if kind == TrajKind::Chunk { 2 } else { 1 }, steps: 5, obs_len: 3, obs_dtype: ObsDtype::F32, num_actions: 3 };
+    let shape = TrajShape { agents: if kind == TrajKind::Chunk { 2 } else { 1 }, steps: 5, obs_len: 3, obs_dtype: ObsDtype::F32, num_actions: 3, state_len: 0 };
     let mut buf = AlignedBuf::zeroed(shape.total_len());
     let mut w = TrajWriter::new(buf.as_mut_bytes(), kind, shape).expect("shape fits");
     w.set_meta(1, 0, 9);

@@ -84,7 +84,7 @@ pub fn run(cfg: &RunConfig, how: EvalPolicy, eval_episodes: usize, eval_max_step
     let mut store = EpisodeStore::new(cfg.replay.retention, cfg.replay.capacity, seed);
     let mut transitions = (cfg.replay.transitions > 0).then(|| TransitionTable::new(cfg.replay.transitions));
     policy.behaviour = learner.behaviour();
-    let shape = pool.chunk_shape(cfg.actor.t_max);
+    let shape = pool.chunk_shape(cfg.actor.t_max, net.state_len());
     let mut chunk = AlignedBuf::zeroed(shape.total_len());
     let mut batch = RolloutBatch::default();
     let cur = &cfg.learner.curriculum;

@@ -7,7 +7,7 @@
 use crate::algorithm::{Algorithm, AlgorithmKind, LossGuard, Penalty};
 use crate::checkpoint::{CheckpointMeta, CheckpointTensors};
 use crate::error::LearnerError;
-use crate::net::Model;
+use crate::net::{Model, Sequences};
 use std::collections::HashMap;
 use candle_core::{Result, Tensor, D};
 use opr_proto::traj::{TrajView, FLAG_DONE, FLAG_TRUNCATED};
@@ -45,12 +45,14 @@ impl Default for A2cConfig {
 
 /// A chunk whose steps × observation length differ from those already in the batch.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
-#[error("chunk of {steps}×{obs_len} after chunks of {batch_steps}×{batch_obs_len} (the actors of one run share actor.t_max)")]
+#[error("chunk of {steps}×{obs_len} (recurrent state {state_len}) after chunks of {batch_steps}×{batch_obs_len} (state {batch_state_len}): the actors of one run share actor.t_max and the network")]
 pub struct ChunkMismatch {
     pub steps: usize,
     pub obs_len: usize,
+    pub state_len: usize,
     pub batch_steps: usize,
     pub batch_obs_len: usize,
+    pub batch_state_len: usize,
 }
 
 /// B agent-rollouts of T steps, decoded once to f32, agent-major (`b·(T+1) + t` for observations,
@@ -70,6 +72,10 @@ pub struct RolloutBatch {
     pub policy_versions: Vec<u64>,
     /// The host each rollout came from (its index in `cluster.hosts`; 0 on one host).
     pub hosts: Vec<u32>,
+    /// A recurrent policy's state floats per agent (0 without memory), and each rollout's state
+    /// before its first step (`rollouts × state_len`): where the actor's unroll began.
+    pub state_len: usize,
+    pub state: Vec<f32>,
 }
 
 impl RolloutBatch {
@@ -84,6 +90,7 @@ impl RolloutBatch {
         self.flags.clear();
         self.policy_versions.clear();
         self.hosts.clear();
+        self.state.clear();
     }
 
     /// Appends every agent of a validated chunk. Chunks of another length than the first start a
@@ -93,9 +100,11 @@ impl RolloutBatch {
         if self.rollouts == 0 {
             self.steps = s.steps;
             self.obs_len = s.obs_len;
-        } else if s.steps != self.steps || s.obs_len != self.obs_len {
-            return Err(ChunkMismatch { steps: s.steps, obs_len: s.obs_len, batch_steps: self.steps, batch_obs_len: self.obs_len });
+            self.state_len = s.state_len;
+        } else if s.steps != self.steps || s.obs_len != self.obs_len || s.state_len != self.state_len {
+            return Err(ChunkMismatch { steps: s.steps, obs_len: s.obs_len, state_len: s.state_len, batch_steps: self.steps, batch_obs_len: self.obs_len, batch_state_len: self.state_len });
         }
+        self.state.extend_from_slice(v.initial_state());
         let (a_n, t_n, o, n) = (s.agents, s.steps, s.obs_len, s.num_actions);
         let obs_f32 = v.obs_f32();
         let obs_u8 = v.obs_bytes();
@@ -125,6 +134,23 @@ impl RolloutBatch {
 
     pub fn samples(&self) -> usize {
         self.rollouts * self.steps
+    }
+
+    /// The rollouts as sequences for a recurrent forward pass: T+1 rows each (the bootstrap
+    /// observation last), from the state the actor carried in, zeroed after each episode's end.
+    pub fn sequences(&self) -> Sequences {
+        let t_n = self.steps;
+        let resets = (0..self.rollouts).flat_map(|b| (0..=t_n).map(move |t| t > 0 && self.flags[b * t_n + t - 1] & (FLAG_DONE | FLAG_TRUNCATED) != 0)).collect();
+        Sequences { lens: vec![t_n + 1; self.rollouts], resets, h0: self.state.clone() }
+    }
+
+    /// The network's outputs for every row: one pass without memory, the unrolled rollouts with it.
+    pub fn forward(&self, model: &Model, x: &Tensor) -> Result<crate::net::Heads> {
+        if model.net.is_recurrent() {
+            model.net.forward_sequences(x, &self.sequences())
+        } else {
+            model.net.forward(x)
+        }
     }
 }
 
@@ -279,7 +305,7 @@ impl A2c {
 
     /// The on-policy loss of the batch and its statistics (`grad_norm` 0: no step taken yet).
     pub fn loss(&self, model: &Model, batch: &RolloutBatch) -> Result<(Tensor, UpdateStats)> {
-        self.loss_with(model, batch, |x| model.net.forward(x))
+        self.loss_with(model, batch, |x| batch.forward(model, x))
     }
 
     /// [`A2c::loss`] with the network's outputs from `forward` (ACKTR's tapped forward pass).
@@ -387,6 +413,38 @@ mod tests {
         let mut off = A2c::new(&model, A2cConfig::default()).unwrap();
         off.track_entropy(0.0);
         assert_eq!((off.entropy_extra, off.entropy_weight()), (0.0, 0.01), "no floor, no λ");
+    }
+
+    #[test]
+    fn a_batch_unrolls_each_rollout_from_the_state_its_chunk_carried_and_resets_after_an_episode_ends() {
+        use opr_proto::traj::{ObsDtype, TrajKind, TrajShape, TrajWriter};
+        let chunk = |state_len: usize| {
+            let shape = TrajShape { agents: 2, steps: 3, obs_len: 1, obs_dtype: ObsDtype::F32, num_actions: 2, state_len };
+            let mut buf = opr_proto::AlignedBuf::zeroed(shape.total_len());
+            let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Chunk, shape).unwrap();
+            w.set_agent_ids(&[0, 1]);
+            for t in 0..3 {
+                for a in 0..2 {
+                    w.set_step(t, a, 1, &[t as f32], 0, 0.0, if a == 0 && t == 1 { FLAG_DONE } else { 0 }, &[0.5, 0.5], &[0.0, 0.0]);
+                }
+            }
+            for a in 0..state_len.min(2) {
+                w.set_initial_state(a, &vec![a as f32 + 0.5; state_len]);
+            }
+            buf
+        };
+        let mut batch = RolloutBatch::default();
+        let buf = chunk(2);
+        batch.push_chunk(&TrajView::parse(buf.as_bytes(), &opr_proto::traj::Expect::any()).unwrap()).unwrap();
+        let seqs = batch.sequences();
+        assert_eq!(seqs.lens, vec![4, 4]);
+        // Agent 0's episode ended at step 1: its state is zeroed before step 2's row.
+        assert_eq!(seqs.resets, vec![false, false, true, false, false, false, false, false]);
+        assert_eq!(seqs.h0, vec![0.5, 0.5, 1.5, 1.5]);
+        // A chunk of another state size does not join the batch.
+        let other = chunk(0);
+        let err = batch.push_chunk(&TrajView::parse(other.as_bytes(), &opr_proto::traj::Expect::any()).unwrap()).unwrap_err();
+        assert!(err.to_string().contains("recurrent state 0"), "{err}");
     }
 
     #[test]

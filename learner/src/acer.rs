@@ -13,7 +13,7 @@ use crate::a2c::{Adam, A2c, RolloutBatch, UpdateStats};
 use crate::algorithm::{Algorithm, AlgorithmKind, LossGuard, Penalty};
 use crate::checkpoint::{CheckpointError, CheckpointMeta, CheckpointTensors};
 use crate::error::LearnerError;
-use crate::net::{Model, NetConfig};
+use crate::net::{Model, NetConfig, Sequences};
 use std::collections::HashMap;
 use candle_core::{Result, Tensor, D};
 use rand::Rng;
@@ -147,7 +147,9 @@ pub fn acer_loss(model: &Model, eps: &[StoredEpisodeBatch], cfg: &AcerConfig, av
     let obs: Vec<f32> = eps.iter().flat_map(|e| e.obs.iter().copied()).collect();
     let row_targets: Vec<u32> = eps.iter().flat_map(|e| std::iter::repeat_n(e.target, e.actions.len() + 1)).collect();
     let input = model.input(&obs, &row_targets)?;
-    let heads = model.net.forward(&input)?;
+    // A recurrent network replays each stored episode from its start, from a zero state.
+    let forward = |m: &Model| if m.net.is_recurrent() { m.net.forward_sequences(&input, &Sequences::episodes(eps.iter().map(|e| e.actions.len() + 1).collect())) } else { m.net.forward(&input) };
+    let heads = forward(model)?;
     let values_all: Vec<f32> = heads.value()?.detach().to_vec1()?;
     let pi_all: Vec<f32> = heads.pi.detach().flatten_all()?.to_vec1()?;
     let q_all: Vec<f32> = heads.q.detach().flatten_all()?.to_vec1()?;
@@ -207,7 +209,7 @@ pub fn acer_loss(model: &Model, eps: &[StoredEpisodeBatch], cfg: &AcerConfig, av
         Some(avg) => {
             // The policy part's gradient with respect to π, per step (times the step count),
             // projected, and applied through a surrogate Σ ∇·π.
-            let pi_avg: Vec<f32> = avg.net.forward(&input)?.pi.index_select(&rows, 0)?.flatten_all()?.to_vec1()?;
+            let pi_avg: Vec<f32> = forward(avg)?.pi.index_select(&rows, 0)?.flatten_all()?.to_vec1()?;
             let pi_steps: Vec<f32> = pi.detach().flatten_all()?.to_vec1()?;
             let mut grad = Vec::with_capacity(steps * n);
             for r in 0..steps {
@@ -421,7 +423,14 @@ mod tests {
 
     #[test]
     fn a_batch_of_episodes_averages_over_all_their_steps() {
-        let model = Model::new(NetConfig::mlp(2, 2, 1, 8), 3).unwrap();
+        for memory in [crate::net::Memory::None, crate::net::Memory::Gru] {
+            batch_of_episodes_averages(Model::new(NetConfig { memory, ..NetConfig::mlp(2, 2, 1, 8) }, 3).unwrap());
+        }
+    }
+
+    /// With a recurrent network too: each episode is unrolled from its own start, from a zero
+    /// state, batched with others or alone.
+    fn batch_of_episodes_averages(model: Model) {
         let ep = |len: usize, r: f32| StoredEpisodeBatch {
             obs: (0..(len + 1) * 2).map(|i| i as f32 * 0.1).collect(),
             target: 0,

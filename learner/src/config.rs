@@ -11,6 +11,7 @@ use crate::dqn::DqnConfig;
 use crate::ppo::PpoConfig;
 use crate::acer::AcerConfig;
 use crate::curriculum::CurriculumConfig;
+use crate::net::Memory;
 use serde::{Deserialize, Serialize};
 
 /// The `[learner]` section of a run config.
@@ -19,6 +20,9 @@ use serde::{Deserialize, Serialize};
 pub struct LearnerConfig {
     /// Width of the network's torso layers.
     pub hidden: usize,
+    /// What the network remembers between steps: `none` (two dense layers) or `gru` (a GRU cell
+    /// whose state travels with each chunk; `a2c` and `acer` only).
+    pub memory: Memory,
     /// Agent-rollouts (of t_max steps) per gradient step: 32 = one rollout of each of A3C's 32 agents.
     /// 0 (the default) means `run.agents`: the launcher resolves it to the agent count before any
     /// process reads the config, so the learner never sees 0.
@@ -50,7 +54,7 @@ pub struct LearnerConfig {
 
 impl Default for LearnerConfig {
     fn default() -> Self {
-        Self { hidden: 64, rollouts_per_update: 0, max_env_steps: 3_000_000, solve_return: 475.0, solve_window: 20, checkpoint_every: 200, metrics_every_steps: 20_000, algorithm: AlgorithmKind::default(), a2c: A2cConfig::default(), ppo: PpoConfig::default(), dqn: DqnConfig::default(), acktr: AcktrConfig::default(), curriculum: Default::default() }
+        Self { hidden: 64, memory: Memory::None, rollouts_per_update: 0, max_env_steps: 3_000_000, solve_return: 475.0, solve_window: 20, checkpoint_every: 200, metrics_every_steps: 20_000, algorithm: AlgorithmKind::default(), a2c: A2cConfig::default(), ppo: PpoConfig::default(), dqn: DqnConfig::default(), acktr: AcktrConfig::default(), curriculum: Default::default() }
     }
 }
 
@@ -81,6 +85,14 @@ impl LearnerConfig {
         validate_dqn(&self.dqn)?;
         validate_acktr(&self.acktr)?;
         let method = self.curriculum.method;
+        if self.memory != Memory::None {
+            if !matches!(self.algorithm, AlgorithmKind::A2c | AlgorithmKind::Acer) {
+                return Err(ConfigError::new("learner.memory", format!("a recurrent network trains with \"a2c\" or \"acer\" in this version, not {}; use learner.memory = \"none\" with it", self.algorithm.name())));
+            }
+            if method.ewc_online().is_some() {
+                return Err(ConfigError::new("learner.memory", format!("method {} (a Fisher penalty over single steps) does not run a recurrent network; use learner.memory = \"none\" or another method", method.name())));
+            }
+        }
         if self.curriculum.replays_episodes() && !self.algorithm.replays() {
             let other = if self.curriculum.enabled() { "\"none\" / \"ewc\"" } else { "\"opr\" (the default; without curriculum targets it replays nothing)" };
             return Err(ConfigError::new("learner.algorithm", format!("{} learns from fresh rollouts only, and method {} replays stored episodes; use algorithm \"acer\" or method {other}", self.algorithm.name(), method.name())));

@@ -243,7 +243,7 @@ mod tests {
         let a2c = A2c::new(&model, crate::a2c::A2cConfig { gamma: 0.5, ..Default::default() }).unwrap();
         let dqn = Dqn::new(a2c, DqnConfig { target_update_every: 0, double: false, ..Default::default() }, &model, 100).unwrap();
         let obs = vec![0.3, -0.2, 0.7, 0.1];
-        let batch = RolloutBatch { steps: 1, obs_len: 2, rollouts: 1, obs: obs.clone(), targets: vec![0], actions: vec![1], rewards: vec![2.0], flags: vec![0], mu_taken: vec![0.5], policy_versions: vec![0], hosts: vec![0] };
+        let batch = RolloutBatch { steps: 1, obs_len: 2, rollouts: 1, obs: obs.clone(), targets: vec![0], actions: vec![1], rewards: vec![2.0], flags: vec![0], mu_taken: vec![0.5], policy_versions: vec![0], hosts: vec![0], ..Default::default() };
         let (_, stats) = dqn.loss(&model, &batch).unwrap();
         let q: Vec<Vec<f32>> = model.net.forward(&model.input(&obs, &[0, 0]).unwrap()).unwrap().q.to_vec2().unwrap();
         let y = 2.0 + 0.5 * q[1][0].max(q[1][1]);

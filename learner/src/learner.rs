@@ -656,6 +656,7 @@ mod tests {
             mu_taken: vec![0.5; 8],
             policy_versions: vec![0; 2],
             hosts: vec![0; 2],
+            ..Default::default()
         }
     }
 

@@ -169,7 +169,7 @@ mod tests {
 
     #[test]
     fn a_new_target_resets_the_window_but_not_the_episode_count() {
-        let shape = TrajShape { agents: 1, steps: 3, obs_len: 1, obs_dtype: ObsDtype::F32, num_actions: 2 };
+        let shape = TrajShape { agents: 1, steps: 3, obs_len: 1, obs_dtype: ObsDtype::F32, num_actions: 2, state_len: 0 };
         let mut buf = opr_proto::AlignedBuf::zeroed(shape.total_len());
         let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Chunk, shape).unwrap();
         for (t, (ep, flags)) in [(0, 0), (0, FLAG_DONE | FLAG_SUCCESS), (1, 0)].into_iter().enumerate() {

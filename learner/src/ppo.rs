@@ -208,7 +208,7 @@ mod tests {
         let model = Model::new(crate::net::NetConfig::mlp(3, 2, 1, 8), 1).unwrap();
         // One rollout of 3 steps; μ of the taken actions far from π, so some ratios clip.
         let obs = vec![0.1, -0.2, 0.3, 0.5, 0.0, -0.4, -0.3, 0.2, 0.1, 0.0, 0.0, 0.0];
-        let batch = RolloutBatch { steps: 3, obs_len: 3, rollouts: 1, obs: obs.clone(), targets: vec![0], actions: vec![0, 1, 1], rewards: vec![1.0; 3], flags: vec![0; 3], mu_taken: vec![0.9, 0.05, 0.5], policy_versions: vec![0], hosts: vec![0] };
+        let batch = RolloutBatch { steps: 3, obs_len: 3, rollouts: 1, obs: obs.clone(), targets: vec![0], actions: vec![0, 1, 1], rewards: vec![1.0; 3], flags: vec![0; 3], mu_taken: vec![0.9, 0.05, 0.5], policy_versions: vec![0], hosts: vec![0], ..Default::default() };
         let ppo = Ppo::new(A2c::new(&model, Default::default()).unwrap(), PpoConfig { clip: 0.2, ..Default::default() }, 1);
         let (adv, returns) = (vec![1.5, -2.0, 0.7], vec![1.0, 2.0, 3.0]);
         let (_, stats) = ppo.minibatch_loss(&model, &batch, &[0], &adv, &returns).unwrap();

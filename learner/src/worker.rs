@@ -255,7 +255,7 @@ impl<'p> Shell<'p> {
         let bus = Bus::open(&plan.run_id, "learner")?;
         bus.cleanup_dead_nodes();
         let traj = bus.traj_subscriber()?;
-        let expect = Expect { obs_len: Some(plan.net.obs_len), num_actions: Some(plan.net.num_actions), num_targets: Some(plan.net.num_targets), skip_obs_scan: false };
+        let expect = Expect { obs_len: Some(plan.net.obs_len), num_actions: Some(plan.net.num_actions), num_targets: Some(plan.net.num_targets), state_len: Some(plan.net.state_len()), skip_obs_scan: false };
         let replay = BusReplay { samples: bus.sample_client()?, stats: bus.stats_client()?, wake: bus.notifier(topic::WAKE_REPLAY)?, expect };
         let session = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(1) ^ std::process::id() as u64;
         let ports = Ports {

@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 const HUGE: f32 = 3e38;
 
 fn shape() -> TrajShape {
-    TrajShape { agents: 2, steps: 4, obs_len: 3, obs_dtype: ObsDtype::F32, num_actions: 2 }
+    TrajShape { agents: 2, steps: 4, obs_len: 3, obs_dtype: ObsDtype::F32, num_actions: 2, state_len: 0 }
 }
 
 fn chunk(reward: f32, version: u64) -> AlignedBuf {

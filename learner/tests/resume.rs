@@ -43,7 +43,7 @@ fn config(method: Method, trust_region: bool) -> LearnerConfig {
 /// Update `i`'s chunk: 2 agents × 4 steps, episodes of 5 steps that run across chunks, behaviour
 /// policy versions lagging by 0–2.
 fn chunk(i: usize, target: u32, version: u64) -> AlignedBuf {
-    let shape = TrajShape { agents: 2, steps: 4, obs_len: 3, obs_dtype: ObsDtype::F32, num_actions: 2 };
+    let shape = TrajShape { agents: 2, steps: 4, obs_len: 3, obs_dtype: ObsDtype::F32, num_actions: 2, state_len: 0 };
     let mut buf = AlignedBuf::zeroed(shape.total_len());
     let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Chunk, shape).unwrap();
     w.set_meta(target, 0, version.saturating_sub(i as u64 % 3));
@@ -119,6 +119,7 @@ impl ReplaySource for MemoryReplay {
             mu_taken: vec![0.5; n],
             policy_versions: vec![0; n],
             hosts: vec![0; n],
+            ..Default::default()
         })
     }
 }

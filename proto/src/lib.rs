@@ -23,7 +23,7 @@
 //!
 //! ```
 //! use opr_proto::traj::{TrajShape, TrajKind, TrajWriter, TrajView, Expect, ObsDtype};
-//! let shape = TrajShape { agents: 1, steps: 2, obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2 };
+//! let shape = TrajShape { agents: 1, steps: 2, obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2, state_len: 0 };
 //! let mut buf = opr_proto::AlignedBuf::zeroed(shape.total_len());
 //! let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Chunk, shape).unwrap();
 //! for t in 0..2 { w.set_step(t, 0, 0, &[0.5f32; 4], 1, 1.0, 0, &[0.5, 0.5], &[0.0, 1.0]); }
@@ -54,6 +54,8 @@ pub use spec::ObsSpec;
 pub const MAX_TARGETS: usize = 16;
 /// The most discrete actions a world can have.
 pub const MAX_ACTIONS: usize = 16;
+/// The most recurrent-state floats per agent a chunk may carry.
+pub const MAX_STATE_LEN: usize = 4096;
 
 /// A byte buffer whose start is 8-byte aligned, so every section of a layout can be read in place.
 #[derive(Clone, Debug, Default)]

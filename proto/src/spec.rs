@@ -29,6 +29,6 @@ impl ObsSpec {
 
     /// What a trajectory of this world must look like to be accepted.
     pub fn expect(&self) -> Expect {
-        Expect { obs_len: Some(self.obs_len), num_actions: Some(self.num_actions), num_targets: Some(self.num_targets), skip_obs_scan: false }
+        Expect { obs_len: Some(self.obs_len), num_actions: Some(self.num_actions), num_targets: Some(self.num_targets), state_len: None, skip_obs_scan: false }
     }
 }

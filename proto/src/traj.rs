@@ -4,6 +4,7 @@
 //! ```text
 //! MsgHeader | TrajHeader | agent_ids u32[A] | episode_ids u32[T·A] | obs dtype[(T+1)·A·obs_len]
 //!           | actions u8[T·A] | rewards f32[T·A] | flags u8[T·A] | mu f32[T·A·N] | q f32[T·A·N]
+//!           | state f32[A·S]
 //! ```
 //!
 //! Step-major: step t of agent a is index `t·A + a`. `obs` holds T+1 observations per agent: the last
@@ -11,10 +12,15 @@
 //! `mu` is the behaviour policy μ(·|s_t) the actor sampled from, `q` its Q(s_t,·). Target and policy
 //! version are per message: actors pick both up only at rollout boundaries, so they are constant
 //! within a chunk. An episode carries the version of its last step (μ per step is what off-policy needs).
+//!
+//! `state` is a recurrent policy's state of each agent before the chunk's first step (S floats
+//! per agent, S = 0 without memory: then the section is empty and the layout is the one before
+//! memory existed), so the learner unrolls the chunk from where the actor was. An episode has
+//! none: it is replayed from its start, from a zero state.
 
 use crate::header::{MsgHeader, MsgKind};
 use crate::reject::{Reject, RejectReason};
-use crate::{align8, MAX_ACTIONS, MAX_TARGETS};
+use crate::{align8, MAX_ACTIONS, MAX_STATE_LEN, MAX_TARGETS};
 use bytemuck::{Pod, Zeroable};
 
 /// Step flag bits.
@@ -67,6 +73,8 @@ pub struct TrajShape {
     pub obs_len: usize,
     pub obs_dtype: ObsDtype,
     pub num_actions: usize,
+    /// Recurrent state floats per agent carried with a chunk (0: none).
+    pub state_len: usize,
 }
 
 /// Per-message fields after the [`MsgHeader`].
@@ -83,7 +91,8 @@ pub struct TrajHeader {
     pub _pad: u8,
     pub target_id: u32,
     pub actor_id: u32,
-    pub _pad2: u32,
+    /// [`TrajShape::state_len`].
+    pub state_len: u32,
     pub policy_version: u64,
     /// Episode: undiscounted return. Chunk: 0.
     pub episode_return: f32,
@@ -102,28 +111,29 @@ pub struct TrajLayout {
     pub flags: usize,
     pub mu: usize,
     pub q: usize,
+    pub state: usize,
     pub total: usize,
 }
 
 impl TrajShape {
     pub const HEADER_END: usize = MsgHeader::SIZE + core::mem::size_of::<TrajHeader>();
 
-    /// Bytes of each section in layout order: agent_ids, episode_ids, obs, actions, rewards, flags, mu, q.
-    pub fn section_sizes(&self) -> [usize; 8] {
+    /// Bytes of each section in layout order: agent_ids, episode_ids, obs, actions, rewards, flags, mu, q, state.
+    pub fn section_sizes(&self) -> [usize; 9] {
         let (a, t, n) = (self.agents, self.steps, self.num_actions);
-        [4 * a, 4 * t * a, (t + 1) * a * self.obs_len * self.obs_dtype.size(), t * a, 4 * t * a, t * a, 4 * t * a * n, 4 * t * a * n]
+        [4 * a, 4 * t * a, (t + 1) * a * self.obs_len * self.obs_dtype.size(), t * a, 4 * t * a, t * a, 4 * t * a * n, 4 * t * a * n, 4 * a * self.state_len]
     }
 
     /// O(1).
     pub fn layout(&self) -> TrajLayout {
         let mut at = align8(Self::HEADER_END);
-        let mut starts = [0usize; 8];
+        let mut starts = [0usize; 9];
         for (start, size) in starts.iter_mut().zip(self.section_sizes()) {
             *start = at;
             at = align8(at + size);
         }
-        let [agent_ids, episode_ids, obs, actions, rewards, flags, mu, q] = starts;
-        TrajLayout { agent_ids, episode_ids, obs, actions, rewards, flags, mu, q, total: at }
+        let [agent_ids, episode_ids, obs, actions, rewards, flags, mu, q, state] = starts;
+        TrajLayout { agent_ids, episode_ids, obs, actions, rewards, flags, mu, q, state, total: at }
     }
 
     pub fn total_len(&self) -> usize {
@@ -133,7 +143,7 @@ impl TrajShape {
     /// The trajectory shape whose total length is closest to (and not above) `bytes`, for benchmarks
     /// that ask for a message size: one agent, 20 steps, 2 actions, u8 observations.
     pub fn for_message_size(bytes: usize) -> Self {
-        let base = Self { agents: 1, steps: 20, obs_len: 0, obs_dtype: ObsDtype::U8, num_actions: 2 };
+        let base = Self { agents: 1, steps: 20, obs_len: 0, obs_dtype: ObsDtype::U8, num_actions: 2, state_len: 0 };
         let fixed = base.total_len();
         let obs_len = bytes.saturating_sub(fixed + 8) / 21;
         Self { obs_len, ..base }
@@ -146,6 +156,8 @@ pub struct Expect {
     pub obs_len: Option<usize>,
     pub num_actions: Option<usize>,
     pub num_targets: Option<usize>,
+    /// The recurrent state a chunk carries per agent (episodes carry none).
+    pub state_len: Option<usize>,
     /// Check observation floats for NaN/inf (always on for f32 observations unless a benchmark opts out).
     pub skip_obs_scan: bool,
 }
@@ -176,13 +188,13 @@ impl<'a> TrajWriter<'a> {
         if buf.len() != layout.total {
             return Err(Reject::new(RejectReason::BadLength, format!("buffer {} bytes, layout {}", buf.len(), layout.total)));
         }
-        if shape.agents > u16::MAX as usize || shape.steps > u16::MAX as usize || shape.num_actions > MAX_ACTIONS {
+        if shape.agents > u16::MAX as usize || shape.steps > u16::MAX as usize || shape.num_actions > MAX_ACTIONS || shape.state_len > MAX_STATE_LEN || (kind == TrajKind::Episode && shape.state_len > 0) {
             return Err(Reject::new(RejectReason::BadShape, format!("{shape:?} exceeds the layout's limits")));
         }
         // Zero only the header and the alignment gaps; the sections are overwritten by the setters.
         buf[..layout.agent_ids].fill(0);
         let l = layout;
-        let starts = [l.agent_ids, l.episode_ids, l.obs, l.actions, l.rewards, l.flags, l.mu, l.q, l.total];
+        let starts = [l.agent_ids, l.episode_ids, l.obs, l.actions, l.rewards, l.flags, l.mu, l.q, l.state, l.total];
         for (i, size) in shape.section_sizes().into_iter().enumerate() {
             buf[starts[i] + size..starts[i + 1]].fill(0);
         }
@@ -197,7 +209,7 @@ impl<'a> TrajWriter<'a> {
             _pad: 0,
             target_id: 0,
             actor_id: 0,
-            _pad2: 0,
+            state_len: shape.state_len as u32,
             policy_version: 0,
             episode_return: 0.0,
             path_length: 0.0,
@@ -251,6 +263,12 @@ impl<'a> TrajWriter<'a> {
         self.buf[self.layout.flags + i] = flags;
         put(self.buf, self.layout.mu + 4 * i * n, &mu[..n]);
         put(self.buf, self.layout.q + 4 * i * n, &q[..n]);
+    }
+
+    /// Agent `agent`'s recurrent state before the chunk's first step (`state_len` floats).
+    pub fn set_initial_state(&mut self, agent: usize, state: &[f32]) {
+        let s = self.shape.state_len;
+        put(self.buf, self.layout.state + 4 * agent * s, &state[..s]);
     }
 
     pub fn set_bootstrap_obs<O: Pod>(&mut self, agent: usize, obs: &[O]) {
@@ -348,12 +366,19 @@ impl<'a> TrajView<'a> {
             obs_len: header.obs_len as usize,
             obs_dtype,
             num_actions: header.num_actions as usize,
+            state_len: header.state_len as usize,
         };
         if shape.agents == 0 || shape.steps == 0 || shape.num_actions == 0 || shape.num_actions > MAX_ACTIONS {
             return Err(Reject::new(RejectReason::BadShape, format!("{} agents, {} steps, {} actions", shape.agents, shape.steps, shape.num_actions)));
         }
         if kind == TrajKind::Episode && shape.agents != 1 {
             return Err(Reject::new(RejectReason::BadShape, format!("an episode has 1 agent, not {}", shape.agents)));
+        }
+        if shape.state_len > MAX_STATE_LEN || (kind == TrajKind::Episode && shape.state_len > 0) {
+            return Err(Reject::new(RejectReason::BadShape, format!("recurrent state of {} floats in {kind:?} (episodes carry none; at most {MAX_STATE_LEN})", shape.state_len)));
+        }
+        if expect.state_len.is_some_and(|n| n != shape.state_len && kind == TrajKind::Chunk) {
+            return Err(Reject::new(RejectReason::BadShape, format!("recurrent state of {} floats, the network's is {:?}", shape.state_len, expect.state_len)));
         }
         if expect.obs_len.is_some_and(|n| n != shape.obs_len) || expect.num_actions.is_some_and(|n| n != shape.num_actions) {
             return Err(Reject::new(
@@ -388,6 +413,7 @@ impl<'a> TrajView<'a> {
             && all_finite(self.q())
             && self.header.episode_return.is_finite()
             && self.header.path_length.is_finite()
+            && all_finite(self.initial_state())
             && (!scan_obs || all_finite(self.obs_f32()));
         if !finite {
             return Err(Reject::new(RejectReason::NonFinite, "NaN or inf in rewards, mu, q or observations"));
@@ -438,6 +464,10 @@ impl<'a> TrajView<'a> {
     pub fn q(&self) -> &'a [f32] {
         section(self.bytes, self.layout.q, self.shape.steps * self.shape.agents * self.shape.num_actions)
     }
+    /// Each agent's recurrent state before the first step, agent-major (`state_len` floats each).
+    pub fn initial_state(&self) -> &'a [f32] {
+        section(self.bytes, self.layout.state, self.shape.agents * self.shape.state_len)
+    }
     pub fn success(&self) -> bool {
         self.header.success != 0
     }
@@ -476,7 +506,7 @@ mod tests {
     }
 
     fn shape() -> TrajShape {
-        TrajShape { agents: 3, steps: 5, obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2 }
+        TrajShape { agents: 3, steps: 5, obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2, state_len: 0 }
     }
 
     fn filled() -> AlignedBuf {
@@ -508,6 +538,39 @@ mod tests {
         assert_eq!(v.obs_f32()[(5 * 3) * 4], 9.0);
         assert_eq!(v.flags()[4 * 3], FLAG_DONE);
         assert_eq!(v.mu().len(), 30);
+    }
+
+    #[test]
+    fn a_chunk_carries_each_agents_recurrent_state_and_is_checked_for_it() {
+        let s = TrajShape { state_len: 3, ..shape() };
+        let mut buf = AlignedBuf::zeroed(s.total_len());
+        assert!(s.total_len() >= shape().total_len() + 3 * 3 * 4, "the state section adds A·S floats");
+        let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Chunk, s).unwrap();
+        w.set_agent_ids(&[0, 1, 2]);
+        for t in 0..5 {
+            for a in 0..3 {
+                w.set_step(t, a, 1, &[0.0f32; 4], 0, 0.0, 0, &[0.5, 0.5], &[0.0, 0.0]);
+            }
+        }
+        for a in 0..3 {
+            w.set_initial_state(a, &[a as f32, -0.5, 0.25]);
+        }
+        let v = TrajView::parse(buf.as_bytes(), &Expect { state_len: Some(3), ..Expect::any() }).unwrap();
+        assert_eq!(v.shape.state_len, 3);
+        assert_eq!(v.initial_state(), &[0.0, -0.5, 0.25, 1.0, -0.5, 0.25, 2.0, -0.5, 0.25]);
+        // A learner whose network has another state size (or none) refuses it by name.
+        let err = TrajView::parse(buf.as_bytes(), &Expect { state_len: Some(0), ..Expect::any() }).unwrap_err();
+        assert_eq!(err.reason, RejectReason::BadShape);
+        assert!(err.to_string().contains("recurrent state"), "{err}");
+        // A NaN in the state is caught like one in the rewards.
+        let at = s.layout().state + 4;
+        buf.as_mut_bytes()[at..at + 4].copy_from_slice(&f32::NAN.to_ne_bytes());
+        assert_eq!(TrajView::parse(buf.as_bytes(), &Expect::any()).unwrap_err().reason, RejectReason::NonFinite);
+        // Without a state the layout is the one before memory existed.
+        assert_eq!(shape().layout().state, shape().layout().total);
+        // Episodes are replayed from their start: they carry none.
+        let ep = TrajShape { agents: 1, ..s };
+        assert!(TrajWriter::new(&mut vec![0u8; ep.total_len()], TrajKind::Episode, ep).is_err());
     }
 
     fn reason_after(edit: impl FnOnce(&mut [u8])) -> RejectReason {

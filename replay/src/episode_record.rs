@@ -92,7 +92,7 @@ pub fn decode(data: &[u8]) -> Result<DecodedEpisode, RecordError> {
     if steps == 0 || steps > u16::MAX as usize || r.num_actions == 0 || r.num_actions as usize > MAX_ACTIONS {
         return Err(RecordError::Shape(format!("shape ({steps} steps, {} actions) is out of range", r.num_actions)));
     }
-    let shape = TrajShape { agents: 1, steps, obs_len: r.obs_len as usize, obs_dtype, num_actions: r.num_actions as usize };
+    let shape = TrajShape { agents: 1, steps, obs_len: r.obs_len as usize, obs_dtype, num_actions: r.num_actions as usize, state_len: 0 };
     let obs_values = (steps + 1).checked_mul(shape.obs_len).ok_or_else(|| RecordError::Shape(format!("{} observations of {} values overflow", steps + 1, r.obs_len)))?;
     let rows = steps * shape.num_actions;
     let check = |field, got: usize, want: usize| if got == want { Ok(()) } else { Err(RecordError::Length { field, got, want }) };
@@ -129,7 +129,7 @@ mod tests {
     use proptest::prelude::*;
 
     fn episode(dtype: ObsDtype, steps: usize) -> AlignedBuf {
-        let shape = TrajShape { agents: 1, steps, obs_len: 5, obs_dtype: dtype, num_actions: 3 };
+        let shape = TrajShape { agents: 1, steps, obs_len: 5, obs_dtype: dtype, num_actions: 3, state_len: 0 };
         let mut buf = AlignedBuf::zeroed(shape.total_len());
         let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Episode, shape).unwrap();
         w.set_meta(2, 7, 123_456_789_012);

@@ -1189,7 +1189,7 @@ mod tests {
     #[test]
     fn the_tracker_rebuilt_from_a_log_homes_only_live_episodes_in_their_segments() {
         use opr_proto::traj::{Expect, ObsDtype, TrajKind, TrajShape, TrajView, TrajWriter};
-        let shape = TrajShape { agents: 1, steps: 2, obs_len: 1, obs_dtype: ObsDtype::U8, num_actions: 2 };
+        let shape = TrajShape { agents: 1, steps: 2, obs_len: 1, obs_dtype: ObsDtype::U8, num_actions: 2, state_len: 0 };
         let mut buf = opr_proto::AlignedBuf::zeroed(shape.total_len());
         let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Episode, shape).unwrap();
         w.set_meta(0, 0, 0);

@@ -397,7 +397,7 @@ mod tests {
     use opr_proto::traj::{Expect, ObsDtype, TrajKind, TrajShape, TrajWriter};
 
     fn episode(target: u32, ret: f32, len: usize, success: bool) -> AlignedBuf {
-        let shape = TrajShape { agents: 1, steps: len, obs_len: 2, obs_dtype: ObsDtype::U8, num_actions: 2 };
+        let shape = TrajShape { agents: 1, steps: len, obs_len: 2, obs_dtype: ObsDtype::U8, num_actions: 2, state_len: 0 };
         let mut buf = AlignedBuf::zeroed(shape.total_len());
         let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Episode, shape).unwrap();
         w.set_meta(target, 0, 0);

@@ -137,7 +137,7 @@ mod tests {
     /// A chunk of 2 agents × 3 steps whose observation at (t, a) is [k, t, a] (f32), reward k·10 + t,
     /// action a; step 1 of agent 0 is a time-out, step 2 of agent 1 a terminal step.
     fn chunk(k: u32, target: u32) -> AlignedBuf {
-        let shape = TrajShape { agents: 2, steps: 3, obs_len: 3, obs_dtype: ObsDtype::F32, num_actions: 2 };
+        let shape = TrajShape { agents: 2, steps: 3, obs_len: 3, obs_dtype: ObsDtype::F32, num_actions: 2, state_len: 0 };
         let mut buf = AlignedBuf::zeroed(shape.total_len());
         let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Chunk, shape).unwrap();
         w.set_meta(target, 0, 0);

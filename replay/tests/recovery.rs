@@ -28,7 +28,7 @@ struct Segment {
 
 fn episode(rng: &mut StdRng, target: u32) -> Vec<u8> {
     let steps = rng.random_range(5..40);
-    let shape = TrajShape { agents: 1, steps, obs_len: 24, obs_dtype: ObsDtype::U8, num_actions: 3 };
+    let shape = TrajShape { agents: 1, steps, obs_len: 24, obs_dtype: ObsDtype::U8, num_actions: 3, state_len: 0 };
     let mut buf = AlignedBuf::zeroed(shape.total_len());
     let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Episode, shape).unwrap();
     w.set_meta(target, 0, 0);
