@@ -759,7 +759,8 @@ fn opr_keeps_earlier_targets_that_sequential_a3c_forgets() {
     // target in every seed (AS 0.333) and OPR kept the first but learned nothing after it (0.269)
     // failed the earlier test on AS, while forgetting was 0.480 against 0.037. Measured (three seeds,
     // sampled evaluation, entropy 0.02 with its 0.3-nat floor): none 0.537 / 0.483 / 0.480, OPR 0.033
-    // / 0.040 / 0.037 in three sweeps; with greedy evaluation and entropy 0.01: 0.523 against 0.003.
+    // / 0.040 / 0.037 in three sweeps; with greedy evaluation and entropy 0.01: 0.523 against 0.003;
+    // with the GRU torso objnav-opr.toml has now: 0.987 against 0.023 (OPR learned every target).
     assert!(none - opr_f > 0.2, "forgetting over seeds {seeds:?}: OPR {opr_f:.3} vs no replay {none:.3}\n{stdout}");
     for f in ["table.md", "as.png", "curves-none-s1.png", "curves-opr-m2000-s1.png"] {
         assert!(std::fs::metadata(out_dir.join(f)).map(|m| m.len() > 0).unwrap_or(false), "{f} missing");
