@@ -299,6 +299,7 @@ fn bench_learner(seconds: f64, set: &[String], algo: Option<AlgoArg>) -> Result<
     let mut cfg = RunConfig::load(None, set)?;
     if let Some(a) = algo {
         cfg.learner.algorithm = a.kind();
+        cfg.learner.validate().context("learner.algorithm (--algo)")?;
     }
     let net = cfg.net();
     let worlds = cfg.run.world.open(32)?;

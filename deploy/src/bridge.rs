@@ -13,7 +13,8 @@ pub fn run(cfg: &RunConfig, stop: &AtomicBool) -> Result<()> {
     let host = cfg.this_host().0;
     let side = if host == 0 { Side::Main } else { Side::Actors };
     let replay_here = host == cfg.cluster.replay_index();
-    let plan = BridgePlan { run_id: cfg.run.id.clone(), cluster: cfg.cluster.clone(), side, expect: spec.expect(), num_targets: spec.num_targets, replay_here };
+    // A chunk whose recurrent state does not fit the learner's network is dropped before it crosses.
+    let plan = BridgePlan { run_id: cfg.run.id.clone(), cluster: cfg.cluster.clone(), side, expect: opr_proto::traj::Expect { state_len: Some(cfg.net().state_len()), ..spec.expect() }, num_targets: spec.num_targets, replay_here };
     tracing::info!("bridge of host {} for run {}", cfg.cluster.host, cfg.run.id);
     opr_bridge::bridge::run(&plan, stop)?;
     Ok(())

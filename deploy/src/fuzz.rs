@@ -76,7 +76,9 @@ fn mutate(rng: &mut Rng, seed: &[u8]) -> Vec<u8> {
 }
 
 fn traj_seed(kind: TrajKind) -> AlignedBuf {
-    let shape = TrajShape { agents: if kind == TrajKind::Chunk { 2 } else { 1 }, steps: 5, obs_len: 3, obs_dtype: ObsDtype::F32, num_actions: 3, state_len: 0 };
+    // A chunk carries a recurrent state (so its header field and section are fuzzed too).
+    let state_len = if kind == TrajKind::Chunk { 4 } else { 0 };
+    let shape = TrajShape { agents: if kind == TrajKind::Chunk { 2 } else { 1 }, steps: 5, obs_len: 3, obs_dtype: ObsDtype::F32, num_actions: 3, state_len };
     let mut buf = AlignedBuf::zeroed(shape.total_len());
     let mut w = TrajWriter::new(buf.as_mut_bytes(), kind, shape).expect("shape fits");
     w.set_meta(1, 0, 9);
@@ -84,6 +86,9 @@ fn traj_seed(kind: TrajKind) -> AlignedBuf {
         for a in 0..shape.agents {
             w.set_step(t, a, 1, &[0.1f32, 0.2, 0.3], 2, 1.0, 0, &[0.2, 0.3, 0.5], &[0.0, 1.0, 2.0]);
         }
+    }
+    for a in 0..shape.agents.min(state_len) {
+        w.set_initial_state(a, &[0.5; 4]);
     }
     buf
 }

@@ -89,6 +89,9 @@ impl LearnerConfig {
             if !matches!(self.algorithm, AlgorithmKind::A2c | AlgorithmKind::Acer) {
                 return Err(ConfigError::new("learner.memory", format!("a recurrent network trains with \"a2c\" or \"acer\" in this version, not {}; use learner.memory = \"none\" with it", self.algorithm.name())));
             }
+            if self.hidden > opr_proto::MAX_STATE_LEN {
+                return Err(ConfigError::new("learner.hidden", format!("{} is wider than a chunk's recurrent state can be ({} floats per agent); use at most that with learner.memory = \"gru\"", self.hidden, opr_proto::MAX_STATE_LEN)));
+            }
             if method.ewc_online().is_some() {
                 return Err(ConfigError::new("learner.memory", format!("method {} (a Fisher penalty over single steps) does not run a recurrent network; use learner.memory = \"none\" or another method", method.name())));
             }
@@ -242,6 +245,32 @@ mod tests {
         let mut c = LearnerConfig::default();
         edit(&mut c);
         c.validate().expect_err("an invalid value passes").to_string()
+    }
+
+    #[test]
+    fn a_recurrent_network_is_refused_where_it_cannot_be_trained_or_carried() {
+        let gru = |c: &mut LearnerConfig| c.memory = Memory::Gru;
+        let mut ok = LearnerConfig { memory: Memory::Gru, algorithm: AlgorithmKind::A2c, ..Default::default() };
+        ok.validate().unwrap();
+        ok.algorithm = AlgorithmKind::Acer;
+        ok.validate().unwrap();
+        for kind in [AlgorithmKind::Ppo, AlgorithmKind::Dqn, AlgorithmKind::Acktr] {
+            let e = err(|c| {
+                gru(c);
+                c.algorithm = kind;
+            });
+            assert!(e.contains("learner.memory") && e.contains(kind.name()), "{e}");
+        }
+        let e = err(|c| {
+            gru(c);
+            c.hidden = opr_proto::MAX_STATE_LEN + 1;
+        });
+        assert!(e.contains("learner.hidden"), "{e}");
+        let e = err(|c| {
+            gru(c);
+            c.curriculum.method = crate::curriculum::Method::Ewc;
+        });
+        assert!(e.contains("learner.memory") && e.contains("ewc"), "{e}");
     }
 
     #[test]

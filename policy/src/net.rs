@@ -276,7 +276,7 @@ impl ActorCritic {
         let mut outputs = Vec::with_capacity(t_max);
         for t in 0..t_max {
             let at: Vec<u32> = starts.iter().zip(&seqs.lens).map(|(&s, &l)| (s + t.min(l - 1)) as u32).collect();
-            if t > 0 && at.iter().any(|&r| seqs.resets[r as usize]) {
+            if at.iter().any(|&r| seqs.resets[r as usize]) {
                 let keep: Vec<f32> = at.iter().map(|&r| if seqs.resets[r as usize] { 0.0 } else { 1.0 }).collect();
                 h = h.broadcast_mul(&Tensor::from_vec(keep, (s_n, 1), dev)?)?;
             }
@@ -527,6 +527,8 @@ mod tests {
         let x: Vec<Vec<f32>> = (0..rows).map(|r| (0..3).map(|i| ((r * 3 + i) as f32 * 0.37).sin()).collect()).collect();
         let mut resets = vec![false; rows];
         resets[4 + 3] = true;
+        // A reset on a sequence's first row overrides its carried state.
+        resets[4 + 7] = true;
         let h0: Vec<f32> = (0..3 * 6).map(|i| (i as f32 * 0.21).cos() * 0.5).collect();
         let seqs = Sequences { lens, resets, h0 };
         let flat: Vec<f32> = x.concat();
@@ -538,7 +540,9 @@ mod tests {
                 assert!((u - v).abs() < 1e-5, "row {r}: {a:?} against {b:?}");
             }
         }
-        // The state matters: the same rows from zero states differ where h0 was not zero.
+        // The state matters: the same rows from zero states differ where h0 was not zero (and
+        // not in the sequence reset at its first row).
+        assert_eq!(heads.pi.narrow(0, 11, 2).unwrap().to_vec2::<f32>().unwrap(), m.net.forward_sequences(&Tensor::from_vec(x[11..].concat(), (2, 3), &m.device).unwrap(), &Sequences::episodes(vec![2])).unwrap().pi.to_vec2::<f32>().unwrap());
         let zero = Sequences { h0: Vec::new(), ..seqs.clone() };
         let from_zero = m.net.forward_sequences(&Tensor::from_vec(x.concat(), (rows, 3), &m.device).unwrap(), &zero).unwrap().pi.to_vec2::<f32>().unwrap();
         assert!((from_zero[0][0] - unrolled[0][0]).abs() > 1e-4);

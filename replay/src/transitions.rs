@@ -80,7 +80,8 @@ impl TransitionTable {
     /// The reply's shape for `count` transitions (None: nothing stored).
     pub fn sample_shape(&self, count: usize) -> Option<TrajShape> {
         let s = self.chunks.front()?.view().shape;
-        Some(TrajShape { agents: count, steps: 1, ..s })
+        // Transitions carry no recurrent state (DQN trains no recurrent network).
+        Some(TrajShape { agents: count, steps: 1, state_len: 0, ..s })
     }
 
     /// Writes `count` transitions of the target in `mask` (one bit; a request of several is
