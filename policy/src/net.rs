@@ -239,16 +239,6 @@ impl ActorCritic {
         Ok(self.forward_inner(x, None)?.0)
     }
 
-    /// The forward pass over rows that may form sequences: [`ActorCritic::forward`] without
-    /// memory, [`ActorCritic::forward_sequences`] with it.
-    pub fn forward_rows(&self, x: &Tensor, seqs: &Sequences) -> Result<Heads> {
-        if self.is_recurrent() {
-            self.forward_sequences(x, seqs)
-        } else {
-            self.forward(x)
-        }
-    }
-
     /// One step of B agents: `x` [B, input_len], `h` [B, state_len] → the heads and the next
     /// state. Without memory the state is ignored (and returned as it came).
     pub fn step(&self, x: &Tensor, h: &Tensor) -> Result<(Heads, Tensor)> {
