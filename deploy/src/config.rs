@@ -250,7 +250,7 @@ impl RunConfig {
     }
 
     pub fn net(&self) -> opr_learner::net::NetConfig {
-        opr_learner::net::NetConfig { memory: self.learner.memory, ..opr_learner::net::NetConfig::new(&self.run.world.spec(), self.learner.hidden) }
+        self.learner.net_for(opr_learner::net::NetConfig::new(&self.run.world.spec(), self.learner.hidden))
     }
 
     pub fn to_toml(&self) -> String {

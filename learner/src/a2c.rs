@@ -33,13 +33,19 @@ pub struct A2cConfig {
     pub entropy_floor_rate: f32,
     /// Weight of the critic loss ½(R − Q(s,a))².
     pub value_coef: f32,
+    /// Weight of HiNL's History-based State Regularization (seed 004, eq. 8; HiNL: 1 beside a
+    /// value weight of 0.5): Σ max(0, ρ(sₜ, sᵢ)) over the pairs of one episode's navigation states
+    /// more than `hbsr_gap` steps apart (ρ: Pearson correlation), needs `learner.memory`. 0: off.
+    pub hbsr_coef: f32,
+    /// ξ: pairs closer than this many steps are not regularised (HiNL: 1).
+    pub hbsr_gap: usize,
     /// Global gradient-norm clip.
     pub max_grad_norm: f32,
 }
 
 impl Default for A2cConfig {
     fn default() -> Self {
-        Self { lr: 4e-3, gamma: 0.99, entropy_coef: 0.01, entropy_floor: 0.0, entropy_floor_rate: 0.05, value_coef: 0.5, max_grad_norm: 0.5 }
+        Self { lr: 4e-3, gamma: 0.99, entropy_coef: 0.01, entropy_floor: 0.0, entropy_floor_rate: 0.05, value_coef: 0.5, hbsr_coef: 0.0, hbsr_gap: 1, max_grad_norm: 0.5 }
     }
 }
 
@@ -189,6 +195,8 @@ pub struct UpdateStats {
     pub mean_rho: f32,
     pub grad_norm: f32,
     pub samples: usize,
+    /// The HbSR term before its weight (0 when off).
+    pub hbsr: f32,
 }
 
 /// Scales all gradients so their global L2 norm is at most `max_norm`. Returns the norm before.
@@ -252,6 +260,36 @@ impl Adam {
         }
         Ok(())
     }
+}
+
+/// HiNL's HbSR (seed 004, eq. 8) over the batch's navigation states `torso` (B·(T+1) rows,
+/// rollout-major): Σ max(0, ρ(sₜ, sᵢ)) over the pairs of steps t > i + ξ of one episode within one
+/// rollout, ρ the Pearson correlation of the two state vectors, divided by the B·T steps (the
+/// policy loss is a mean over them; HiNL's A3C sums both over a rollout, the same ratio). The
+/// learner sees an episode a chunk at a time, so only pairs within one chunk are regularised.
+/// O(B·T²·H).
+pub fn hbsr_loss(torso: &Tensor, batch: &RolloutBatch, gap: usize) -> Result<Tensor> {
+    let (b_n, t_n, dev) = (batch.rollouts, batch.steps, torso.device());
+    let h = torso.dim(1)?;
+    let states = torso.reshape((b_n, t_n + 1, h))?.narrow(1, 0, t_n)?;
+    let centred = states.broadcast_sub(&states.mean_keepdim(2)?)?;
+    let unit = centred.broadcast_div(&(centred.sqr()?.sum_keepdim(2)?.sqrt()? + 1e-6)?)?;
+    let rho = unit.matmul(&unit.t()?)?;
+    // Pair (t, i) counts when t − i > ξ and no episode starts in (i, t].
+    let seqs = batch.sequences();
+    let mut mask = vec![0.0f32; b_n * t_n * t_n];
+    for b in 0..b_n {
+        let episode: Vec<usize> = (0..t_n).scan(0, |e, t| { *e += seqs.resets[b * (t_n + 1) + t] as usize; Some(*e) }).collect();
+        for t in 0..t_n {
+            for i in 0..t.saturating_sub(gap) {
+                if episode[i] == episode[t] {
+                    mask[(b * t_n + t) * t_n + i] = 1.0;
+                }
+            }
+        }
+    }
+    let mask = Tensor::from_vec(mask, (b_n, t_n, t_n), dev)?;
+    (rho.relu()? * mask)?.sum_all()? / (b_n * t_n).max(1) as f64
 }
 
 /// The learner's optimiser state for the on-policy update.
@@ -339,7 +377,13 @@ impl A2c {
         let entropy = (pi * log_pi)?.sum(D::Minus1)?.mean_all()?.neg()?;
         let value_loss = ((returns_t - q_a)?.sqr()?.mean_all()? * 0.5)?;
         let beta = self.entropy_weight();
-        let loss = ((&policy_loss + (&value_loss * self.config.value_coef as f64)?)? - (&entropy * beta as f64)?)?;
+        let mut loss = ((&policy_loss + (&value_loss * self.config.value_coef as f64)?)? - (&entropy * beta as f64)?)?;
+        let mut hbsr_value = 0.0;
+        if self.config.hbsr_coef > 0.0 {
+            let hbsr = hbsr_loss(&heads.torso, batch, self.config.hbsr_gap)?;
+            hbsr_value = hbsr.to_scalar()?;
+            loss = (loss + (hbsr * self.config.hbsr_coef as f64)?)?;
+        }
 
         let stats = UpdateStats {
             loss: loss.to_scalar()?,
@@ -350,6 +394,7 @@ impl A2c {
             mean_rho: rho.iter().sum::<f32>() / n.max(1) as f32,
             grad_norm: 0.0,
             samples: n,
+            hbsr: hbsr_value,
         };
         Ok((loss, stats))
     }
@@ -413,6 +458,28 @@ mod tests {
         let mut off = A2c::new(&model, A2cConfig::default()).unwrap();
         off.track_entropy(0.0);
         assert_eq!((off.entropy_extra, off.entropy_weight()), (0.0, 0.01), "no floor, no λ");
+    }
+
+    #[test]
+    fn hbsr_sums_the_positive_correlations_of_states_more_than_xi_apart_within_an_episode() {
+        // One rollout of 4 steps (and its bootstrap row, which is not a step).
+        let rows = [[1.0f32, 2.0, 3.0], [3.0, 2.0, 1.0], [1.0, 2.0, 3.0], [1.0, 3.0, 2.0], [9.0, 0.0, 9.0]];
+        let torso = Tensor::from_vec(rows.concat(), (5, 3), &candle_core::Device::Cpu).unwrap();
+        let batch = |flags: Vec<u8>| RolloutBatch { steps: 4, rollouts: 1, flags, ..Default::default() };
+        let hbsr = |b: &RolloutBatch, gap| hbsr_loss(&torso, b, gap).unwrap().to_scalar::<f32>().unwrap();
+        // ξ = 1: pairs (2,0) ρ = 1, (3,0) ρ = 0.5, (3,1) ρ = −0.5 → 0; over 4 steps.
+        assert!((hbsr(&batch(vec![0; 4]), 1) - 1.5 / 4.0).abs() < 1e-5);
+        // ξ = 0 adds the neighbours: (1,0) −1, (2,1) −1, (3,2) 0.5.
+        assert!((hbsr(&batch(vec![0; 4]), 0) - 2.0 / 4.0).abs() < 1e-5);
+        // An episode ends after step 2: step 3 pairs with nothing before it.
+        assert!((hbsr(&batch(vec![0, 0, FLAG_DONE, 0]), 1) - 1.0 / 4.0).abs() < 1e-5);
+        assert!((hbsr(&batch(vec![0, 0, FLAG_TRUNCATED, 0]), 1) - 1.0 / 4.0).abs() < 1e-5);
+        // Its gradient lowers the correlation it measures.
+        let var = candle_core::Var::from_tensor(&torso).unwrap();
+        let b = batch(vec![0; 4]);
+        let grads = hbsr_loss(var.as_tensor(), &b, 1).unwrap().backward().unwrap();
+        let stepped = (var.as_tensor() - (grads.get(var.as_tensor()).unwrap() * 0.1).unwrap()).unwrap();
+        assert!(hbsr_loss(&stepped, &b, 1).unwrap().to_scalar::<f32>().unwrap() < hbsr(&b, 1));
     }
 
     #[test]

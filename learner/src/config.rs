@@ -11,7 +11,7 @@ use crate::dqn::DqnConfig;
 use crate::ppo::PpoConfig;
 use crate::acer::AcerConfig;
 use crate::curriculum::CurriculumConfig;
-use crate::net::Memory;
+use crate::net::{HaseConfig, Memory};
 use serde::{Deserialize, Serialize};
 
 /// The `[learner]` section of a run config.
@@ -20,9 +20,12 @@ use serde::{Deserialize, Serialize};
 pub struct LearnerConfig {
     /// Width of the network's torso layers.
     pub hidden: usize,
-    /// What the network remembers between steps: `none` (two dense layers) or `gru` (a GRU cell
-    /// whose state travels with each chunk; `a2c` and `acer` only).
+    /// What the network remembers between steps: `none` (two dense layers), `gru` (a GRU cell
+    /// whose state travels with each chunk) or `hase` (HiNL's History-aware State Estimation,
+    /// set by `[learner.hase]`); recurrent ones train with `a2c` and `acer` only.
     pub memory: Memory,
+    /// HaSE's τ and temporal embedding (with `memory = "hase"`).
+    pub hase: HaseConfig,
     /// Agent-rollouts (of t_max steps) per gradient step: 32 = one rollout of each of A3C's 32 agents.
     /// 0 (the default) means `run.agents`: the launcher resolves it to the agent count before any
     /// process reads the config, so the learner never sees 0.
@@ -54,7 +57,7 @@ pub struct LearnerConfig {
 
 impl Default for LearnerConfig {
     fn default() -> Self {
-        Self { hidden: 64, memory: Memory::None, rollouts_per_update: 0, max_env_steps: 3_000_000, solve_return: 475.0, solve_window: 20, checkpoint_every: 200, metrics_every_steps: 20_000, algorithm: AlgorithmKind::default(), a2c: A2cConfig::default(), ppo: PpoConfig::default(), dqn: DqnConfig::default(), acktr: AcktrConfig::default(), curriculum: Default::default() }
+        Self { hidden: 64, memory: Memory::None, hase: HaseConfig::default(), rollouts_per_update: 0, max_env_steps: 3_000_000, solve_return: 475.0, solve_window: 20, checkpoint_every: 200, metrics_every_steps: 20_000, algorithm: AlgorithmKind::default(), a2c: A2cConfig::default(), ppo: PpoConfig::default(), dqn: DqnConfig::default(), acktr: AcktrConfig::default(), curriculum: Default::default() }
     }
 }
 
@@ -89,18 +92,32 @@ impl LearnerConfig {
             if !matches!(self.algorithm, AlgorithmKind::A2c | AlgorithmKind::Acer) {
                 return Err(ConfigError::new("learner.memory", format!("a recurrent network trains with \"a2c\" or \"acer\" in this version, not {}; use learner.memory = \"none\" with it", self.algorithm.name())));
             }
-            if self.hidden > opr_proto::MAX_STATE_LEN {
-                return Err(ConfigError::new("learner.hidden", format!("{} is wider than a chunk's recurrent state can be ({} floats per agent); use at most that with learner.memory = \"gru\"", self.hidden, opr_proto::MAX_STATE_LEN)));
+            if self.memory == Memory::Hase {
+                count("learner.hase.tau", self.hase.tau, 1, opr_policy::net::MAX_HASE_TAU)?;
+            }
+            // The state's size follows from the memory settings and the width alone.
+            let state_len = self.net_for(opr_policy::net::NetConfig::mlp(1, 1, 1, self.hidden)).state_len();
+            if state_len > opr_proto::MAX_STATE_LEN {
+                let hase = if self.memory == Memory::Hase { format!(" (HaSE keeps learner.hase.tau = {} states and a step count)", self.hase.tau) } else { String::new() };
+                return Err(ConfigError::new("learner.hidden", format!("{} makes a recurrent state of {state_len} floats per agent{hase}, more than a chunk can carry ({}); use a narrower torso", self.hidden, opr_proto::MAX_STATE_LEN)));
             }
             if method.ewc_online().is_some() {
                 return Err(ConfigError::new("learner.memory", format!("method {} (a Fisher penalty over single steps) does not run a recurrent network; use learner.memory = \"none\" or another method", method.name())));
             }
+        }
+        if self.a2c.hbsr_coef > 0.0 && self.memory == Memory::None {
+            return Err(ConfigError::new("learner.a2c.hbsr_coef", "HbSR regularises the correlation of navigation states, and a network without memory has none; set learner.memory = \"gru\" or \"hase\", or hbsr_coef = 0".to_string()));
         }
         if self.curriculum.replays_episodes() && !self.algorithm.replays() {
             let other = if self.curriculum.enabled() { "\"none\" / \"ewc\"" } else { "\"opr\" (the default; without curriculum targets it replays nothing)" };
             return Err(ConfigError::new("learner.algorithm", format!("{} learns from fresh rollouts only, and method {} replays stored episodes; use algorithm \"acer\" or method {other}", self.algorithm.name(), method.name())));
         }
         self.curriculum.validate(opr_proto::MAX_TARGETS)
+    }
+
+    /// `base` (a world's network) with this section's memory settings.
+    pub fn net_for(&self, base: opr_policy::net::NetConfig) -> opr_policy::net::NetConfig {
+        opr_policy::net::NetConfig { memory: self.memory, hase: self.hase, ..base }
     }
 
     /// [`LearnerConfig::validate`], and every curriculum target exists in a world of `num_targets`.
@@ -118,6 +135,8 @@ fn validate_a2c(c: &A2cConfig) -> Result<(), ConfigError> {
     non_negative("learner.a2c.entropy_floor", c.entropy_floor, d.entropy_floor)?;
     non_negative("learner.a2c.entropy_floor_rate", c.entropy_floor_rate, d.entropy_floor_rate)?;
     non_negative("learner.a2c.value_coef", c.value_coef, d.value_coef)?;
+    non_negative("learner.a2c.hbsr_coef", c.hbsr_coef, d.hbsr_coef)?;
+    count("learner.a2c.hbsr_gap", c.hbsr_gap, 0, 1_000_000)?;
     positive("learner.a2c.max_grad_norm", c.max_grad_norm, d.max_grad_norm)
 }
 
@@ -271,6 +290,23 @@ mod tests {
             c.curriculum.method = crate::curriculum::Method::Ewc;
         });
         assert!(e.contains("learner.memory") && e.contains("ewc"), "{e}");
+        // HaSE's state is τ states and a step count: a width a GRU may have can be too wide.
+        let hase = |c: &mut LearnerConfig| c.memory = Memory::Hase;
+        LearnerConfig { memory: Memory::Hase, hidden: 128, ..Default::default() }.validate().unwrap();
+        let e = err(|c| {
+            hase(c);
+            c.hidden = 1024;
+        });
+        assert!(e.contains("learner.hidden") && e.contains("5121") && e.contains("tau = 5"), "{e}");
+        let e = err(|c| {
+            hase(c);
+            c.hase.tau = 0;
+        });
+        assert!(e.contains("learner.hase.tau"), "{e}");
+        // HbSR needs states to regularise.
+        let e = err(|c| c.a2c.hbsr_coef = 1.0);
+        assert!(e.contains("learner.a2c.hbsr_coef") && e.contains("learner.memory"), "{e}");
+        LearnerConfig { memory: Memory::Gru, a2c: A2cConfig { hbsr_coef: 1.0, ..Default::default() }, ..Default::default() }.validate().unwrap();
     }
 
     #[test]

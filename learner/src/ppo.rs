@@ -113,6 +113,7 @@ impl Ppo {
             value_loss: value_loss.to_scalar()?,
             entropy: entropy.to_scalar()?,
             entropy_weight: self.config.entropy_coef,
+            hbsr: 0.0,
             mean_rho: ratio.mean_all()?.to_scalar()?,
             grad_norm: 0.0,
             samples: n,

@@ -24,7 +24,34 @@ pub enum Memory {
     /// A GRU cell in place of the second dense layer: its state (`hidden` floats per agent) is
     /// carried from step to step and zeroed at each episode's start.
     Gru,
+    /// HiNL's History-aware State Estimation (seed 004, eqs. 1–5) in place of the second dense
+    /// layer: the state is the last τ navigation states and the episode's step count
+    /// (τ·`hidden` + 1 floats per agent), zeroed at each episode's start. See [`HaseConfig`].
+    Hase,
 }
+
+/// HaSE's settings (`[learner.hase]`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HaseConfig {
+    /// τ: the past states the cross-attention reads (HiNL: 5).
+    pub tau: usize,
+    /// Add the absolute temporal embedding (sinusoidal, of the step each past state was estimated
+    /// at) to the past states before the attention reads them, as HiNL does; `false` is HiNL's
+    /// "w/o tem." ablation.
+    pub temporal_embedding: bool,
+}
+
+impl Default for HaseConfig {
+    fn default() -> Self {
+        Self { tau: 5, temporal_embedding: true }
+    }
+}
+
+/// Most past states HaSE may read (τ): the state grows by `hidden` floats per one.
+pub const MAX_HASE_TAU: usize = 32;
+/// Positions of the temporal embedding's table; later steps share its last row.
+const HASE_POSITIONS: usize = 4096;
 
 /// Architecture of the actor-critic network.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -51,6 +78,9 @@ pub struct NetConfig {
     pub prev_action: bool,
     #[serde(default)]
     pub memory: Memory,
+    /// With `memory = Hase`.
+    #[serde(default)]
+    pub hase: HaseConfig,
 }
 
 impl NetConfig {
@@ -66,12 +96,13 @@ impl NetConfig {
             camera_classes: obs.camera_classes,
             prev_action: obs.prev_action,
             memory: Memory::None,
+            hase: HaseConfig::default(),
         }
     }
 
     /// A plain MLP over `obs_len` features.
     pub fn mlp(obs_len: usize, num_actions: usize, num_targets: usize, hidden: usize) -> Self {
-        Self { obs_len, num_actions, num_targets, hidden, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false, memory: Memory::None }
+        Self { obs_len, num_actions, num_targets, hidden, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false, memory: Memory::None, hase: HaseConfig::default() }
     }
 
     /// The recurrent state's floats per agent (0 without memory).
@@ -79,6 +110,7 @@ impl NetConfig {
         match self.memory {
             Memory::None => 0,
             Memory::Gru => self.hidden,
+            Memory::Hase => self.hase.tau * self.hidden + 1,
         }
     }
 
@@ -121,11 +153,12 @@ impl NetConfig {
     pub fn arch_hash(&self) -> u32 {
         let mut h: u32 = 0x811c_9dc5;
         // A network without memory keeps the hash it had before memory existed.
-        let memory = match self.memory {
-            Memory::None => None,
-            Memory::Gru => Some(1),
+        let memory: &[usize] = match self.memory {
+            Memory::None => &[],
+            Memory::Gru => &[1],
+            Memory::Hase => &[2, self.hase.tau, self.hase.temporal_embedding as usize],
         };
-        for v in [self.obs_len, self.num_actions, self.num_targets, self.hidden, self.camera_cols, self.camera_rows, self.camera_classes, self.prev_action as usize].into_iter().chain(memory) {
+        for v in [self.obs_len, self.num_actions, self.num_targets, self.hidden, self.camera_cols, self.camera_rows, self.camera_classes, self.prev_action as usize].into_iter().chain(memory.iter().copied()) {
             for b in (v as u64).to_le_bytes() {
                 h = (h ^ b as u32).wrapping_mul(0x0100_0193);
             }
@@ -142,6 +175,8 @@ pub struct Heads {
     pub pi: Tensor,
     /// [B, N] Q(s,·).
     pub q: Tensor,
+    /// [B, hidden] the torso's output: with memory, the navigation state sₜ (HbSR regularises it).
+    pub torso: Tensor,
 }
 
 impl Heads {
@@ -151,10 +186,36 @@ impl Heads {
     }
 }
 
-/// The torso's second stage: a dense layer, or a GRU cell with its state.
+/// The torso's second stage: a dense layer, or a recurrent cell with its state.
 enum Torso2 {
     Dense(Linear),
     Gru(GruCell),
+    Hase(HaseCell),
+}
+
+impl Torso2 {
+    /// The part of a recurrent step that needs no state, for all rows at once: `h1` [B, H] → the
+    /// input side of the gates.
+    fn input_side(&self, h1: &Tensor) -> Result<Tensor> {
+        match self {
+            Self::Dense(fc2) => fc2.forward(h1),
+            Self::Gru(c) => c.ih.forward(h1),
+            Self::Hase(c) => c.ih.forward(h1),
+        }
+    }
+
+    /// One recurrent step: `gi` from [`Torso2::input_side`], `state` [B, state_len] → the torso's
+    /// output [B, H] and the next state.
+    fn step(&self, gi: &Tensor, state: &Tensor) -> Result<(Tensor, Tensor)> {
+        match self {
+            Self::Dense(_) => Ok((gi.tanh()?, state.clone())),
+            Self::Gru(c) => {
+                let h = c.step(gi, state)?;
+                Ok((h.clone(), h))
+            }
+            Self::Hase(c) => c.step(gi, state),
+        }
+    }
 }
 
 /// A GRU cell as PyTorch's: r = σ(W_ir x + W_hr h), z = σ(W_iz x + W_hz h),
@@ -177,6 +238,99 @@ impl GruCell {
         let n = (part(gi, 2)? + (r * part(&gh, 2)?)?)?.tanh()?;
         // (1 − z) ⊙ n + z ⊙ h = n + z ⊙ (h − n)
         &n + (z * (h - &n)?)?
+    }
+}
+
+/// HiNL's HaSE (seed 004, eqs. 1–5), over v = the first torso layer's output (which carries the
+/// camera, the previous action and the target):
+/// s′ₜ = σ(FFN(sₜ₋₁) + FFN(v)) (1); zₜ = cross-attention from s′ₜ over the last τ states, each plus
+/// the temporal embedding of its step (2); gₜ = σ(sₜ₋₁ − zₜ) (3); iₜ = tanh(FFN(sₜ₋₁) + FFN(v)) ⊙
+/// σ(FFN(sₜ₋₁) + FFN(v)) (4); sₜ = tanh(sₜ₋₁ ⊙ gₜ + iₜ) (5). Each FFN is one linear layer; the
+/// three of each side are one 3H-wide layer. The attention has one head, scaled dot products,
+/// and reads only the states of the current episode (the zero state before its first step
+/// included, so it always has one).
+///
+/// The state per agent is [sₜ₋₁, sₜ₋₂, …, sₜ₋τ, t]: the τ newest states, newest first, and the
+/// steps taken in the episode (a float; slot k was estimated at step t − 1 − k).
+struct HaseCell {
+    /// v → [s′ | i's tanh | i's gate], 3H wide.
+    ih: Linear,
+    /// sₜ₋₁ → the same.
+    hh: Linear,
+    query: Linear,
+    key: Linear,
+    value: Linear,
+    tau: usize,
+    /// [HASE_POSITIONS, H] sinusoidal embeddings of positions 0.. (position = step + 1, so the
+    /// zero state before the first step has 0); `None` without the temporal embedding.
+    positions: Option<Tensor>,
+}
+
+impl HaseCell {
+    fn new(h: usize, config: HaseConfig, vb: &VarBuilder) -> Result<Self> {
+        let positions = if config.temporal_embedding {
+            let table: Vec<f32> = (0..HASE_POSITIONS)
+                .flat_map(|p| {
+                    (0..h).map(move |d| {
+                        let angle = p as f64 / 10_000f64.powf((d / 2 * 2) as f64 / h as f64);
+                        (if d % 2 == 0 { angle.sin() } else { angle.cos() }) as f32
+                    })
+                })
+                .collect();
+            Some(Tensor::from_vec(table, (HASE_POSITIONS, h), vb.device())?)
+        } else {
+            None
+        };
+        Ok(Self {
+            ih: linear(h, 3 * h, vb.pp("torso.hase.ih"))?,
+            hh: linear(h, 3 * h, vb.pp("torso.hase.hh"))?,
+            query: linear(h, h, vb.pp("torso.hase.query"))?,
+            key: linear(h, h, vb.pp("torso.hase.key"))?,
+            value: linear(h, h, vb.pp("torso.hase.value"))?,
+            tau: config.tau,
+            positions,
+        })
+    }
+
+    /// One step for B rows: `gi` = ih(v) [B, 3H], `state` [B, τH + 1] → (sₜ [B, H], next state).
+    fn step(&self, gi: &Tensor, state: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (b, tau) = (state.dim(0)?, self.tau);
+        let h = gi.dim(1)? / 3;
+        let dev = state.device();
+        let history = state.narrow(1, 0, tau * h)?;
+        let s_prev = history.narrow(1, 0, h)?;
+        let steps: Vec<f32> = state.narrow(1, tau * h, 1)?.flatten_all()?.to_vec1()?;
+        let gh = self.hh.forward(&s_prev)?;
+        let part = |t: &Tensor, i: usize| t.narrow(1, i * h, h);
+        let sigmoid = candle_nn::ops::sigmoid;
+        // (1) the prior state, the attention's query.
+        let prior = sigmoid(&(part(gi, 0)? + part(&gh, 0)?)?)?;
+        // (2) the dominant historical states: attention over the episode's past states.
+        let mut past = history.reshape((b, tau, h))?;
+        if let Some(table) = &self.positions {
+            let at: Vec<u32> = steps.iter().flat_map(|&t| (0..tau).map(move |k| (t as i64 - k as i64).clamp(0, HASE_POSITIONS as i64 - 1) as u32)).collect();
+            past = (past + table.index_select(&Tensor::from_vec(at, b * tau, dev)?, 0)?.reshape((b, tau, h))?)?;
+        }
+        let keys = self.key.forward(&past)?;
+        let values = self.value.forward(&past)?;
+        let query = self.query.forward(&prior)?.unsqueeze(2)?;
+        let scores = (keys.matmul(&query)?.squeeze(2)? / (h as f64).sqrt())?;
+        // Slot k holds the state of step t − 1 − k: it belongs to this episode while k ≤ t.
+        let mask: Vec<f32> = steps.iter().flat_map(|&t| (0..tau).map(move |k| if k as f32 <= t { 0.0 } else { -1e9 })).collect();
+        // softmax, not softmax_last_dim: candle's fused op has no backward pass.
+        let weights = candle_nn::ops::softmax(&(scores + Tensor::from_vec(mask, (b, tau), dev)?)?, D::Minus1)?;
+        let dominant = weights.unsqueeze(1)?.matmul(&values)?.squeeze(1)?;
+        // (3) the guidance, (4) the innovation, (5) the fusion.
+        let guidance = sigmoid(&(&s_prev - dominant)?)?;
+        let innovation = ((part(gi, 1)? + part(&gh, 1)?)?.tanh()? * sigmoid(&(part(gi, 2)? + part(&gh, 2)?)?)?)?;
+        let s = ((s_prev * guidance)? + innovation)?.tanh()?;
+        let next_steps = Tensor::from_vec(steps.iter().map(|t| t + 1.0).collect::<Vec<f32>>(), (b, 1), dev)?;
+        let mut parts = vec![s.clone()];
+        if tau > 1 {
+            parts.push(history.narrow(1, 0, (tau - 1) * h)?);
+        }
+        parts.push(next_steps);
+        Ok((s, Tensor::cat(&parts, 1)?))
     }
 }
 
@@ -216,6 +370,7 @@ impl ActorCritic {
         let torso2 = match config.memory {
             Memory::None => Torso2::Dense(linear(h, h, vb.pp("torso.fc2"))?),
             Memory::Gru => Torso2::Gru(GruCell { ih: linear(h, 3 * h, vb.pp("torso.gru.ih"))?, hh: linear(h, 3 * h, vb.pp("torso.gru.hh"))? }),
+            Memory::Hase => Torso2::Hase(HaseCell::new(h, config.hase, &vb)?),
         };
         Ok(Self {
             config,
@@ -227,7 +382,7 @@ impl ActorCritic {
     }
 
     pub fn is_recurrent(&self) -> bool {
-        matches!(self.torso2, Torso2::Gru(_))
+        !matches!(self.torso2, Torso2::Dense(_))
     }
 
     /// `x`: [B, input_len], built by [`Model::input`]. A recurrent network needs its state: use
@@ -242,24 +397,28 @@ impl ActorCritic {
     /// One step of B agents: `x` [B, input_len], `h` [B, state_len] → the heads and the next
     /// state. Without memory the state is ignored (and returned as it came).
     pub fn step(&self, x: &Tensor, h: &Tensor) -> Result<(Heads, Tensor)> {
-        let Torso2::Gru(gru) = &self.torso2 else { return Ok((self.forward(x)?, h.clone())) };
-        let gi = gru.ih.forward(&self.fc1.forward(x)?.tanh()?)?;
-        let h = gru.step(&gi, h)?;
-        Ok((self.heads(&h)?, h))
+        if !self.is_recurrent() {
+            return Ok((self.forward(x)?, h.clone()));
+        }
+        let gi = self.torso2.input_side(&self.fc1.forward(x)?.tanh()?)?;
+        let (out, h) = self.torso2.step(&gi, h)?;
+        Ok((self.heads(&out)?, h))
     }
 
     /// The recurrent forward pass over `seqs` (rows of `x` in sequence order), unrolled in time:
-    /// all sequences advance together, one GRU step per time index (a shorter sequence's last
-    /// row repeats; its outputs there are not used). The heads come back in the rows' order.
+    /// all sequences advance together, one recurrent step per time index (a shorter sequence's
+    /// last row repeats; its outputs there are not used). The heads come back in the rows' order.
     pub fn forward_sequences(&self, x: &Tensor, seqs: &Sequences) -> Result<Heads> {
-        let Torso2::Gru(gru) = &self.torso2 else { return self.forward(x) };
-        let (rows, h_n, s_n) = (x.dim(0)?, self.config.hidden, seqs.lens.len());
+        if !self.is_recurrent() {
+            return self.forward(x);
+        }
+        let (rows, h_n, s_n) = (x.dim(0)?, self.config.state_len(), seqs.lens.len());
         if seqs.rows() != rows || seqs.resets.len() != rows || !(seqs.h0.is_empty() || seqs.h0.len() == s_n * h_n) || seqs.lens.contains(&0) {
             candle_core::bail!("{rows} rows do not form the sequences given ({} rows in {s_n} sequences, {} resets, {} state values)", seqs.rows(), seqs.resets.len(), seqs.h0.len());
         }
         let dev = x.device();
         // Everything that does not depend on the state, for all rows at once.
-        let gi = gru.ih.forward(&self.fc1.forward(x)?.tanh()?)?;
+        let gi = self.torso2.input_side(&self.fc1.forward(x)?.tanh()?)?;
         let starts: Vec<usize> = seqs.lens.iter().scan(0, |at, &l| Some(std::mem::replace(at, *at + l))).collect();
         let t_max = seqs.lens.iter().copied().max().unwrap_or(0);
         let mut h = if seqs.h0.is_empty() { Tensor::zeros((s_n, h_n), DType::F32, dev)? } else { Tensor::from_slice(&seqs.h0, (s_n, h_n), dev)? };
@@ -270,8 +429,9 @@ impl ActorCritic {
                 let keep: Vec<f32> = at.iter().map(|&r| if seqs.resets[r as usize] { 0.0 } else { 1.0 }).collect();
                 h = h.broadcast_mul(&Tensor::from_vec(keep, (s_n, 1), dev)?)?;
             }
-            h = gru.step(&gi.index_select(&Tensor::from_vec(at, s_n, dev)?, 0)?, &h)?;
-            outputs.push(h.clone());
+            let (out, next) = self.torso2.step(&gi.index_select(&Tensor::from_vec(at, s_n, dev)?, 0)?, &h)?;
+            h = next;
+            outputs.push(out);
         }
         // Output (t, s) is row t·S + s of the stacked states; row r of sequence s at time t reads it.
         let back: Vec<u32> = starts.iter().zip(&seqs.lens).enumerate().flat_map(|(s, (_, &l))| (0..l).map(move |t| (t * s_n + s) as u32)).collect();
@@ -282,7 +442,7 @@ impl ActorCritic {
     /// The policy and Q heads over the torso's output.
     fn heads(&self, h2: &Tensor) -> Result<Heads> {
         let log_pi = candle_nn::ops::log_softmax(&self.policy.forward(h2)?, D::Minus1)?;
-        Ok(Heads { pi: log_pi.exp()?, log_pi, q: self.q.forward(h2)? })
+        Ok(Heads { pi: log_pi.exp()?, log_pi, q: self.q.forward(h2)?, torso: h2.clone() })
     }
 
     /// [`ActorCritic::forward`] with a zero "tap" added to the output of each linear layer (fc1, fc2,
@@ -310,7 +470,7 @@ impl ActorCritic {
         let pi = log_pi.exp()?;
         let q = tapped(self.q.forward(&h2)?, 3)?;
         let inputs = if taps.is_some() { vec![x.detach(), h1.detach(), h2.detach(), h2.detach()] } else { Vec::new() };
-        Ok((Heads { log_pi, pi, q }, inputs))
+        Ok((Heads { log_pi, pi, q, torso: h2 }, inputs))
     }
 }
 
@@ -453,7 +613,7 @@ mod tests {
     #[test]
     fn camera_input_pools_cells_and_adds_the_previous_action_and_target() {
         // A 4×2 camera (2 cells), 4 classes, previous action byte, 2 targets.
-        let c = NetConfig { obs_len: 17, num_actions: 2, num_targets: 2, hidden: 8, camera_cols: 4, camera_rows: 2, camera_classes: 4, prev_action: true, memory: Memory::None };
+        let c = NetConfig { obs_len: 17, num_actions: 2, num_targets: 2, hidden: 8, camera_cols: 4, camera_rows: 2, camera_classes: 4, prev_action: true, memory: Memory::None, hase: HaseConfig::default() };
         let m = Model::new(c, 1).unwrap();
         let depth = [10u8, 20, 30, 40, 50, 60, 70, 80];
         let class = [1u8, 1, 3, 9, 0, 2, 3, 3];
@@ -506,43 +666,93 @@ mod tests {
         out
     }
 
+    /// The recurrent torsos under test: the GRU, HaSE, HaSE without its temporal embedding.
+    fn recurrent(obs: usize, actions: usize, hidden: usize) -> Vec<NetConfig> {
+        let base = NetConfig::mlp(obs, actions, 1, hidden);
+        vec![
+            NetConfig { memory: Memory::Gru, ..base },
+            NetConfig { memory: Memory::Hase, hase: HaseConfig { tau: 3, temporal_embedding: true }, ..base },
+            NetConfig { memory: Memory::Hase, hase: HaseConfig { tau: 3, temporal_embedding: false }, ..base },
+        ]
+    }
+
     #[test]
     fn the_unrolled_forward_equals_the_step_by_step_forward_the_actor_ran() {
-        let cfg = NetConfig { memory: Memory::Gru, ..NetConfig::mlp(3, 4, 1, 6) };
-        let m = Model::new(cfg, 5).unwrap();
-        // Three sequences of unequal length, one with an episode starting inside it, one from a
-        // carried state.
-        let lens = vec![4, 7, 2];
-        let rows: usize = lens.iter().sum();
-        let x: Vec<Vec<f32>> = (0..rows).map(|r| (0..3).map(|i| ((r * 3 + i) as f32 * 0.37).sin()).collect()).collect();
-        let mut resets = vec![false; rows];
-        resets[4 + 3] = true;
-        // A reset on a sequence's first row overrides its carried state.
-        resets[4 + 7] = true;
-        let h0: Vec<f32> = (0..3 * 6).map(|i| (i as f32 * 0.21).cos() * 0.5).collect();
-        let seqs = Sequences { lens, resets, h0 };
-        let flat: Vec<f32> = x.concat();
-        let heads = m.net.forward_sequences(&Tensor::from_vec(flat, (rows, 3), &m.device).unwrap(), &seqs).unwrap();
-        let unrolled = heads.pi.to_vec2::<f32>().unwrap();
-        let stepped = step_by_step(&m, &x, &seqs);
-        for (r, (a, b)) in unrolled.iter().zip(&stepped).enumerate() {
-            for (u, v) in a.iter().zip(b) {
-                assert!((u - v).abs() < 1e-5, "row {r}: {a:?} against {b:?}");
+        for cfg in recurrent(3, 4, 6) {
+            let m = Model::new(cfg, 5).unwrap();
+            let s_len = cfg.state_len();
+            // Three sequences of unequal length, one with an episode starting inside it, one from a
+            // carried state.
+            let lens = vec![4, 7, 2];
+            let rows: usize = lens.iter().sum();
+            let x: Vec<Vec<f32>> = (0..rows).map(|r| (0..3).map(|i| ((r * 3 + i) as f32 * 0.37).sin()).collect()).collect();
+            let mut resets = vec![false; rows];
+            resets[4 + 3] = true;
+            // A reset on a sequence's first row overrides its carried state.
+            resets[4 + 7] = true;
+            let mut h0: Vec<f32> = (0..3 * s_len).map(|i| (i as f32 * 0.21).cos() * 0.5).collect();
+            if cfg.memory == Memory::Hase {
+                // HaSE's step counts: one sequence starts mid-episode with a full history, one
+                // with fewer past states than τ, one at an episode's start.
+                for (s, t) in [7.0, 1.0, 0.0].into_iter().enumerate() {
+                    h0[(s + 1) * s_len - 1] = t;
+                }
             }
+            let seqs = Sequences { lens, resets, h0 };
+            let flat: Vec<f32> = x.concat();
+            let heads = m.net.forward_sequences(&Tensor::from_vec(flat, (rows, 3), &m.device).unwrap(), &seqs).unwrap();
+            let unrolled = heads.pi.to_vec2::<f32>().unwrap();
+            let stepped = step_by_step(&m, &x, &seqs);
+            for (r, (a, b)) in unrolled.iter().zip(&stepped).enumerate() {
+                for (u, v) in a.iter().zip(b) {
+                    assert!((u - v).abs() < 1e-5, "{:?} row {r}: {a:?} against {b:?}", cfg.memory);
+                }
+            }
+            // The state matters: the same rows from zero states differ where h0 was not zero (and
+            // not in the sequence reset at its first row).
+            assert_eq!(heads.pi.narrow(0, 11, 2).unwrap().to_vec2::<f32>().unwrap(), m.net.forward_sequences(&Tensor::from_vec(x[11..].concat(), (2, 3), &m.device).unwrap(), &Sequences::episodes(vec![2])).unwrap().pi.to_vec2::<f32>().unwrap());
+            let zero = Sequences { h0: Vec::new(), ..seqs.clone() };
+            let from_zero = m.net.forward_sequences(&Tensor::from_vec(x.concat(), (rows, 3), &m.device).unwrap(), &zero).unwrap().pi.to_vec2::<f32>().unwrap();
+            assert!((from_zero[0][0] - unrolled[0][0]).abs() > 1e-4, "{:?}", cfg.memory);
+            // A recurrent network refuses to run row by row.
+            assert!(m.net.forward(&Tensor::zeros((2, 3), DType::F32, &m.device).unwrap()).is_err());
         }
-        // The state matters: the same rows from zero states differ where h0 was not zero (and
-        // not in the sequence reset at its first row).
-        assert_eq!(heads.pi.narrow(0, 11, 2).unwrap().to_vec2::<f32>().unwrap(), m.net.forward_sequences(&Tensor::from_vec(x[11..].concat(), (2, 3), &m.device).unwrap(), &Sequences::episodes(vec![2])).unwrap().pi.to_vec2::<f32>().unwrap());
-        let zero = Sequences { h0: Vec::new(), ..seqs.clone() };
-        let from_zero = m.net.forward_sequences(&Tensor::from_vec(x.concat(), (rows, 3), &m.device).unwrap(), &zero).unwrap().pi.to_vec2::<f32>().unwrap();
-        assert!((from_zero[0][0] - unrolled[0][0]).abs() > 1e-4);
-        // A recurrent network refuses to run row by row.
-        assert!(m.net.forward(&Tensor::zeros((2, 3), DType::F32, &m.device).unwrap()).is_err());
+    }
+
+    #[test]
+    fn hase_keeps_the_last_tau_states_newest_first_and_counts_the_steps() {
+        let cfg = NetConfig { memory: Memory::Hase, hase: HaseConfig { tau: 3, temporal_embedding: true }, ..NetConfig::mlp(2, 2, 1, 4) };
+        assert_eq!(cfg.state_len(), 13);
+        let m = Model::new(cfg, 9).unwrap();
+        let x = Tensor::from_vec(vec![0.5f32, -0.5], (1, 2), &m.device).unwrap();
+        let mut h = Tensor::zeros((1, 13), DType::F32, &m.device).unwrap();
+        let mut outs = Vec::new();
+        for _ in 0..4 {
+            let (heads, next) = m.net.step(&x, &h).unwrap();
+            outs.push(heads.torso.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+            h = next;
+        }
+        let state = h.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(&state[0..4], &outs[3][..], "slot 0 is the newest state");
+        assert_eq!(&state[4..8], &outs[2][..]);
+        assert_eq!(&state[8..12], &outs[1][..], "τ = 3: the first state has left");
+        assert_eq!(state[12], 4.0, "four steps taken");
+        // The history and the temporal embedding change what the attention reads: the same
+        // states at another step count give another next state.
+        let mut later = state.clone();
+        later[12] = 40.0;
+        let (_, a) = m.net.step(&x, &Tensor::from_vec(state, (1, 13), &m.device).unwrap()).unwrap();
+        let (_, b) = m.net.step(&x, &Tensor::from_vec(later, (1, 13), &m.device).unwrap()).unwrap();
+        let (a, b) = (a.flatten_all().unwrap().to_vec1::<f32>().unwrap(), b.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        assert!(a[..4].iter().zip(&b[..4]).any(|(u, v)| (u - v).abs() > 1e-6));
+        let arch = |tau, te| NetConfig { hase: HaseConfig { tau, temporal_embedding: te }, ..cfg }.arch_hash();
+        assert!(arch(3, true) != arch(3, false) && arch(3, true) != arch(5, true));
+        assert_ne!(arch(3, true), NetConfig { memory: Memory::Gru, ..cfg }.arch_hash());
     }
 
     #[test]
     fn gradients_flow_back_through_time_into_the_recurrent_weights() {
-        let cfg = NetConfig { memory: Memory::Gru, ..NetConfig::mlp(2, 2, 1, 4) };
+      for cfg in recurrent(2, 2, 4) {
         let m = Model::new(cfg, 2).unwrap();
         // The loss reads only the last row: the first row reaches it only through the state.
         let x = Tensor::from_vec(vec![1.0f32, -1.0, 0.0, 0.0, 0.0, 0.0], (3, 2), &m.device).unwrap();
@@ -550,10 +760,14 @@ mod tests {
         let loss = heads.q.narrow(0, 2, 1).unwrap().sum_all().unwrap();
         let grads = loss.backward().unwrap();
         let vars = m.sorted_vars();
-        let grad_of = |name: &str| grads.get(vars.iter().find(|(n, _)| n == name).unwrap().1.as_tensor()).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
-        assert!(grad_of("torso.gru.hh.weight") > 0.0);
+        let grad_of = |name: &str| grads.get(vars.iter().find(|(n, _)| n == name).unwrap().1.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient")).abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+        let recurrent_weights: &[&str] = if cfg.memory == Memory::Gru { &["torso.gru.hh.weight"] } else { &["torso.hase.hh.weight", "torso.hase.key.weight", "torso.hase.value.weight", "torso.hase.query.weight"] };
+        for name in recurrent_weights {
+            assert!(grad_of(name) > 0.0, "{name}");
+        }
         assert!(grad_of("torso.fc1.weight") > 0.0, "the first row's input reaches the last row's loss");
         assert_ne!(cfg.arch_hash(), NetConfig::mlp(2, 2, 1, 4).arch_hash());
+      }
     }
 
     #[test]
