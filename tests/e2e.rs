@@ -126,6 +126,8 @@ fn the_recall_task_is_solved_with_a_recurrent_state_and_not_without() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     // A GRU whose state travels with each chunk: a mean return of 0.9 over 100 episodes.
     learns_for_every_seed_tried("deploy/recall.toml", "a2c", &[], 0.9);
+    // HiNL's HaSE carries the cue too (its state: the last 5 states and a step count).
+    learns_for_every_seed_tried("deploy/recall.toml", "a2c", &["--set", "learner.memory=\"hase\""], 0.9);
     // The same run without memory sees the same "go" whatever the cue was: chance (a mean of 0)
     // for 10× the steps the recurrent runs needed.
     let tmp = tempfile::tempdir().unwrap();

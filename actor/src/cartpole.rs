@@ -43,7 +43,7 @@ impl Default for CartPole {
 }
 
 impl CartPole {
-    pub const SPEC: WorldSpec = WorldSpec { obs: ObsSpec { obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2, num_targets: 1, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false }, max_steps: MAX_STEPS };
+    pub const SPEC: WorldSpec = WorldSpec { obs: ObsSpec { obs_len: 4, obs_dtype: ObsDtype::F32, num_actions: 2, num_targets: 1, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false, target_in_obs: false }, max_steps: MAX_STEPS };
 }
 
 impl World for CartPole {
@@ -79,7 +79,7 @@ impl World for CartPole {
     }
 
     fn episode_info(&self) -> EpisodeInfo {
-        EpisodeInfo { success: !self.terminal && self.steps >= MAX_STEPS, path_length: self.steps as f32, shortest_path: None }
+        EpisodeInfo { success: !self.terminal && self.steps >= MAX_STEPS, path_length: self.steps as f32, shortest_path: None, shortest_steps: None }
     }
 }
 

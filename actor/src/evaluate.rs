@@ -53,9 +53,17 @@ pub struct EvalResult {
     pub mean_length: f64,
     /// Reward per step over all the episodes' steps (seed 001's "average score").
     pub mean_reward: f64,
+    /// The episodes whose shortest successful episode takes at least [`LONG_EPISODE_STEPS`]
+    /// steps (HiNL's "L > 5"; 0 where the world does not know), and success and SPL over them.
+    pub long_episodes: usize,
+    pub long_success: f64,
+    pub long_spl: f64,
     /// How the actions were picked (the random baseline's: `Sampled`, uniformly).
     pub policy: EvalPolicy,
 }
+
+/// HiNL's "L > 5": episodes that need at least this many steps (Done included).
+pub const LONG_EPISODE_STEPS: u32 = 5;
 
 /// Runs `episodes` episodes of `policy` on `target`, its actions picked as `how` says
 /// ([`Policy::greedy`], or drawn from [`Policy::behaviour_probs`] with a generator seeded from
@@ -119,6 +127,7 @@ fn evaluate(world: &WorldName, target: u32, episodes: usize, max_steps: usize, s
     let episode_seed = |k: usize| mix_seed(seed, 0xe7a1_0000 ^ k as u64);
     let mut next = 0usize;
     let (mut done, mut successes, mut spl_sum, mut len_sum, mut reward_sum) = (0usize, 0usize, 0.0f64, 0usize, 0.0f64);
+    let (mut long, mut long_successes, mut long_spl_sum) = (0usize, 0usize, 0.0f64);
     for (lane, run) in running.iter_mut().enumerate() {
         worlds.reset(lane, episode_seed(next), target).map_err(world_err)?;
         *run = Some(0);
@@ -145,10 +154,17 @@ fn evaluate(world: &WorldName, target: u32, episodes: usize, max_steps: usize, s
                 let info = worlds.episode_info(lane);
                 done += 1;
                 len_sum += steps;
+                let is_long = info.shortest_steps.is_some_and(|s| s >= LONG_EPISODE_STEPS);
+                long += is_long as usize;
                 if info.success {
                     successes += 1;
                     let shortest = info.shortest_path.unwrap_or(info.path_length) as f64;
-                    spl_sum += if shortest <= 0.0 { 1.0 } else { shortest / (info.path_length as f64).max(shortest) };
+                    let spl = if shortest <= 0.0 { 1.0 } else { shortest / (info.path_length as f64).max(shortest) };
+                    spl_sum += spl;
+                    if is_long {
+                        long_successes += 1;
+                        long_spl_sum += spl;
+                    }
                 }
                 if next < episodes {
                     worlds.reset(lane, episode_seed(next), target).map_err(world_err)?;
@@ -163,8 +179,19 @@ fn evaluate(world: &WorldName, target: u32, episodes: usize, max_steps: usize, s
             }
         }
     }
-    let e = episodes.max(1) as f64;
-    Ok(EvalResult { target, episodes, success: successes as f64 / e, spl: spl_sum / e, mean_length: len_sum as f64 / e, mean_reward: reward_sum / len_sum.max(1) as f64, policy: EvalPolicy::Sampled })
+    let (e, l) = (episodes.max(1) as f64, long.max(1) as f64);
+    Ok(EvalResult {
+        target,
+        episodes,
+        success: successes as f64 / e,
+        spl: spl_sum / e,
+        mean_length: len_sum as f64 / e,
+        mean_reward: reward_sum / len_sum.max(1) as f64,
+        long_episodes: long,
+        long_success: long_successes as f64 / l,
+        long_spl: long_spl_sum / l,
+        policy: EvalPolicy::Sampled,
+    })
 }
 
 #[cfg(test)]

@@ -106,7 +106,7 @@ impl GymParams {
     }
 
     pub fn spec(&self) -> WorldSpec {
-        let obs = ObsSpec { obs_len: self.obs_len as usize, obs_dtype: ObsDtype::F32, num_actions: self.num_actions as usize, num_targets: 1, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false };
+        let obs = ObsSpec { obs_len: self.obs_len as usize, obs_dtype: ObsDtype::F32, num_actions: self.num_actions as usize, num_targets: 1, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false, target_in_obs: false };
         WorldSpec { obs, max_steps: if self.max_steps == 0 { usize::MAX } else { self.max_steps as usize } }
     }
 }
@@ -364,7 +364,7 @@ impl Worlds for GymWorlds {
     }
 
     fn episode_info(&self, a: usize) -> EpisodeInfo {
-        EpisodeInfo { success: self.success[a], path_length: self.steps[a] as f32, shortest_path: None }
+        EpisodeInfo { success: self.success[a], path_length: self.steps[a] as f32, shortest_path: None, shortest_steps: None }
     }
 
     fn set_episode_limit(&mut self, steps: usize) {

@@ -10,6 +10,9 @@
 //! Reward +5 on success, −0.01 per step; Done always ends the episode and succeeds iff a ray of the
 //! camera hits an instance of the target class within the success distance (1.0 m; 1.5 m in HiNL).
 //!
+//! A world may span several scenes (one drawn per episode: training on some, evaluating on
+//! held-out ones, as HiNL does) and draw its target per episode, naming it in the observation.
+//!
 //! The scene is static within an episode, so the camera image is a function of the pose: it is ray
 //! cast on first use of each pose and kept (a pose is a cell, one of 8 headings and 4 horizons).
 
@@ -39,6 +42,8 @@ pub mod class {
 }
 
 pub const GRID: f32 = 0.25;
+/// Most scenes one world may span.
+pub const MAX_SCENES: u64 = 10_000;
 pub const AGENT_RADIUS: f32 = 0.2;
 pub const CAMERA_HEIGHT: f32 = 1.5;
 pub const MAX_DEPTH: f32 = 5.0;
@@ -68,8 +73,13 @@ impl Action {
 /// World parameters (units: metres, steps).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ObjNavParams {
-    /// Which scene: the layout follows from it.
+    /// Which scene: the layout follows from it. With `scenes` > 1, the first of them.
     pub scene: u64,
+    /// Scenes `scene..scene + scenes`, one drawn per episode (1: `scene` alone).
+    pub scenes: u64,
+    /// Draw the target every episode (uniformly over the ten) and end the observation with its
+    /// id, instead of taking the target the learner names.
+    pub random_target: bool,
     /// Re-place the small objects on their furniture every episode (else fixed per scene).
     pub randomize_objects: bool,
     pub cols: usize,
@@ -82,7 +92,7 @@ pub struct ObjNavParams {
 
 impl Default for ObjNavParams {
     fn default() -> Self {
-        Self { scene: 0, randomize_objects: false, cols: 32, rows: 12, success_distance: 1.0, max_steps: 100 }
+        Self { scene: 0, scenes: 1, random_target: false, randomize_objects: false, cols: 32, rows: 12, success_distance: 1.0, max_steps: 100 }
     }
 }
 
@@ -233,7 +243,7 @@ impl Scene {
         best
     }
 
-    fn pose_index(&self, p: GridPose) -> usize {
+    pub fn pose_index(&self, p: GridPose) -> usize {
         ((self.cell(p.i, p.j) * HEADINGS) + p.heading) * HORIZONS.len() + p.horizon
     }
 
@@ -559,6 +569,10 @@ fn layout(scene: u64, object_seed: u64) -> Vec<SceneBox> {
 pub struct ObjNav {
     params: ObjNavParams,
     scene: Arc<Scene>,
+    /// The fixed-layout scenes an episode draws from (empty: one scene, or objects re-placed,
+    /// where each episode builds its own).
+    scene_set: Arc<[Arc<Scene>]>,
+    shortest_steps: u32,
     pose: GridPose,
     target: usize,
     steps: usize,
@@ -571,14 +585,22 @@ pub struct ObjNav {
 
 impl ObjNav {
     pub fn new(params: ObjNavParams) -> Self {
-        Self::with_scene(Arc::new(Scene::build(params, 0)))
+        Self::with_scenes(params, params.fixed_scenes())
+    }
+
+    /// A world drawing its episodes' scenes from `set` (built by [`ObjNavParams::fixed_scenes`];
+    /// the agents of a process share it, so each view renders once).
+    pub fn with_scenes(params: ObjNavParams, set: Arc<[Arc<Scene>]>) -> Self {
+        let scene = set.first().cloned().unwrap_or_else(|| Arc::new(Scene::build(params, 0)));
+        let set = if set.len() > 1 { set } else { Arc::from(Vec::new()) };
+        Self { params, scene_set: set, ..Self::with_scene(scene) }
     }
 
     /// A world on an existing scene (agents of one process share it; views render once).
     pub fn with_scene(scene: Arc<Scene>) -> Self {
         let start = scene.start_cells[0];
         let pose = GridPose { i: start % scene.nx, j: start / scene.nx, heading: 0, horizon: HORIZON0 };
-        Self { params: scene.params, scene, pose, target: 0, steps: 0, done: false, success: false, path_length: 0.0, shortest: 0.0, last_action: Action::ALL.len() as u8 }
+        Self { params: scene.params, scene, scene_set: Arc::from(Vec::new()), shortest_steps: 0, pose, target: 0, steps: 0, done: false, success: false, path_length: 0.0, shortest: 0.0, last_action: Action::ALL.len() as u8 }
     }
 
     pub fn scene(&self) -> &Arc<Scene> {
@@ -600,10 +622,20 @@ impl ObjNav {
 }
 
 impl ObjNavParams {
-    /// The spec of a world with these parameters (camera depths and classes, previous action).
+    /// The scenes of a fixed layout, built once (empty when objects are re-placed every episode:
+    /// each episode builds its own).
+    pub fn fixed_scenes(&self) -> Arc<[Arc<Scene>]> {
+        if self.randomize_objects {
+            return Arc::from(Vec::new());
+        }
+        (0..self.scenes).map(|k| Arc::new(Scene::build(ObjNavParams { scene: self.scene + k, ..*self }, 0))).collect()
+    }
+
+    /// The spec of a world with these parameters (camera depths and classes, previous action,
+    /// and the target where the world draws it).
     pub fn spec(&self) -> WorldSpec {
         let obs = ObsSpec {
-            obs_len: 2 * self.cols * self.rows + 1,
+            obs_len: 2 * self.cols * self.rows + 1 + self.random_target as usize,
             obs_dtype: ObsDtype::U8,
             num_actions: Action::ALL.len(),
             num_targets: TARGETS.len(),
@@ -611,6 +643,7 @@ impl ObjNavParams {
             camera_rows: self.rows,
             camera_classes: class::COUNT,
             prev_action: true,
+            target_in_obs: self.random_target,
         };
         WorldSpec { obs, max_steps: self.max_steps }
     }
@@ -623,9 +656,14 @@ impl World for ObjNav {
 
     fn reset(&mut self, seed: u64, target: u32) {
         let mut rng = StdRng::seed_from_u64(seed);
+        // Draws only where there is a choice, so a one-scene world's episodes stay as they were.
+        let k = if self.params.scenes > 1 { rng.random_range(0..self.params.scenes) } else { 0 };
         if self.params.randomize_objects {
-            self.scene = Arc::new(Scene::build(self.params, rng.random()));
+            self.scene = Arc::new(Scene::build(ObjNavParams { scene: self.params.scene + k, ..self.params }, rng.random()));
+        } else if let Some(scene) = self.scene_set.get(k as usize) {
+            self.scene = scene.clone();
         }
+        let target = if self.params.random_target { rng.random_range(0..TARGETS.len() as u32) } else { target };
         self.target = (target as usize).min(TARGETS.len() - 1);
         let geo = self.scene.geodesic_distances(self.target);
         // Start on a free cell from which the target can be reached, not already at the goal.
@@ -634,6 +672,7 @@ impl World for ObjNav {
         let c = pool[rng.random_range(0..pool.len())];
         self.pose = GridPose { i: c % self.scene.nx, j: c / self.scene.nx, heading: rng.random_range(0..HEADINGS), horizon: HORIZON0 };
         self.shortest = geo[c];
+        self.shortest_steps = self.scene.action_distances(self.target)[self.scene.pose_index(self.pose)] as u32 + 1;
         self.steps = 0;
         self.done = false;
         self.success = false;
@@ -666,9 +705,12 @@ impl World for ObjNav {
     /// The camera image, then the previous action (6 = none yet): an agent knows what it just did,
     /// and a Done-less policy needs it to tell a blocked MoveAhead from a free one.
     fn observe(&self, out: &mut [u8]) {
-        let (camera, last) = out.split_at_mut(out.len() - 1);
-        camera.copy_from_slice(self.scene.observation(self.pose));
-        last[0] = self.last_action;
+        let rays = 2 * self.params.cols * self.params.rows;
+        out[..rays].copy_from_slice(self.scene.observation(self.pose));
+        out[rays] = self.last_action;
+        if self.params.random_target {
+            out[rays + 1] = self.target as u8;
+        }
     }
 
     fn set_episode_limit(&mut self, steps: usize) {
@@ -676,6 +718,6 @@ impl World for ObjNav {
     }
 
     fn episode_info(&self) -> EpisodeInfo {
-        EpisodeInfo { success: self.success, path_length: self.path_length, shortest_path: Some(self.shortest) }
+        EpisodeInfo { success: self.success, path_length: self.path_length, shortest_path: Some(self.shortest), shortest_steps: Some(self.shortest_steps) }
     }
 }

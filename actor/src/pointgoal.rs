@@ -222,7 +222,7 @@ impl PointGoalParams {
     /// The spec of a world with these parameters (velocity, goal vector, then the lattice).
     pub fn spec(&self) -> WorldSpec {
         let lattice = self.lattice_radii.len() * self.lattice_points;
-        let obs = ObsSpec { obs_len: 4 + lattice, obs_dtype: ObsDtype::F32, num_actions: 4, num_targets: 1, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false };
+        let obs = ObsSpec { obs_len: 4 + lattice, obs_dtype: ObsDtype::F32, num_actions: 4, num_targets: 1, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false, target_in_obs: false };
         WorldSpec { obs, max_steps: self.max_steps }
     }
 }
@@ -294,6 +294,6 @@ impl World for PointGoal {
     }
 
     fn episode_info(&self) -> EpisodeInfo {
-        EpisodeInfo { success: self.success, path_length: self.path_length, shortest_path: Some(self.start_distance) }
+        EpisodeInfo { success: self.success, path_length: self.path_length, shortest_path: Some(self.start_distance), shortest_steps: None }
     }
 }

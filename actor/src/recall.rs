@@ -29,7 +29,7 @@ impl Recall {
     }
 
     pub fn spec(delay: u32) -> WorldSpec {
-        WorldSpec { obs: ObsSpec { obs_len: 3, obs_dtype: ObsDtype::F32, num_actions: 2, num_targets: 1, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false }, max_steps: delay as usize + 1 }
+        WorldSpec { obs: ObsSpec { obs_len: 3, obs_dtype: ObsDtype::F32, num_actions: 2, num_targets: 1, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false, target_in_obs: false }, max_steps: delay as usize + 1 }
     }
 }
 
@@ -65,7 +65,7 @@ impl World for Recall {
     }
 
     fn episode_info(&self) -> EpisodeInfo {
-        EpisodeInfo { success: self.correct, path_length: self.step as f32 + 1.0, shortest_path: None }
+        EpisodeInfo { success: self.correct, path_length: self.step as f32 + 1.0, shortest_path: None, shortest_steps: None }
     }
 }
 

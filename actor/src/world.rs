@@ -42,6 +42,9 @@ pub struct EpisodeInfo {
     pub path_length: f32,
     /// Shortest path from the start to success, where the world knows it (for SPL).
     pub shortest_path: Option<f32>,
+    /// Steps of the shortest successful episode from the start (Done included), where the world
+    /// knows it (HiNL reports the episodes of at least 5).
+    pub shortest_steps: Option<u32>,
 }
 
 /// A seeded simulator stepped one action at a time. Implementations are deterministic: the same
@@ -139,8 +142,10 @@ pub fn decode_obs(dtype: ObsDtype, bytes: &[u8], out: &mut [f32]) {
 }
 
 /// A world as a run config names it, parsed once: `cartpole`, `pointgoal` (then optionally
-/// `:shaping=<scale>`, the factor on eq. 5, and `:progress=<reward per metre of approach>`), `objnav`, `objnav:<scene>`, then any of `:random`
-/// (objects re-placed every episode) and `:reach=<metres>` (the success distance; 1.5 is HiNL's).
+/// `:shaping=<scale>`, the factor on eq. 5, and `:progress=<reward per metre of approach>`), `objnav`, `objnav:<scene>` or
+/// `objnav:<first>-<last>` (scenes first..=last, one drawn per episode), then any of `:random`
+/// (objects re-placed every episode), `:anytarget` (a target drawn per episode, named in the
+/// observation) and `:reach=<metres>` (the success distance; 1.5 is HiNL's).
 /// Its spec is known without building it; a world is built only to be stepped.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(try_from = "String", into = "String")]
@@ -156,7 +161,7 @@ pub enum WorldName {
 
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum UnknownWorld {
-    #[error("unknown world {0:?} (available: cartpole, pointgoal[:shaping=<0..1>][:progress=<0..100>], objnav, objnav:<scene>[:random][:reach=<0.25..5 m>], recall[:<delay 1..1000>], gym:<gymnasium id>)")]
+    #[error("unknown world {0:?} (available: cartpole, pointgoal[:shaping=<0..1>][:progress=<0..100>], objnav, objnav:<scene>|<first>-<last>[:random][:anytarget][:reach=<0.25..5 m>], recall[:<delay 1..1000>], gym:<gymnasium id>)")]
     Name(String),
     #[error("{0}")]
     Gym(String),
@@ -215,8 +220,14 @@ impl std::fmt::Display for WorldName {
             }
             Self::ObjNav(p) => {
                 write!(f, "objnav:{}", p.scene)?;
+                if p.scenes > 1 {
+                    write!(f, "-{}", p.scene + p.scenes - 1)?;
+                }
                 if p.randomize_objects {
                     write!(f, ":random")?;
+                }
+                if p.random_target {
+                    write!(f, ":anytarget")?;
                 }
                 if p.success_distance != crate::objnav::ObjNavParams::default().success_distance {
                     write!(f, ":reach={}", p.success_distance)?;
@@ -265,8 +276,8 @@ impl WorldName {
     pub fn build_many(&self, n: usize) -> Result<Vec<Box<dyn World>>, WorldError> {
         match self {
             Self::ObjNav(p) if !p.randomize_objects => {
-                let scene = std::sync::Arc::new(crate::objnav::Scene::build(*p, 0));
-                Ok((0..n).map(|_| Box::new(crate::objnav::ObjNav::with_scene(scene.clone())) as Box<dyn World>).collect())
+                let scenes = p.fixed_scenes();
+                Ok((0..n).map(|_| Box::new(crate::objnav::ObjNav::with_scenes(*p, scenes.clone())) as Box<dyn World>).collect())
             }
             _ => (0..n).map(|_| self.build()).collect(),
         }
@@ -304,11 +315,19 @@ fn objnav_params(name: &str) -> Option<crate::objnav::ObjNavParams> {
     }
     let mut p = crate::objnav::ObjNavParams::default();
     if let Some(scene) = parts.next() {
-        p.scene = scene.parse().ok()?;
+        match scene.split_once('-') {
+            Some((first, last)) => {
+                let (first, last): (u64, u64) = (first.parse().ok()?, last.parse().ok()?);
+                p.scene = first;
+                p.scenes = last.checked_sub(first).filter(|&d| d < crate::objnav::MAX_SCENES)? + 1;
+            }
+            None => p.scene = scene.parse().ok()?,
+        }
     }
     for part in parts {
         match part.split_once('=') {
             None if part == "random" => p.randomize_objects = true,
+            None if part == "anytarget" => p.random_target = true,
             Some(("reach", m)) => p.success_distance = m.parse().ok().filter(|d: &f32| (0.25..=5.0).contains(d))?,
             _ => return None,
         }
@@ -340,7 +359,7 @@ mod tests {
 
     #[test]
     fn a_world_name_round_trips_and_its_spec_is_the_built_worlds() {
-        for name in ["cartpole", "recall", "recall:30", "pointgoal", "pointgoal:shaping=0.01", "pointgoal:shaping=1:progress=0", "objnav:0", "objnav:3:random", "objnav:1:reach=1.5", "objnav:2:random:reach=0.5"] {
+        for name in ["cartpole", "recall", "recall:30", "pointgoal", "pointgoal:shaping=0.01", "pointgoal:shaping=1:progress=0", "objnav:0", "objnav:3:random", "objnav:1:reach=1.5", "objnav:2:random:reach=0.5", "objnav:0-19:random:anytarget:reach=1.5", "objnav:20-29:anytarget"] {
             let w: WorldName = name.parse().unwrap();
             assert_eq!(w.to_string(), name);
             assert_eq!(w.to_string().parse::<WorldName>().unwrap(), w);
@@ -348,7 +367,7 @@ mod tests {
             assert!(w.slug().bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-'), "{}", w.slug());
         }
         assert_eq!("objnav".parse::<WorldName>().unwrap().to_string(), "objnav:0");
-        for bad in ["chess", "pointgoal:shaping=2", "pointgoal:fast", "objnav:x", "objnav:0:reach=9", "objnav:0:fast", ""] {
+        for bad in ["chess", "pointgoal:shaping=2", "pointgoal:fast", "objnav:x", "objnav:5-2", "objnav:0-x", "objnav:0-99999", "objnav:0:reach=9", "objnav:0:fast", ""] {
             let e = bad.parse::<WorldName>().unwrap_err();
             assert!(e.to_string().contains("unknown world") && e.to_string().contains("cartpole"), "{e}");
         }

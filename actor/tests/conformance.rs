@@ -5,7 +5,7 @@ use opr_actor::world::{make_world, World};
 use opr_proto::traj::ObsDtype;
 use proptest::prelude::*;
 
-const WORLDS: [&str; 4] = ["cartpole", "pointgoal", "objnav", "recall"];
+const WORLDS: [&str; 5] = ["cartpole", "pointgoal", "objnav", "recall", "objnav:0-4:anytarget"];
 
 fn obs_of(w: &dyn World) -> Vec<u8> {
     let mut o = vec![0u8; w.spec().obs_bytes()];

@@ -79,7 +79,8 @@ fn done_succeeds_only_for_a_visible_target_within_the_threshold() {
 
 #[test]
 fn every_target_is_reachable_and_visible_in_every_scene() {
-    for scene in 0..8 {
+    // The training scenes of deploy/hinl.toml begin at 0, its held-out ones are 20–29.
+    for scene in (0..8).chain(20..30) {
         let s = Scene::build(ObjNavParams { scene, ..Default::default() }, 0);
         for (t, name) in TARGETS.iter().enumerate() {
             let goals = s.success_poses(t);
@@ -114,5 +115,46 @@ fn a_shortest_path_oracle_succeeds_for_every_target() {
             }
             assert!(ok * 100 >= n * 99, "scene {scene} target {}: oracle succeeded {ok}/{n}", TARGETS[t]);
         }
+    }
+}
+
+#[test]
+fn a_world_over_several_scenes_draws_a_scene_and_a_target_per_episode_and_names_the_target() {
+    use opr_actor::world::WorldName;
+    for name in ["objnav:20-29:random:anytarget:reach=1.5", "objnav:20-29:anytarget"] {
+        let WorldName::ObjNav(p) = name.parse().unwrap() else { panic!("{name} is objnav") };
+        let mut w = ObjNav::new(p);
+        w.set_max_steps(200);
+        let spec = w.spec();
+        assert!(spec.obs.target_in_obs && spec.obs.obs_len == 2 * p.cols * p.rows + 2);
+        let mut obs = vec![0u8; spec.obs.obs_len];
+        let (mut rooms, mut targets, mut ok, n) = (std::collections::HashSet::new(), [0u32; 10], 0u32, 200u32);
+        for ep in 0..n {
+            // The target asked for (3) is not used: the world draws its own.
+            w.reset(ep as u64, 3);
+            let t = w.target();
+            targets[t] += 1;
+            let s = w.scene().clone();
+            rooms.insert(s.params.scene);
+            assert!((20..30).contains(&s.params.scene), "{name}: scene {} outside 20–29", s.params.scene);
+            w.observe(&mut obs);
+            assert_eq!(obs[obs.len() - 1] as usize, t, "the observation ends with the target");
+            assert_eq!(obs[obs.len() - 2], Action::ALL.len() as u8, "then the previous action (none yet)");
+            let mut steps = 0;
+            loop {
+                steps += 1;
+                if w.step(s.oracle_action(w.pose(), t) as u8).ended() {
+                    break;
+                }
+            }
+            let info = w.episode_info();
+            if info.success {
+                ok += 1;
+                assert_eq!(Some(steps), info.shortest_steps, "{name}: the oracle takes the shortest episode");
+            }
+        }
+        assert!(rooms.len() >= 8, "{name}: 200 episodes met only scenes {rooms:?}");
+        assert!(targets.iter().all(|&c| c >= 8), "{name}: targets drawn {targets:?}");
+        assert!(ok * 100 >= n * 99, "{name}: the oracle succeeded {ok}/{n}");
     }
 }

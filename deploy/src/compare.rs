@@ -167,7 +167,9 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let wall_s = started.elapsed().as_secs_f64();
     write_results(&out.join("results.csv"), &outcomes, &random)?;
     write_table(&out.join("table.md"), &outcomes, &failed, &c, &base, &random, wall_s)?;
-    plot_curves(&out.join("curves.png"), &outcomes, &c, &base)?;
+    let groups: Vec<(String, Vec<&[(f64, f64, f64)]>)> = by_algorithm(&outcomes, &c).into_iter().map(|(a, os)| (a.name().to_uppercase(), os.iter().map(|o| o.curve.as_slice()).collect())).collect();
+    let title = format!("{}: {} agents, seeds {:?} (mean ± 0.5 σ over seeds)", base.run.world, base.run.agents, c.seeds);
+    plot_seed_curves(&out.join("curves.png"), &title, "completed (share of the last training episodes)", &groups)?;
     eprintln!("comparison done in {wall_s:.0} s: {}/table.md, results.csv, curves.png", out.display());
     print!("{}", std::fs::read_to_string(out.join("table.md"))?);
     if !failed.is_empty() {
@@ -177,7 +179,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
 }
 
 /// A run is done when it spent its budget (or solved the task).
-fn finished(s: &Summary) -> bool {
+pub(crate) fn finished(s: &Summary) -> bool {
     s.solved || s.stop_reason.starts_with("step budget")
 }
 
@@ -215,13 +217,13 @@ fn evaluate_final(run_dir: &Path, c: &Comparison) -> Result<EvalResult> {
 
 /// env_steps, success and mean_return of the rows of a run's metrics.csv (from its first finished
 /// episode on: before it, both read 0).
-fn read_curve(path: &Path) -> Result<Vec<(f64, f64, f64)>> {
+pub(crate) fn read_curve(path: &Path) -> Result<Vec<(f64, f64, f64)>> {
     let rows = crate::plot::read_columns(path, &["env_steps", "success", "mean_return", "episodes"])?;
     Ok(rows.into_iter().filter(|r| r[3] > 0.0).map(|r| (r[0], r[1], r[2])).collect())
 }
 
 /// Mean and sample standard deviation (n − 1; 0 for one value).
-fn mean_std(xs: &[f64]) -> (f64, f64) {
+pub(crate) fn mean_std(xs: &[f64]) -> (f64, f64) {
     let n = xs.len().max(1) as f64;
     let m = xs.iter().sum::<f64>() / n;
     (m, (xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt())
@@ -296,38 +298,38 @@ fn write_table(path: &Path, outcomes: &[Outcome], failed: &[String], c: &Compari
     std::fs::write(path, s).with_context(|| format!("writing {}", path.display()))
 }
 
-/// Per algorithm and grid point: mean and std over seeds of (completion, return), each run's
-/// value being its last logged row at or before the point (None before its first row).
-fn curve_stats(os: &[&Outcome], grid: &[f64]) -> Vec<Option<((f64, f64), (f64, f64))>> {
+/// Per grid point: mean and std over seeds of (completion, return), each run's value being its
+/// last logged row at or before the point (None before its first row).
+fn curve_stats(curves: &[&[(f64, f64, f64)]], grid: &[f64]) -> Vec<Option<((f64, f64), (f64, f64))>> {
     grid.iter()
         .map(|&x| {
-            let at: Vec<(f64, f64)> = os.iter().filter_map(|o| o.curve.iter().rev().find(|p| p.0 <= x).map(|p| (p.1, p.2))).collect();
+            let at: Vec<(f64, f64)> = curves.iter().filter_map(|c| c.iter().rev().find(|p| p.0 <= x).map(|p| (p.1, p.2))).collect();
             (!at.is_empty()).then(|| (mean_std(&at.iter().map(|p| p.0).collect::<Vec<_>>()), mean_std(&at.iter().map(|p| p.1).collect::<Vec<_>>())))
         })
         .collect()
 }
 
-/// Two panels, training completion and mean return over env steps: per algorithm its mean over
-/// seeds and a ±0.5 σ band.
-fn plot_curves(path: &Path, outcomes: &[Outcome], c: &Comparison, base: &crate::config::RunConfig) -> Result<()> {
+/// Two panels, training success (`success_label`) and mean return over env steps: per group (a
+/// label and its seeds' curves of (env steps, success, return)) its mean over seeds and a
+/// ±0.5 σ band.
+pub(crate) fn plot_seed_curves(path: &Path, title: &str, success_label: &str, curves: &[(String, Vec<&[(f64, f64, f64)]>)]) -> Result<()> {
     register_font()?;
-    let max_x = outcomes.iter().filter_map(|o| o.curve.last().map(|p| p.0)).fold(1.0, f64::max);
+    let max_x = curves.iter().flat_map(|(_, cs)| cs.iter().filter_map(|c| c.last().map(|p| p.0))).fold(1.0, f64::max);
     let grid: Vec<f64> = (0..=CURVE_POINTS).map(|i| max_x * i as f64 / CURVE_POINTS as f64).collect();
-    let groups: Vec<(AlgorithmKind, Vec<Option<((f64, f64), (f64, f64))>>)> = by_algorithm(outcomes, c).into_iter().map(|(a, os)| (a, curve_stats(&os, &grid))).collect();
+    let groups: Vec<(&str, Vec<Option<((f64, f64), (f64, f64))>>)> = curves.iter().map(|(label, cs)| (label.as_str(), curve_stats(cs, &grid))).collect();
     let returns = groups.iter().flat_map(|(_, st)| st.iter().flatten().flat_map(|(_, (m, sd))| [m - sd / 2.0, m + sd / 2.0]));
     let (lo, hi) = returns.fold((f64::MAX, f64::MIN), |(lo, hi), v| (lo.min(v), hi.max(v)));
     let (lo, hi) = if lo < hi { (lo - 0.05 * (hi - lo), hi + 0.05 * (hi - lo)) } else { (lo - 1.0, lo + 1.0) };
 
     let root = BitMapBackend::new(path, (1280, 480)).into_drawing_area();
     root.fill(&WHITE)?;
-    let title = format!("{}: {} agents, seeds {:?} (mean ± 0.5 σ over seeds)", base.run.world, base.run.agents, c.seeds);
-    let root = root.titled(&title, (FONT, 22))?;
+    let root = root.titled(title, (FONT, 22))?;
     let panels = root.split_evenly((1, 2));
-    let panel_specs = [("completed (share of the last training episodes)", 0.0, 1.02, 0usize), ("mean return of the last training episodes", lo, hi, 1)];
+    let panel_specs = [(success_label, 0.0, 1.02, 0usize), ("mean return of the last training episodes", lo, hi, 1)];
     for (area, &(y_desc, y0, y1, which)) in panels.iter().zip(&panel_specs) {
         let mut chart = ChartBuilder::on(area).margin(12).x_label_area_size(40).y_label_area_size(60).build_cartesian_2d(0.0..max_x / 1e6, y0..y1)?;
         chart.configure_mesh().x_desc("env steps (millions)").y_desc(y_desc).label_style((FONT, 14)).axis_desc_style((FONT, 15)).draw()?;
-        for (i, (algorithm, stats)) in groups.iter().enumerate() {
+        for (i, (label, stats)) in groups.iter().enumerate() {
             let colour = PALETTE[i % PALETTE.len()];
             let pick = |st: &((f64, f64), (f64, f64))| if which == 0 { st.0 } else { st.1 };
             let pts: Vec<(f64, f64, f64)> = grid.iter().zip(stats).filter_map(|(&x, st)| st.as_ref().map(|st| (x / 1e6, pick(st).0, pick(st).1))).collect();
@@ -335,7 +337,7 @@ fn plot_curves(path: &Path, outcomes: &[Outcome], c: &Comparison, base: &crate::
             chart.draw_series(std::iter::once(Polygon::new(band, colour.mix(0.18).filled())))?;
             let line = chart.draw_series(LineSeries::new(pts.iter().map(|&(x, m, _)| (x, m)), colour.stroke_width(2)))?;
             if which == 0 {
-                line.label(algorithm.name().to_uppercase()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+                line.label(label.to_string()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
             }
         }
         if which == 0 {
@@ -364,7 +366,7 @@ mod tests {
     fn curves_average_the_seeds_last_rows_at_each_grid_point() {
         let a = outcome(AlgorithmKind::A2c, 1, vec![(100.0, 0.2, -4.0), (200.0, 0.6, 2.0)]);
         let b = outcome(AlgorithmKind::A2c, 2, vec![(150.0, 0.4, 0.0)]);
-        let st = curve_stats(&[&a, &b], &[50.0, 120.0, 160.0, 250.0]);
+        let st = curve_stats(&[&a.curve, &b.curve], &[50.0, 120.0, 160.0, 250.0]);
         assert!(st[0].is_none(), "before any row");
         assert_eq!(st[1], Some(((0.2, 0.0), (-4.0, 0.0))), "only seed 1 has logged");
         let ((m, sd), (r, _)) = st[2].unwrap();

@@ -308,6 +308,10 @@ mod tests {
                     crate::compare::load(&entry.path()).unwrap_or_else(|e| panic!("{}: {e:#}", entry.path().display()));
                     continue;
                 }
+                if text.parse::<toml::Table>().unwrap().contains_key("ablation") {
+                    crate::ablation::load(&entry.path()).unwrap_or_else(|e| panic!("{}: {e:#}", entry.path().display()));
+                    continue;
+                }
                 if text.parse::<toml::Table>().unwrap().contains_key("experiment") {
                     crate::experiment::load_sweep(&entry.path()).unwrap_or_else(|e| panic!("{}: {e:#}", entry.path().display()));
                     continue;

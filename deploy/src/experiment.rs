@@ -23,8 +23,9 @@ use std::path::{Path, PathBuf};
 
 #[derive(Args)]
 pub struct ExperimentArgs {
-    /// Sweep file (TOML): an [experiment] section (curriculum runs) or a [comparison] section
-    /// (algorithms × seeds on one task, seed 001's Table I).
+    /// Sweep file (TOML): an [experiment] section (curriculum runs), a [comparison] section
+    /// (algorithms × seeds on one task, seed 001's Table I) or an [ablation] section (variants of
+    /// one config × seeds, evaluated on held-out worlds, HiNL's Table 2).
     pub sweep: PathBuf,
     /// Output folder (default: <runs_dir of the base config>/<sweep file name>).
     #[arg(long)]
@@ -214,13 +215,14 @@ pub(crate) fn evaluated_policy(model: Model, algorithm: opr_learner::algorithm::
 /// A run's evaluations, by (weights file, target): `eval.csv` in the run's folder.
 pub(crate) type EvalCache = BTreeMap<(String, u32), EvalResult>;
 
-/// Reads an [`EvalCache`] (none is empty); rows of older builds, without `mean_reward`, read as 0.
+/// Reads an [`EvalCache`] (none is empty); rows of older builds, without `mean_reward` or the
+/// long-episode figures, read them as 0.
 pub(crate) fn read_eval_cache(path: &Path) -> Result<EvalCache> {
     let mut cache = EvalCache::new();
     let Ok(text) = std::fs::read_to_string(path) else { return Ok(cache) };
     for line in text.lines().skip(1) {
         let f: Vec<&str> = line.split(',').collect();
-        if (6..=8).contains(&f.len()) {
+        if (6..=11).contains(&f.len()) {
             let bad = || format!("{}: bad line {line:?}", path.display());
             let r = EvalResult {
                 target: f[1].parse().with_context(bad)?,
@@ -230,6 +232,9 @@ pub(crate) fn read_eval_cache(path: &Path) -> Result<EvalCache> {
                 mean_length: f[5].parse().with_context(bad)?,
                 mean_reward: f.get(6).map_or(Ok(0.0), |v| v.parse()).with_context(bad)?,
                 policy: f.get(7).map_or(Ok(EvalPolicy::Greedy), |v| v.parse()).map_err(anyhow::Error::msg).with_context(bad)?,
+                long_episodes: f.get(8).map_or(Ok(0), |v| v.parse()).with_context(bad)?,
+                long_success: f.get(9).map_or(Ok(0.0), |v| v.parse()).with_context(bad)?,
+                long_spl: f.get(10).map_or(Ok(0.0), |v| v.parse()).with_context(bad)?,
             };
             cache.insert((f[0].to_string(), r.target), r);
         }
@@ -238,9 +243,9 @@ pub(crate) fn read_eval_cache(path: &Path) -> Result<EvalCache> {
 }
 
 pub(crate) fn write_eval_cache(path: &Path, cache: &EvalCache) -> Result<()> {
-    let mut out = String::from("file,target,episodes,success,spl,mean_length,mean_reward,policy\n");
+    let mut out = String::from("file,target,episodes,success,spl,mean_length,mean_reward,policy,long_episodes,long_success,long_spl\n");
     for ((file, _), r) in cache {
-        let _ = writeln!(out, "{file},{},{},{},{},{},{},{}", r.target, r.episodes, r.success, r.spl, r.mean_length, r.mean_reward, r.policy.name());
+        let _ = writeln!(out, "{file},{},{},{},{},{},{},{},{},{},{}", r.target, r.episodes, r.success, r.spl, r.mean_length, r.mean_reward, r.policy.name(), r.long_episodes, r.long_success, r.long_spl);
     }
     std::fs::write(path, out).with_context(|| format!("writing {}", path.display()))
 }
@@ -337,6 +342,9 @@ pub fn load_sweep(path: &Path) -> Result<(Sweep, String, crate::config::RunConfi
 pub fn run(args: ExperimentArgs) -> Result<()> {
     if crate::compare::is_comparison(&args.sweep)? {
         return crate::compare::run(&args);
+    }
+    if crate::ablation::is_ablation(&args.sweep)? {
+        return crate::ablation::run(&args);
     }
     let (sweep, text, base, runs) = load_sweep(&args.sweep)?;
     let sweep_dir = args.sweep.parent().map(Path::to_path_buf).unwrap_or_default();
@@ -565,7 +573,7 @@ pub fn replot(dir: &Path) -> Result<Vec<PathBuf>> {
         }
         order[stage] = stage_target;
         let snap = SnapshotEntry { stage, target: stage_target, point: f[5].parse().with_context(bad)?, env_steps: f[6].parse().with_context(bad)?, stage_steps: 0, file: String::new() };
-        let result = EvalResult { target: target_id(f[7])?, episodes: f[8].parse().with_context(bad)?, success: f[9].parse().with_context(bad)?, spl: f[10].parse().with_context(bad)?, mean_length: f[11].parse().with_context(bad)?, mean_reward: 0.0, policy: f.get(13).map_or(Ok(EvalPolicy::Greedy), |v| v.parse()).map_err(anyhow::Error::msg).with_context(bad)? };
+        let result = EvalResult { target: target_id(f[7])?, episodes: f[8].parse().with_context(bad)?, success: f[9].parse().with_context(bad)?, spl: f[10].parse().with_context(bad)?, mean_length: f[11].parse().with_context(bad)?, mean_reward: 0.0, long_episodes: 0, long_success: 0.0, long_spl: 0.0, policy: f.get(13).map_or(Ok(EvalPolicy::Greedy), |v| v.parse()).map_err(anyhow::Error::msg).with_context(bad)? };
         let point = Point { snap, result, last: f[12] == "1" };
         match runs.iter_mut().find(|(s, _)| s.dir_name() == spec.dir_name()) {
             Some((_, points)) => points.push(point),
@@ -602,7 +610,7 @@ mod tests {
     fn the_eval_cache_keeps_how_each_result_was_evaluated_and_reads_older_rows_as_greedy() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("eval.csv");
-        let r = |target, policy| EvalResult { target, episodes: 50, success: 0.96, spl: 0.5, mean_length: 21.5, mean_reward: 0.2, policy };
+        let r = |target, policy| EvalResult { target, episodes: 50, success: 0.96, spl: 0.5, mean_length: 21.5, mean_reward: 0.2, policy, ..Default::default() };
         let mut cache = EvalCache::new();
         cache.insert(("stage-00-04.safetensors".into(), 0), r(0, EvalPolicy::Sampled));
         cache.insert(("stage-01-04.safetensors".into(), 9), r(9, EvalPolicy::Greedy));

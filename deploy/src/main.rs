@@ -1,5 +1,6 @@
 //! `opr` — launch, run and inspect OPR training services.
 
+mod ablation;
 mod bench;
 mod bench_cluster;
 mod bridge;

@@ -76,6 +76,10 @@ pub struct NetConfig {
     /// The observation ends with the previous action id (`num_actions` = none), fed one-hot.
     #[serde(default)]
     pub prev_action: bool,
+    /// After that, the observation's last element is the target id (fed one-hot in place of the
+    /// chunk's target: the world draws a target every episode).
+    #[serde(default)]
+    pub target_in_obs: bool,
     #[serde(default)]
     pub memory: Memory,
     /// With `memory = Hase`.
@@ -95,6 +99,7 @@ impl NetConfig {
             camera_rows: obs.camera_rows,
             camera_classes: obs.camera_classes,
             prev_action: obs.prev_action,
+            target_in_obs: obs.target_in_obs,
             memory: Memory::None,
             hase: HaseConfig::default(),
         }
@@ -102,7 +107,7 @@ impl NetConfig {
 
     /// A plain MLP over `obs_len` features.
     pub fn mlp(obs_len: usize, num_actions: usize, num_targets: usize, hidden: usize) -> Self {
-        Self { obs_len, num_actions, num_targets, hidden, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false, memory: Memory::None, hase: HaseConfig::default() }
+        Self { obs_len, num_actions, num_targets, hidden, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false, target_in_obs: false, memory: Memory::None, hase: HaseConfig::default() }
     }
 
     /// The recurrent state's floats per agent (0 without memory).
@@ -141,7 +146,7 @@ impl NetConfig {
 
     /// Observation features that enter the dense layers as they are (after the camera part).
     fn plain_obs_len(&self) -> usize {
-        self.obs_len - 2 * self.camera_rays() - self.prev_action as usize
+        self.obs_len - 2 * self.camera_rays() - self.prev_action as usize - self.target_in_obs as usize
     }
 
     /// Width of the input built by [`Model::input`].
@@ -158,7 +163,9 @@ impl NetConfig {
             Memory::Gru => &[1],
             Memory::Hase => &[2, self.hase.tau, self.hase.temporal_embedding as usize],
         };
-        for v in [self.obs_len, self.num_actions, self.num_targets, self.hidden, self.camera_cols, self.camera_rows, self.camera_classes, self.prev_action as usize].into_iter().chain(memory.iter().copied()) {
+        // So does one that takes its target from the chunk.
+        let target_in_obs: &[usize] = if self.target_in_obs { &[3] } else { &[] };
+        for v in [self.obs_len, self.num_actions, self.num_targets, self.hidden, self.camera_cols, self.camera_rows, self.camera_classes, self.prev_action as usize].into_iter().chain(memory.iter().copied()).chain(target_in_obs.iter().copied()) {
             for b in (v as u64).to_le_bytes() {
                 h = (h ^ b as u32).wrapping_mul(0x0100_0193);
             }
@@ -573,7 +580,8 @@ impl Model {
                 at += c.num_actions + 1;
             }
             if c.num_targets > 1 {
-                out[at + (t as usize).min(c.num_targets - 1)] = 1.0;
+                let t = if c.target_in_obs { (row[c.obs_len - 1] * 255.0).round() as usize } else { t as usize };
+                out[at + t.min(c.num_targets - 1)] = 1.0;
             }
         }
         Tensor::from_vec(x, (b, width), &self.device)
@@ -613,7 +621,7 @@ mod tests {
     #[test]
     fn camera_input_pools_cells_and_adds_the_previous_action_and_target() {
         // A 4×2 camera (2 cells), 4 classes, previous action byte, 2 targets.
-        let c = NetConfig { obs_len: 17, num_actions: 2, num_targets: 2, hidden: 8, camera_cols: 4, camera_rows: 2, camera_classes: 4, prev_action: true, memory: Memory::None, hase: HaseConfig::default() };
+        let c = NetConfig { obs_len: 17, num_actions: 2, num_targets: 2, hidden: 8, camera_cols: 4, camera_rows: 2, camera_classes: 4, prev_action: true, target_in_obs: false, memory: Memory::None, hase: HaseConfig::default() };
         let m = Model::new(c, 1).unwrap();
         let depth = [10u8, 20, 30, 40, 50, 60, 70, 80];
         let class = [1u8, 1, 3, 9, 0, 2, 3, 3];
@@ -631,6 +639,15 @@ mod tests {
         assert_eq!(&x[10..], &[0.0, 1.0, 0.0, 0.0, 1.0]);
         let h = m.net.forward(&m.input(&obs, &[1]).unwrap()).unwrap();
         assert_eq!(h.pi.dims(), &[1, 2]);
+        // A world that names the target in the observation's last byte: that byte, not the
+        // chunk's target, is fed one-hot.
+        let c = NetConfig { obs_len: 18, target_in_obs: true, ..c };
+        let m = Model::new(c, 1).unwrap();
+        let with_target: Vec<f32> = obs.iter().copied().chain([0.0]).collect();
+        let x = m.input(&with_target, &[1]).unwrap().to_vec2::<f32>().unwrap().remove(0);
+        assert_eq!(x.len(), c.input_len());
+        assert_eq!(&x[10..], &[0.0, 1.0, 0.0, 1.0, 0.0], "target 0 from the observation, not 1");
+        assert_ne!(c.arch_hash(), NetConfig { target_in_obs: false, ..c }.arch_hash());
     }
 
     #[test]

@@ -19,6 +19,9 @@ pub struct ObsSpec {
     pub camera_classes: usize,
     /// The observation ends with the id of the previous action (`num_actions` after a reset).
     pub prev_action: bool,
+    /// After that, the last element is the episode's target id: the world draws a target every
+    /// episode itself (HiNL's multi-target training), and the target a chunk names is not used.
+    pub target_in_obs: bool,
 }
 
 impl ObsSpec {
