@@ -42,8 +42,9 @@ pub mod class {
 }
 
 pub const GRID: f32 = 0.25;
-/// Most scenes one world may span.
-pub const MAX_SCENES: u64 = 10_000;
+/// Most scenes one world may span (each built on first use; a scene's rendered views can take
+/// ~17 MB once every pose has been seen).
+pub const MAX_SCENES: u64 = 1000;
 pub const AGENT_RADIUS: f32 = 0.2;
 pub const CAMERA_HEIGHT: f32 = 1.5;
 pub const MAX_DEPTH: f32 = 5.0;
@@ -565,14 +566,18 @@ fn layout(scene: u64, object_seed: u64) -> Vec<SceneBox> {
     b
 }
 
+/// Scenes of fixed layout by index, each built on first use and shared by a process's agents.
+pub type SceneSet = Arc<[OnceLock<Arc<Scene>>]>;
+
 /// The objnav world: a scene (shared by the agents of a process when the layout is fixed) and a pose.
 pub struct ObjNav {
     params: ObjNavParams,
     scene: Arc<Scene>,
-    /// The fixed-layout scenes an episode draws from (empty: one scene, or objects re-placed,
-    /// where each episode builds its own).
-    scene_set: Arc<[Arc<Scene>]>,
-    shortest_steps: u32,
+    /// The fixed-layout scenes an episode draws from, each built on first use (empty: one
+    /// scene, or objects re-placed, where each episode builds its own).
+    scene_set: SceneSet,
+    /// Steps of the shortest successful episode from the start (None: the target is unreachable).
+    shortest_steps: Option<u32>,
     pose: GridPose,
     target: usize,
     steps: usize,
@@ -588,11 +593,13 @@ impl ObjNav {
         Self::with_scenes(params, params.fixed_scenes())
     }
 
-    /// A world drawing its episodes' scenes from `set` (built by [`ObjNavParams::fixed_scenes`];
-    /// the agents of a process share it, so each view renders once).
-    pub fn with_scenes(params: ObjNavParams, set: Arc<[Arc<Scene>]>) -> Self {
-        let scene = set.first().cloned().unwrap_or_else(|| Arc::new(Scene::build(params, 0)));
-        let set = if set.len() > 1 { set } else { Arc::from(Vec::new()) };
+    /// A world drawing its episodes' scenes from `set` (made by [`ObjNavParams::fixed_scenes`];
+    /// the agents of a process share it, so each scene is built and each view rendered once).
+    pub fn with_scenes(params: ObjNavParams, set: SceneSet) -> Self {
+        let scene = match set.first() {
+            Some(first) => first.get_or_init(|| Arc::new(Scene::build(params, 0))).clone(),
+            None => Arc::new(Scene::build(params, 0)),
+        };
         Self { params, scene_set: set, ..Self::with_scene(scene) }
     }
 
@@ -600,7 +607,7 @@ impl ObjNav {
     pub fn with_scene(scene: Arc<Scene>) -> Self {
         let start = scene.start_cells[0];
         let pose = GridPose { i: start % scene.nx, j: start / scene.nx, heading: 0, horizon: HORIZON0 };
-        Self { params: scene.params, scene, scene_set: Arc::from(Vec::new()), shortest_steps: 0, pose, target: 0, steps: 0, done: false, success: false, path_length: 0.0, shortest: 0.0, last_action: Action::ALL.len() as u8 }
+        Self { params: scene.params, scene, scene_set: Arc::from(Vec::new()), shortest_steps: None, pose, target: 0, steps: 0, done: false, success: false, path_length: 0.0, shortest: 0.0, last_action: Action::ALL.len() as u8 }
     }
 
     pub fn scene(&self) -> &Arc<Scene> {
@@ -622,13 +629,13 @@ impl ObjNav {
 }
 
 impl ObjNavParams {
-    /// The scenes of a fixed layout, built once (empty when objects are re-placed every episode:
-    /// each episode builds its own).
-    pub fn fixed_scenes(&self) -> Arc<[Arc<Scene>]> {
+    /// The slots of the scenes of a fixed layout, each built on first use (empty when objects
+    /// are re-placed every episode: each episode builds its own).
+    pub fn fixed_scenes(&self) -> SceneSet {
         if self.randomize_objects {
             return Arc::from(Vec::new());
         }
-        (0..self.scenes).map(|k| Arc::new(Scene::build(ObjNavParams { scene: self.scene + k, ..*self }, 0))).collect()
+        (0..self.scenes).map(|_| OnceLock::new()).collect()
     }
 
     /// The spec of a world with these parameters (camera depths and classes, previous action,
@@ -660,8 +667,8 @@ impl World for ObjNav {
         let k = if self.params.scenes > 1 { rng.random_range(0..self.params.scenes) } else { 0 };
         if self.params.randomize_objects {
             self.scene = Arc::new(Scene::build(ObjNavParams { scene: self.params.scene + k, ..self.params }, rng.random()));
-        } else if let Some(scene) = self.scene_set.get(k as usize) {
-            self.scene = scene.clone();
+        } else if let Some(slot) = self.scene_set.get(k as usize) {
+            self.scene = slot.get_or_init(|| Arc::new(Scene::build(ObjNavParams { scene: self.params.scene + k, ..self.params }, 0))).clone();
         }
         let target = if self.params.random_target { rng.random_range(0..TARGETS.len() as u32) } else { target };
         self.target = (target as usize).min(TARGETS.len() - 1);
@@ -672,7 +679,8 @@ impl World for ObjNav {
         let c = pool[rng.random_range(0..pool.len())];
         self.pose = GridPose { i: c % self.scene.nx, j: c / self.scene.nx, heading: rng.random_range(0..HEADINGS), horizon: HORIZON0 };
         self.shortest = geo[c];
-        self.shortest_steps = self.scene.action_distances(self.target)[self.scene.pose_index(self.pose)] as u32 + 1;
+        let actions = self.scene.action_distances(self.target)[self.scene.pose_index(self.pose)];
+        self.shortest_steps = (actions != u16::MAX).then_some(actions as u32 + 1);
         self.steps = 0;
         self.done = false;
         self.success = false;
@@ -703,7 +711,8 @@ impl World for ObjNav {
     }
 
     /// The camera image, then the previous action (6 = none yet): an agent knows what it just did,
-    /// and a Done-less policy needs it to tell a blocked MoveAhead from a free one.
+    /// and a Done-less policy needs it to tell a blocked MoveAhead from a free one. With
+    /// `random_target`, the target id last.
     fn observe(&self, out: &mut [u8]) {
         let rays = 2 * self.params.cols * self.params.rows;
         out[..rays].copy_from_slice(self.scene.observation(self.pose));
@@ -718,6 +727,6 @@ impl World for ObjNav {
     }
 
     fn episode_info(&self) -> EpisodeInfo {
-        EpisodeInfo { success: self.success, path_length: self.path_length, shortest_path: Some(self.shortest), shortest_steps: Some(self.shortest_steps) }
+        EpisodeInfo { success: self.success, path_length: self.path_length, shortest_path: Some(self.shortest), shortest_steps: self.shortest_steps }
     }
 }

@@ -158,6 +158,10 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let (mut outcomes, mut failed) = (Vec::new(), Vec::new());
     for (i, run) in runs.iter().enumerate() {
         let run_dir = out.join("runs").join(run.dir_name(&a));
+        if let Err(e) = check_overrides(&run_dir, &run.overrides(&a)) {
+            failed.push(format!("{}: {e:#}", run.dir_name(&a)));
+            continue;
+        }
         if !args.no_train {
             eprintln!("[{}/{}] training {} ({:.0} s so far)", i + 1, runs.len(), run.dir_name(&a), started.elapsed().as_secs_f64());
             // A run that fails is reported, not fatal: the other runs of the table still count.
@@ -186,6 +190,23 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         bail!("{} of {} runs failed (listed in table.md):{}", failed.len(), runs.len(), failed.iter().map(|f| format!("\n  {f}")).collect::<String>());
     }
     Ok(())
+}
+
+/// A run folder is named by its variant and seed only: it remembers the overrides it was trained
+/// with (`ablation-set.json`), so a variant whose `set` changed is not answered from the old run.
+fn check_overrides(run_dir: &Path, overrides: &[String]) -> Result<()> {
+    let path = run_dir.join("ablation-set.json");
+    match std::fs::read_to_string(&path) {
+        Ok(text) => {
+            let old: Vec<String> = serde_json::from_str(&text).with_context(|| format!("{} is damaged", path.display()))?;
+            anyhow::ensure!(old == overrides, "{} was trained with {old:?}, but its variant now sets {overrides:?}: remove the folder to train it again, or give the variant another name", run_dir.display());
+            Ok(())
+        }
+        Err(_) => {
+            std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+            std::fs::write(&path, serde_json::to_string(overrides)?).with_context(|| format!("writing {}", path.display()))
+        }
+    }
 }
 
 /// A finished run, evaluated (None: not trained to its end).
@@ -265,7 +286,7 @@ fn write_table(path: &Path, outcomes: &[Outcome], failed: &[String], a: &Ablatio
         let train = if a.eval_training_world { format!(" {} |", pct(&os.iter().filter_map(|o| o.training.map(|t| t.success)).collect::<Vec<_>>())) } else { String::new() };
         let _ = writeln!(s, "| {} | {} | {} | {} | {} | {} | {delta} |{train}", a.variants[*v].name, os.len(), col(|e| e.success), col(|e| e.spl), col(|e| e.long_success), col(|e| e.long_spl));
     }
-    let _ = writeln!(s, "\nΔ: the variant's mean minus the first variant's (percentage points). HiNL's Table 2 (iTHOR): HaSE +2.2 to +2.9 success, HbSR +4.4 to +4.7; its full model 80.1 % success / 49.8 % SPL.\n");
+    let _ = writeln!(s, "\nΔ: the variant's mean minus the first variant's (percentage points). HiNL's Table 2 (iTHOR, CNN † / transformer ‡ features): HaSE +3.1 / +2.2 success, HbSR +4.4 / +4.7, the temporal embedding +1.6 (‡); its full model ‡ 80.1 % success / 49.8 % SPL.\n");
     if !failed.is_empty() {
         let _ = writeln!(s, "**Failed runs** (left out of the table above):\n");
         for f in failed {
@@ -295,7 +316,7 @@ mod tests {
             std::fs::write(&p, format!("[ablation]\nbase = {:?}\nseeds = [1, 2]\n{body}", base.display().to_string())).unwrap();
             p
         };
-        let held_out = "eval_world = \"objnav:20-29:random:anytarget:reach=1.5\"\n";
+        let held_out = "eval_world = \"objnav:20-29:anytarget:reach=1.5\"\n";
         let e = format!("{:#}", load(&write(&format!("{held_out}variants = [{{ name = \"GRU\" }}, {{ name = \"gru\" }}]"))).unwrap_err());
         assert!(e.contains("name of its own"), "{e}");
         let e = format!("{:#}", load(&write("eval_world = \"objnav:20-29\"\nvariants = [{ name = \"GRU\" }]")).unwrap_err());
@@ -304,5 +325,11 @@ mod tests {
         assert!(e.contains("learner.hase.tau"), "{e}");
         let (a, _, _, runs) = load(&write(&format!("{held_out}variants = [{{ name = \"GRU\" }}, {{ name = \"HaSE + HbSR\", set = [\"learner.memory=\\\"hase\\\"\"] }}]"))).unwrap();
         assert_eq!(runs.iter().map(|r| r.dir_name(&a)).collect::<Vec<_>>(), ["gru-s1", "hase-hbsr-s1", "gru-s2", "hase-hbsr-s2"]);
+        // A run folder answers only for the overrides it was trained with.
+        let run_dir = dir.path().join("runs").join(runs[0].dir_name(&a));
+        check_overrides(&run_dir, &runs[0].overrides(&a)).unwrap();
+        check_overrides(&run_dir, &runs[0].overrides(&a)).unwrap();
+        let e = format!("{:#}", check_overrides(&run_dir, &runs[1].overrides(&a)).unwrap_err());
+        assert!(e.contains("remove the folder") && e.contains("hase"), "{e}");
     }
 }

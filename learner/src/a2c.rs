@@ -37,7 +37,7 @@ pub struct A2cConfig {
     /// value weight of 0.5): Σ max(0, ρ(sₜ, sᵢ)) over the pairs of one episode's navigation states
     /// more than `hbsr_gap` steps apart (ρ: Pearson correlation), needs `learner.memory`. 0: off.
     pub hbsr_coef: f32,
-    /// ξ: pairs closer than this many steps are not regularised (HiNL: 1).
+    /// ξ: pairs at most this many steps apart are not regularised (HiNL: 1).
     pub hbsr_gap: usize,
     /// Global gradient-norm clip.
     pub max_grad_norm: f32,
@@ -273,7 +273,8 @@ pub fn hbsr_loss(torso: &Tensor, batch: &RolloutBatch, gap: usize) -> Result<Ten
     let h = torso.dim(1)?;
     let states = torso.reshape((b_n, t_n + 1, h))?.narrow(1, 0, t_n)?;
     let centred = states.broadcast_sub(&states.mean_keepdim(2)?)?;
-    let unit = centred.broadcast_div(&(centred.sqr()?.sum_keepdim(2)?.sqrt()? + 1e-6)?)?;
+    // ε inside the root: a state of zero variance has a finite gradient there.
+    let unit = centred.broadcast_div(&(centred.sqr()?.sum_keepdim(2)? + 1e-12)?.sqrt()?)?;
     let rho = unit.matmul(&unit.t()?)?;
     // Pair (t, i) counts when t − i > ξ and no episode starts in (i, t].
     let seqs = batch.sequences();

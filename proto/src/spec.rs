@@ -17,7 +17,8 @@ pub struct ObsSpec {
     pub camera_rows: usize,
     /// Class ids the camera reports (0..camera_classes).
     pub camera_classes: usize,
-    /// The observation ends with the id of the previous action (`num_actions` after a reset).
+    /// After the camera, the id of the previous action (`num_actions` after a reset); the
+    /// observation's last element unless `target_in_obs`.
     pub prev_action: bool,
     /// After that, the last element is the episode's target id: the world draws a target every
     /// episode itself (HiNL's multi-target training), and the target a chunk names is not used.
