@@ -8,7 +8,7 @@
 //! A run that spent its budget is not trained again, and evaluations are cached in
 //! `<run>/eval.csv`, so an interrupted ablation continues.
 
-use crate::compare::{finished, mean_std, plot_seed_curves, read_curve};
+use crate::compare::{finished, mean_std, plot_seed_curves, read_curve, train_and_collect};
 use crate::experiment::{read_eval_cache, train_run, write_eval_cache, ExperimentArgs};
 use anyhow::{bail, Context, Result};
 use opr_actor::evaluate::{evaluate_policy, evaluate_random, EvalPolicy, EvalResult, LONG_EPISODE_STEPS};
@@ -155,29 +155,16 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let out = crate::experiment::output_folder(args, &base, &text)?;
     let started = std::time::Instant::now();
     let random = evaluate_random(&a.eval_world, 0, a.eval_episodes, a.eval_max_steps, EVAL_SEED)?;
-    let (mut outcomes, mut failed) = (Vec::new(), Vec::new());
-    for (i, run) in runs.iter().enumerate() {
-        let run_dir = out.join("runs").join(run.dir_name(&a));
-        if let Err(e) = check_overrides(&run_dir, &run.overrides(&a)) {
-            failed.push(format!("{}: {e:#}", run.dir_name(&a)));
-            continue;
-        }
-        if !args.no_train {
-            eprintln!("[{}/{}] training {} ({:.0} s so far)", i + 1, runs.len(), run.dir_name(&a), started.elapsed().as_secs_f64());
-            // A run that fails is reported, not fatal: the other runs of the table still count.
-            if let Err(e) = train_run(&dir.join(&a.base), &run.overrides(&a), &run_dir, finished) {
-                eprintln!("  {e:#}");
-                failed.push(format!("{}: {e:#}", run.dir_name(&a)));
-                continue;
-            }
-        }
-        match outcome(run, &run_dir, &a) {
-            Ok(Some(o)) => outcomes.push(o),
-            Ok(None) => eprintln!("skipping {}: not trained to its end", run.dir_name(&a)),
-            Err(e) => failed.push(format!("{}: {e:#}", run.dir_name(&a))),
-        }
-    }
-    anyhow::ensure!(!outcomes.is_empty(), "no run of {} has finished: nothing to tabulate{}", args.sweep.display(), failed.iter().map(|f| format!("\n  {f}")).collect::<String>());
+    let name = |run: &Run| run.dir_name(&a);
+    // Every folder is checked against its variant's overrides, trained or not.
+    let train = |run: &Run, run_dir: &Path| {
+        check_overrides(run_dir, &run.overrides(&a))?;
+        train_run(&dir.join(&a.base), &run.overrides(&a), run_dir, finished)
+    };
+    let (outcomes, failed) = train_and_collect(args, &out, &runs, name, train, |run, run_dir| {
+        check_overrides(run_dir, &run.overrides(&a))?;
+        outcome(run, run_dir, &a)
+    })?;
     let wall_s = started.elapsed().as_secs_f64();
     write_results(&out.join("results.csv"), &outcomes, &a)?;
     write_table(&out.join("table.md"), &outcomes, &failed, &a, &base, &random, wall_s)?;

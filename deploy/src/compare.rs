@@ -145,25 +145,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let started = std::time::Instant::now();
     let random = evaluate_random(&base.run.world, 0, c.eval_episodes, c.eval_max_steps, EVAL_SEED)?;
 
-    let (mut outcomes, mut failed) = (Vec::new(), Vec::new());
-    for (i, run) in runs.iter().enumerate() {
-        let run_dir = out.join("runs").join(run.dir_name());
-        if !args.no_train {
-            eprintln!("[{}/{}] training {} ({:.0} s so far)", i + 1, runs.len(), run.dir_name(), started.elapsed().as_secs_f64());
-            // A run that fails is reported, not fatal: the other runs of the table still count.
-            if let Err(e) = train_run(&dir.join(&c.base), &run.overrides(&c), &run_dir, finished) {
-                eprintln!("  {e:#}");
-                failed.push(format!("{}: {e:#}", run.dir_name()));
-                continue;
-            }
-        }
-        match outcome(run, &run_dir, &c) {
-            Ok(Some(o)) => outcomes.push(o),
-            Ok(None) => eprintln!("skipping {}: not trained to its end", run.dir_name()),
-            Err(e) => failed.push(format!("{}: {e:#}", run.dir_name())),
-        }
-    }
-    anyhow::ensure!(!outcomes.is_empty(), "no run of {} has finished: nothing to tabulate{}", args.sweep.display(), failed.iter().map(|f| format!("\n  {f}")).collect::<String>());
+    let (outcomes, failed) = train_and_collect(args, &out, &runs, Run::dir_name, |run, run_dir| train_run(&dir.join(&c.base), &run.overrides(&c), run_dir, finished), |run, run_dir| outcome(run, run_dir, &c))?;
     let wall_s = started.elapsed().as_secs_f64();
     write_results(&out.join("results.csv"), &outcomes, &random)?;
     write_table(&out.join("table.md"), &outcomes, &failed, &c, &base, &random, wall_s)?;
@@ -176,6 +158,39 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         bail!("{} of {} runs failed (listed in table.md):{}", failed.len(), runs.len(), failed.iter().map(|f| format!("\n  {f}")).collect::<String>());
     }
     Ok(())
+}
+
+/// Trains each run in `out/runs/<name>` (unless `--no-train`; `train` skips a finished one) and
+/// collects what `outcome` makes of its folder (None: not trained to its end). A run that fails is
+/// listed, not fatal: the other runs of the table still count; none finished is an error.
+pub(crate) fn train_and_collect<R, O>(
+    args: &ExperimentArgs,
+    out: &Path,
+    runs: &[R],
+    name: impl Fn(&R) -> String,
+    train: impl Fn(&R, &Path) -> Result<()>,
+    outcome: impl Fn(&R, &Path) -> Result<Option<O>>,
+) -> Result<(Vec<O>, Vec<String>)> {
+    let started = std::time::Instant::now();
+    let (mut outcomes, mut failed) = (Vec::new(), Vec::new());
+    for (i, run) in runs.iter().enumerate() {
+        let run_dir = out.join("runs").join(name(run));
+        if !args.no_train {
+            eprintln!("[{}/{}] training {} ({:.0} s so far)", i + 1, runs.len(), name(run), started.elapsed().as_secs_f64());
+            if let Err(e) = train(run, &run_dir) {
+                eprintln!("  {e:#}");
+                failed.push(format!("{}: {e:#}", name(run)));
+                continue;
+            }
+        }
+        match outcome(run, &run_dir) {
+            Ok(Some(o)) => outcomes.push(o),
+            Ok(None) => eprintln!("skipping {}: not trained to its end", name(run)),
+            Err(e) => failed.push(format!("{}: {e:#}", name(run))),
+        }
+    }
+    anyhow::ensure!(!outcomes.is_empty(), "no run of {} has finished: nothing to tabulate{}", args.sweep.display(), failed.iter().map(|f| format!("\n  {f}")).collect::<String>());
+    Ok((outcomes, failed))
 }
 
 /// A run is done when it spent its budget (or solved the task).
