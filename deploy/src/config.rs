@@ -174,6 +174,9 @@ impl RunConfig {
         }
         self.actor.validate().map_err(|e| anyhow::anyhow!(e))?;
         self.learner.validate_for_world(r.world.spec().num_targets).map_err(|e| anyhow::anyhow!(e))?;
+        if r.world.spec().target_in_obs && self.learner.curriculum.enabled() {
+            bail!("key `learner.curriculum.targets`: world {} draws its own target every episode (`:anytarget`), so a curriculum's targets would not be the ones trained on; drop `:anytarget` or the curriculum", r.world);
+        }
         self.replay.validate().map_err(|e| anyhow::anyhow!(e))?;
         // Each actor process holds at most max_inflight chunks of its agents' rollouts in flight: a
         // bigger batch is only ever filled by the actors' wait timeout (a crawl, not an error).
@@ -292,6 +295,8 @@ mod tests {
         let e = format!("{:#}", RunConfig::load(Some(objnav), &["learner.curriculum.method=gdm".into()]).unwrap_err());
         assert!(e.contains("replay.retention") && e.contains("reservoir"), "{e}");
         RunConfig::load(Some(objnav), &["learner.curriculum.method=gdm".into(), "replay.retention=reservoir".into()]).unwrap();
+        let e = format!("{:#}", RunConfig::load(Some(objnav), &["run.world=\"objnav:0-3:anytarget\"".into()]).unwrap_err());
+        assert!(e.contains("learner.curriculum.targets") && e.contains(":anytarget"), "{e}");
         let e = format!("{:#}", RunConfig::load(Some(objnav), &["learner.curriculum.targets=[0,10]".into()]).unwrap_err());
         assert!(e.contains("learner.curriculum.targets"), "{e}");
         let e = format!("{:#}", RunConfig::load(Some(objnav), &["learner.curriculum.method=forget".into()]).unwrap_err());
