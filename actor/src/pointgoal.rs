@@ -40,8 +40,10 @@ pub struct PointGoalParams {
     pub goal_distance: f32,
     /// ϵ = 0.5 m/s: goal speed.
     pub goal_speed: f32,
-    /// Lattice rings (radii, m) × points per ring: 0.5/1.0/1.5 m × 8.
-    pub lattice_radii: [f32; 3],
+    /// Lattice rings at `lattice_spacing`, 2×, … `lattice_rings`× that radius (m), `lattice_points`
+    /// evenly spaced points on each (the first at +x): 0.5/1.0/1.5 m × 8.
+    pub lattice_rings: usize,
+    pub lattice_spacing: f32,
     pub lattice_points: usize,
     /// Start and goal at least this far apart: 3 m.
     pub min_start_goal: f32,
@@ -74,7 +76,8 @@ impl Default for PointGoalParams {
             d_max: 5.0,
             goal_distance: 0.5,
             goal_speed: 0.5,
-            lattice_radii: [0.5, 1.0, 1.5],
+            lattice_rings: 3,
+            lattice_spacing: 0.5,
             lattice_points: 8,
             min_start_goal: 3.0,
             max_steps: 500,
@@ -89,9 +92,9 @@ impl PointGoalParams {
     /// The collision lattice's points relative to the agent: `lattice_points` per ring, ring by ring.
     pub fn lattice_offsets(&self) -> Vec<Vector2<f32>> {
         let n = self.lattice_points;
-        self.lattice_radii
-            .iter()
-            .flat_map(|&r| (0..n).map(move |k| {
+        (1..=self.lattice_rings)
+            .map(|ring| ring as f32 * self.lattice_spacing)
+            .flat_map(|r| (0..n).map(move |k| {
                 let a = k as f32 * std::f32::consts::TAU / n as f32;
                 Vector2::new(r * a.cos(), r * a.sin())
             }))
@@ -221,7 +224,7 @@ impl PointGoal {
 impl PointGoalParams {
     /// The spec of a world with these parameters (velocity, goal vector, then the lattice).
     pub fn spec(&self) -> WorldSpec {
-        let lattice = self.lattice_radii.len() * self.lattice_points;
+        let lattice = self.lattice_rings * self.lattice_points;
         let obs = ObsSpec { obs_len: 4 + lattice, obs_dtype: ObsDtype::F32, num_actions: 4, num_targets: 1, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false, target_in_obs: false };
         WorldSpec { obs, max_steps: self.max_steps }
     }

@@ -407,7 +407,7 @@ impl ActorCritic {
         if !self.is_recurrent() {
             return Ok((self.forward(x)?, h.clone()));
         }
-        let gi = self.torso2.input_side(&self.fc1.forward(x)?.tanh()?)?;
+        let gi = self.torso2.input_side(&self.first_layer(x)?.tanh()?)?;
         let (out, h) = self.torso2.step(&gi, h)?;
         Ok((self.heads(&out)?, h))
     }
@@ -425,7 +425,7 @@ impl ActorCritic {
         }
         let dev = x.device();
         // Everything that does not depend on the state, for all rows at once.
-        let gi = self.torso2.input_side(&self.fc1.forward(x)?.tanh()?)?;
+        let gi = self.torso2.input_side(&self.first_layer(x)?.tanh()?)?;
         let starts: Vec<usize> = seqs.lens.iter().scan(0, |at, &l| Some(std::mem::replace(at, *at + l))).collect();
         let t_max = seqs.lens.iter().copied().max().unwrap_or(0);
         let mut h = if seqs.h0.is_empty() { Tensor::zeros((s_n, h_n), DType::F32, dev)? } else { Tensor::from_slice(&seqs.h0, (s_n, h_n), dev)? };
@@ -444,6 +444,19 @@ impl ActorCritic {
         let back: Vec<u32> = starts.iter().zip(&seqs.lens).enumerate().flat_map(|(s, (_, &l))| (0..l).map(move |t| (t * s_n + s) as u32)).collect();
         let states = Tensor::cat(&outputs, 0)?.index_select(&Tensor::from_vec(back, rows, dev)?, 0)?;
         self.heads(&states)
+    }
+
+    /// fc1. Over a camera's pooled cells (mostly zeros) by the product that skips zero inputs
+    /// ([`crate::sparse`]); other inputs are small and dense.
+    fn first_layer(&self, x: &Tensor) -> Result<Tensor> {
+        if self.config.camera_rays() == 0 {
+            return self.fc1.forward(x);
+        }
+        let y = x.apply_op2(self.fc1.weight(), crate::sparse::SparseInputMatmul)?;
+        match self.fc1.bias() {
+            Some(b) => y.broadcast_add(b),
+            None => Ok(y),
+        }
     }
 
     /// The policy and Q heads over the torso's output.
@@ -470,7 +483,7 @@ impl ActorCritic {
             None => Ok(s),
         };
         let Torso2::Dense(fc2) = &self.torso2 else { candle_core::bail!("a recurrent network runs with its state, not row by row") };
-        let h1 = tapped(self.fc1.forward(x)?, 0)?.tanh()?;
+        let h1 = tapped(self.first_layer(x)?, 0)?.tanh()?;
         let h2 = tapped(fc2.forward(&h1)?, 1)?.tanh()?;
         let logits = tapped(self.policy.forward(&h2)?, 2)?;
         let log_pi = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
@@ -600,12 +613,17 @@ fn encode_camera(c: &NetConfig, row: &[f32], out: &mut [f32]) -> usize {
         cell[0] = 1.0;
     }
     let top = c.camera_classes - 1;
-    for r in 0..rays {
-        let (y, x) = (r / cols, r % cols);
-        let cell = &mut out[((y / 2) * cells_x + x / 2) * k..][..k];
-        cell[0] = cell[0].min(row[r]);
-        let class = ((row[rays + r] * 255.0).round() as usize).min(top);
-        cell[1 + class] += 0.25;
+    // Ray by ray, image row by image row: no division per ray (this runs for every row of every batch).
+    let (depths, classes) = (&row[..rays], &row[rays..2 * rays]);
+    for y in 0..rays / cols {
+        for x in 0..cols {
+            let r = y * cols + x;
+            let cell = &mut out[((y / 2) * cells_x + x / 2) * k..][..k];
+            cell[0] = cell[0].min(depths[r]);
+            // u8 / 255 back to the class id: + 0.5 rounds (the value is never negative).
+            let class = ((classes[r] * 255.0 + 0.5) as usize).min(top);
+            cell[1 + class] += 0.25;
+        }
     }
     c.camera_cells() * k
 }
