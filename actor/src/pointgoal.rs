@@ -40,10 +40,11 @@ pub struct PointGoalParams {
     pub goal_distance: f32,
     /// ϵ = 0.5 m/s: goal speed.
     pub goal_speed: f32,
-    /// Lattice rings at `lattice_spacing`, 2×, … `lattice_rings`× that radius (m), `lattice_points`
-    /// evenly spaced points on each (the first at +x): 0.5/1.0/1.5 m × 8.
+    /// Collision lattice rings: 3, at radii `lattice_spacing`, 2×, … `lattice_rings`× that.
     pub lattice_rings: usize,
+    /// The first ring's radius and the distance between rings: 0.5 m (rings at 0.5/1.0/1.5 m).
     pub lattice_spacing: f32,
+    /// Evenly spaced points on each ring, the first at +x: 8.
     pub lattice_points: usize,
     /// Start and goal at least this far apart: 3 m.
     pub min_start_goal: f32,

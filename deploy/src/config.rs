@@ -26,8 +26,9 @@ pub struct RunSection {
     /// The run folder itself, when the user named one (`opr up --run-dir`); empty: `<runs_dir>/<id>`.
     pub dir: PathBuf,
     pub seed: u64,
-    /// The simulator: `cartpole`, `pointgoal`, `objnav[:<scene>][:random][:reach=<m>]` (parsed
-    /// when the config is read).
+    /// The simulator: `cartpole`, `pointgoal[:shaping=…][:progress=…][:points=…][:rings=…][:spacing=…]`,
+    /// `objnav[:<scene>|<first>-<last>][:random][:anytarget][:reach=<m>]`, `recall[:<delay>]`,
+    /// `gym:<id>` ([`opr_actor::world::WorldName`]; parsed when the config is read).
     pub world: opr_actor::world::WorldName,
     /// Agents in all (A3C: 32).
     pub agents: usize,

@@ -4,6 +4,6 @@
 //! needs the other: the actor links this crate, not the learner.
 
 pub mod net;
-mod sparse;
+pub mod sparse;
 
 pub use net::{Model, NetConfig};

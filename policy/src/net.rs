@@ -452,6 +452,9 @@ impl ActorCritic {
         if self.config.camera_rays() == 0 {
             return self.fc1.forward(x);
         }
+        if x.track_op() {
+            candle_core::bail!("the sparse first layer forms no gradient for its input: its input must be data, not a function of variables");
+        }
         let y = x.apply_op2(self.fc1.weight(), crate::sparse::SparseInputMatmul)?;
         match self.fc1.bias() {
             Some(b) => y.broadcast_add(b),
@@ -666,6 +669,30 @@ mod tests {
         assert_eq!(x.len(), c.input_len());
         assert_eq!(&x[10..], &[0.0, 1.0, 0.0, 1.0, 0.0], "target 0 from the observation, not 1");
         assert_ne!(c.arch_hash(), NetConfig { target_in_obs: false, ..c }.arch_hash());
+    }
+
+    #[test]
+    fn a_camera_networks_first_layer_skips_zeros_and_equals_the_dense_layer() {
+        // objnav's layout: a 32 × 12 camera, 20 classes, the previous action.
+        let c = NetConfig { obs_len: 32 * 12 * 2 + 1, num_actions: 6, num_targets: 10, hidden: 16, camera_cols: 32, camera_rows: 12, camera_classes: 20, prev_action: true, target_in_obs: false, memory: Memory::Gru, hase: HaseConfig::default() };
+        let m = Model::new(c, 5).unwrap();
+        let rays = 32 * 12;
+        let obs: Vec<f32> = (0..3 * c.obs_len).map(|k| {
+            let (row, at) = (k / c.obs_len, k % c.obs_len);
+            let byte = if at < rays { (at * 7 + row * 31) % 256 } else if at < 2 * rays { (at / 5 + row) % 20 } else { row % 7 };
+            byte as f32 / 255.0
+        }).collect();
+        let x = m.input(&obs, &[0, 3, 9]).unwrap();
+        let zeros = x.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().filter(|&&v| v == 0.0).count();
+        assert!(zeros * 4 > 3 * x.elem_count(), "{zeros} zeros of {}", x.elem_count());
+        let sparse = m.net.first_layer(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let dense = m.net.fc1.forward(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for (a, b) in sparse.iter().zip(&dense) {
+            assert!((a - b).abs() < 1e-5, "{a} against {b}");
+        }
+        // An input that depends on a variable would lose its gradient: refused.
+        let v = Var::from_tensor(&x).unwrap();
+        assert!(m.net.first_layer(&(v.as_tensor() * 1.0).unwrap()).is_err());
     }
 
     #[test]
