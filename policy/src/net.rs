@@ -363,6 +363,10 @@ impl Sequences {
     }
 }
 
+/// Batches of at least this many rows use the sparse first layer (an actor steps 16 agents; a
+/// learner's batch is hundreds of rows).
+const SPARSE_FROM_ROWS: usize = 64;
+
 pub struct ActorCritic {
     pub config: NetConfig,
     fc1: Linear,
@@ -446,10 +450,12 @@ impl ActorCritic {
         self.heads(&states)
     }
 
-    /// fc1. Over a camera's pooled cells (mostly zeros) by the product that skips zero inputs
-    /// ([`crate::sparse`]); other inputs are small and dense.
+    /// fc1. Over a camera's pooled cells (mostly zeros), for a learner's batch, by the product
+    /// that skips zero inputs ([`crate::sparse`]); other inputs are small and dense. An actor's few
+    /// rows stay dense: the sparse product transposes the weight first, which costs more than
+    /// a dense product of a few rows (objnav end to end ran slower with it).
     fn first_layer(&self, x: &Tensor) -> Result<Tensor> {
-        if self.config.camera_rays() == 0 {
+        if self.config.camera_rays() == 0 || x.dim(0)? < SPARSE_FROM_ROWS {
             return self.fc1.forward(x);
         }
         if x.track_op() {
@@ -677,12 +683,13 @@ mod tests {
         let c = NetConfig { obs_len: 32 * 12 * 2 + 1, num_actions: 6, num_targets: 10, hidden: 16, camera_cols: 32, camera_rows: 12, camera_classes: 20, prev_action: true, target_in_obs: false, memory: Memory::Gru, hase: HaseConfig::default() };
         let m = Model::new(c, 5).unwrap();
         let rays = 32 * 12;
-        let obs: Vec<f32> = (0..3 * c.obs_len).map(|k| {
+        let rows = SPARSE_FROM_ROWS;
+        let obs: Vec<f32> = (0..rows * c.obs_len).map(|k| {
             let (row, at) = (k / c.obs_len, k % c.obs_len);
             let byte = if at < rays { (at * 7 + row * 31) % 256 } else if at < 2 * rays { (at / 5 + row) % 20 } else { row % 7 };
             byte as f32 / 255.0
         }).collect();
-        let x = m.input(&obs, &[0, 3, 9]).unwrap();
+        let x = m.input(&obs, &(0..rows as u32).map(|r| r % 10).collect::<Vec<_>>()).unwrap();
         let zeros = x.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().filter(|&&v| v == 0.0).count();
         assert!(zeros * 4 > 3 * x.elem_count(), "{zeros} zeros of {}", x.elem_count());
         let sparse = m.net.first_layer(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
