@@ -143,7 +143,7 @@ pub fn decode_obs(dtype: ObsDtype, bytes: &[u8], out: &mut [f32]) {
 
 /// A world as a run config names it, parsed once: `cartpole`, `pointgoal` (then optionally
 /// `:shaping=<scale>`, the factor on eq. 5, `:progress=<reward per metre of approach>`, and the
-/// collision lattice's `:points=<per ring>`, `:rings=<count>`, `:spacing=<metres between rings>`),
+/// collision lattice's `:points=<per ring>`, `:rings=<count>`, `:spacing=<the first ring's radius and the step between rings, m>`),
 /// `objnav`, `objnav:<scene>` or
 /// `objnav:<first>-<last>` (scenes first..=last, one drawn per episode), then any of `:random`
 /// (objects re-placed every episode), `:anytarget` (a target drawn per episode, named in the
