@@ -24,10 +24,14 @@ pub struct A2cConfig {
     /// Entropy bonus β.
     pub entropy_coef: f32,
     /// Entropy floor in nats (0: none). While the batch's mean entropy is below it, an extra
-    /// entropy weight λ grows by dual ascent, λ ← clamp(λ + `entropy_floor_rate`·(floor − H), 0, 1)
-    /// after each update, and shrinks back to 0 once the entropy is above: a policy that sharpens
-    /// past the floor is pushed back before it collapses into a deterministic one that cannot
-    /// recover (seen on objnav with β 0.01), while above the floor the update is β's alone.
+    /// weight λ grows by dual ascent, λ ← clamp(λ + `entropy_floor_rate`·(floor − H), 0, 1) after
+    /// each update, and shrinks back to 0 once the entropy is above: a policy that sharpens past
+    /// the floor is pushed back before it collapses into a deterministic one that cannot recover
+    /// (seen on objnav with β 0.01), while above the floor the update is β's alone. λ weighs
+    /// KL(uniform ‖ π), not −H: both are least at the uniform policy, but the entropy's gradient
+    /// on the logits, −π(log π + H), vanishes once the softmax saturates, and KL's, π − 1/K, does
+    /// not, so a policy that did collapse is pulled back (CartPole at lr 0.016: 5 of 300 runs
+    /// stayed at a return of 9 with −H, 0 of 300 with KL; README, "CartPole").
     pub entropy_floor: f32,
     /// The dual step of λ per update and nat below the floor.
     pub entropy_floor_rate: f32,
@@ -293,6 +297,13 @@ pub fn hbsr_loss(torso: &Tensor, batch: &RolloutBatch, gap: usize) -> Result<Ten
     (rho.relu()? * mask)?.sum_all()? / (b_n * t_n).max(1) as f64
 }
 
+/// The mean over rows of KL(uniform ‖ π) = −ln K − (1/K)·Σₐ log π(a) from log-probabilities
+/// `[rows, K]`: the entropy floor's pull, whose gradient on the logits is π − 1/K.
+fn kl_from_uniform(log_pi: &Tensor) -> Result<Tensor> {
+    let k = log_pi.dim(1)? as f64;
+    log_pi.mean(D::Minus1)?.mean_all()?.neg()? - k.ln()
+}
+
 /// The learner's optimiser state for the on-policy update.
 pub struct A2c {
     pub config: A2cConfig,
@@ -375,10 +386,13 @@ impl A2c {
         let weighted_adv = Tensor::from_vec(weighted_adv, n, dev)?;
         let returns_t = Tensor::from_vec(returns, n, dev)?;
         let policy_loss = (log_pi_a * weighted_adv)?.mean_all()?.neg()?;
-        let entropy = (pi * log_pi)?.sum(D::Minus1)?.mean_all()?.neg()?;
+        let entropy = (&pi * &log_pi)?.sum(D::Minus1)?.mean_all()?.neg()?;
         let value_loss = ((returns_t - q_a)?.sqr()?.mean_all()? * 0.5)?;
         let beta = self.entropy_weight();
-        let mut loss = ((&policy_loss + (&value_loss * self.config.value_coef as f64)?)? - (&entropy * beta as f64)?)?;
+        let mut loss = ((&policy_loss + (&value_loss * self.config.value_coef as f64)?)? - (&entropy * self.config.entropy_coef as f64)?)?;
+        if self.entropy_extra > 0.0 {
+            loss = (loss + (kl_from_uniform(&log_pi)? * self.entropy_extra as f64)?)?;
+        }
         let mut hbsr_value = 0.0;
         if self.config.hbsr_coef > 0.0 {
             let hbsr = hbsr_loss(&heads.torso, batch, self.config.hbsr_gap)?;
@@ -459,6 +473,29 @@ mod tests {
         let mut off = A2c::new(&model, A2cConfig::default()).unwrap();
         off.track_entropy(0.0);
         assert_eq!((off.entropy_extra, off.entropy_weight()), (0.0, 0.01), "no floor, no λ");
+    }
+
+    #[test]
+    fn below_the_floor_a_saturated_policy_is_pulled_back_towards_uniform() {
+        let model = Model::new(crate::net::NetConfig::mlp(4, 2, 1, 8), 1).unwrap();
+        let vars = model.sorted_vars();
+        let (_, bias) = vars.iter().find(|(name, _)| name.ends_with("policy.bias")).unwrap();
+        // Logits 40 apart: π(1) ≈ e^−40, the entropy and its gradient are zero in f32.
+        bias.set(&Tensor::new(&[20.0f32, -20.0], &model.device).unwrap()).unwrap();
+        let batch = RolloutBatch { steps: 2, obs_len: 4, rollouts: 1, obs: vec![0.0; 12], targets: vec![0], actions: vec![0, 0], rewards: vec![1.0, 1.0], flags: vec![0, 0], mu_taken: vec![1.0, 1.0], policy_versions: vec![0], hosts: vec![0], ..Default::default() };
+        let bias_grad = |extra: f32| {
+            let mut a2c = A2c::new(&model, A2cConfig { entropy_coef: 0.0, entropy_floor: 0.1, value_coef: 0.0, ..Default::default() }).unwrap();
+            a2c.entropy_extra = extra;
+            let (loss, stats) = a2c.loss(&model, &batch).unwrap();
+            assert!(stats.entropy < 1e-6, "{}", stats.entropy);
+            loss.backward().unwrap().get(bias.as_tensor()).unwrap().to_vec1::<f32>().unwrap()
+        };
+        // Without λ nothing moves the bias (the taken action's log π is 0, the advantage's push too).
+        assert!(bias_grad(0.0).iter().all(|g| g.abs() < 1e-6), "{:?}", bias_grad(0.0));
+        // With λ = 0.5 the bias's gradient is λ(π − 1/K) = ±0.25: descent raises the neglected action.
+        let g = bias_grad(0.5);
+        assert!((g[0] - 0.25).abs() < 1e-4 && (g[1] + 0.25).abs() < 1e-4, "{g:?}");
+        assert!((kl_from_uniform(&Tensor::new(&[[0.5f32.ln(), 0.5f32.ln()]], &model.device).unwrap()).unwrap().to_scalar::<f32>().unwrap()).abs() < 1e-6);
     }
 
     #[test]
