@@ -122,6 +122,9 @@ fn cartpole_is_solved_by_16_agents_here_and_16_on_another_host() {
     let hosts = new_hosts("solve");
     let dir = tmp("solve");
     let main = Running(Some(opr_on(&hosts, 0, &cluster_args(&hosts, "cl-solve", &dir.join("a"), 0, &[])).spawn().unwrap()));
+    // b comes 6 s late, longer than a's learner alone needs to solve: a waits for it to join
+    // (cluster.wait_for_hosts_s), else it would train without b and b would never hear a Stop.
+    std::thread::sleep(Duration::from_secs(6));
     let actors = Running(Some(opr_on(&hosts, 1, &cluster_args(&hosts, "cl-solve", &dir.join("b"), 1, &[])).spawn().unwrap()));
     let (m, a) = (summary(&finish_within(main.take(), Duration::from_secs(180))), summary(&finish_within(actors.take(), Duration::from_secs(60))));
     assert_eq!(m["solved"], true, "{m}");

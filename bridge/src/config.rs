@@ -66,6 +66,16 @@ pub struct ClusterConfig {
     pub user_dictionary: PathBuf,
     /// zenoh access control: a JSON5 file holding zenoh's `access_control` object.
     pub access_control: PathBuf,
+    /// The main host starts its learner once every other host's bridge has joined, or after this
+    /// many seconds (then without the missing ones, which join when they come; 0: no wait). A run
+    /// shorter than a host's start-up would otherwise end before that host took part, and the
+    /// host, never told to stop, would wait for the main host forever.
+    #[serde(default = "default_wait_for_hosts_s")]
+    pub wait_for_hosts_s: u64,
+}
+
+fn default_wait_for_hosts_s() -> u64 {
+    120
 }
 
 impl ClusterConfig {
@@ -91,6 +101,14 @@ impl ClusterConfig {
     /// The first run-wide agent id of host `index`.
     pub fn first_agent(&self, index: usize) -> usize {
         self.hosts[..index].iter().map(|h| h.agents).sum()
+    }
+
+    /// The hosts other than this one that are not present, by the bridge's counts of joins and
+    /// leaves per host index.
+    pub fn absent_hosts(&self, joins: &[u32], leaves: &[u32]) -> Vec<&str> {
+        let this = self.host_index();
+        let present = |i: usize| joins.get(i).copied().unwrap_or(0) > leaves.get(i).copied().unwrap_or(0);
+        self.hosts.iter().enumerate().filter(|&(i, _)| Some(i) != this && !present(i)).map(|(_, h)| h.name.as_str()).collect()
     }
 
     /// Checks names, agent counts and that TLS settings come together; the message names the key.
@@ -155,5 +173,22 @@ mod tests {
         let e = c.validate().unwrap_err();
         assert_eq!(e.key, "cluster.replay_host");
         assert!(e.problem.contains("\"x\"") && e.problem.contains("\"r\""), "{e}");
+    }
+
+    #[test]
+    fn a_host_is_absent_until_it_joined_more_often_than_it_left_and_this_host_never_is() {
+        let hosts = ["a", "b", "c"].map(|n| HostEntry { name: n.into(), agents: 1 }).to_vec();
+        let c = ClusterConfig { host: "a".into(), hosts, ..Default::default() };
+        assert_eq!(c.absent_hosts(&[0, 0, 0], &[0, 0, 0]), ["b", "c"]);
+        assert_eq!(c.absent_hosts(&[1, 1, 2], &[0, 1, 1]), ["b"]);
+        assert!(c.absent_hosts(&[0, 2, 1], &[0, 1, 0]).is_empty());
+    }
+
+    #[test]
+    fn a_cluster_section_waits_two_minutes_for_its_hosts_unless_told_otherwise() {
+        let c: ClusterConfig = toml::from_str(r#"hosts = [{ name = "a", agents = 1 }]"#).unwrap();
+        assert_eq!(c.wait_for_hosts_s, 120);
+        let c: ClusterConfig = toml::from_str("wait_for_hosts_s = 0").unwrap();
+        assert_eq!(c.wait_for_hosts_s, 0);
     }
 }

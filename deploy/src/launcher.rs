@@ -358,22 +358,24 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
     eprintln!("opr: run {run_id}: {here} of {} in {actor_procs} actor process(es), run folder {}", cfg.run.world, run_dir.display());
 
     let mut procs = Supervised(Vec::new());
-    let mut start = |role, index| -> Result<()> {
+    let start = |procs: &mut Supervised, role, index| -> Result<()> {
         let (child, stderr) = spawn(&run_dir, role, index, resume, 0, threads_of(cfg, role))?;
         procs.push(Proc { name: proc_name(role, index), role, index, child, stderr, restarts: 0, peak_rss_kb: 0, started: Instant::now(), silent_reported: false, killed_because: None });
         Ok(())
     };
     if replay_here {
-        start(Role::Replay, 0)?;
+        start(&mut procs, Role::Replay, 0)?;
     }
-    if role == HostRole::Main {
-        start(Role::Learner, 0)?;
+    // The main host of a cluster starts its learner once the other hosts joined ([`HostsAwaited`]).
+    let mut awaited = HostsAwaited::new(cfg, role);
+    if role == HostRole::Main && awaited.is_none() {
+        start(&mut procs, Role::Learner, 0)?;
     }
     for i in 0..actor_procs {
-        start(Role::Actor, cfg.actor_index(i))?;
+        start(&mut procs, Role::Actor, cfg.actor_index(i))?;
     }
     if cfg.cluster.enabled() {
-        start(Role::Bridge, 0)?;
+        start(&mut procs, Role::Bridge, 0)?;
     }
 
     let bus = Bus::open(&run_id, "supervisor")?;
@@ -398,6 +400,12 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
         while let Some(Ok(Some(c))) = control_sub.as_ref().map(|c| c.receive()) {
             if c.payload().validate(usize::MAX).is_ok_and(|p| p == opr_proto::control::Phase::Stop) {
                 break 'run;
+            }
+        }
+        if let Some(a) = &mut awaited {
+            if a.over(latest.get(&(Role::Bridge as u32, 0)), &bar) {
+                start(&mut procs, Role::Learner, 0)?;
+                awaited = None;
             }
         }
         let learner = latest.get(&(Role::Learner as u32, 0)).copied();
@@ -532,6 +540,42 @@ fn name_hosts(by_index: &mut serde_json::Value, cfg: &RunConfig) {
 /// Notes every status that arrived from this host's processes: the latest per process, and when
 /// each pid was last heard. Statuses of other hosts' processes (carried here by the bridge, to the
 /// replay server) are not ours to watch.
+/// The main host's wait for the other hosts of its cluster before its learner starts: until the
+/// bridge's status shows each of them joined, or `cluster.wait_for_hosts_s` went by.
+struct HostsAwaited<'a> {
+    cluster: &'a opr_bridge::ClusterConfig,
+    since: Instant,
+    said: Instant,
+}
+
+impl<'a> HostsAwaited<'a> {
+    /// None where nothing is awaited: no cluster, not the main host, or no wait configured.
+    fn new(cfg: &'a RunConfig, role: HostRole) -> Option<Self> {
+        let c = &cfg.cluster;
+        (c.enabled() && role == HostRole::Main && c.hosts.len() > 1 && c.wait_for_hosts_s > 0).then(|| Self { cluster: c, since: Instant::now(), said: Instant::now() })
+    }
+
+    /// Whether the wait is over, saying every 5 s which hosts it still waits for.
+    fn over(&mut self, bridge: Option<&ProcessStatus>, bar: &ProgressBar) -> bool {
+        let absent = bridge.map_or_else(|| self.cluster.hosts.iter().skip(1).map(|h| h.name.as_str()).collect(), |b| self.cluster.absent_hosts(&b.host_joins, &b.host_leaves));
+        let waited = self.since.elapsed();
+        if absent.is_empty() {
+            tracing::info!("every host joined after {:.1} s; the learner starts", waited.as_secs_f64());
+            return true;
+        }
+        let list = absent.join(", ");
+        if waited >= Duration::from_secs(self.cluster.wait_for_hosts_s) {
+            bar.suspend(|| eprintln!("opr: host(s) {list} did not join within cluster.wait_for_hosts_s = {} s; the learner starts without them (they join when they come)", self.cluster.wait_for_hosts_s));
+            return true;
+        }
+        if self.said.elapsed() >= Duration::from_secs(5) {
+            bar.suspend(|| eprintln!("opr: waiting for host(s) {list} to join ({:.0} s of cluster.wait_for_hosts_s = {} s); start them with `opr up … --role actors --connect …`", waited.as_secs_f64(), self.cluster.wait_for_hosts_s));
+            self.said = Instant::now();
+        }
+        false
+    }
+}
+
 fn take_statuses(sub: &iceoryx2::port::subscriber::Subscriber<opr_proto::bus::Ipc, ProcessStatus, ()>, this_host: u32, latest: &mut HashMap<(u32, u32), ProcessStatus>, heard: &mut HashMap<u32, Instant>) {
     while let Ok(Some(s)) = sub.receive() {
         if s.validate().is_ok() && s.host == this_host {
