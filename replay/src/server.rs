@@ -6,7 +6,7 @@
 
 use opr_proto::ConfigError;
 use crate::log_thread::{open_log, LogWriter};
-use crate::store::{EpisodeStore, Retention};
+use crate::store::{EpisodeStore, Retention, StoredEpisode};
 use crate::transitions::TransitionTable;
 use opr_proto::bus::{topic, wait_for, Bus};
 use opr_proto::sample::{write_reply_header, SampleRequest, REPLY_START, STATUS_EMPTY, STATUS_OK, STATUS_REJECTED};
@@ -237,6 +237,9 @@ fn keep_transitions(table: &mut TransitionTable, chunks: &opr_proto::bus::BytesS
     any
 }
 
+/// The replay server's side of the sample service.
+type SampleServer = iceoryx2::port::server::Server<opr_proto::bus::Ipc, SampleRequest, (), [u8], ()>;
+
 /// A sample request as the server holds it while answering.
 type SampleRequestIn = iceoryx2::active_request::ActiveRequest<opr_proto::bus::Ipc, SampleRequest, (), [u8], ()>;
 
@@ -274,6 +277,60 @@ fn answer_transitions(table: Option<&TransitionTable>, req: &SampleRequest, requ
     }
 }
 
+/// Answers every pending sample request; returns whether there were any. Called between bursts
+/// of inserts too, so a learner's request waits for at most one burst (16 episodes), not a whole
+/// drain of the episodes topic.
+fn answer_sample_requests(sample_server: &SampleServer, store: &mut EpisodeStore, transitions: Option<&TransitionTable>, rng: &mut StdRng, rates: &mut Rates, rejects: &mut RejectCounts) -> bool {
+    let mut any = false;
+    while let Ok(Some(request)) = sample_server.receive() {
+        any = true;
+        let req = *request.payload();
+        match req.validate() {
+            Ok(()) if req.kind == SampleRequest::TRANSITIONS => answer_transitions(transitions, &req, &request, rng, rates),
+            Ok(()) => answer_episodes(store.sample(req.target_mask, req.count as usize, rng), &req, &request, rates),
+            Err(r) => {
+                rejects.count(r.reason);
+                tracing::warn!("sample request rejected: {r}");
+                answer_episodes(Vec::new(), &req, &request, rates);
+            }
+        }
+    }
+    any
+}
+
+/// Answers a request for episodes with those `picked` (as many as fit `max_bytes`), copied
+/// straight into the loaned reply.
+fn answer_episodes(picked: Vec<&StoredEpisode>, req: &SampleRequest, request: &SampleRequestIn, rates: &mut Rates) {
+    let mut total = REPLY_START;
+    let mut n = 0;
+    for ep in &picked {
+        if req.max_bytes > 0 && total + ep.bytes.len() > req.max_bytes as usize && n > 0 {
+            break;
+        }
+        total += ep.bytes.len();
+        n += 1;
+    }
+    let status_code = if req.validate().is_err() { STATUS_REJECTED } else if n == 0 { STATUS_EMPTY } else { STATUS_OK };
+    let Ok(mut response) = request.loan_slice_uninit(total) else {
+        tracing::warn!("could not loan a {total}-byte sample reply");
+        return;
+    };
+    // SAFETY: u8 has no invalid values; the header and every episode's bytes cover all `total`
+    // bytes before the response is sent.
+    let buf = unsafe { &mut *(response.payload_mut() as *mut [core::mem::MaybeUninit<u8>] as *mut [u8]) };
+    write_reply_header(&mut buf[..], n as u32, status_code);
+    let mut at = REPLY_START;
+    for ep in &picked[..n] {
+        buf[at..at + ep.bytes.len()].copy_from_slice(ep.bytes.as_bytes());
+        at += ep.bytes.len();
+        rates.sampled_steps += ep.len as u64;
+    }
+    rates.samples += n as u64;
+    if let Err(e) = unsafe { response.assume_init() }.send() {
+        tracing::warn!("sample reply not delivered: {e:?}");
+    }
+}
+
 /// Runs the server until `stop` is set.
 pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
     let bus = Bus::open(&plan.run_id, "replay")?;
@@ -303,7 +360,12 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
     while !stop.load(Ordering::Relaxed) {
         let mut busy = false;
         // Bounded drains so requests are answered between bursts of inserts.
-        for _ in 0..256 {
+        let mut answered = false;
+        for i in 0..256 {
+            if i % 16 == 15 && answer_sample_requests(&sample_server, &mut store, transitions.as_ref(), &mut rng, &mut rates, &mut rejects) {
+                answered = true;
+                let _ = wake_clients.notify();
+            }
             let Ok(Some(sample)) = episodes.receive() else { break };
             busy = true;
             match TrajView::parse(sample.payload(), &expect) {
@@ -327,58 +389,14 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
         while let Ok(Some(s)) = status_sub.receive() {
             processes.heard(&s);
         }
-        let mut answered = false;
         match log.as_mut() {
             Some(log) => log.submit(&mut store)?,
             // Without a log the journal has no reader: drop it so it cannot grow.
             None => drop(store.take_journal()),
         }
         let acknowledged = log.as_ref().map(LogWriter::acknowledged).unwrap_or(0);
-        while let Ok(Some(request)) = sample_server.receive() {
-            busy = true;
-            answered = true;
-            let req = *request.payload();
-            if req.kind == SampleRequest::TRANSITIONS && req.validate().is_ok() {
-                answer_transitions(transitions.as_ref(), &req, &request, &mut rng, &mut rates);
-                continue;
-            }
-            let picked = match req.validate() {
-                Ok(()) => store.sample(req.target_mask, req.count as usize, &mut rng),
-                Err(r) => {
-                    rejects.count(r.reason);
-                    tracing::warn!("sample request rejected: {r}");
-                    Vec::new()
-                }
-            };
-            let mut total = REPLY_START;
-            let mut n = 0;
-            for ep in &picked {
-                if req.max_bytes > 0 && total + ep.bytes.len() > req.max_bytes as usize && n > 0 {
-                    break;
-                }
-                total += ep.bytes.len();
-                n += 1;
-            }
-            let status_code = if req.validate().is_err() { STATUS_REJECTED } else if n == 0 { STATUS_EMPTY } else { STATUS_OK };
-            let Ok(mut response) = request.loan_slice_uninit(total) else {
-                tracing::warn!("could not loan a {total}-byte sample reply");
-                continue;
-            };
-            // SAFETY: u8 has no invalid values; the header and every episode's bytes cover all
-            // `total` bytes before the response is sent.
-            let buf = unsafe { &mut *(response.payload_mut() as *mut [core::mem::MaybeUninit<u8>] as *mut [u8]) };
-            write_reply_header(&mut buf[..], n as u32, status_code);
-            let mut at = REPLY_START;
-            for ep in &picked[..n] {
-                buf[at..at + ep.bytes.len()].copy_from_slice(ep.bytes.as_bytes());
-                at += ep.bytes.len();
-                rates.sampled_steps += ep.len as u64;
-            }
-            rates.samples += n as u64;
-            let response = unsafe { response.assume_init() };
-            if let Err(e) = response.send() {
-                tracing::warn!("sample reply not delivered: {e:?}");
-            }
+        if answer_sample_requests(&sample_server, &mut store, transitions.as_ref(), &mut rng, &mut rates, &mut rejects) {
+            (busy, answered) = (true, true);
         }
         while let Ok(Some(request)) = stats_server.receive() {
             busy = true;
