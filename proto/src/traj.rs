@@ -176,6 +176,10 @@ pub struct TrajWriter<'a> {
     layout: TrajLayout,
 }
 
+/// Buffers up to this size are zeroed whole by [`TrajWriter::new`]; at 64 KiB the extra pass
+/// cost more than the stalls it saved (`msgs_per_s_64kib` median 193 k → 127 k).
+const CLAIM_WHOLE_BELOW: usize = 16 << 10;
+
 fn put<T: Pod>(buf: &mut [u8], offset: usize, values: &[T]) {
     let bytes: &[u8] = bytemuck::cast_slice(values);
     buf[offset..offset + bytes.len()].copy_from_slice(bytes);
@@ -191,12 +195,20 @@ impl<'a> TrajWriter<'a> {
         if shape.agents > u16::MAX as usize || shape.steps > u16::MAX as usize || shape.num_actions > MAX_ACTIONS || shape.state_len > MAX_STATE_LEN || (kind == TrajKind::Episode && shape.state_len > 0) {
             return Err(Reject::new(RejectReason::BadShape, format!("{shape:?} exceeds the layout's limits")));
         }
-        // Zero only the header and the alignment gaps; the sections are overwritten by the setters.
-        buf[..layout.agent_ids].fill(0);
-        let l = layout;
-        let starts = [l.agent_ids, l.episode_ids, l.obs, l.actions, l.rewards, l.flags, l.mu, l.q, l.state, l.total];
-        for (i, size) in shape.section_sizes().into_iter().enumerate() {
-            buf[starts[i] + size..starts[i + 1]].fill(0);
+        if layout.total <= CLAIM_WHOLE_BELOW {
+            // One bulk write takes every cache line of a small buffer at once (a loaned chunk's
+            // lines were last held by the reader's core): the setters' scattered stores would
+            // otherwise each wait for their line to change core (`opr bench transport`, 4 KiB
+            // chunks against raw iceoryx2: median 0.585 → 0.67 of it).
+            buf.fill(0);
+        } else {
+            // Zero only the header and the alignment gaps; the sections are overwritten by the setters.
+            buf[..layout.agent_ids].fill(0);
+            let l = layout;
+            let starts = [l.agent_ids, l.episode_ids, l.obs, l.actions, l.rewards, l.flags, l.mu, l.q, l.state, l.total];
+            for (i, size) in shape.section_sizes().into_iter().enumerate() {
+                buf[starts[i] + size..starts[i + 1]].fill(0);
+            }
         }
         put(buf, 0, &[MsgHeader::new(kind.msg_kind(), layout.total)]);
         let h = TrajHeader {
