@@ -368,6 +368,7 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
     }
     // The main host of a cluster starts its learner once the other hosts joined ([`HostsAwaited`]).
     let mut awaited = HostsAwaited::new(cfg, role);
+    let mut main_host = MainHostWatch::new(cfg, role);
     if role == HostRole::Main && awaited.is_none() {
         start(&mut procs, Role::Learner, 0)?;
     }
@@ -407,6 +408,9 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
                 start(&mut procs, Role::Learner, 0)?;
                 awaited = None;
             }
+        }
+        if let Some(w) = &mut main_host {
+            w.check(latest.get(&(Role::Bridge as u32, 0)), &bar);
         }
         let learner = latest.get(&(Role::Learner as u32, 0)).copied();
         // (The replay server's status, when it runs on another host, stays there.)
@@ -573,6 +577,35 @@ impl<'a> HostsAwaited<'a> {
             self.said = Instant::now();
         }
         false
+    }
+}
+
+/// On a host other than the main one: says, after 10 s and then every 30 s, that the main host
+/// is not present, so an operator whose `opr up` seems to do nothing (the run ended, or a wrong
+/// `--connect`) learns why its actors wait.
+struct MainHostWatch<'a> {
+    cluster: &'a opr_bridge::ClusterConfig,
+    absent_since: Option<Instant>,
+    said: Option<Instant>,
+}
+
+impl<'a> MainHostWatch<'a> {
+    fn new(cfg: &'a RunConfig, role: HostRole) -> Option<Self> {
+        (cfg.cluster.enabled() && role != HostRole::Main).then(|| Self { cluster: &cfg.cluster, absent_since: None, said: None })
+    }
+
+    fn check(&mut self, bridge: Option<&ProcessStatus>, bar: &ProgressBar) {
+        let main = self.cluster.hosts[0].name.as_str();
+        let present = bridge.is_some_and(|b| !self.cluster.absent_hosts(&b.host_joins, &b.host_leaves).contains(&main));
+        if present {
+            self.absent_since = None;
+            return;
+        }
+        let since = *self.absent_since.get_or_insert_with(Instant::now);
+        if since.elapsed() >= Duration::from_secs(10) && self.said.is_none_or(|t| t.elapsed() >= Duration::from_secs(30)) {
+            bar.suspend(|| eprintln!("opr: the main host {main} has not been present for {:.0} s (no zenoh liveliness token of its bridge): this host's actors wait for it; check that its `opr up --role main` runs (a run that ended does not come back) and that --connect names its cluster.listen endpoint", since.elapsed().as_secs_f64()));
+            self.said = Some(Instant::now());
+        }
     }
 }
 
