@@ -209,7 +209,6 @@ pub fn run(plan: &BridgePlan, stop: &AtomicBool) -> Result<(), BridgeError> {
     bus.cleanup_dead_nodes();
     let session = zenoh::open(zenoh_config(&plan.cluster)?).wait().map_err(z)?;
     let run = plan.run_id.as_str();
-    let _token = session.liveliness().declare_token(key(run, &format!("hosts/{}", plan.cluster.host))).wait().map_err(z)?;
     let hosts = session.liveliness().declare_subscriber(key(run, "hosts/*")).history(true).wait().map_err(z)?;
     tracing::info!("bridge of host {} ({:?} side) for run {run}: zenoh {}", plan.cluster.host, plan.side, session.zid());
     let traffic = Traffic::default();
@@ -254,6 +253,13 @@ pub fn run(plan: &BridgePlan, stop: &AtomicBool) -> Result<(), BridgeError> {
     });
     let _ = session.close().wait();
     result
+}
+
+/// This host's liveliness token, declared by the inbound thread once it can take what other
+/// hosts send: the main host starts its learner when it sees every host's token, so a token
+/// declared earlier could let a short run's Stop go out before this host listened.
+fn announce(plan: &BridgePlan, session: &zenoh::Session) -> Result<zenoh::liveliness::LivelinessToken, BridgeError> {
+    session.liveliness().declare_token(key(&plan.run_id, &format!("hosts/{}", plan.cluster.host))).wait().map_err(z)
 }
 
 /// Notes a liveliness change; returns the host and whether it joined (true) or left (false), when
@@ -393,6 +399,7 @@ fn main_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &A
     drop(tx);
     let traj = bus.traj_publisher(64 << 10)?;
     let mut wake_learner = Wake::new(bus.notifier(topic::WAKE_LEARNER)?, opr_proto::bus::TRAJ_BUFFER);
+    let _token = announce(plan, session)?;
     while !stop.load(Ordering::Relaxed) {
         let mut rejects = RejectCounts::default();
         for arrival in arrivals(&rx) {
@@ -545,6 +552,7 @@ fn actor_inbound(plan: &BridgePlan, bus: &Bus, session: &zenoh::Session, stop: &
     let control = bus.control_publisher()?;
     let credits = bus.credits_publisher()?;
     let wake_actors = bus.notifier(topic::WAKE_ACTORS)?;
+    let _token = announce(plan, session)?;
     let mut looked = Instant::now();
     while !stop.load(Ordering::Relaxed) {
         let mut rejects = RejectCounts::default();

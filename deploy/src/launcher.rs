@@ -405,8 +405,12 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
         }
         if let Some(a) = &mut awaited {
             if a.over(latest.get(&(Role::Bridge as u32, 0)), &bar) {
-                start(&mut procs, Role::Learner, 0)?;
                 awaited = None;
+                if let Err(e) = start(&mut procs, Role::Learner, 0) {
+                    outcome = Err(e.context("starting the learner"));
+                    break 'run;
+                }
+                write_restarts(&run_dir, &procs);
             }
         }
         if let Some(w) = &mut main_host {
@@ -496,6 +500,9 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
     let removed = opr_proto::bus::remove_run_files_if_unused(&run_id);
     tracing::debug!("removed {removed} shared-memory files of run {run_id}");
     outcome?;
+    if awaited.is_some() {
+        bail!("stopped while waiting for the other hosts to join, before the learner started: nothing was trained");
+    }
     if role != HostRole::Main {
         let steps: u64 = latest.values().filter(|s| s.role == Role::Actor as u32).map(|s| s.env_steps).sum();
         let mut summary = serde_json::json!({"run_id": run_id, "host": cfg.cluster.host, "role": role.as_str(), "env_steps": steps, "restarts": total_restarts, "actor_procs": actor_procs, "run_dir": run_dir.display().to_string()});
@@ -541,9 +548,6 @@ fn name_hosts(by_index: &mut serde_json::Value, cfg: &RunConfig) {
     *by_index = serde_json::Value::Object(map.iter().map(|(k, v)| (name(k), v.clone())).collect());
 }
 
-/// Notes every status that arrived from this host's processes: the latest per process, and when
-/// each pid was last heard. Statuses of other hosts' processes (carried here by the bridge, to the
-/// replay server) are not ours to watch.
 /// The main host's wait for the other hosts of its cluster before its learner starts: until the
 /// bridge's status shows each of them joined, or `cluster.wait_for_hosts_s` went by.
 struct HostsAwaited<'a> {
@@ -573,7 +577,7 @@ impl<'a> HostsAwaited<'a> {
             return true;
         }
         if self.said.elapsed() >= Duration::from_secs(5) {
-            bar.suspend(|| eprintln!("opr: waiting for host(s) {list} to join ({:.0} s of cluster.wait_for_hosts_s = {} s); start them with `opr up … --role actors --connect …`", waited.as_secs_f64(), self.cluster.wait_for_hosts_s));
+            bar.suspend(|| eprintln!("opr: waiting for host(s) {list} to join ({:.0} s of cluster.wait_for_hosts_s = {} s); start each with `opr up CONFIG --host NAME --role … --connect …`", waited.as_secs_f64(), self.cluster.wait_for_hosts_s));
             self.said = Instant::now();
         }
         false
@@ -609,6 +613,9 @@ impl<'a> MainHostWatch<'a> {
     }
 }
 
+/// Notes every status that arrived from this host's processes: the latest per process, and when
+/// each pid was last heard. Statuses of other hosts' processes (carried here by the bridge, to the
+/// replay server) are not ours to watch.
 fn take_statuses(sub: &iceoryx2::port::subscriber::Subscriber<opr_proto::bus::Ipc, ProcessStatus, ()>, this_host: u32, latest: &mut HashMap<(u32, u32), ProcessStatus>, heard: &mut HashMap<u32, Instant>) {
     while let Ok(Some(s)) = sub.receive() {
         if s.validate().is_ok() && s.host == this_host {

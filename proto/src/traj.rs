@@ -178,7 +178,7 @@ pub struct TrajWriter<'a> {
 
 /// Buffers up to this size are zeroed whole by [`TrajWriter::new`]; at 64 KiB the extra pass
 /// cost more than the stalls it saved (`msgs_per_s_64kib` median 193 k → 127 k).
-const CLAIM_WHOLE_BELOW: usize = 16 << 10;
+const ZERO_WHOLE_UP_TO: usize = 16 << 10;
 
 fn put<T: Pod>(buf: &mut [u8], offset: usize, values: &[T]) {
     let bytes: &[u8] = bytemuck::cast_slice(values);
@@ -195,7 +195,7 @@ impl<'a> TrajWriter<'a> {
         if shape.agents > u16::MAX as usize || shape.steps > u16::MAX as usize || shape.num_actions > MAX_ACTIONS || shape.state_len > MAX_STATE_LEN || (kind == TrajKind::Episode && shape.state_len > 0) {
             return Err(Reject::new(RejectReason::BadShape, format!("{shape:?} exceeds the layout's limits")));
         }
-        if layout.total <= CLAIM_WHOLE_BELOW {
+        if layout.total <= ZERO_WHOLE_UP_TO {
             // One bulk write takes every cache line of a small buffer at once (a loaned chunk's
             // lines were last held by the reader's core): the setters' scattered stores would
             // otherwise each wait for their line to change core (`opr bench transport`, 4 KiB

@@ -362,7 +362,7 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
         // Bounded drains so requests are answered between bursts of inserts.
         let mut answered = false;
         for i in 0..256 {
-            if i % 16 == 15 && answer_sample_requests(&sample_server, &mut store, transitions.as_ref(), &mut rng, &mut rates, &mut rejects) {
+            if i % 16 == 0 && i > 0 && answer_sample_requests(&sample_server, &mut store, transitions.as_ref(), &mut rng, &mut rates, &mut rejects) {
                 answered = true;
                 let _ = wake_clients.notify();
             }
@@ -382,6 +382,9 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
                     tracing::warn!("episode rejected: {r}");
                 }
             }
+        }
+        if answer_sample_requests(&sample_server, &mut store, transitions.as_ref(), &mut rng, &mut rates, &mut rejects) {
+            (busy, answered) = (true, true);
         }
         if let (Some(table), Some(chunks)) = (transitions.as_mut(), chunks.as_ref()) {
             busy |= keep_transitions(table, chunks, &expect, &mut rejects);
