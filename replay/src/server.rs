@@ -359,10 +359,10 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
 
     while !stop.load(Ordering::Relaxed) {
         let mut busy = false;
-        // Bounded drains so requests are answered between bursts of inserts.
+        // Bounded drains, pending sample requests answered before every 16 episodes taken in.
         let mut answered = false;
         for i in 0..256 {
-            if i % 16 == 0 && i > 0 && answer_sample_requests(&sample_server, &mut store, transitions.as_ref(), &mut rng, &mut rates, &mut rejects) {
+            if i % 16 == 0 && answer_sample_requests(&sample_server, &mut store, transitions.as_ref(), &mut rng, &mut rates, &mut rejects) {
                 answered = true;
                 let _ = wake_clients.notify();
             }
