@@ -203,34 +203,56 @@ pub struct UpdateStats {
     pub hbsr: f32,
 }
 
-/// Scales all gradients so their global L2 norm is at most `max_norm`. Returns the norm before.
-pub fn clip_grad_norm(grads: &mut candle_core::backprop::GradStore, vars: &[candle_core::Var], max_norm: f32) -> Result<f32> {
-    let mut sq = 0.0f32;
+/// The global L2 norm of the gradients of `vars`. O(params), no allocation.
+pub fn grad_norm(grads: &candle_core::backprop::GradStore, vars: &[candle_core::Var]) -> Result<f32> {
+    let mut sq = 0.0f64;
     for v in vars {
         if let Some(g) = grads.get(v.as_tensor()) {
-            sq += g.sqr()?.sum_all()?.to_scalar::<f32>()?;
+            // In 8 f32 lanes (which vectorise), each chunk's sum then added in f64.
+            sq += with_f32(g, |g| g.chunks(1024).map(|c| sum_of_squares(c) as f64).sum::<f64>())?;
         }
     }
-    let norm = sq.sqrt();
-    if norm > max_norm && norm.is_finite() {
-        let scale = (max_norm / norm) as f64;
-        for v in vars {
-            if let Some(g) = grads.remove(v.as_tensor()) {
-                grads.insert(v.as_tensor(), (g * scale)?);
-            }
+    Ok(sq.sqrt() as f32)
+}
+
+fn sum_of_squares(xs: &[f32]) -> f32 {
+    let mut lanes = [0.0f32; 8];
+    let chunks = xs.chunks_exact(8);
+    let rest: f32 = chunks.remainder().iter().map(|x| x * x).sum();
+    for c in chunks {
+        for (l, x) in lanes.iter_mut().zip(c) {
+            *l += x * x;
         }
     }
-    Ok(norm)
+    lanes.iter().sum::<f32>() + rest
+}
+
+/// The factor that brings gradients of norm `norm` to at most `max_norm` (1: already within).
+fn clip_scale(norm: f32, max_norm: f32) -> f32 {
+    if norm > max_norm && norm.is_finite() { max_norm / norm } else { 1.0 }
+}
+
+/// `f` over a CPU f32 tensor's values, read in place (a copy only for a strided layout).
+fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    let (storage, layout) = t.storage_and_layout();
+    if let (candle_core::Storage::Cpu(candle_core::CpuStorage::F32(data)), Some((start, end))) = (&*storage, layout.contiguous_offsets()) {
+        return Ok(f(&data[start..end]));
+    }
+    drop(storage);
+    Ok(f(&t.flatten_all()?.to_vec1::<f32>()?))
 }
 
 /// Adam (β₁ 0.9, β₂ 0.999, ε 1e-8, no weight decay) with its moments in the open, so a
-/// checkpoint can save and restore them (candle's own optimisers keep theirs private).
+/// checkpoint can save and restore them (candle's own optimisers keep theirs private). The moments
+/// are plain vectors, updated in place: as tensor ops a step was twelve per variable, each
+/// writing a new tensor (a third of an objnav ACER update on 16 short episodes).
 pub struct Adam {
     pub lr: f64,
     /// Steps taken (for the bias correction).
     pub t: u64,
-    /// (name, variable, first moment, second moment), in name order.
-    pub state: Vec<(String, candle_core::Var, Tensor, Tensor)>,
+    /// (name, variable, first moment, second moment), in name order; a moment holds the
+    /// variable's values flattened.
+    pub state: Vec<(String, candle_core::Var, Vec<f32>, Vec<f32>)>,
 }
 
 impl Adam {
@@ -239,30 +261,75 @@ impl Adam {
     const EPS: f64 = 1e-8;
 
     pub fn new(model: &Model, lr: f64) -> Result<Self> {
-        let state = model
-            .sorted_vars()
-            .into_iter()
-            .map(|(name, v)| {
-                let z = v.as_tensor().zeros_like()?;
-                Ok((name, v, z.clone(), z))
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let state = model.sorted_vars().into_iter().map(|(name, v)| (name, v.clone(), vec![0.0; v.elem_count()], vec![0.0; v.elem_count()])).collect();
         Ok(Self { lr, t: 0, state })
     }
 
     /// One step on `grads`. O(params).
     pub fn step(&mut self, grads: &candle_core::backprop::GradStore) -> Result<()> {
+        self.step_scaled(grads, 1.0)
+    }
+
+    /// One step on `grads`, each times `grad_scale` (a clip): one pass per variable over its
+    /// weight, gradient and moments.
+    pub fn step_scaled(&mut self, grads: &candle_core::backprop::GradStore, grad_scale: f32) -> Result<()> {
         self.t += 1;
         let c1 = 1.0 - Self::B1.powi(self.t as i32);
         let c2 = 1.0 - Self::B2.powi(self.t as i32);
+        let k = AdamStep { b1: Self::B1 as f32, b2: Self::B2 as f32, eps: Self::EPS as f32, lr_c1: (self.lr / c1) as f32, inv_sqrt_c2: (1.0 / c2.sqrt()) as f32, grad_scale };
         for (_, var, m, v) in &mut self.state {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
-            *m = ((&*m * Self::B1)? + (g * (1.0 - Self::B1))?)?;
-            *v = ((&*v * Self::B2)? + (g.sqr()? * (1.0 - Self::B2))?)?;
-            let update = ((&*m / c1)? / ((&*v / c2)?.sqrt()? + Self::EPS)?)?;
-            var.set(&(var.as_tensor() - (update * self.lr)?)?)?;
+            let w = with_f32(var.as_tensor(), |w| with_f32(g, |g| k.apply_fastest(w, g, m, v)))???;
+            var.set(&Tensor::from_vec(w, var.shape(), var.device())?)?;
         }
         Ok(())
+    }
+}
+
+/// One Adam step's constants: w − lr·m̂ / (√v̂ + ε) with m̂ = m / c₁ and v̂ = v / c₂.
+struct AdamStep {
+    b1: f32,
+    b2: f32,
+    eps: f32,
+    /// lr / c₁.
+    lr_c1: f32,
+    /// 1 / √c₂.
+    inv_sqrt_c2: f32,
+    grad_scale: f32,
+}
+
+impl AdamStep {
+    /// The moments `m`, `v` updated in place; the new weights returned.
+    #[inline(always)]
+    fn apply(&self, w: &[f32], g: &[f32], m: &mut [f32], v: &mut [f32]) -> Vec<f32> {
+        w.iter()
+            .zip(g)
+            .zip(m.iter_mut().zip(v.iter_mut()))
+            .map(|((&w, &g), (m, v))| {
+                let g = g * self.grad_scale;
+                *m = *m * self.b1 + g * (1.0 - self.b1);
+                *v = *v * self.b2 + g * g * (1.0 - self.b2);
+                w - self.lr_c1 * *m / (v.sqrt() * self.inv_sqrt_c2 + self.eps)
+            })
+            .collect()
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn apply_avx2(&self, w: &[f32], g: &[f32], m: &mut [f32], v: &mut [f32]) -> Vec<f32> {
+        self.apply(w, g, m, v)
+    }
+
+    fn apply_fastest(&self, w: &[f32], g: &[f32], m: &mut [f32], v: &mut [f32]) -> Result<Vec<f32>> {
+        if g.len() != w.len() || m.len() != w.len() || v.len() != w.len() {
+            candle_core::bail!("Adam: {} weights, {} gradient values, moments of {} and {}", w.len(), g.len(), m.len(), v.len());
+        }
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            return Ok(unsafe { self.apply_avx2(w, g, m, v) });
+        }
+        Ok(self.apply(w, g, m, v))
     }
 }
 
@@ -336,13 +403,13 @@ impl A2c {
 
     /// One clipped Adam step on `loss` (plus `penalty`, e.g. EWC's). Returns the gradient norm.
     pub fn step(&mut self, loss: &Tensor, penalty: Option<Tensor>) -> Result<f32> {
-        let mut grads = match penalty {
+        let grads = match penalty {
             Some(p) => (loss + p)?.backward()?,
             None => loss.backward()?,
         };
-        let grad_norm = clip_grad_norm(&mut grads, &self.vars, self.config.max_grad_norm)?;
-        self.opt.step(&grads)?;
-        Ok(grad_norm)
+        let norm = grad_norm(&grads, &self.vars)?;
+        self.opt.step_scaled(&grads, clip_scale(norm, self.config.max_grad_norm))?;
+        Ok(norm)
     }
 
     /// One gradient step on the batch (with an optional extra penalty). O(B·T) plus the network.

@@ -126,8 +126,10 @@ pub fn adam_tensors(adam: &Adam) -> HashMap<String, Tensor> {
     let mut tensors = HashMap::new();
     for (name, var, m, v) in &adam.state {
         tensors.insert(format!("w.{name}"), var.as_tensor().clone());
-        tensors.insert(format!("m.{name}"), m.clone());
-        tensors.insert(format!("v.{name}"), v.clone());
+        for (prefix, moment) in [("m", m), ("v", v)] {
+            let t = Tensor::from_slice(moment, var.shape(), var.device()).expect("a moment has its variable's size");
+            tensors.insert(format!("{prefix}.{name}"), t);
+        }
     }
     tensors
 }
@@ -180,8 +182,10 @@ pub fn restore_adam(tensors: &CheckpointTensors, adam: &mut Adam, adam_t: u64) -
         let dims = var.dims().to_vec();
         let w = tensors.get(&format!("w.{name}"), &dims)?;
         var.set(&w).map_err(|err| CheckpointError::Tensors { path: tensors.path.clone(), err })?;
-        *m = tensors.get(&format!("m.{name}"), &dims)?;
-        *v = tensors.get(&format!("v.{name}"), &dims)?;
+        for (prefix, moment) in [("m", &mut *m), ("v", &mut *v)] {
+            let t = tensors.get(&format!("{prefix}.{name}"), &dims)?;
+            *moment = t.flatten_all().and_then(|t| t.to_vec1::<f32>()).map_err(|err| CheckpointError::Tensors { path: tensors.path.clone(), err })?;
+        }
     }
     adam.t = adam_t;
     Ok(())

@@ -162,10 +162,9 @@ fn bits(v: &[f32]) -> Vec<u32> {
 }
 
 fn state(l: &Learner) -> State {
-    let flat = |t: &candle_core::Tensor| bits(&t.flatten_all().unwrap().to_vec1::<f32>().unwrap());
     State {
         weights: bits(&l.model().flat_params().unwrap()),
-        adam_moments: l.adam().state.iter().flat_map(|(_, _, m, v)| [flat(m), flat(v)]).collect(),
+        adam_moments: l.adam().state.iter().flat_map(|(_, _, m, v)| [bits(m), bits(v)]).collect(),
         adam_t: l.adam().t,
         average: l.average().map(|a| bits(&a.flat_params().unwrap())),
         ewc_anchors: l.ewc_anchors(),

@@ -5,5 +5,6 @@
 
 pub mod net;
 pub mod sparse;
+pub mod tanh;
 
 pub use net::{Model, NetConfig};

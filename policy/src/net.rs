@@ -11,6 +11,7 @@
 //! name order, so the actor's inference copy and the learner's training copy load the same weights.
 
 use candle_core::{DType, Device, Module, Result, Tensor, Var, D};
+use crate::tanh::tanh;
 use candle_nn::{linear, Linear, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
@@ -215,7 +216,7 @@ impl Torso2 {
     /// output [B, H] and the next state.
     fn step(&self, gi: &Tensor, state: &Tensor) -> Result<(Tensor, Tensor)> {
         match self {
-            Self::Dense(_) => Ok((gi.tanh()?, state.clone())),
+            Self::Dense(_) => Ok((tanh(gi)?, state.clone())),
             Self::Gru(c) => {
                 let h = c.step(gi, state)?;
                 Ok((h.clone(), h))
@@ -242,7 +243,7 @@ impl GruCell {
         let part = |t: &Tensor, i: usize| t.narrow(1, i * hidden, hidden);
         let r = candle_nn::ops::sigmoid(&(part(gi, 0)? + part(&gh, 0)?)?)?;
         let z = candle_nn::ops::sigmoid(&(part(gi, 1)? + part(&gh, 1)?)?)?;
-        let n = (part(gi, 2)? + (r * part(&gh, 2)?)?)?.tanh()?;
+        let n = tanh(&(part(gi, 2)? + (r * part(&gh, 2)?)?)?)?;
         // (1 − z) ⊙ n + z ⊙ h = n + z ⊙ (h − n)
         &n + (z * (h - &n)?)?
     }
@@ -329,8 +330,8 @@ impl HaseCell {
         let dominant = weights.unsqueeze(1)?.matmul(&values)?.squeeze(1)?;
         // (3) the guidance, (4) the innovation, (5) the fusion.
         let guidance = sigmoid(&(&s_prev - dominant)?)?;
-        let innovation = ((part(gi, 1)? + part(&gh, 1)?)?.tanh()? * sigmoid(&(part(gi, 2)? + part(&gh, 2)?)?)?)?;
-        let s = ((s_prev * guidance)? + innovation)?.tanh()?;
+        let innovation = (tanh(&(part(gi, 1)? + part(&gh, 1)?)?)? * sigmoid(&(part(gi, 2)? + part(&gh, 2)?)?)?)?;
+        let s = tanh(&((s_prev * guidance)? + innovation)?)?;
         let next_steps = Tensor::from_vec(steps.iter().map(|t| t + 1.0).collect::<Vec<f32>>(), (b, 1), dev)?;
         let mut parts = vec![s.clone()];
         if tau > 1 {
@@ -363,9 +364,11 @@ impl Sequences {
     }
 }
 
-/// Batches of at least this many rows use the sparse first layer (an actor steps 16 agents; a
-/// learner's batch is hundreds of rows).
-const SPARSE_FROM_ROWS: usize = 64;
+/// Batches of at least this many rows use the sparse first layer: a learner's on-policy batch is
+/// hundreds of rows, an off-policy one of 16 episodes at least 32, and its backward pass is where
+/// the sparse product gains most (the dense one also forms the input's gradient). An actor steps
+/// 16 agents, forward only, where the weight's transpose costs about what the zeros do.
+const SPARSE_FROM_ROWS: usize = 32;
 
 pub struct ActorCritic {
     pub config: NetConfig,
@@ -411,7 +414,7 @@ impl ActorCritic {
         if !self.is_recurrent() {
             return Ok((self.forward(x)?, h.clone()));
         }
-        let gi = self.torso2.input_side(&self.first_layer(x)?.tanh()?)?;
+        let gi = self.torso2.input_side(&tanh(&self.first_layer(x)?)?)?;
         let (out, h) = self.torso2.step(&gi, h)?;
         Ok((self.heads(&out)?, h))
     }
@@ -429,7 +432,7 @@ impl ActorCritic {
         }
         let dev = x.device();
         // Everything that does not depend on the state, for all rows at once.
-        let gi = self.torso2.input_side(&self.first_layer(x)?.tanh()?)?;
+        let gi = self.torso2.input_side(&tanh(&self.first_layer(x)?)?)?;
         let starts: Vec<usize> = seqs.lens.iter().scan(0, |at, &l| Some(std::mem::replace(at, *at + l))).collect();
         let t_max = seqs.lens.iter().copied().max().unwrap_or(0);
         let mut h = if seqs.h0.is_empty() { Tensor::zeros((s_n, h_n), DType::F32, dev)? } else { Tensor::from_slice(&seqs.h0, (s_n, h_n), dev)? };
@@ -461,7 +464,7 @@ impl ActorCritic {
         if x.track_op() {
             candle_core::bail!("the sparse first layer forms no gradient for its input: its input must be data, not a function of variables");
         }
-        let y = x.apply_op2(self.fc1.weight(), crate::sparse::SparseInputMatmul)?;
+        let y = x.apply_op2(self.fc1.weight(), crate::sparse::SparseInputMatmul::default())?;
         match self.fc1.bias() {
             Some(b) => y.broadcast_add(b),
             None => Ok(y),
@@ -492,8 +495,8 @@ impl ActorCritic {
             None => Ok(s),
         };
         let Torso2::Dense(fc2) = &self.torso2 else { candle_core::bail!("a recurrent network runs with its state, not row by row") };
-        let h1 = tapped(self.first_layer(x)?, 0)?.tanh()?;
-        let h2 = tapped(fc2.forward(&h1)?, 1)?.tanh()?;
+        let h1 = tanh(&tapped(self.first_layer(x)?, 0)?)?;
+        let h2 = tanh(&tapped(fc2.forward(&h1)?, 1)?)?;
         let logits = tapped(self.policy.forward(&h2)?, 2)?;
         let log_pi = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
         let pi = log_pi.exp()?;

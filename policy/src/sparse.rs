@@ -6,13 +6,21 @@
 //! an objnav update's work. These two ops touch only the non-zero inputs.
 
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+use std::sync::{Arc, Mutex};
 
 /// x·Wᵀ for data x [rows, n] (mostly zeros) and weights W [h, n] → [rows, h]. Its backward gives
-/// W's gradient only: x is an input, never a variable, so no gradient is formed for it.
-pub struct SparseInputMatmul;
+/// W's gradient only: x is an input, never a variable, so no gradient is formed for it. One
+/// value per product: it keeps x's non-zeros for the backward pass.
+#[derive(Default)]
+pub struct SparseInputMatmul {
+    x_by_row: Mutex<Option<Arc<NonZeros>>>,
+}
 
-/// gᵀ·x for g [rows, h] and x [rows, n] (mostly zeros) → [h, n]: the gradient of W above.
-struct SparseWeightGrad;
+/// gᵀ·x for g [rows, h] and x [rows, n] (mostly zeros) → [h, n]: the gradient of W above; x's
+/// non-zeros as the forward pass found them, when it kept them.
+struct SparseWeightGrad {
+    x_by_row: Option<Arc<NonZeros>>,
+}
 
 fn f32_rows<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<(&'a [f32], usize, usize)> {
     let CpuStorage::F32(data) = s else { bail!("{op}: f32 tensors only") };
@@ -25,52 +33,196 @@ fn f32_rows<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<(&'a [f32], u
 
 /// [r, c] row-major → [c, r] row-major.
 fn transpose(m: &[f32], r: usize, c: usize) -> Vec<f32> {
-    let mut t = vec![0.0; r * c];
-    for (i, row) in m.chunks_exact(c).enumerate() {
-        for (j, &v) in row.iter().enumerate() {
-            t[j * r + i] = v;
-        }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        return unsafe { transpose_avx2(m, r, c) };
     }
-    t
+    transpose_any(m, r, c)
 }
 
-/// For every non-zero x[b, i] of x [rows, n]: out[b] += x[b, i] · table[i] (`by_input`: the
-/// forward product, table [n, h]), or out[i] += x[b, i] · table[b] (the weight gradient, table
-/// [rows, h]). Rows of `table` and `out` are h wide, so each non-zero input is one axpy.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn transpose_avx2(m: &[f32], r: usize, c: usize) -> Vec<f32> {
+    transpose_any(m, r, c)
+}
+
+/// In 8 × 8 tiles of fixed size (registers, no bounds checks): a plain double loop writes every
+/// value to another cache line (a [128, 2016] weight is 1 MB, L2's size on this machine).
 #[inline(always)]
-fn accumulate(x: &[f32], n: usize, table: &[f32], out: &mut [f32], h: usize, by_input: bool) {
-    for (b, row) in x.chunks_exact(n).enumerate() {
-        // The non-zero columns as bits, 64 inputs at a time, without a branch per input: a test
-        // per input mispredicts often at objnav's density (at most 5 of a cell's 21 values non-zero).
-        for (word, chunk) in row.chunks(64).enumerate() {
-            let mut bits = chunk.iter().enumerate().fold(0u64, |bits, (j, &v)| bits | ((v != 0.0) as u64) << j);
-            while bits != 0 {
-                let i = word * 64 + bits.trailing_zeros() as usize;
-                bits &= bits - 1;
-                let (from, to) = if by_input { (i, b) } else { (b, i) };
-                for (o, &t) in out[to * h..][..h].iter_mut().zip(&table[from * h..][..h]) {
-                    *o += row[i] * t;
+fn transpose_any(m: &[f32], r: usize, c: usize) -> Vec<f32> {
+    const TILE: usize = 8;
+    assert_eq!(m.len(), r * c, "a [{r}, {c}] matrix");
+    // Not zeroed first (a 1 MB memset per forward pass): every value is written below.
+    let mut t: Vec<f32> = Vec::with_capacity(r * c);
+    let out = t.spare_capacity_mut();
+    let (r_tiles, c_tiles) = (r / TILE * TILE, c / TILE * TILE);
+    for i0 in (0..r_tiles).step_by(TILE) {
+        for j0 in (0..c_tiles).step_by(TILE) {
+            let tile: [[f32; TILE]; TILE] = std::array::from_fn(|a| m[(i0 + a) * c + j0..][..TILE].try_into().expect("TILE values"));
+            for b in 0..TILE {
+                for (o, row) in out[(j0 + b) * r + i0..][..TILE].iter_mut().zip(&tile) {
+                    o.write(row[b]);
                 }
             }
         }
     }
+    // What the tiles left: the last columns of every row, and the last rows.
+    for i in 0..r {
+        for j in if i < r_tiles { c_tiles } else { 0 }..c {
+            out[j * r + i].write(m[i * c + j]);
+        }
+    }
+    // SAFETY: the tiles cover rows < r_tiles × columns < c_tiles and the loop above every other
+    // (row, column), so all r·c values are initialised.
+    unsafe { t.set_len(r * c) };
+    t
 }
 
-/// [`accumulate`] compiled for AVX2 (8 lanes, against SSE2's 4), which every x86-64 CPU of the
+/// The non-zero values of a matrix in groups: group g holds `index[starts[g]..starts[g + 1]]`
+/// with their `value`s. By row (CSR: groups are rows, indices columns) or by column (CSC).
+struct NonZeros {
+    starts: Vec<usize>,
+    index: Vec<u32>,
+    value: Vec<f32>,
+}
+
+impl NonZeros {
+    /// x [rows, n] by row, columns ascending.
+    fn by_row(x: &[f32], n: usize) -> Self {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, checked just above.
+            return unsafe { Self::by_row_avx2(x, n) };
+        }
+        Self::by_row_any(x, n)
+    }
+
+    /// [`NonZeros::by_row_any`] compiled for AVX2: 8 comparisons an instruction.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn by_row_avx2(x: &[f32], n: usize) -> Self {
+        Self::by_row_any(x, n)
+    }
+
+    #[inline(always)]
+    fn by_row_any(x: &[f32], n: usize) -> Self {
+        let rows = x.len() / n.max(1);
+        let mut nz = Self { starts: Vec::with_capacity(rows + 1), index: Vec::with_capacity(x.len() / 4), value: Vec::with_capacity(x.len() / 4) };
+        nz.starts.push(0);
+        for row in x.chunks_exact(n) {
+            // The non-zero columns as bits, 64 inputs at a time, without a branch per input: a
+            // test per input mispredicts often at objnav's density (at most 5 of a cell's 21).
+            for (word, chunk) in row.chunks(64).enumerate() {
+                let mut bits = match <&[f32; 64]>::try_from(chunk) {
+                    // A fixed length: the comparisons vectorise.
+                    Ok(full) => full.iter().enumerate().fold(0u64, |bits, (j, &v)| bits | ((v != 0.0) as u64) << j),
+                    Err(_) => chunk.iter().enumerate().fold(0u64, |bits, (j, &v)| bits | ((v != 0.0) as u64) << j),
+                };
+                while bits != 0 {
+                    let i = word * 64 + bits.trailing_zeros() as usize;
+                    bits &= bits - 1;
+                    nz.index.push(i as u32);
+                    nz.value.push(row[i]);
+                }
+            }
+            nz.starts.push(nz.index.len());
+        }
+        nz
+    }
+
+    /// The same values by column (rows ascending within a column): a counting sort of `self`
+    /// taken by row, over `n` columns.
+    fn by_column(&self, n: usize) -> Self {
+        let mut starts = vec![0usize; n + 1];
+        for &i in &self.index {
+            starts[i as usize + 1] += 1;
+        }
+        for i in 0..n {
+            starts[i + 1] += starts[i];
+        }
+        let mut next = starts[..n].to_vec();
+        let (mut index, mut value) = (vec![0u32; self.index.len()], vec![0.0f32; self.index.len()]);
+        for (b, span) in self.starts.windows(2).enumerate() {
+            for k in span[0]..span[1] {
+                let at = &mut next[self.index[k] as usize];
+                (index[*at], value[*at]) = (b as u32, self.value[k]);
+                *at += 1;
+            }
+        }
+        Self { starts, index, value }
+    }
+}
+
+/// Columns of `out` summed at a time: 64 f32 are 8 AVX2 registers, so a group's sum stays in
+/// registers while its entries stream in, and `out` is written once.
+const BLOCK: usize = 64;
+
+/// Where [`gather_sums`] puts group g's sum: row g of an [groups, h] output, or column g of an
+/// [h, groups] one.
+#[derive(Clone, Copy)]
+enum SumsAs {
+    Rows,
+    Columns,
+}
+
+/// For every group g of `nz`: Σ value · table[index] (rows of `table` h wide) into `out`, laid out
+/// as `layout` says. The forward product is x by row over Wᵀ [n, h] into [rows, h]; W's gradient
+/// x by column over g [rows, h] into [h, n] (a column's 64-value block goes to 64 lines, which
+/// the next 15 columns fill: no [n, h] buffer and transpose).
+#[inline(always)]
+fn gather_sums(nz: &NonZeros, table: &[f32], h: usize, out: &mut [f32], layout: SumsAs) {
+    let groups = nz.starts.len() - 1;
+    let mut store = |g: usize, c: usize, sums: &[f32]| match layout {
+        SumsAs::Rows => out[g * h + c..][..sums.len()].copy_from_slice(sums),
+        SumsAs::Columns => {
+            for (j, &v) in sums.iter().enumerate() {
+                out[(c + j) * groups + g] = v;
+            }
+        }
+    };
+    for (g, span) in nz.starts.windows(2).enumerate() {
+        let entries = || nz.index[span[0]..span[1]].iter().zip(&nz.value[span[0]..span[1]]);
+        let mut c = 0;
+        while c + BLOCK <= h {
+            let mut acc = [0.0f32; BLOCK];
+            for (&i, &v) in entries() {
+                let t: &[f32; BLOCK] = table[i as usize * h + c..][..BLOCK].try_into().expect("BLOCK values");
+                for (a, &t) in acc.iter_mut().zip(t) {
+                    *a += v * t;
+                }
+            }
+            store(g, c, &acc);
+            c += BLOCK;
+        }
+        if c < h {
+            let mut rest = [0.0f32; BLOCK];
+            let rest = &mut rest[..h - c];
+            for (&i, &v) in entries() {
+                for (a, &t) in rest.iter_mut().zip(&table[i as usize * h + c..][..h - c]) {
+                    *a += v * t;
+                }
+            }
+            store(g, c, rest);
+        }
+    }
+}
+
+/// [`gather_sums`] compiled for AVX2 (8 lanes, against SSE2's 4), which every x86-64 CPU of the
 /// last decade has; the dense product it replaces (gemm) picks AVX2 at run time too.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn accumulate_avx2(x: &[f32], n: usize, table: &[f32], out: &mut [f32], h: usize, by_input: bool) {
-    accumulate(x, n, table, out, h, by_input)
+unsafe fn gather_sums_avx2(nz: &NonZeros, table: &[f32], h: usize, out: &mut [f32], layout: SumsAs) {
+    gather_sums(nz, table, h, out, layout)
 }
 
-fn accumulate_fastest(x: &[f32], n: usize, table: &[f32], out: &mut [f32], h: usize, by_input: bool) {
+fn gather_sums_fastest(nz: &NonZeros, table: &[f32], h: usize, out: &mut [f32], layout: SumsAs) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2, checked just above.
-        return unsafe { accumulate_avx2(x, n, table, out, h, by_input) };
+        return unsafe { gather_sums_avx2(nz, table, h, out, layout) };
     }
-    accumulate(x, n, table, out, h, by_input)
+    gather_sums(nz, table, h, out, layout)
 }
 
 impl CustomOp2 for SparseInputMatmul {
@@ -87,12 +239,15 @@ impl CustomOp2 for SparseInputMatmul {
         // One contiguous row of h weights per input, so each non-zero input is one axpy.
         let wt = transpose(w, h, n);
         let mut y = vec![0.0; rows * h];
-        accumulate_fastest(x, n, &wt, &mut y, h, true);
+        let x_by_row = Arc::new(NonZeros::by_row(x, n));
+        gather_sums_fastest(&x_by_row, &wt, h, &mut y, SumsAs::Rows);
+        *self.x_by_row.lock().expect("no panic holds it") = Some(x_by_row);
         Ok((CpuStorage::F32(y), Shape::from((rows, h))))
     }
 
     fn bwd(&self, x: &Tensor, _w: &Tensor, _y: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let dw = grad.contiguous()?.apply_op2_no_bwd(&x.contiguous()?, &SparseWeightGrad)?;
+        let x_by_row = self.x_by_row.lock().expect("no panic holds it").clone();
+        let dw = grad.contiguous()?.apply_op2_no_bwd(&x.contiguous()?, &SparseWeightGrad { x_by_row })?;
         Ok((None, Some(dw)))
     }
 }
@@ -108,10 +263,14 @@ impl CustomOp2 for SparseWeightGrad {
         if x_rows != rows {
             bail!("{}: {rows} gradient rows against {x_rows} input rows", self.name());
         }
-        // dWᵀ[i] += x[b, i] · g[b]: accumulated by input, then turned into W's [h, n].
-        let mut dwt = vec![0.0; n * h];
-        accumulate_fastest(x, n, g, &mut dwt, h, false);
-        Ok((CpuStorage::F32(transpose(&dwt, n, h)), Shape::from((h, n))))
+        // dW[·, i] = Σ_b x[b, i] · g[b]: summed by input, written as W's column i.
+        let by_column = match &self.x_by_row {
+            Some(nz) if nz.starts.len() == rows + 1 => nz.by_column(n),
+            _ => NonZeros::by_row(x, n).by_column(n),
+        };
+        let mut dw = vec![0.0; h * n];
+        gather_sums_fastest(&by_column, g, h, &mut dw, SumsAs::Columns);
+        Ok((CpuStorage::F32(dw), Shape::from((h, n))))
     }
 }
 
@@ -122,8 +281,28 @@ mod tests {
 
     #[test]
     fn the_sparse_product_and_its_weight_gradient_equal_the_dense_ones() {
+        // 6: narrower than a block; 130: two blocks and a rest.
+        for h in [6, 130] {
+            sparse_equals_dense(h);
+        }
+    }
+
+    #[test]
+    fn transpose_moves_every_value_tiles_and_edges() {
+        for (r, c) in [(1, 1), (8, 8), (9, 17), (16, 130), (3, 5)] {
+            let m: Vec<f32> = (0..r * c).map(|k| k as f32).collect();
+            let t = transpose(&m, r, c);
+            for i in 0..r {
+                for j in 0..c {
+                    assert_eq!(t[j * r + i], m[i * c + j], "{r} × {c} at ({i}, {j})");
+                }
+            }
+        }
+    }
+
+    fn sparse_equals_dense(h: usize) {
         let dev = Device::Cpu;
-        let (rows, n, h) = (9, 70, 6);
+        let (rows, n) = (9, 70);
         let mut state = 7u64;
         let mut draw = || {
             state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
@@ -140,7 +319,7 @@ mod tests {
             (y.flatten_all().unwrap().to_vec1::<f32>().unwrap(), g.get(w.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap())
         };
         let (y_dense, dw_dense) = run(x.matmul(&w.as_tensor().t().unwrap()).unwrap());
-        let (y_sparse, dw_sparse) = run(x.apply_op2(w.as_tensor(), SparseInputMatmul).unwrap());
+        let (y_sparse, dw_sparse) = run(x.apply_op2(w.as_tensor(), SparseInputMatmul::default()).unwrap());
         for (a, b) in y_dense.iter().zip(&y_sparse).chain(dw_dense.iter().zip(&dw_sparse)) {
             assert!((a - b).abs() < 1e-5 * (1.0 + a.abs()), "{a} against {b}");
         }
