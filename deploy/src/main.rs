@@ -497,7 +497,22 @@ fn timestamp() -> String {
     format!("{y:04}{m:02}{d:02}-{:02}{:02}{:02}-{}", rem / 3600, rem / 60 % 60, rem % 60, std::process::id() % 10000)
 }
 
+/// glibc's malloc gives buffers of a few MB their own mmap, returns them to the kernel when
+/// they are freed, and trims the heap above 128 KB: a learner update allocates and frees several
+/// such tensors (an objnav gradient is 1 MB), and the page faults of the fresh pages and candle's
+/// zeroed gradients were a fifth of an objnav A2C update (`perf`, `opr bench learner`). Fixed
+/// thresholds keep them on the heap for reuse (a process keeps what it held at its peak).
+fn keep_freed_memory_for_reuse() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters; called first thing in main, before any thread.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 256 << 20);
+    }
+}
+
 fn main() -> ExitCode {
+    keep_freed_memory_for_reuse();
     match run() {
         Ok(code) => code,
         Err(e) => {

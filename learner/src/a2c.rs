@@ -7,7 +7,7 @@
 use crate::algorithm::{Algorithm, AlgorithmKind, LossGuard, Penalty};
 use crate::checkpoint::{CheckpointMeta, CheckpointTensors};
 use crate::error::LearnerError;
-use crate::net::{Model, Sequences};
+use crate::net::{Input, Model, Sequences};
 use std::collections::HashMap;
 use candle_core::{Result, Tensor, D};
 use opr_proto::traj::{TrajView, FLAG_DONE, FLAG_TRUNCATED};
@@ -155,7 +155,7 @@ impl RolloutBatch {
     }
 
     /// The network's outputs for every row: one pass without memory, the unrolled rollouts with it.
-    pub fn forward(&self, model: &Model, x: &Tensor) -> Result<crate::net::Heads> {
+    pub fn forward(&self, model: &Model, x: &Input) -> Result<crate::net::Heads> {
         if model.net.is_recurrent() {
             model.net.forward_sequences(x, &self.sequences())
         } else {
@@ -426,7 +426,7 @@ impl A2c {
     }
 
     /// [`A2c::loss`] with the network's outputs from `forward` (ACKTR's tapped forward pass).
-    pub fn loss_with(&self, model: &Model, batch: &RolloutBatch, mut forward: impl FnMut(&Tensor) -> Result<crate::net::Heads>) -> Result<(Tensor, UpdateStats)> {
+    pub fn loss_with(&self, model: &Model, batch: &RolloutBatch, mut forward: impl FnMut(&Input) -> Result<crate::net::Heads>) -> Result<(Tensor, UpdateStats)> {
         let (t_n, b_n) = (batch.steps, batch.rollouts);
         let dev = &model.device;
         let targets_rows: Vec<u32> = batch.targets.iter().flat_map(|&t| std::iter::repeat_n(t, t_n + 1)).collect();

@@ -11,7 +11,9 @@
 //! name order, so the actor's inference copy and the learner's training copy load the same weights.
 
 use candle_core::{DType, Device, Module, Result, Tensor, Var, D};
+use crate::sparse::{SparseInputMatmul, SparseRows};
 use crate::tanh::tanh;
+use std::sync::Arc;
 use candle_nn::{linear, Linear, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
@@ -364,6 +366,37 @@ impl Sequences {
     }
 }
 
+/// A batch of network inputs [B, input_len]: dense, or a camera network's larger batch as its
+/// non-zero values only (built so by [`Model::input`]).
+#[derive(Clone, Debug)]
+pub enum Input {
+    Dense(Tensor),
+    Sparse(Arc<SparseRows>),
+}
+
+impl From<Tensor> for Input {
+    fn from(x: Tensor) -> Self {
+        Self::Dense(x)
+    }
+}
+
+impl Input {
+    pub fn rows(&self) -> Result<usize> {
+        match self {
+            Self::Dense(x) => x.dim(0),
+            Self::Sparse(x) => Ok(x.rows()),
+        }
+    }
+
+    /// The batch as a dense tensor (written out when sparse).
+    pub fn to_dense(&self, device: &Device) -> Result<Tensor> {
+        match self {
+            Self::Dense(x) => Ok(x.clone()),
+            Self::Sparse(x) => Tensor::from_vec(x.to_dense(), (x.rows(), x.width()), device),
+        }
+    }
+}
+
 /// Batches of at least this many rows use the sparse first layer: a learner's on-policy batch is
 /// hundreds of rows, an off-policy one of 16 episodes at least 32, and its backward pass is where
 /// the sparse product gains most (the dense one also forms the input's gradient). An actor steps
@@ -401,7 +434,7 @@ impl ActorCritic {
 
     /// `x`: [B, input_len], built by [`Model::input`]. A recurrent network needs its state: use
     /// [`ActorCritic::step`] or [`ActorCritic::forward_sequences`].
-    pub fn forward(&self, x: &Tensor) -> Result<Heads> {
+    pub fn forward(&self, x: &Input) -> Result<Heads> {
         if self.is_recurrent() {
             candle_core::bail!("a recurrent network runs with its state (step or forward_sequences), not row by row");
         }
@@ -410,7 +443,7 @@ impl ActorCritic {
 
     /// One step of B agents: `x` [B, input_len], `h` [B, state_len] → the heads and the next
     /// state. Without memory the state is ignored (and returned as it came).
-    pub fn step(&self, x: &Tensor, h: &Tensor) -> Result<(Heads, Tensor)> {
+    pub fn step(&self, x: &Input, h: &Tensor) -> Result<(Heads, Tensor)> {
         if !self.is_recurrent() {
             return Ok((self.forward(x)?, h.clone()));
         }
@@ -422,15 +455,15 @@ impl ActorCritic {
     /// The recurrent forward pass over `seqs` (rows of `x` in sequence order), unrolled in time:
     /// all sequences advance together, one recurrent step per time index (a shorter sequence's
     /// last row repeats; its outputs there are not used). The heads come back in the rows' order.
-    pub fn forward_sequences(&self, x: &Tensor, seqs: &Sequences) -> Result<Heads> {
+    pub fn forward_sequences(&self, x: &Input, seqs: &Sequences) -> Result<Heads> {
         if !self.is_recurrent() {
             return self.forward(x);
         }
-        let (rows, h_n, s_n) = (x.dim(0)?, self.config.state_len(), seqs.lens.len());
+        let (rows, h_n, s_n) = (x.rows()?, self.config.state_len(), seqs.lens.len());
         if seqs.rows() != rows || seqs.resets.len() != rows || !(seqs.h0.is_empty() || seqs.h0.len() == s_n * h_n) || seqs.lens.contains(&0) {
             candle_core::bail!("{rows} rows do not form the sequences given ({} rows in {s_n} sequences, {} resets, {} state values)", seqs.rows(), seqs.resets.len(), seqs.h0.len());
         }
-        let dev = x.device();
+        let dev = self.fc1.weight().device();
         // Everything that does not depend on the state, for all rows at once.
         let gi = self.torso2.input_side(&tanh(&self.first_layer(x)?)?)?;
         let starts: Vec<usize> = seqs.lens.iter().scan(0, |at, &l| Some(std::mem::replace(at, *at + l))).collect();
@@ -453,18 +486,13 @@ impl ActorCritic {
         self.heads(&states)
     }
 
-    /// fc1. Over a camera's pooled cells (mostly zeros), for a learner's batch, by the product
-    /// that skips zero inputs ([`crate::sparse`]); other inputs are small and dense. An actor's few
-    /// rows stay dense: the sparse product transposes the weight first, which costs more than
-    /// a dense product of a few rows (objnav end to end ran slower with it).
-    fn first_layer(&self, x: &Tensor) -> Result<Tensor> {
-        if self.config.camera_rays() == 0 || x.dim(0)? < SPARSE_FROM_ROWS {
-            return self.fc1.forward(x);
-        }
-        if x.track_op() {
-            candle_core::bail!("the sparse first layer forms no gradient for its input: its input must be data, not a function of variables");
-        }
-        let y = x.apply_op2(self.fc1.weight(), crate::sparse::SparseInputMatmul::default())?;
+    /// fc1. Over a camera's pooled cells (mostly zeros) in a learner's batch, by the product that
+    /// skips zero inputs ([`crate::sparse`]); other inputs are dense.
+    fn first_layer(&self, x: &Input) -> Result<Tensor> {
+        let y = match x {
+            Input::Dense(x) => return self.fc1.forward(x),
+            Input::Sparse(x) => self.fc1.weight().apply_op1(SparseInputMatmul::new(x.clone()))?,
+        };
         match self.fc1.bias() {
             Some(b) => y.broadcast_add(b),
             None => Ok(y),
@@ -480,16 +508,16 @@ impl ActorCritic {
     /// [`ActorCritic::forward`] with a zero "tap" added to the output of each linear layer (fc1, fc2,
     /// policy, q): a tap's gradient is ∂L/∂s at that layer (K-FAC's G factor), returned with each
     /// layer's input (its A factor), detached.
-    pub fn forward_tapped(&self, x: &Tensor) -> Result<(Heads, Vec<Tensor>, Vec<Var>)> {
-        let (rows, h, n) = (x.dims2()?.0, self.config.hidden, self.config.num_actions);
-        let taps = [h, h, n, n].map(|w| Var::zeros((rows, w), DType::F32, x.device()));
+    pub fn forward_tapped(&self, x: &Input) -> Result<(Heads, Vec<Tensor>, Vec<Var>)> {
+        let (rows, h, n) = (x.rows()?, self.config.hidden, self.config.num_actions);
+        let taps = [h, h, n, n].map(|w| Var::zeros((rows, w), DType::F32, self.fc1.weight().device()));
         let taps: Vec<Var> = taps.into_iter().collect::<Result<_>>()?;
         let (heads, inputs) = self.forward_inner(x, Some(&taps))?;
         Ok((heads, inputs, taps))
     }
 
     /// The forward pass (taps added when given) and the input of each linear layer.
-    fn forward_inner(&self, x: &Tensor, taps: Option<&[Var]>) -> Result<(Heads, Vec<Tensor>)> {
+    fn forward_inner(&self, x: &Input, taps: Option<&[Var]>) -> Result<(Heads, Vec<Tensor>)> {
         let tapped = |s: Tensor, i: usize| match taps {
             Some(t) => s + t[i].as_tensor(),
             None => Ok(s),
@@ -501,7 +529,7 @@ impl ActorCritic {
         let log_pi = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
         let pi = log_pi.exp()?;
         let q = tapped(self.q.forward(&h2)?, 3)?;
-        let inputs = if taps.is_some() { vec![x.detach(), h1.detach(), h2.detach(), h2.detach()] } else { Vec::new() };
+        let inputs = if taps.is_some() { vec![x.to_dense(self.fc1.weight().device())?.detach(), h1.detach(), h2.detach(), h2.detach()] } else { Vec::new() };
         Ok((Heads { log_pi, pi, q, torso: h2 }, inputs))
     }
 }
@@ -584,32 +612,123 @@ impl Model {
     }
 
     /// Builds the network input [B, input_len] from decoded observations (u8 / 255) and target
-    /// ids. O(B·obs_len).
-    pub fn input(&self, obs: &[f32], targets: &[u32]) -> Result<Tensor> {
+    /// ids: dense, or for a camera network's batch of [`SPARSE_FROM_ROWS`] rows or more its
+    /// non-zero values, encoded as such (no [B, input_len] buffer to fill and scan). O(B·obs_len).
+    pub fn input(&self, obs: &[f32], targets: &[u32]) -> Result<Input> {
         let c = self.net.config;
         let b = targets.len();
         if obs.len() != b * c.obs_len {
             candle_core::bail!("{} observation values for {b} rows of {}", obs.len(), c.obs_len);
         }
         let width = c.input_len();
-        let mut x = vec![0.0f32; b * width];
-        for ((row, &t), out) in obs.chunks_exact(c.obs_len).zip(targets).zip(x.chunks_exact_mut(width)) {
-            let at = encode_camera(&c, row, out);
-            let plain_end = 2 * c.camera_rays() + c.plain_obs_len();
-            let plain = &row[2 * c.camera_rays()..plain_end];
-            out[at..at + plain.len()].copy_from_slice(plain);
-            let mut at = at + plain.len();
-            if c.prev_action {
-                let a = ((row[plain_end] * 255.0).round() as usize).min(c.num_actions);
-                out[at + a] = 1.0;
-                at += c.num_actions + 1;
+        let rows = obs.chunks_exact(c.obs_len).zip(targets);
+        if c.camera_rays() > 0 && b >= SPARSE_FROM_ROWS {
+            // A cell has a depth and at most 4 classes; then the action and the target.
+            let mut x = SparseRows::with_capacity(width, b, b * (c.camera_cells() * 5 + c.plain_obs_len() + 2));
+            let mut ids = Vec::with_capacity(c.camera_rays());
+            for (row, &t) in rows {
+                encode_row_sparse(&c, row, t, &mut x, &mut ids);
             }
-            if c.num_targets > 1 {
-                let t = if c.target_in_obs { (row[c.obs_len - 1] * 255.0).round() as usize } else { t as usize };
-                out[at + t.min(c.num_targets - 1)] = 1.0;
-            }
+            return Ok(Input::Sparse(Arc::new(x)));
         }
-        Tensor::from_vec(x, (b, width), &self.device)
+        let mut x = vec![0.0f32; b * width];
+        for ((row, &t), out) in rows.zip(x.chunks_exact_mut(width)) {
+            encode_row(&c, row, t, out);
+        }
+        Ok(Input::Dense(Tensor::from_vec(x, (b, width), &self.device)?))
+    }
+}
+
+/// Writes the network input of one observation with target `t` into `out` (zeros, input_len).
+fn encode_row(c: &NetConfig, row: &[f32], t: u32, out: &mut [f32]) {
+    let at = encode_camera(c, row, out);
+    let plain_end = 2 * c.camera_rays() + c.plain_obs_len();
+    let plain = &row[2 * c.camera_rays()..plain_end];
+    out[at..at + plain.len()].copy_from_slice(plain);
+    let mut at = at + plain.len();
+    if c.prev_action {
+        let a = ((row[plain_end] * 255.0).round() as usize).min(c.num_actions);
+        out[at + a] = 1.0;
+        at += c.num_actions + 1;
+    }
+    if c.num_targets > 1 {
+        let t = if c.target_in_obs { (row[c.obs_len - 1] * 255.0).round() as usize } else { t as usize };
+        out[at + t.min(c.num_targets - 1)] = 1.0;
+    }
+}
+
+/// [`encode_row`] as the row's non-zero values, appended to `x`: the same values, cell by cell.
+/// `ids` is scratch space (any length).
+fn encode_row_sparse(c: &NetConfig, row: &[f32], t: u32, x: &mut SparseRows, ids: &mut Vec<i32>) {
+    let (cols, rays, k) = (c.camera_cols, c.camera_rays(), 1 + c.camera_classes);
+    let (depths, classes) = (&row[..rays], &row[rays..2 * rays]);
+    let top = (c.camera_classes - 1) as i32;
+    // Every ray's class id first, in one loop that vectorises (u8 / 255 back to the id: + 0.5
+    // rounds); converted one by one in the cell loop they were most of its time.
+    ids.clear();
+    let top_f = top as f32;
+    // SAFETY: max/min return the other operand for NaN, so the value is finite, in [0, top].
+    ids.extend(classes.iter().map(|&v| unsafe { (v * 255.0 + 0.5).max(0.0).min(top_f).to_int_unchecked::<i32>() }));
+    let class = |r: usize| ids[r];
+    let mut at = 0;
+    for cy in 0..c.camera_rows.div_ceil(2) {
+        for cx in 0..cols.div_ceil(2) {
+            let r0 = 2 * cy * cols + 2 * cx;
+            if 2 * cx + 1 < cols && 2 * cy + 1 < c.camera_rows {
+                // A whole 2 × 2 cell: fixed rays, a sorting network, no loops.
+                let r = [r0, r0 + 1, r0 + cols, r0 + cols + 1];
+                x.put(at, r.iter().fold(1.0f32, |d, &r| d.min(depths[r])));
+                let mut ids = [class(r[0]), class(r[1]), class(r[2]), class(r[3])];
+                for (i, j) in [(0, 1), (2, 3), (0, 2), (1, 3), (1, 2)] {
+                    (ids[i], ids[j]) = (ids[i].min(ids[j]), ids[i].max(ids[j]));
+                }
+                put_class_counts(x, at + 1, &ids);
+            } else {
+                // The last column or row of an odd-sized camera: fewer rays.
+                let (mut depth, mut cell) = (1.0f32, Vec::with_capacity(4));
+                for y in 2 * cy..(2 * cy + 2).min(c.camera_rows) {
+                    for r in y * cols + 2 * cx..y * cols + (2 * cx + 2).min(cols) {
+                        depth = depth.min(depths[r]);
+                        cell.push(class(r));
+                    }
+                }
+                cell.sort_unstable();
+                x.put(at, depth);
+                put_class_counts(x, at + 1, &cell);
+            }
+            at += k;
+        }
+    }
+    let plain_end = 2 * rays + c.plain_obs_len();
+    for (j, &v) in row[2 * rays..plain_end].iter().enumerate() {
+        x.put(at + j, v);
+    }
+    at += c.plain_obs_len();
+    if c.prev_action {
+        x.put(at + ((row[plain_end] * 255.0).round() as usize).min(c.num_actions), 1.0);
+        at += c.num_actions + 1;
+    }
+    if c.num_targets > 1 {
+        let t = if c.target_in_obs { (row[c.obs_len - 1] * 255.0).round() as usize } else { t as usize };
+        x.put(at + t.min(c.num_targets - 1), 1.0);
+    }
+    x.end_row();
+}
+
+/// Each class of the sorted `ids` once, at `first + id`, with a quarter per ray that saw it.
+#[inline(always)]
+fn put_class_counts(x: &mut SparseRows, first: usize, ids: &[i32]) {
+    let mut run = 1;
+    for i in 1..ids.len() {
+        if ids[i] == ids[i - 1] {
+            run += 1;
+        } else {
+            x.put(first + ids[i - 1] as usize, 0.25 * run as f32);
+            run = 1;
+        }
+    }
+    if let Some(&last) = ids.last() {
+        x.put(first + last as usize, 0.25 * run as f32);
     }
 }
 
@@ -657,7 +776,7 @@ mod tests {
         let class = [1u8, 1, 3, 9, 0, 2, 3, 3];
         let bytes: Vec<u8> = depth.iter().chain(&class).copied().chain([1u8]).collect();
         let obs: Vec<f32> = bytes.iter().map(|&b| b as f32 / 255.0).collect();
-        let x = m.input(&obs, &[1]).unwrap().to_vec2::<f32>().unwrap().remove(0);
+        let x = m.input(&obs, &[1]).unwrap().to_dense(&m.device).unwrap().to_vec2::<f32>().unwrap().remove(0);
         assert_eq!(x.len(), c.input_len());
         // cell 0: rays (0,0) (0,1) (1,0) (1,1): depths 10 20 50 60 → 10; classes 1 1 0 2
         assert!((x[0] - 10.0 / 255.0).abs() < 1e-6);
@@ -674,7 +793,7 @@ mod tests {
         let c = NetConfig { obs_len: 18, target_in_obs: true, ..c };
         let m = Model::new(c, 1).unwrap();
         let with_target: Vec<f32> = obs.iter().copied().chain([0.0]).collect();
-        let x = m.input(&with_target, &[1]).unwrap().to_vec2::<f32>().unwrap().remove(0);
+        let x = m.input(&with_target, &[1]).unwrap().to_dense(&m.device).unwrap().to_vec2::<f32>().unwrap().remove(0);
         assert_eq!(x.len(), c.input_len());
         assert_eq!(&x[10..], &[0.0, 1.0, 0.0, 1.0, 0.0], "target 0 from the observation, not 1");
         assert_ne!(c.arch_hash(), NetConfig { target_in_obs: false, ..c }.arch_hash());
@@ -682,27 +801,36 @@ mod tests {
 
     #[test]
     fn a_camera_networks_first_layer_skips_zeros_and_equals_the_dense_layer() {
-        // objnav's layout: a 32 × 12 camera, 20 classes, the previous action.
-        let c = NetConfig { obs_len: 32 * 12 * 2 + 1, num_actions: 6, num_targets: 10, hidden: 16, camera_cols: 32, camera_rows: 12, camera_classes: 20, prev_action: true, target_in_obs: false, memory: Memory::Gru, hase: HaseConfig::default() };
+        // objnav's layout: a 32 × 12 camera, 20 classes, the previous action; and an odd-sized
+        // camera (its last cells pool fewer rays) that names its target.
+        sparse_batch_equals_dense(32, 12, false);
+        sparse_batch_equals_dense(5, 3, true);
+    }
+
+    fn sparse_batch_equals_dense(cols: usize, cam_rows: usize, target_in_obs: bool) {
+        let rays = cols * cam_rows;
+        let c = NetConfig { obs_len: rays * 2 + 1 + target_in_obs as usize, num_actions: 6, num_targets: 10, hidden: 16, camera_cols: cols, camera_rows: cam_rows, camera_classes: 20, prev_action: true, target_in_obs, memory: Memory::Gru, hase: HaseConfig::default() };
         let m = Model::new(c, 5).unwrap();
-        let rays = 32 * 12;
         let rows = SPARSE_FROM_ROWS;
         let obs: Vec<f32> = (0..rows * c.obs_len).map(|k| {
             let (row, at) = (k / c.obs_len, k % c.obs_len);
-            let byte = if at < rays { (at * 7 + row * 31) % 256 } else if at < 2 * rays { (at / 5 + row) % 20 } else { row % 7 };
+            let byte = if at < rays { (at * 7 + row * 31) % 256 } else if at < 2 * rays { (at / 5 + row) % 23 } else { row % 7 };
             byte as f32 / 255.0
         }).collect();
-        let x = m.input(&obs, &(0..rows as u32).map(|r| r % 10).collect::<Vec<_>>()).unwrap();
-        let zeros = x.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().filter(|&&v| v == 0.0).count();
-        assert!(zeros * 4 > 3 * x.elem_count(), "{zeros} zeros of {}", x.elem_count());
+        let targets: Vec<u32> = (0..rows as u32).map(|r| r % 10).collect();
+        let x = m.input(&obs, &targets).unwrap();
+        assert!(matches!(x, Input::Sparse(_)), "a batch of {rows} camera rows is built sparse");
+        let dense_x = x.to_dense(&m.device).unwrap();
+        let zeros = dense_x.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().filter(|&&v| v == 0.0).count();
+        assert!(zeros * 4 > 3 * dense_x.elem_count(), "{zeros} zeros of {}", dense_x.elem_count());
+        // The same rows one at a time are built dense, and are the same values.
+        let one_by_one: Vec<Tensor> = (0..rows).map(|r| m.input(&obs[r * c.obs_len..][..c.obs_len], &targets[r..r + 1]).unwrap().to_dense(&m.device).unwrap()).collect();
+        assert_eq!(Tensor::cat(&one_by_one, 0).unwrap().to_vec2::<f32>().unwrap(), dense_x.to_vec2::<f32>().unwrap());
         let sparse = m.net.first_layer(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let dense = m.net.fc1.forward(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let dense = m.net.first_layer(&dense_x.into()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
         for (a, b) in sparse.iter().zip(&dense) {
             assert!((a - b).abs() < 1e-5, "{a} against {b}");
         }
-        // An input that depends on a variable would lose its gradient: refused.
-        let v = Var::from_tensor(&x).unwrap();
-        assert!(m.net.first_layer(&(v.as_tensor() * 1.0).unwrap()).is_err());
     }
 
     #[test]
@@ -729,7 +857,7 @@ mod tests {
                     h.fill(0.0);
                 }
                 let xt = Tensor::from_slice(&x[row], (1, x[row].len()), &m.device).unwrap();
-                let (heads, next) = m.net.step(&xt, &Tensor::from_slice(&h, (1, h_n), &m.device).unwrap()).unwrap();
+                let (heads, next) = m.net.step(&xt.into(), &Tensor::from_slice(&h, (1, h_n), &m.device).unwrap()).unwrap();
                 h = next.flatten_all().unwrap().to_vec1().unwrap();
                 out.push(heads.pi.flatten_all().unwrap().to_vec1::<f32>().unwrap());
                 row += 1;
@@ -772,7 +900,7 @@ mod tests {
             }
             let seqs = Sequences { lens, resets, h0 };
             let flat: Vec<f32> = x.concat();
-            let heads = m.net.forward_sequences(&Tensor::from_vec(flat, (rows, 3), &m.device).unwrap(), &seqs).unwrap();
+            let heads = m.net.forward_sequences(&Tensor::from_vec(flat, (rows, 3), &m.device).unwrap().into(), &seqs).unwrap();
             let unrolled = heads.pi.to_vec2::<f32>().unwrap();
             let stepped = step_by_step(&m, &x, &seqs);
             for (r, (a, b)) in unrolled.iter().zip(&stepped).enumerate() {
@@ -782,12 +910,12 @@ mod tests {
             }
             // The state matters: the same rows from zero states differ where h0 was not zero (and
             // not in the sequence reset at its first row).
-            assert_eq!(heads.pi.narrow(0, 11, 2).unwrap().to_vec2::<f32>().unwrap(), m.net.forward_sequences(&Tensor::from_vec(x[11..].concat(), (2, 3), &m.device).unwrap(), &Sequences::episodes(vec![2])).unwrap().pi.to_vec2::<f32>().unwrap());
+            assert_eq!(heads.pi.narrow(0, 11, 2).unwrap().to_vec2::<f32>().unwrap(), m.net.forward_sequences(&Tensor::from_vec(x[11..].concat(), (2, 3), &m.device).unwrap().into(), &Sequences::episodes(vec![2])).unwrap().pi.to_vec2::<f32>().unwrap());
             let zero = Sequences { h0: Vec::new(), ..seqs.clone() };
-            let from_zero = m.net.forward_sequences(&Tensor::from_vec(x.concat(), (rows, 3), &m.device).unwrap(), &zero).unwrap().pi.to_vec2::<f32>().unwrap();
+            let from_zero = m.net.forward_sequences(&Tensor::from_vec(x.concat(), (rows, 3), &m.device).unwrap().into(), &zero).unwrap().pi.to_vec2::<f32>().unwrap();
             assert!((from_zero[0][0] - unrolled[0][0]).abs() > 1e-4, "{:?}", cfg.memory);
             // A recurrent network refuses to run row by row.
-            assert!(m.net.forward(&Tensor::zeros((2, 3), DType::F32, &m.device).unwrap()).is_err());
+            assert!(m.net.forward(&Tensor::zeros((2, 3), DType::F32, &m.device).unwrap().into()).is_err());
         }
     }
 
@@ -796,7 +924,7 @@ mod tests {
         let cfg = NetConfig { memory: Memory::Hase, hase: HaseConfig { tau: 3, temporal_embedding: true }, ..NetConfig::mlp(2, 2, 1, 4) };
         assert_eq!(cfg.state_len(), 13);
         let m = Model::new(cfg, 9).unwrap();
-        let x = Tensor::from_vec(vec![0.5f32, -0.5], (1, 2), &m.device).unwrap();
+        let x: Input = Tensor::from_vec(vec![0.5f32, -0.5], (1, 2), &m.device).unwrap().into();
         let mut h = Tensor::zeros((1, 13), DType::F32, &m.device).unwrap();
         let mut outs = Vec::new();
         for _ in 0..4 {
@@ -827,7 +955,7 @@ mod tests {
       for cfg in recurrent(2, 2, 4) {
         let m = Model::new(cfg, 2).unwrap();
         // The loss reads only the last row: the first row reaches it only through the state.
-        let x = Tensor::from_vec(vec![1.0f32, -1.0, 0.0, 0.0, 0.0, 0.0], (3, 2), &m.device).unwrap();
+        let x: Input = Tensor::from_vec(vec![1.0f32, -1.0, 0.0, 0.0, 0.0, 0.0], (3, 2), &m.device).unwrap().into();
         let heads = m.net.forward_sequences(&x, &Sequences::episodes(vec![3])).unwrap();
         let loss = heads.q.narrow(0, 2, 1).unwrap().sum_all().unwrap();
         let grads = loss.backward().unwrap();

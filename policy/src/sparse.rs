@@ -3,23 +3,27 @@
 //! ≈ 2000 inputs are zero.
 //! candle's dense matmul multiplies every zero, and its backward also forms the input's gradient,
 //! which nothing reads: three dense [rows, inputs] × [inputs, hidden] products per update, most of
-//! an objnav update's work. These two ops touch only the non-zero inputs.
+//! an objnav update's work. A learner's batch is therefore built as [`SparseRows`] (the non-zero
+//! values only: no dense [rows, 2033] buffer to write and scan), and these two ops touch only them.
 
-use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
-use std::sync::{Arc, Mutex};
+use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape};
+use std::sync::Arc;
 
-/// x·Wᵀ for data x [rows, n] (mostly zeros) and weights W [h, n] → [rows, h]. Its backward gives
-/// W's gradient only: x is an input, never a variable, so no gradient is formed for it. One
-/// value per product: it keeps x's non-zeros for the backward pass.
-#[derive(Default)]
+/// x·Wᵀ for rows x [rows, n] (mostly zeros) and weights W [h, n] → [rows, h]. Its backward gives
+/// W's gradient: x is data, never a variable.
 pub struct SparseInputMatmul {
-    x_by_row: Mutex<Option<Arc<NonZeros>>>,
+    x: Arc<SparseRows>,
 }
 
-/// gᵀ·x for g [rows, h] and x [rows, n] (mostly zeros) → [h, n]: the gradient of W above; x's
-/// non-zeros as the forward pass found them, when it kept them.
+impl SparseInputMatmul {
+    pub fn new(x: Arc<SparseRows>) -> Self {
+        Self { x }
+    }
+}
+
+/// gᵀ·x for g [rows, h] and x [rows, n] (mostly zeros) → [h, n]: the gradient of W above.
 struct SparseWeightGrad {
-    x_by_row: Option<Arc<NonZeros>>,
+    x: Arc<SparseRows>,
 }
 
 fn f32_rows<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<(&'a [f32], usize, usize)> {
@@ -81,54 +85,111 @@ fn transpose_any(m: &[f32], r: usize, c: usize) -> Vec<f32> {
 
 /// The non-zero values of a matrix in groups: group g holds `index[starts[g]..starts[g + 1]]`
 /// with their `value`s. By row (CSR: groups are rows, indices columns) or by column (CSC).
+#[derive(Clone, Debug, PartialEq)]
 struct NonZeros {
     starts: Vec<usize>,
     index: Vec<u32>,
     value: Vec<f32>,
 }
 
-impl NonZeros {
-    /// x [rows, n] by row, columns ascending.
-    fn by_row(x: &[f32], n: usize) -> Self {
+/// Rows of `width` values, mostly zeros, as their non-zero values (columns ascending).
+#[derive(Clone, Debug, PartialEq)]
+pub struct SparseRows {
+    width: usize,
+    by_row: NonZeros,
+}
+
+impl SparseRows {
+    /// No rows yet; room for `rows` rows of `values` non-zero values in all.
+    pub fn with_capacity(width: usize, rows: usize, values: usize) -> Self {
+        let mut starts = Vec::with_capacity(rows + 1);
+        starts.push(0);
+        Self { width, by_row: NonZeros { starts, index: Vec::with_capacity(values), value: Vec::with_capacity(values) } }
+    }
+
+    /// The rows of dense `x` [rows, width].
+    pub fn from_dense(x: &[f32], width: usize) -> Self {
+        let mut rows = Self::with_capacity(width, x.len() / width.max(1), x.len() / 4);
+        for row in x.chunks_exact(width) {
+            rows.push(row);
+        }
+        rows
+    }
+
+    /// Appends the non-zero values of `row` (`width` values).
+    pub fn push(&mut self, row: &[f32]) {
+        assert_eq!(row.len(), self.width, "a row of the batch's width");
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2, checked just above.
-            return unsafe { Self::by_row_avx2(x, n) };
+            return unsafe { self.by_row.push_row_avx2(row) };
         }
-        Self::by_row_any(x, n)
+        self.by_row.push_row_any(row)
     }
 
-    /// [`NonZeros::by_row_any`] compiled for AVX2: 8 comparisons an instruction.
+    /// Appends value `v` at `column` to the row being built (columns ascending; zeros skipped).
+    #[inline]
+    pub fn put(&mut self, column: usize, v: f32) {
+        debug_assert!(column < self.width, "column {column} of {}", self.width);
+        debug_assert!(self.by_row.index.len() == *self.by_row.starts.last().expect("a start") || (*self.by_row.index.last().expect("a value") as usize) < column, "columns ascending");
+        if v != 0.0 {
+            self.by_row.index.push(column as u32);
+            self.by_row.value.push(v);
+        }
+    }
+
+    /// Ends the row built by [`SparseRows::put`].
+    pub fn end_row(&mut self) {
+        self.by_row.starts.push(self.by_row.index.len());
+    }
+
+    pub fn rows(&self) -> usize {
+        self.by_row.starts.len() - 1
+    }
+
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    /// The rows written out, zeros included: [rows, width] row-major.
+    pub fn to_dense(&self) -> Vec<f32> {
+        let mut x = vec![0.0; self.rows() * self.width];
+        for (row, span) in x.chunks_exact_mut(self.width).zip(self.by_row.starts.windows(2)) {
+            for (&i, &v) in self.by_row.index[span[0]..span[1]].iter().zip(&self.by_row.value[span[0]..span[1]]) {
+                row[i as usize] = v;
+            }
+        }
+        x
+    }
+}
+
+impl NonZeros {
+    /// Appends a group: the non-zero values of `row`, columns ascending.
+    #[inline(always)]
+    fn push_row_any(&mut self, row: &[f32]) {
+        // The non-zero columns as bits, 64 inputs at a time, without a branch per input: a test
+        // per input mispredicts often at objnav's density (at most 5 of a cell's 21).
+        for (word, chunk) in row.chunks(64).enumerate() {
+            let mut bits = match <&[f32; 64]>::try_from(chunk) {
+                // A fixed length: the comparisons vectorise.
+                Ok(full) => full.iter().enumerate().fold(0u64, |bits, (j, &v)| bits | ((v != 0.0) as u64) << j),
+                Err(_) => chunk.iter().enumerate().fold(0u64, |bits, (j, &v)| bits | ((v != 0.0) as u64) << j),
+            };
+            while bits != 0 {
+                let i = word * 64 + bits.trailing_zeros() as usize;
+                bits &= bits - 1;
+                self.index.push(i as u32);
+                self.value.push(row[i]);
+            }
+        }
+        self.starts.push(self.index.len());
+    }
+
+    /// [`NonZeros::push_row_any`] compiled for AVX2: 8 comparisons an instruction.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn by_row_avx2(x: &[f32], n: usize) -> Self {
-        Self::by_row_any(x, n)
-    }
-
-    #[inline(always)]
-    fn by_row_any(x: &[f32], n: usize) -> Self {
-        let rows = x.len() / n.max(1);
-        let mut nz = Self { starts: Vec::with_capacity(rows + 1), index: Vec::with_capacity(x.len() / 4), value: Vec::with_capacity(x.len() / 4) };
-        nz.starts.push(0);
-        for row in x.chunks_exact(n) {
-            // The non-zero columns as bits, 64 inputs at a time, without a branch per input: a
-            // test per input mispredicts often at objnav's density (at most 5 of a cell's 21).
-            for (word, chunk) in row.chunks(64).enumerate() {
-                let mut bits = match <&[f32; 64]>::try_from(chunk) {
-                    // A fixed length: the comparisons vectorise.
-                    Ok(full) => full.iter().enumerate().fold(0u64, |bits, (j, &v)| bits | ((v != 0.0) as u64) << j),
-                    Err(_) => chunk.iter().enumerate().fold(0u64, |bits, (j, &v)| bits | ((v != 0.0) as u64) << j),
-                };
-                while bits != 0 {
-                    let i = word * 64 + bits.trailing_zeros() as usize;
-                    bits &= bits - 1;
-                    nz.index.push(i as u32);
-                    nz.value.push(row[i]);
-                }
-            }
-            nz.starts.push(nz.index.len());
-        }
-        nz
+    unsafe fn push_row_avx2(&mut self, row: &[f32]) {
+        self.push_row_any(row)
     }
 
     /// The same values by column (rows ascending within a column): a counting sort of `self`
@@ -225,51 +286,43 @@ fn gather_sums_fastest(nz: &NonZeros, table: &[f32], h: usize, out: &mut [f32], 
     gather_sums(nz, table, h, out, layout)
 }
 
-impl CustomOp2 for SparseInputMatmul {
+impl CustomOp1 for SparseInputMatmul {
     fn name(&self) -> &'static str {
         "sparse-input-matmul"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (x, rows, n) = f32_rows(s1, l1, self.name())?;
-        let (w, h, wn) = f32_rows(s2, l2, self.name())?;
-        if wn != n {
-            bail!("{}: {n} inputs against a weight of {wn} columns", self.name());
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (w, h, n) = f32_rows(s, l, self.name())?;
+        if n != self.x.width {
+            bail!("{}: rows of {} inputs against a weight of {n} columns", self.name(), self.x.width);
         }
-        // One contiguous row of h weights per input, so each non-zero input is one axpy.
+        // One contiguous row of h weights per input, so each non-zero input adds one row.
         let wt = transpose(w, h, n);
+        let rows = self.x.rows();
         let mut y = vec![0.0; rows * h];
-        let x_by_row = Arc::new(NonZeros::by_row(x, n));
-        gather_sums_fastest(&x_by_row, &wt, h, &mut y, SumsAs::Rows);
-        *self.x_by_row.lock().expect("no panic holds it") = Some(x_by_row);
+        gather_sums_fastest(&self.x.by_row, &wt, h, &mut y, SumsAs::Rows);
         Ok((CpuStorage::F32(y), Shape::from((rows, h))))
     }
 
-    fn bwd(&self, x: &Tensor, _w: &Tensor, _y: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let x_by_row = self.x_by_row.lock().expect("no panic holds it").clone();
-        let dw = grad.contiguous()?.apply_op2_no_bwd(&x.contiguous()?, &SparseWeightGrad { x_by_row })?;
-        Ok((None, Some(dw)))
+    fn bwd(&self, _w: &candle_core::Tensor, _y: &candle_core::Tensor, grad: &candle_core::Tensor) -> Result<Option<candle_core::Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(&SparseWeightGrad { x: self.x.clone() })?))
     }
 }
 
-impl CustomOp2 for SparseWeightGrad {
+impl CustomOp1 for SparseWeightGrad {
     fn name(&self) -> &'static str {
         "sparse-weight-grad"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (g, rows, h) = f32_rows(s1, l1, self.name())?;
-        let (x, x_rows, n) = f32_rows(s2, l2, self.name())?;
-        if x_rows != rows {
-            bail!("{}: {rows} gradient rows against {x_rows} input rows", self.name());
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (g, rows, h) = f32_rows(s, l, self.name())?;
+        if rows != self.x.rows() {
+            bail!("{}: {rows} gradient rows against {} input rows", self.name(), self.x.rows());
         }
         // dW[·, i] = Σ_b x[b, i] · g[b]: summed by input, written as W's column i.
-        let by_column = match &self.x_by_row {
-            Some(nz) if nz.starts.len() == rows + 1 => nz.by_column(n),
-            _ => NonZeros::by_row(x, n).by_column(n),
-        };
+        let n = self.x.width;
         let mut dw = vec![0.0; h * n];
-        gather_sums_fastest(&by_column, g, h, &mut dw, SumsAs::Columns);
+        gather_sums_fastest(&self.x.by_row.by_column(n), g, h, &mut dw, SumsAs::Columns);
         Ok((CpuStorage::F32(dw), Shape::from((h, n))))
     }
 }
@@ -277,7 +330,7 @@ impl CustomOp2 for SparseWeightGrad {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::{Device, Var};
+    use candle_core::{Device, Tensor, Var};
 
     #[test]
     fn the_sparse_product_and_its_weight_gradient_equal_the_dense_ones() {
@@ -311,6 +364,8 @@ mod tests {
         // Mostly zeros, as in objnav's camera cells; one row all zeros.
         let x: Vec<f32> = (0..rows * n).map(|k| if k < n { 0.0 } else { let u = draw(); if u.abs() < 0.2 { 5.0 * u } else { 0.0 } }).collect();
         assert!(x.iter().any(|&v| v != 0.0));
+        let sparse = Arc::new(SparseRows::from_dense(&x, n));
+        assert_eq!(sparse.to_dense(), x);
         let x = Tensor::from_vec(x, (rows, n), &dev).unwrap();
         let w = Var::from_vec((0..h * n).map(|_| draw()).collect::<Vec<f32>>(), (h, n), &dev).unwrap();
         let r = Tensor::from_vec((0..rows * h).map(|_| draw()).collect::<Vec<f32>>(), (rows, h), &dev).unwrap();
@@ -319,7 +374,7 @@ mod tests {
             (y.flatten_all().unwrap().to_vec1::<f32>().unwrap(), g.get(w.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap())
         };
         let (y_dense, dw_dense) = run(x.matmul(&w.as_tensor().t().unwrap()).unwrap());
-        let (y_sparse, dw_sparse) = run(x.apply_op2(w.as_tensor(), SparseInputMatmul::default()).unwrap());
+        let (y_sparse, dw_sparse) = run(w.as_tensor().apply_op1(SparseInputMatmul::new(sparse)).unwrap());
         for (a, b) in y_dense.iter().zip(&y_sparse).chain(dw_dense.iter().zip(&dw_sparse)) {
             assert!((a - b).abs() < 1e-5 * (1.0 + a.abs()), "{a} against {b}");
         }
