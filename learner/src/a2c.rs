@@ -302,16 +302,17 @@ impl AdamStep {
     /// The moments `m`, `v` updated in place; the new weights returned.
     #[inline(always)]
     fn apply(&self, w: &[f32], g: &[f32], m: &mut [f32], v: &mut [f32]) -> Vec<f32> {
-        w.iter()
-            .zip(g)
-            .zip(m.iter_mut().zip(v.iter_mut()))
-            .map(|((&w, &g), (m, v))| {
-                let g = g * self.grad_scale;
-                *m = *m * self.b1 + g * (1.0 - self.b1);
-                *v = *v * self.b2 + g * g * (1.0 - self.b2);
-                w - self.lr_c1 * *m / (v.sqrt() * self.inv_sqrt_c2 + self.eps)
-            })
-            .collect()
+        // An index loop over slices of one length: it vectorises (a collected iterator chain did not).
+        let n = w.len();
+        let (g, m, v) = (&g[..n], &mut m[..n], &mut v[..n]);
+        let mut out = w.to_vec();
+        for i in 0..n {
+            let g = g[i] * self.grad_scale;
+            m[i] = m[i] * self.b1 + g * (1.0 - self.b1);
+            v[i] = v[i] * self.b2 + g * g * (1.0 - self.b2);
+            out[i] -= self.lr_c1 * m[i] / (v[i].sqrt() * self.inv_sqrt_c2 + self.eps);
+        }
+        out
     }
 
     #[cfg(target_arch = "x86_64")]
