@@ -3,6 +3,7 @@
 //! Actors run it forward to act (batched over their agents); the learner trains it. Neither
 //! needs the other: the actor links this crate, not the learner.
 
+pub mod dense;
 pub mod net;
 pub mod sparse;
 pub mod tanh;

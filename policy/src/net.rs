@@ -14,7 +14,8 @@ use candle_core::{DType, Device, Module, Result, Tensor, Var, D};
 use crate::sparse::{SparseInputMatmul, SparseRows};
 use crate::tanh::tanh;
 use std::sync::Arc;
-use candle_nn::{linear, Linear, VarBuilder, VarMap};
+use crate::dense::{add_bias, linear, Linear};
+use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
 /// What the torso remembers between steps.
@@ -494,7 +495,7 @@ impl ActorCritic {
             Input::Sparse(x) => self.fc1.weight().apply_op1(SparseInputMatmul::new(x.clone()))?,
         };
         match self.fc1.bias() {
-            Some(b) => y.broadcast_add(b),
+            Some(b) => add_bias(&y, b),
             None => Ok(y),
         }
     }

@@ -1,0 +1,131 @@
+//! A linear layer whose bias gradient is a plain column sum. candle's `broadcast_add` of the bias
+//! is differentiated as a reduction over the broadcast rows through its generic strided reducer,
+//! a few ns per value: 27 % of a CartPole A2C update (`perf`, `opr bench learner`). The layer's
+//! variables and initialisation stay candle_nn's (`linear`), so checkpoints and params keep
+//! their names and values.
+
+use candle_core::{bail, CpuStorage, CustomOp2, Layout, Module, Result, Shape, Tensor};
+use candle_nn::VarBuilder;
+
+/// y = x·Wᵀ + b.
+#[derive(Clone, Debug)]
+pub struct Linear(candle_nn::Linear);
+
+/// candle_nn's `linear(in, out, vb)`: the same variables, the same initialisation.
+pub fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
+    Ok(Linear(candle_nn::linear(in_dim, out_dim, vb)?))
+}
+
+impl Linear {
+    pub fn weight(&self) -> &Tensor {
+        self.0.weight()
+    }
+
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.0.bias()
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match (x.dims().len(), self.0.bias()) {
+            (2, Some(b)) => add_bias(&x.matmul(&self.0.weight().t()?)?, b),
+            _ => self.0.forward(x),
+        }
+    }
+}
+
+/// y [rows, h] + b [h] on every row; its backward gives b the column sums of the gradient.
+pub fn add_bias(y: &Tensor, b: &Tensor) -> Result<Tensor> {
+    y.contiguous()?.apply_op2(&b.contiguous()?, AddBias)
+}
+
+struct AddBias;
+
+/// The column sums of g [rows, h]: the bias's gradient.
+struct ColumnSums;
+
+fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(data) = s else { bail!("{op}: f32 tensors only") };
+    match l.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => bail!("{op}: contiguous tensors only"),
+    }
+}
+
+impl CustomOp2 for AddBias {
+    fn name(&self) -> &'static str {
+        "add-bias"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (rows, h) = l1.shape().dims2()?;
+        let (y, b) = (f32_slice(s1, l1, self.name())?, f32_slice(s2, l2, self.name())?);
+        if b.len() != h {
+            bail!("{}: a bias of {} against rows of {h}", self.name(), b.len());
+        }
+        let mut out = y.to_vec();
+        for row in out.chunks_exact_mut(h.max(1)) {
+            for (o, &b) in row.iter_mut().zip(b) {
+                *o += b;
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((rows, h))))
+    }
+
+    fn bwd(&self, _y: &Tensor, _b: &Tensor, _out: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        Ok((Some(grad.clone()), Some(grad.contiguous()?.apply_op1_no_bwd(&ColumnSums)?)))
+    }
+}
+
+impl candle_core::CustomOp1 for ColumnSums {
+    fn name(&self) -> &'static str {
+        "column-sums"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (_, h) = l.shape().dims2()?;
+        let g = f32_slice(s, l, self.name())?;
+        let mut sums = vec![0.0f32; h];
+        for row in g.chunks_exact(h.max(1)) {
+            for (s, &v) in sums.iter_mut().zip(row) {
+                *s += v;
+            }
+        }
+        Ok((CpuStorage::F32(sums), Shape::from(h)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device, Var};
+    use candle_nn::VarMap;
+
+    #[test]
+    fn the_layer_and_its_gradients_equal_candles() {
+        let dev = Device::Cpu;
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let ours = linear(5, 3, vb.pp("l")).unwrap();
+        let theirs = candle_nn::Linear::new(ours.weight().clone(), ours.bias().cloned());
+        let x = Var::from_vec((0..35).map(|k| (k as f32 * 0.37).sin()).collect::<Vec<f32>>(), (7, 5), &dev).unwrap();
+        let r = Tensor::from_vec((0..21).map(|k| (k % 5) as f32 - 2.0).collect::<Vec<f32>>(), (7, 3), &dev).unwrap();
+        let run = |y: Tensor| {
+            let g = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let flat = |t: &Tensor| g.get(t).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let vars = varmap.all_vars();
+            let params: Vec<Vec<f32>> = vars.iter().map(|v| flat(v.as_tensor())).collect();
+            (y.flatten_all().unwrap().to_vec1::<f32>().unwrap(), flat(x.as_tensor()), params)
+        };
+        let (y_a, gx_a, gp_a) = run(ours.forward(x.as_tensor()).unwrap());
+        let (y_b, gx_b, gp_b) = run(theirs.forward(x.as_tensor()).unwrap());
+        let close = |a: &[f32], b: &[f32]| a.len() == b.len() && a.iter().zip(b).all(|(a, b)| (a - b).abs() < 1e-5 * (1.0 + a.abs()));
+        assert!(close(&y_a, &y_b) && close(&gx_a, &gx_b), "outputs or input gradients differ");
+        assert_eq!(gp_a.len(), 2);
+        for (a, b) in gp_a.iter().zip(&gp_b) {
+            assert!(close(a, b), "{a:?} against {b:?}");
+        }
+        assert!(gp_a.iter().all(|g| g.iter().any(|&v| v != 0.0)));
+    }
+}
