@@ -4,6 +4,7 @@
 //! variables and initialisation stay candle_nn's (`linear`), so checkpoints and params keep
 //! their names and values.
 
+use crate::sparse::f32_values;
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Module, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 
@@ -45,14 +46,6 @@ struct AddBias;
 /// The column sums of g [rows, h]: the bias's gradient.
 struct ColumnSums;
 
-fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(data) = s else { bail!("{op}: f32 tensors only") };
-    match l.contiguous_offsets() {
-        Some((start, end)) => Ok(&data[start..end]),
-        None => bail!("{op}: contiguous tensors only"),
-    }
-}
-
 impl CustomOp2 for AddBias {
     fn name(&self) -> &'static str {
         "add-bias"
@@ -60,7 +53,7 @@ impl CustomOp2 for AddBias {
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let (rows, h) = l1.shape().dims2()?;
-        let (y, b) = (f32_slice(s1, l1, self.name())?, f32_slice(s2, l2, self.name())?);
+        let (y, b) = (f32_values(s1, l1, self.name())?, f32_values(s2, l2, self.name())?);
         if b.len() != h {
             bail!("{}: a bias of {} against rows of {h}", self.name(), b.len());
         }
@@ -85,7 +78,7 @@ impl candle_core::CustomOp1 for ColumnSums {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (_, h) = l.shape().dims2()?;
-        let g = f32_slice(s, l, self.name())?;
+        let g = f32_values(s, l, self.name())?;
         let mut sums = vec![0.0f32; h];
         for row in g.chunks_exact(h.max(1)) {
             for (s, &v) in sums.iter_mut().zip(row) {

@@ -26,13 +26,20 @@ struct SparseWeightGrad {
     x: Arc<SparseRows>,
 }
 
-fn f32_rows<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<(&'a [f32], usize, usize)> {
+/// The values of a contiguous f32 CPU tensor, for the custom ops of this crate (`op` names the op
+/// in the error).
+pub(crate) fn f32_values<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(data) = s else { bail!("{op}: f32 tensors only") };
-    let (rows, cols) = l.shape().dims2()?;
     match l.contiguous_offsets() {
-        Some((start, end)) => Ok((&data[start..end], rows, cols)),
+        Some((start, end)) => Ok(&data[start..end]),
         None => bail!("{op}: contiguous tensors only"),
     }
+}
+
+/// [`f32_values`] of a matrix, with its rows and columns.
+fn f32_rows<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<(&'a [f32], usize, usize)> {
+    let (rows, cols) = l.shape().dims2()?;
+    Ok((f32_values(s, l, op)?, rows, cols))
 }
 
 /// [r, c] row-major → [c, r] row-major.

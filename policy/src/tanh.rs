@@ -3,6 +3,7 @@
 //! learner`), for two [rows, hidden] layers. This one is Eigen's `ptanh_float` (a 13/6 odd/even
 //! polynomial ratio, clamped where tanh is ±1 in f32): within a few f32 ulps of tanh (tested).
 
+use crate::sparse::f32_values;
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 
 /// tanh(x), with its gradient.
@@ -60,21 +61,13 @@ fn tanh_fastest(xs: &[f32]) -> Vec<f32> {
     out
 }
 
-fn f32_contiguous<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(data) = s else { bail!("{op}: f32 tensors only") };
-    match l.contiguous_offsets() {
-        Some((start, end)) => Ok(&data[start..end]),
-        None => bail!("{op}: contiguous tensors only"),
-    }
-}
-
 impl CustomOp1 for Tanh {
     fn name(&self) -> &'static str {
         "tanh-rational"
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let xs = f32_contiguous(s, l, self.name())?;
+        let xs = f32_values(s, l, self.name())?;
         Ok((CpuStorage::F32(tanh_fastest(xs)), l.shape().clone()))
     }
 
@@ -89,7 +82,7 @@ impl CustomOp2 for TanhGrad {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (g, y) = (f32_contiguous(s1, l1, self.name())?, f32_contiguous(s2, l2, self.name())?);
+        let (g, y) = (f32_values(s1, l1, self.name())?, f32_values(s2, l2, self.name())?);
         if g.len() != y.len() {
             bail!("{}: {} gradient values against {} outputs", self.name(), g.len(), y.len());
         }
