@@ -613,8 +613,9 @@ impl Model {
     }
 
     /// Builds the network input [B, input_len] from decoded observations (u8 / 255) and target
-    /// ids: dense, or for a camera network's batch of [`SPARSE_FROM_ROWS`] rows or more its
-    /// non-zero values, encoded as such (no [B, input_len] buffer to fill and scan). O(B·obs_len).
+    /// ids: for a camera network's batch of [`SPARSE_FROM_ROWS`] rows or more its non-zero values
+    /// (no [B, input_len] buffer to fill and scan), else those values written out dense.
+    /// O(B·obs_len).
     pub fn input(&self, obs: &[f32], targets: &[u32]) -> Result<Input> {
         let c = self.net.config;
         let b = targets.len();
@@ -622,48 +623,27 @@ impl Model {
             candle_core::bail!("{} observation values for {b} rows of {}", obs.len(), c.obs_len);
         }
         let width = c.input_len();
-        let rows = obs.chunks_exact(c.obs_len).zip(targets);
+        // A cell has a depth and at most 4 classes; then the plain values, the action and the target.
+        let mut x = SparseRows::with_capacity(width, b, b * (c.camera_cells() * 5 + c.plain_obs_len() + 2));
+        let mut ids = Vec::with_capacity(c.camera_rays());
+        for (row, &t) in obs.chunks_exact(c.obs_len).zip(targets) {
+            encode_row(&c, row, t, &mut x, &mut ids);
+        }
         if c.camera_rays() > 0 && b >= SPARSE_FROM_ROWS {
-            // A cell has a depth and at most 4 classes; then the action and the target.
-            let mut x = SparseRows::with_capacity(width, b, b * (c.camera_cells() * 5 + c.plain_obs_len() + 2));
-            let mut ids = Vec::with_capacity(c.camera_rays());
-            for (row, &t) in rows {
-                encode_row_sparse(&c, row, t, &mut x, &mut ids);
-            }
             return Ok(Input::Sparse(Arc::new(x)));
         }
-        let mut x = vec![0.0f32; b * width];
-        for ((row, &t), out) in rows.zip(x.chunks_exact_mut(width)) {
-            encode_row(&c, row, t, out);
-        }
-        Ok(Input::Dense(Tensor::from_vec(x, (b, width), &self.device)?))
+        Ok(Input::Dense(Tensor::from_vec(x.to_dense(), (b, width), &self.device)?))
     }
 }
 
-/// Writes the network input of one observation with target `t` into `out` (zeros, input_len).
-fn encode_row(c: &NetConfig, row: &[f32], t: u32, out: &mut [f32]) {
-    let at = encode_camera(c, row, out);
-    let plain_end = 2 * c.camera_rays() + c.plain_obs_len();
-    let plain = &row[2 * c.camera_rays()..plain_end];
-    out[at..at + plain.len()].copy_from_slice(plain);
-    let mut at = at + plain.len();
-    if c.prev_action {
-        let a = ((row[plain_end] * 255.0).round() as usize).min(c.num_actions);
-        out[at + a] = 1.0;
-        at += c.num_actions + 1;
-    }
-    if c.num_targets > 1 {
-        let t = if c.target_in_obs { (row[c.obs_len - 1] * 255.0).round() as usize } else { t as usize };
-        out[at + t.min(c.num_targets - 1)] = 1.0;
-    }
-}
-
-/// [`encode_row`] as the row's non-zero values, appended to `x`: the same values, cell by cell.
-/// `ids` is scratch space (any length).
-fn encode_row_sparse(c: &NetConfig, row: &[f32], t: u32, x: &mut SparseRows, ids: &mut Vec<i32>) {
+/// Appends the network input of one observation with target `t` to `x` as its non-zero values:
+/// per pooled camera cell (2 × 2 rays; an odd last column or row pools fewer) the nearest depth
+/// and the share of its rays that saw each class, then the plain values, the previous action
+/// one-hot and the target one-hot. `ids` is scratch space (any length).
+fn encode_row(c: &NetConfig, row: &[f32], t: u32, x: &mut SparseRows, ids: &mut Vec<i32>) {
     let (cols, rays, k) = (c.camera_cols, c.camera_rays(), 1 + c.camera_classes);
     let (depths, classes) = (&row[..rays], &row[rays..2 * rays]);
-    let top = (c.camera_classes - 1) as i32;
+    let top = c.camera_classes.saturating_sub(1) as i32;
     // Every ray's class id first, in one loop that vectorises (u8 / 255 back to the id: + 0.5
     // rounds); converted one by one in the cell loop they were most of its time.
     ids.clear();
@@ -731,33 +711,6 @@ fn put_class_counts(x: &mut SparseRows, first: usize, ids: &[i32]) {
     if let Some(&last) = ids.last() {
         x.put(first + last as usize, 0.25 * run as f32);
     }
-}
-
-/// Writes the pooled camera features of one observation into `out` (cells × [nearest depth, class
-/// counts / 4]) and returns how many values it wrote. O(rays).
-fn encode_camera(c: &NetConfig, row: &[f32], out: &mut [f32]) -> usize {
-    let (cols, rays, k) = (c.camera_cols, c.camera_rays(), 1 + c.camera_classes);
-    if rays == 0 {
-        return 0;
-    }
-    let cells_x = cols.div_ceil(2);
-    for cell in out[..c.camera_cells() * k].chunks_exact_mut(k) {
-        cell[0] = 1.0;
-    }
-    let top = c.camera_classes - 1;
-    // Ray by ray, image row by image row: no division per ray (this runs for every row of every batch).
-    let (depths, classes) = (&row[..rays], &row[rays..2 * rays]);
-    for y in 0..rays / cols {
-        for x in 0..cols {
-            let r = y * cols + x;
-            let cell = &mut out[((y / 2) * cells_x + x / 2) * k..][..k];
-            cell[0] = cell[0].min(depths[r]);
-            // u8 / 255 back to the class id: + 0.5 rounds (the value is never negative).
-            let class = ((classes[r] * 255.0 + 0.5) as usize).min(top);
-            cell[1 + class] += 0.25;
-        }
-    }
-    c.camera_cells() * k
 }
 
 #[cfg(test)]

@@ -118,20 +118,12 @@ impl SparseRows {
     pub fn from_dense(x: &[f32], width: usize) -> Self {
         let mut rows = Self::with_capacity(width, x.len() / width.max(1), x.len() / 4);
         for row in x.chunks_exact(width) {
-            rows.push(row);
+            for (i, &v) in row.iter().enumerate() {
+                rows.put(i, v);
+            }
+            rows.end_row();
         }
         rows
-    }
-
-    /// Appends the non-zero values of `row` (`width` values).
-    pub fn push(&mut self, row: &[f32]) {
-        assert_eq!(row.len(), self.width, "a row of the batch's width");
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2, checked just above.
-            return unsafe { self.by_row.push_row_avx2(row) };
-        }
-        self.by_row.push_row_any(row)
     }
 
     /// Appends value `v` at `column` to the row being built (columns ascending; zeros skipped).
@@ -171,34 +163,6 @@ impl SparseRows {
 }
 
 impl NonZeros {
-    /// Appends a group: the non-zero values of `row`, columns ascending.
-    #[inline(always)]
-    fn push_row_any(&mut self, row: &[f32]) {
-        // The non-zero columns as bits, 64 inputs at a time, without a branch per input: a test
-        // per input mispredicts often at objnav's density (at most 5 of a cell's 21).
-        for (word, chunk) in row.chunks(64).enumerate() {
-            let mut bits = match <&[f32; 64]>::try_from(chunk) {
-                // A fixed length: the comparisons vectorise.
-                Ok(full) => full.iter().enumerate().fold(0u64, |bits, (j, &v)| bits | ((v != 0.0) as u64) << j),
-                Err(_) => chunk.iter().enumerate().fold(0u64, |bits, (j, &v)| bits | ((v != 0.0) as u64) << j),
-            };
-            while bits != 0 {
-                let i = word * 64 + bits.trailing_zeros() as usize;
-                bits &= bits - 1;
-                self.index.push(i as u32);
-                self.value.push(row[i]);
-            }
-        }
-        self.starts.push(self.index.len());
-    }
-
-    /// [`NonZeros::push_row_any`] compiled for AVX2: 8 comparisons an instruction.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn push_row_avx2(&mut self, row: &[f32]) {
-        self.push_row_any(row)
-    }
-
     /// The same values by column (rows ascending within a column): a counting sort of `self`
     /// taken by row, over `n` columns.
     fn by_column(&self, n: usize) -> Self {
