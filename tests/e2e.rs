@@ -446,10 +446,13 @@ fn episodes_read_with_the_mcap_package_alone_are_the_ones_opr_episodes_lists() {
     let python = python_with_example_packages();
     let dir = tempfile::tempdir().unwrap();
     // CartPole (f32 observations) and objnav (u8 camera), fifo tables that evict.
-    for (world, obs_dtype, obs_len) in [("cartpole", "float32", 4), ("objnav", "uint8", 769)] {
+    // CartPole's 6000 steps take a few ms with today's learner, less than the replay server needs
+    // to subscribe: actors' episodes of a run that short are lost (a start-up race, not fixed yet).
+    for (world, obs_dtype, obs_len, steps) in [("cartpole", "float32", 4, 200_000), ("objnav", "uint8", 769, 6000)] {
         let run_dir = dir.path().join(world);
         let world_key = format!("run.world=\"{world}\"");
-        let args = ["--set", &world_key, "--set", "learner.max_env_steps=6000", "--set", "replay.retention=\"fifo\"", "--set", "replay.capacity=30"];
+        let steps_key = format!("learner.max_env_steps={steps}");
+        let args = ["--set", &world_key, "--set", &steps_key, "--set", "replay.retention=\"fifo\"", "--set", "replay.capacity=30"];
         summary_of(&finish(spawn_up(&run_dir, &args)));
         let listed = episodes_json(&run_dir);
         let out = Command::new(&python).arg(concat!(env!("CARGO_MANIFEST_DIR"), "/../examples/read_episodes.py")).arg(&run_dir).arg("--json").output().unwrap();
