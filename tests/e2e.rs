@@ -446,9 +446,7 @@ fn episodes_read_with_the_mcap_package_alone_are_the_ones_opr_episodes_lists() {
     let python = python_with_example_packages();
     let dir = tempfile::tempdir().unwrap();
     // CartPole (f32 observations) and objnav (u8 camera), fifo tables that evict.
-    // CartPole's 6000 steps take a few ms with today's learner, less than the replay server needs
-    // to subscribe: actors' episodes of a run that short are lost (a start-up race, not fixed yet).
-    for (world, obs_dtype, obs_len, steps) in [("cartpole", "float32", 4, 200_000), ("objnav", "uint8", 769, 6000)] {
+    for (world, obs_dtype, obs_len, steps) in [("cartpole", "float32", 4, 6000), ("objnav", "uint8", 769, 6000)] {
         let run_dir = dir.path().join(world);
         let world_key = format!("run.world=\"{world}\"");
         let steps_key = format!("learner.max_env_steps={steps}");
@@ -476,6 +474,24 @@ fn episodes_read_with_the_mcap_package_alone_are_the_ones_opr_episodes_lists() {
             assert!(e["mu_row_sum_error"].as_f64().unwrap() < 1e-3, "{world}: {e}");
             assert_ne!(e["last_flags"].as_u64().unwrap() & 3, 0, "{world}: the last step ends the episode: {e}");
         }
+    }
+}
+
+#[test]
+fn every_episode_of_a_run_shorter_than_the_replay_servers_start_is_stored() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().unwrap();
+    // 1500 CartPole steps train in a few ms, less than a replay server takes to start: the learner
+    // (whose params set the actors going) must wait for it to subscribe. Before it did, 3 runs in
+    // 10 stored nothing. An actor sends a chunk's finished episodes right after the chunk, so the
+    // store holds at least the episodes the learner counted in its chunks.
+    for i in 0..5 {
+        let run_dir = dir.path().join(format!("short-{i}"));
+        let args = ["--set", "learner.max_env_steps=1500", "--set", "replay.retention=\"fifo\"", "--set", "replay.capacity=100000"];
+        let s = summary_of(&finish(spawn_up(&run_dir, &args)));
+        let trained = s["episodes"].as_u64().unwrap();
+        let stored = episodes_json(&run_dir)["stored_total"].as_u64().unwrap();
+        assert!(trained > 0 && stored >= trained, "run {i}: {stored} episodes stored of the {trained} the learner trained on: {s}");
     }
 }
 

@@ -369,7 +369,11 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
     // The main host of a cluster starts its learner once the other hosts joined ([`HostsAwaited`]).
     let mut awaited = HostsAwaited::new(cfg, role);
     let mut main_host = MainHostWatch::new(cfg, role);
+    let bus = Bus::open(&run_id, "supervisor")?;
     if role == HostRole::Main && awaited.is_none() {
+        if replay_here {
+            await_episode_subscription(&bus, &mut procs[0], stop)?;
+        }
         start(&mut procs, Role::Learner, 0)?;
     }
     for i in 0..actor_procs {
@@ -379,7 +383,6 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
         start(&mut procs, Role::Bridge, 0)?;
     }
 
-    let bus = Bus::open(&run_id, "supervisor")?;
     let status_sub = bus.status_subscriber()?;
     // The replay server's own host ends its part on the learner's Stop (its bridge carries it).
     let control_sub = if role == HostRole::Replay { Some(bus.control_subscriber()?) } else { None };
@@ -539,6 +542,28 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
 
 /// The learner's per-host figures are keyed by host index: key them by the hosts' names (`main`
 /// on a single host).
+/// How long the learner's start waits for the replay server to subscribe to episodes.
+const EPISODE_SUBSCRIPTION_WAIT: Duration = Duration::from_secs(30);
+
+/// Waits until the replay server (`replay`, just started) subscribed to finished episodes. The
+/// learner, started next, is what sets the actors going (they wait for its first params), and the
+/// topic keeps no history: a short run started at once could end with its episodes sent to no one.
+/// A replay server that exits first is left to the supervisor's loop (restart, or its cause).
+fn await_episode_subscription(bus: &Bus, replay: &mut Proc, stop: &AtomicBool) -> Result<()> {
+    let t0 = Instant::now();
+    while bus.episode_subscribers()? == 0 {
+        if stop.load(Ordering::Relaxed) || !matches!(replay.child.try_wait(), Ok(None)) {
+            break;
+        }
+        if t0.elapsed() >= EPISODE_SUBSCRIPTION_WAIT {
+            eprintln!("opr: warning: the replay server has not subscribed to episodes {} s after its start; starting the learner anyway (episodes sent before it subscribes are lost)", EPISODE_SUBSCRIPTION_WAIT.as_secs());
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    Ok(())
+}
+
 fn name_hosts(by_index: &mut serde_json::Value, cfg: &RunConfig) {
     let Some(map) = by_index.as_object() else { return };
     let name = |i: &str| -> String {
