@@ -279,8 +279,7 @@ impl Adam {
         let k = AdamStep { b1: Self::B1 as f32, b2: Self::B2 as f32, eps: Self::EPS as f32, lr_c1: (self.lr / c1) as f32, inv_sqrt_c2: (1.0 / c2.sqrt()) as f32, grad_scale };
         for (_, var, m, v) in &mut self.state {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
-            let w = with_f32(var.as_tensor(), |w| with_f32(g, |g| k.apply_fastest(w, g, m, v)))???;
-            var.set(&Tensor::from_vec(w, var.shape(), var.device())?)?;
+            with_f32(g, |grad| var.as_tensor().inplace_op1(&AdamInPlace { step: &k, grad, moments: std::cell::RefCell::new((m, v)) }))??;
         }
         Ok(())
     }
@@ -299,29 +298,27 @@ struct AdamStep {
 }
 
 impl AdamStep {
-    /// The moments `m`, `v` updated in place; the new weights returned.
+    /// The moments `m`, `v` and the weights `w` updated in place.
     #[inline(always)]
-    fn apply(&self, w: &[f32], g: &[f32], m: &mut [f32], v: &mut [f32]) -> Vec<f32> {
+    fn apply(&self, w: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
         // An index loop over slices of one length: it vectorises (a collected iterator chain did not).
         let n = w.len();
         let (g, m, v) = (&g[..n], &mut m[..n], &mut v[..n]);
-        let mut out = w.to_vec();
         for i in 0..n {
             let g = g[i] * self.grad_scale;
             m[i] = m[i] * self.b1 + g * (1.0 - self.b1);
             v[i] = v[i] * self.b2 + g * g * (1.0 - self.b2);
-            out[i] -= self.lr_c1 * m[i] / (v[i].sqrt() * self.inv_sqrt_c2 + self.eps);
+            w[i] -= self.lr_c1 * m[i] / (v[i].sqrt() * self.inv_sqrt_c2 + self.eps);
         }
-        out
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn apply_avx2(&self, w: &[f32], g: &[f32], m: &mut [f32], v: &mut [f32]) -> Vec<f32> {
+    unsafe fn apply_avx2(&self, w: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
         self.apply(w, g, m, v)
     }
 
-    fn apply_fastest(&self, w: &[f32], g: &[f32], m: &mut [f32], v: &mut [f32]) -> Result<Vec<f32>> {
+    fn apply_fastest(&self, w: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) -> Result<()> {
         if g.len() != w.len() || m.len() != w.len() || v.len() != w.len() {
             candle_core::bail!("Adam: {} weights, {} gradient values, moments of {} and {}", w.len(), g.len(), m.len(), v.len());
         }
@@ -330,7 +327,30 @@ impl AdamStep {
             // SAFETY: the CPU has AVX2, checked just above.
             return Ok(unsafe { self.apply_avx2(w, g, m, v) });
         }
-        Ok(self.apply(w, g, m, v))
+        self.apply(w, g, m, v);
+        Ok(())
+    }
+}
+
+/// One variable's Adam step, run on its storage in place (candle's `Var::set` would copy a new
+/// tensor in, after the step had copied the weights out: two passes over them of five).
+struct AdamInPlace<'a> {
+    step: &'a AdamStep,
+    grad: &'a [f32],
+    moments: std::cell::RefCell<(&'a mut [f32], &'a mut [f32])>,
+}
+
+impl candle_core::InplaceOp1 for AdamInPlace<'_> {
+    fn name(&self) -> &'static str {
+        "adam-step"
+    }
+
+    fn cpu_fwd(&self, storage: &mut candle_core::CpuStorage, layout: &candle_core::Layout) -> Result<()> {
+        let (candle_core::CpuStorage::F32(data), Some((start, end))) = (storage, layout.contiguous_offsets()) else {
+            candle_core::bail!("Adam: a variable that is not contiguous f32");
+        };
+        let (m, v) = &mut *self.moments.borrow_mut();
+        self.step.apply_fastest(&mut data[start..end], self.grad, m, v)
     }
 }
 
