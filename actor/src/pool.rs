@@ -6,6 +6,7 @@
 
 use crate::world::{decode_obs, mix_seed, StepOutcome, WorldError, WorldSpec, Worlds};
 use candle_core::{Result, Tensor};
+use opr_policy::infer::Inference;
 use opr_policy::net::{argmax, Model};
 use opr_proto::params::Behaviour;
 use opr_proto::traj::{TrajKind, TrajShape, TrajWriter, FLAG_DONE, FLAG_SUCCESS, FLAG_TRUNCATED};
@@ -67,7 +68,10 @@ impl FinishedEpisode {
 /// Batched inference: π(·|s) and Q(s,·) for all agents at once, and how actions are chosen from
 /// them (the learner says so with each snapshot).
 pub struct Policy {
-    pub model: Model,
+    model: Model,
+    /// The model's weights laid out for a few rows at a time (none with memory), taken again
+    /// whenever they change, which is only through [`Policy::load_flat`] and [`Policy::update`].
+    fast: Option<Inference>,
     pub version: u64,
     pub behaviour: Behaviour,
 }
@@ -75,7 +79,27 @@ pub struct Policy {
 impl Policy {
     /// Version 0, sampling π until the learner's first snapshot says otherwise.
     pub fn new(model: Model) -> Self {
-        Self { model, version: 0, behaviour: Behaviour::SamplePolicy }
+        // Taking the weights cannot fail for a CPU model; were it to, candle's forward serves.
+        let fast = Inference::of(&model.net).ok().flatten();
+        Self { model, fast, version: 0, behaviour: Behaviour::SamplePolicy }
+    }
+
+    pub fn model(&self) -> &Model {
+        &self.model
+    }
+
+    /// New weights, flat in [`Model::flat_params`]' order.
+    pub fn load_flat(&mut self, weights: &[f32]) -> Result<()> {
+        self.update(|m| m.load_flat(weights))
+    }
+
+    /// Sets the weights through `set` (e.g. reading a snapshot into the model).
+    pub fn update<E: From<candle_core::Error>>(&mut self, set: impl FnOnce(&Model) -> std::result::Result<(), E>) -> std::result::Result<(), E> {
+        // Dropped first: a failed `set` leaves candle's forward, on whatever it left.
+        self.fast = None;
+        set(&self.model)?;
+        self.fast = Inference::of(&self.model.net)?;
+        Ok(())
     }
 
     /// The greedy action for one agent: argmax Q where actions are ε-greedy on Q, else argmax π.
@@ -108,6 +132,11 @@ impl Policy {
     /// Returns (π, Q), each [A × N] row-major. A recurrent policy reads each agent's state from
     /// `state` ([A × state_len]) and leaves the next one there; without memory it is empty.
     pub fn act(&self, obs: &[f32], targets: &[u32], state: &mut [f32]) -> Result<(Vec<f32>, Vec<f32>)> {
+        if let Some(fast) = &self.fast {
+            let (mut pi, mut q) = (Vec::new(), Vec::new());
+            fast.forward(&self.model.encode(obs, targets)?, &mut pi, &mut q)?;
+            return Ok((pi, q));
+        }
         let x = self.model.input(obs, targets)?;
         let heads = if self.model.net.is_recurrent() {
             let h = Tensor::from_slice(state, (targets.len(), self.state_len()), &self.model.device)?;

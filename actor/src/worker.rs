@@ -97,7 +97,7 @@ fn newest_params(sub: &BytesSubscriber, arch: u32, loaded: &mut bool, policy: &m
         };
         match ParamsView::parse(sample.payload(), Some(arch)) {
             Ok(p) if !*loaded || p.header.version > policy.version => {
-                policy.model.load_flat(p.weights)?;
+                policy.load_flat(p.weights)?;
                 policy.version = p.header.version;
                 policy.behaviour = p.behaviour;
                 *loaded = true;

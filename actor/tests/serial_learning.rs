@@ -37,7 +37,7 @@ fn a2c_learns_cartpole_in_one_process() {
         batch.clear();
         batch.push_chunk(&view).unwrap();
         let s = a2c.update(&model, &batch, None).unwrap();
-        policy.model.load_flat(&model.flat_params().unwrap()).unwrap();
+        policy.load_flat(&model.flat_params().unwrap()).unwrap();
         policy.version += 1;
         let last20 = returns.iter().rev().take(20).sum::<f32>() / 20.0;
         if update % 100 == 0 {

@@ -25,6 +25,9 @@ pub enum Which {
     Replay,
     /// Steps per second on one core of every world (random actions, resets included).
     Worlds,
+    /// An actor process's rollouts on one core (16 agents, the policy's inference, chunks and
+    /// episodes written) in cartpole, pointgoal and objnav: env steps per CPU second.
+    Actor,
     /// Two simulated hosts (network namespaces, needs root and the `cluster` feature): chunks
     /// through the bridges against raw zenoh, and CartPole frames/s with half the agents remote.
     Cluster,
@@ -578,6 +581,58 @@ fn bench_worlds(seconds: f64) -> Result<Value> {
     Ok(Value::Object(out))
 }
 
+/// What an actor process does per chunk, on this thread, for `seconds` per world: 16 agents
+/// (a default process's share of 32) step with the config's network, untrained (its inference
+/// costs the same), into a chunk buffer, their finished episodes written out as for the replay
+/// server. Per CPU second of this thread (what a core does, whatever else runs), and per wall second.
+fn bench_actor(seconds: f64, set: &[String]) -> Result<Value> {
+    use opr_actor::pool::{AgentPool, Policy};
+    // An actor process runs one tensor thread (`opr up` sets it so); read before candle's first op.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
+    let mut out = serde_json::Map::new();
+    for world in ["cartpole", "pointgoal", "objnav:0"] {
+        let mut keys = set.to_vec();
+        keys.push(format!("run.world={world:?}"));
+        let cfg = RunConfig::load(None, &keys)?;
+        let net = cfg.net();
+        let mut pool = AgentPool::new(cfg.run.world.open(16)?, (0..16).collect(), 1, 0)?;
+        pool.record_episodes = true;
+        let policy = Policy::new(opr_learner::net::Model::new(net, 1)?);
+        let shape = pool.chunk_shape(cfg.actor.t_max, net.state_len());
+        let (spec, mut buf) = (pool.spec(), opr_proto::AlignedBuf::zeroed(shape.total_len()));
+        let mut episode = opr_proto::AlignedBuf::zeroed(0);
+        let mut rollout = |pool: &mut AgentPool| -> Result<()> {
+            let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Chunk, shape)?;
+            pool.rollout(&policy, &mut w, 0)?;
+            for ep in pool.take_finished() {
+                let len = ep.shape(&spec).total_len();
+                if episode.as_bytes().len() < len {
+                    episode = opr_proto::AlignedBuf::zeroed(len);
+                }
+                ep.write(&spec, 0, &mut episode.as_mut_bytes()[..len])?;
+                pool.recycle(ep);
+            }
+            Ok(())
+        };
+        // objnav ray casts a view on its first visit: a warm-up fills the cache as a run's first seconds do.
+        let warm = Instant::now();
+        while warm.elapsed().as_secs_f64() < seconds / 4.0 {
+            rollout(&mut pool)?;
+        }
+        let (t0, cpu0, steps0) = (Instant::now(), thread_cpu_s(), pool.env_steps);
+        while t0.elapsed().as_secs_f64() < seconds {
+            rollout(&mut pool)?;
+        }
+        let steps = (pool.env_steps - steps0) as f64;
+        let name = world.split(':').next().unwrap_or(world);
+        out.insert(format!("{name}_steps_per_cpu_s"), json!(steps / (thread_cpu_s() - cpu0)));
+        out.insert(format!("{name}_steps_per_s"), json!(steps / t0.elapsed().as_secs_f64()));
+    }
+    Ok(Value::Object(out))
+}
+
 /// A default actor process's agents on two cores (32 agents, 2 processes).
 const GYM_BENCH_ENVS: usize = 16;
 
@@ -666,6 +721,7 @@ pub fn run(args: BenchArgs) -> Result<ExitCode> {
         Which::E2e => bench_e2e(&args.set)?,
         Which::Replay => bench_replay(args.seconds, &args.set)?,
         Which::Worlds => bench_worlds(args.seconds)?,
+        Which::Actor => bench_actor(args.seconds, &args.set)?,
         Which::Cluster => crate::bench_cluster::run(args.seconds)?,
     };
     if args.json {

@@ -186,7 +186,7 @@ fn evaluate_run(run_dir: &Path, cfg: &crate::config::RunConfig, sweep: &Sweep, b
                 Some(r) => *r,
                 None => {
                     if !loaded {
-                        load_snapshot(&run_dir.join("snapshots").join(&snap.file), &policy.model)?;
+                        policy.update(|m| load_snapshot(&run_dir.join("snapshots").join(&snap.file), m))?;
                         policy.version = snap.env_steps;
                         loaded = true;
                     }

@@ -114,7 +114,7 @@ pub fn run(cfg: &RunConfig, how: EvalPolicy, eval_episodes: usize, eval_max_step
                 batch.clear();
                 for event in &outcome.events {
                     if let Event::Params { version, behaviour, weights } = event {
-                        policy.model.load_flat(weights)?;
+                        policy.load_flat(weights)?;
                         (policy.version, policy.behaviour) = (*version, *behaviour);
                     }
                 }

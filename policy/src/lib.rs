@@ -4,6 +4,7 @@
 //! needs the other: the actor links this crate, not the learner.
 
 pub mod dense;
+pub mod infer;
 pub mod net;
 pub mod sparse;
 pub mod tanh;

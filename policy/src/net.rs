@@ -429,6 +429,14 @@ impl ActorCritic {
         })
     }
 
+    /// fc1, fc2, the policy head and the Q head of a network without memory.
+    pub(crate) fn dense_layers(&self) -> Option<(&Linear, &Linear, &Linear, &Linear)> {
+        match &self.torso2 {
+            Torso2::Dense(fc2) => Some((&self.fc1, fc2, &self.policy, &self.q)),
+            _ => None,
+        }
+    }
+
     pub fn is_recurrent(&self) -> bool {
         !matches!(self.torso2, Torso2::Dense(_))
     }
@@ -618,21 +626,27 @@ impl Model {
     /// O(B·obs_len).
     pub fn input(&self, obs: &[f32], targets: &[u32]) -> Result<Input> {
         let c = self.net.config;
+        let x = self.encode(obs, targets)?;
+        if c.camera_rays() > 0 && x.rows() >= SPARSE_FROM_ROWS {
+            return Ok(Input::Sparse(Arc::new(x)));
+        }
+        Ok(Input::Dense(Tensor::from_vec(x.to_dense(), (x.rows(), c.input_len()), &self.device)?))
+    }
+
+    /// The network input of each observation (row) and its target, as non-zero values.
+    pub fn encode(&self, obs: &[f32], targets: &[u32]) -> Result<SparseRows> {
+        let c = self.net.config;
         let b = targets.len();
         if obs.len() != b * c.obs_len {
             candle_core::bail!("{} observation values for {b} rows of {}", obs.len(), c.obs_len);
         }
-        let width = c.input_len();
         // A cell has a depth and at most 4 classes; then the plain values, the action and the target.
-        let mut x = SparseRows::with_capacity(width, b, b * (c.camera_cells() * 5 + c.plain_obs_len() + 2));
+        let mut x = SparseRows::with_capacity(c.input_len(), b, b * (c.camera_cells() * 5 + c.plain_obs_len() + 2));
         let mut ids = Vec::with_capacity(c.camera_rays());
         for (row, &t) in obs.chunks_exact(c.obs_len).zip(targets) {
             encode_row(&c, row, t, &mut x, &mut ids);
         }
-        if c.camera_rays() > 0 && b >= SPARSE_FROM_ROWS {
-            return Ok(Input::Sparse(Arc::new(x)));
-        }
-        Ok(Input::Dense(Tensor::from_vec(x.to_dense(), (b, width), &self.device)?))
+        Ok(x)
     }
 }
 

@@ -146,6 +146,13 @@ impl SparseRows {
         self.by_row.starts.len() - 1
     }
 
+    /// Row `r`'s non-zero values as (column, value), columns ascending.
+    #[inline]
+    pub fn row(&self, r: usize) -> impl Iterator<Item = (usize, f32)> + Clone + '_ {
+        let span = self.by_row.starts[r]..self.by_row.starts[r + 1];
+        self.by_row.index[span.clone()].iter().map(|&i| i as usize).zip(self.by_row.value[span].iter().copied())
+    }
+
     pub fn width(&self) -> usize {
         self.width
     }

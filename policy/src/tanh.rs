@@ -36,6 +36,14 @@ fn tanh_one(v: f32) -> f32 {
     if v.abs() < 4e-4 { v } else { x * p / q }
 }
 
+/// tanh of every value of `xs`, in place; inlined, so it runs in its caller's instruction set.
+#[inline(always)]
+pub(crate) fn tanh_in_place(xs: &mut [f32]) {
+    for v in xs.iter_mut() {
+        *v = tanh_one(*v);
+    }
+}
+
 fn tanh_slice(xs: &[f32], out: &mut [f32]) {
     for (o, &v) in out.iter_mut().zip(xs) {
         *o = tanh_one(v);
