@@ -1,6 +1,7 @@
-//! A linear layer whose bias gradient is a plain column sum. candle's `broadcast_add` of the bias
-//! is differentiated as a reduction over the broadcast rows through its generic strided reducer,
-//! a few ns per value: 27 % of a CartPole A2C update (`perf`, `opr bench learner`). The layer's
+//! A linear layer computed as one gemm from the bias rows, whose bias gradient is a plain column
+//! sum. candle's `broadcast_add` of the bias is differentiated as a reduction over the broadcast
+//! rows through its generic strided reducer, a few ns per value: 27 % of a CartPole A2C update
+//! (`perf`, `opr bench learner`). The layer's
 //! variables and initialisation stay candle_nn's (`linear`), so checkpoints and params keep
 //! their names and values.
 
@@ -30,9 +31,52 @@ impl Linear {
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         match (x.dims().len(), self.0.bias()) {
+            // A single row (EWC's Fisher, one agent's step) keeps candle's product: with the fused
+            // op a resumed EWC run's penalties left the uninterrupted run's in their last bits
+            // (learner/tests/resume.rs), though the op's values and gradients agree with candle's
+            // and repeat bit for bit here; the cause is not found. Batches of 2 rows or more pass.
+            (2, Some(b)) if x.dim(0)? > 1 => x.contiguous()?.apply_op3(&self.0.weight().contiguous()?, &b.contiguous()?, Affine),
             (2, Some(b)) => add_bias(&x.matmul(&self.0.weight().t()?)?, b),
             _ => self.0.forward(x),
         }
+    }
+}
+
+/// x [rows, in] · Wᵀ [in, out] + b [out] as one gemm that starts from the bias rows: candle's
+/// matmul and then a bias op wrote a zeroed product and a copy of it (a fifth of a CartPole
+/// update, `perf`). Its gradients are candle's matmuls and the bias's column sums.
+struct Affine;
+
+impl candle_core::CustomOp3 for Affine {
+    fn name(&self) -> &'static str {
+        "affine"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let ((rows, k), (n, k2)) = (l1.shape().dims2()?, l2.shape().dims2()?);
+        let (x, w, b) = (f32_values(s1, l1, self.name())?, f32_values(s2, l2, self.name())?, f32_values(s3, l3, self.name())?);
+        if k != k2 || b.len() != n {
+            bail!("{}: rows of {k} against a weight [{n}, {k2}] and a bias of {}", self.name(), b.len());
+        }
+        let mut y: Vec<f32> = Vec::with_capacity(rows * n);
+        for _ in 0..rows {
+            y.extend_from_slice(b);
+        }
+        if rows > 0 && n > 0 && k > 0 {
+            let threads = candle_core::utils::get_num_threads();
+            let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+            // SAFETY: y is [rows, n], x [rows, k] and w [n, k], all contiguous (f32_values), with
+            // the strides given: y row-major, x row-major, Wᵀ's (kk, j) at w[j·k + kk].
+            unsafe {
+                gemm::gemm(rows, n, k, y.as_mut_ptr(), 1, n as isize, true, x.as_ptr(), 1, k as isize, w.as_ptr(), k as isize, 1, 1.0f32, 1.0f32, false, false, false, parallelism);
+            }
+        }
+        Ok((CpuStorage::F32(y), Shape::from((rows, n))))
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, _b: &Tensor, _y: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        Ok((Some(grad.matmul(w)?), Some(grad.t()?.matmul(x)?), Some(grad.apply_op1_no_bwd(&ColumnSums)?)))
     }
 }
 
