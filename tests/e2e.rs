@@ -200,7 +200,8 @@ fn malformed_messages_on_every_topic_are_rejected_counted_and_harmless() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let tmp = tempfile::tempdir().unwrap();
     let run_dir = tmp.path().join("hostile");
-    let child = spawn_up(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=2500000"]);
+    // Long enough to outlast the hostile phase at today's speed (2.5 M steps took 5 s).
+    let child = spawn_up(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=10000000"]);
     wait_until("the replay server", Duration::from_secs(90), || opr().args(["stats", "--json", "--run-id", "hostile", "--timeout-s", "2"]).output().unwrap().status.success());
 
     let bus = Bus::open("hostile", "hostile-test").unwrap();
@@ -256,7 +257,7 @@ fn malformed_messages_on_every_topic_are_rejected_counted_and_harmless() {
     let out = finish(child);
     let s = summary_of(&out);
     assert_eq!(s["restarts"], 0, "{s}");
-    assert!(s["env_steps"].as_u64().unwrap() >= 2_500_000, "{s}");
+    assert!(s["env_steps"].as_u64().unwrap() >= 10_000_000, "{s}");
 }
 
 #[test]

@@ -370,9 +370,17 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
     let mut awaited = HostsAwaited::new(cfg, role);
     let mut main_host = MainHostWatch::new(cfg, role);
     let bus = Bus::open(&run_id, "supervisor")?;
+    let status_sub = bus.status_subscriber()?;
+    let this_host = cfg.this_host().0 as u32;
+    let mut latest: HashMap<(u32, u32), ProcessStatus> = HashMap::new();
+    let mut heard: HashMap<u32, Instant> = HashMap::new();
     if role == HostRole::Main && awaited.is_none() {
         if replay_here {
-            await_episode_subscription(&bus, &mut procs[0], stop)?;
+            let mut heard_replay = || {
+                take_statuses(&status_sub, this_host, &mut latest, &mut heard);
+                latest.get(&(Role::Replay as u32, 0)).map(|s| s.pid)
+            };
+            await_replay_ready(&bus, &mut heard_replay, &mut procs[0], stop)?;
         }
         start(&mut procs, Role::Learner, 0)?;
     }
@@ -383,12 +391,8 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
         start(&mut procs, Role::Bridge, 0)?;
     }
 
-    let status_sub = bus.status_subscriber()?;
     // The replay server's own host ends its part on the learner's Stop (its bridge carries it).
     let control_sub = if role == HostRole::Replay { Some(bus.control_subscriber()?) } else { None };
-    let this_host = cfg.this_host().0 as u32;
-    let mut latest: HashMap<(u32, u32), ProcessStatus> = HashMap::new();
-    let mut heard: HashMap<u32, Instant> = HashMap::new();
     let cur = &cfg.learner.curriculum;
     let budget = if cur.enabled() { cur.steps_per_target * cur.targets.len() as u64 } else { cfg.learner.max_env_steps };
     let bar = ProgressBar::with_draw_target(Some(budget), if progress { ProgressDrawTarget::stderr() } else { ProgressDrawTarget::hidden() });
@@ -542,21 +546,23 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
 
 /// The learner's per-host figures are keyed by host index: key them by the hosts' names (`main`
 /// on a single host).
-/// How long the learner's start waits for the replay server to subscribe to episodes.
-const EPISODE_SUBSCRIPTION_WAIT: Duration = Duration::from_secs(30);
+/// How long the learner's start waits for the replay server to be ready.
+const REPLAY_READY_WAIT: Duration = Duration::from_secs(30);
 
-/// Waits until the replay server (`replay`, just started) subscribed to finished episodes. The
-/// learner, started next, is what sets the actors going (they wait for its first params), and the
-/// topic keeps no history: a short run started at once could end with its episodes sent to no one.
+/// Waits until the replay server (`replay`, just started) is ready: subscribed to finished
+/// episodes, and its first status heard (`heard_replay`: the pid of the newest replay status),
+/// which it sends once its log is open. The learner, started next, is what sets the actors going
+/// (they wait for its first params), and the topic keeps no history: a short run started at once
+/// could end with its episodes sent to no one, or with a replay server stopped before it served.
 /// A replay server that exits first is left to the supervisor's loop (restart, or its cause).
-fn await_episode_subscription(bus: &Bus, replay: &mut Proc, stop: &AtomicBool) -> Result<()> {
-    let t0 = Instant::now();
-    while bus.episode_subscribers()? == 0 {
+fn await_replay_ready(bus: &Bus, heard_replay: &mut impl FnMut() -> Option<u32>, replay: &mut Proc, stop: &AtomicBool) -> Result<()> {
+    let (t0, pid) = (Instant::now(), replay.child.id());
+    while heard_replay() != Some(pid) || bus.episode_subscribers()? == 0 {
         if stop.load(Ordering::Relaxed) || !matches!(replay.child.try_wait(), Ok(None)) {
             break;
         }
-        if t0.elapsed() >= EPISODE_SUBSCRIPTION_WAIT {
-            eprintln!("opr: warning: the replay server has not subscribed to episodes {} s after its start; starting the learner anyway (episodes sent before it subscribes are lost)", EPISODE_SUBSCRIPTION_WAIT.as_secs());
+        if t0.elapsed() >= REPLAY_READY_WAIT {
+            eprintln!("opr: warning: the replay server is not ready {} s after its start; starting the learner anyway (episodes sent before it subscribes are lost)", REPLAY_READY_WAIT.as_secs());
             break;
         }
         std::thread::sleep(Duration::from_millis(1));

@@ -355,7 +355,9 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
     let mut rejects = RejectCounts::default();
     let mut rates = Rates::new();
     let mut status = ProcessStatus { host: plan.host, ..ProcessStatus::new(Role::Replay, 0) };
-    let mut tick = Instant::now();
+    // The first status goes out at once: the supervisor starts the learner once it has heard it
+    // (the server is subscribed and its log open).
+    let mut tick = Instant::now().checked_sub(Duration::from_secs(1)).unwrap_or_else(Instant::now);
 
     while !stop.load(Ordering::Relaxed) {
         let mut busy = false;
