@@ -380,7 +380,7 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
                 take_statuses(&status_sub, this_host, &mut latest, &mut heard);
                 latest.get(&(Role::Replay as u32, 0)).map(|s| s.pid)
             };
-            await_replay_ready(&bus, &mut heard_replay, &mut procs[0], stop)?;
+            await_replay_ready(&mut heard_replay, &mut procs[0], stop);
         }
         start(&mut procs, Role::Learner, 0)?;
     }
@@ -549,25 +549,24 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
 /// How long the learner's start waits for the replay server to be ready.
 const REPLAY_READY_WAIT: Duration = Duration::from_secs(30);
 
-/// Waits until the replay server (`replay`, just started) is ready: subscribed to finished
-/// episodes, and its first status heard (`heard_replay`: the pid of the newest replay status),
-/// which it sends once its log is open. The learner, started next, is what sets the actors going
+/// Waits until the replay server (`replay`, just started) is ready: its first status heard
+/// (`heard_replay`: the pid of the newest replay status), which it sends once it has subscribed to
+/// finished episodes and opened its log. The learner, started next, is what sets the actors going
 /// (they wait for its first params), and the topic keeps no history: a short run started at once
 /// could end with its episodes sent to no one, or with a replay server stopped before it served.
 /// A replay server that exits first is left to the supervisor's loop (restart, or its cause).
-fn await_replay_ready(bus: &Bus, heard_replay: &mut impl FnMut() -> Option<u32>, replay: &mut Proc, stop: &AtomicBool) -> Result<()> {
+fn await_replay_ready(heard_replay: &mut impl FnMut() -> Option<u32>, replay: &mut Proc, stop: &AtomicBool) {
     let (t0, pid) = (Instant::now(), replay.child.id());
-    while heard_replay() != Some(pid) || bus.episode_subscribers()? == 0 {
+    while heard_replay() != Some(pid) {
         if stop.load(Ordering::Relaxed) || !matches!(replay.child.try_wait(), Ok(None)) {
-            break;
+            return;
         }
         if t0.elapsed() >= REPLAY_READY_WAIT {
             eprintln!("opr: warning: the replay server is not ready {} s after its start; starting the learner anyway (episodes sent before it subscribes are lost)", REPLAY_READY_WAIT.as_secs());
-            break;
+            return;
         }
         std::thread::sleep(Duration::from_millis(1));
     }
-    Ok(())
 }
 
 fn name_hosts(by_index: &mut serde_json::Value, cfg: &RunConfig) {

@@ -1,9 +1,8 @@
 //! A linear layer computed as one gemm from the bias rows, whose bias gradient is a plain column
 //! sum. candle's `broadcast_add` of the bias is differentiated as a reduction over the broadcast
 //! rows through its generic strided reducer, a few ns per value: 27 % of a CartPole A2C update
-//! (`perf`, `opr bench learner`). The layer's
-//! variables and initialisation stay candle_nn's (`linear`), so checkpoints and params keep
-//! their names and values.
+//! (`perf`, `opr bench learner`). The layer's variables and initialisation stay candle_nn's
+//! (`linear`), so checkpoints and params keep their names and values.
 
 use crate::sparse::f32_values;
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Module, Result, Shape, Tensor};

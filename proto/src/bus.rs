@@ -189,12 +189,6 @@ impl Bus {
     pub fn episode_subscriber(&self) -> Result<BytesSubscriber, BusError> {
         self.lossless_bytes(topic::EPISODES, EPISODE_BUFFER)?.subscriber_builder().buffer_size(EPISODE_BUFFER).create().map_err(ice("create subscriber"))
     }
-    /// How many subscribers the finished-episodes topic has now (the replay server; a bridge that
-    /// carries episodes to the replay host). The topic keeps no history, so an episode sent before
-    /// the first of them subscribed reaches no one.
-    pub fn episode_subscribers(&self) -> Result<usize, BusError> {
-        Ok(self.lossless_bytes(topic::EPISODES, EPISODE_BUFFER)?.dynamic_config().number_of_subscribers())
-    }
     pub fn bench_publisher(&self, topic: &str, initial_len: usize) -> Result<BytesPublisher, BusError> {
         Self::bytes_publisher(self.lossless_bytes(topic, 16)?, initial_len)
     }

@@ -356,7 +356,7 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
     let mut rates = Rates::new();
     let mut status = ProcessStatus { host: plan.host, ..ProcessStatus::new(Role::Replay, 0) };
     // The first status goes out at once: the supervisor starts the learner once it has heard it
-    // (the server is subscribed and its log open).
+    // (the server is subscribed to episodes, above, and its log open).
     let mut tick = Instant::now().checked_sub(Duration::from_secs(1)).unwrap_or_else(Instant::now);
 
     while !stop.load(Ordering::Relaxed) {
