@@ -53,6 +53,11 @@ pub struct EvalResult {
     pub mean_length: f64,
     /// Reward per step over all the episodes' steps (seed 001's "average score").
     pub mean_reward: f64,
+    /// Share of episodes the world ended without success: a crash on pointgoal, a Done out of
+    /// reach on objnav, a wrong answer on recall, a pole down on CartPole.
+    pub ended_unsuccessful: f64,
+    /// Share of episodes stopped at the step limit (the world's or the evaluation's).
+    pub timed_out: f64,
     /// The episodes whose shortest successful episode takes at least [`LONG_EPISODE_STEPS`]
     /// steps (HiNL's "L > 5"; 0 where the world does not know), and success and SPL over them.
     pub long_episodes: usize,
@@ -127,6 +132,7 @@ fn evaluate(world: &WorldName, target: u32, episodes: usize, max_steps: usize, s
     let episode_seed = |k: usize| mix_seed(seed, 0xe7a1_0000 ^ k as u64);
     let mut next = 0usize;
     let (mut done, mut successes, mut spl_sum, mut len_sum, mut reward_sum) = (0usize, 0usize, 0.0f64, 0usize, 0.0f64);
+    let (mut ended_unsuccessful, mut timed_out) = (0usize, 0usize);
     let (mut long, mut long_successes, mut long_spl_sum) = (0usize, 0usize, 0.0f64);
     for (lane, run) in running.iter_mut().enumerate() {
         worlds.reset(lane, episode_seed(next), target).map_err(world_err)?;
@@ -154,6 +160,9 @@ fn evaluate(world: &WorldName, target: u32, episodes: usize, max_steps: usize, s
                 let info = worlds.episode_info(lane);
                 done += 1;
                 len_sum += steps;
+                if !info.success {
+                    if out.terminal { ended_unsuccessful += 1 } else { timed_out += 1 }
+                }
                 let is_long = info.shortest_steps.is_some_and(|s| s >= LONG_EPISODE_STEPS);
                 long += is_long as usize;
                 if info.success {
@@ -187,6 +196,8 @@ fn evaluate(world: &WorldName, target: u32, episodes: usize, max_steps: usize, s
         spl: spl_sum / e,
         mean_length: len_sum as f64 / e,
         mean_reward: reward_sum / len_sum.max(1) as f64,
+        ended_unsuccessful: ended_unsuccessful as f64 / e,
+        timed_out: timed_out as f64 / e,
         long_episodes: long,
         long_success: long_successes as f64 / l,
         long_spl: long_spl_sum / l,
@@ -227,6 +238,9 @@ mod tests {
             assert_eq!((r.episodes, r.policy), (40, how));
             assert!((r.mean_length - 1.0).abs() < 1e-9, "{r:?}");
             assert!(r.success < 0.5, "{r:?}");
+            // Every failure is a Done out of reach: the world ended it, no step limit was hit.
+            assert_eq!(r.timed_out, 0.0, "{r:?}");
+            assert!((r.ended_unsuccessful + r.success - 1.0).abs() < 1e-9, "{r:?}");
             let again = evaluate_policy(&world, &policy, how, 9, 40, 200, 7).unwrap();
             assert_eq!(r, again, "fixed seeds give the same result");
         }
@@ -239,7 +253,7 @@ mod tests {
         let world: crate::world::WorldName = "objnav:0".parse().unwrap();
         let policy = biased_policy(&world, [3.0, 0.0, 0.0, 0.0, 0.0, 0.6]);
         let greedy = evaluate_policy(&world, &policy, EvalPolicy::Greedy, 0, 32, 200, 7).unwrap();
-        assert_eq!((greedy.mean_length, greedy.success), (200.0, 0.0), "{greedy:?}");
+        assert_eq!((greedy.mean_length, greedy.success, greedy.timed_out, greedy.ended_unsuccessful), (200.0, 0.0, 1.0, 0.0), "{greedy:?}");
         let sampled = evaluate_policy(&world, &policy, EvalPolicy::Sampled, 0, 32, 200, 7).unwrap();
         assert!(sampled.mean_length < 40.0, "{sampled:?}");
         assert_eq!(sampled, evaluate_policy(&world, &policy, EvalPolicy::Sampled, 0, 32, 200, 7).unwrap(), "one seed, one result");
@@ -255,6 +269,10 @@ mod tests {
         assert_eq!(r.episodes, 64);
         assert!(r.success <= 0.1, "{r:?}");
         assert!(r.mean_length > 2.0 && r.mean_reward < 0.0, "{r:?}");
+        // Random accelerations crash long before 500 steps; cut at 3 steps, every episode times out.
+        assert!(r.ended_unsuccessful > 0.8 && (r.ended_unsuccessful + r.timed_out + r.success - 1.0).abs() < 1e-9, "{r:?}");
+        let cut = evaluate_random(&world, 0, 64, 3, 3).unwrap();
+        assert_eq!((cut.success, cut.ended_unsuccessful, cut.timed_out), (0.0, 0.0, 1.0), "{cut:?}");
         assert_eq!(r, evaluate_random(&world, 0, 64, 500, 3).unwrap());
         assert_ne!(r, evaluate_random(&world, 0, 64, 500, 4).unwrap(), "another seed, other episodes");
     }

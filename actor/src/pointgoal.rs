@@ -63,6 +63,9 @@ pub struct PointGoalParams {
     pub progress_scale: f32,
     /// Multiplies every reward (1.0 with `shaping_scale` 1.0 = eq. 5/6 exactly).
     pub reward_scale: f32,
+    /// Observe the goal vector in units of `d_max` and the velocity in units of `v_max` (both
+    /// then within ±1, like the lattice's 0/1) instead of metres and m/s.
+    pub normalised_obs: bool,
 }
 
 impl Default for PointGoalParams {
@@ -85,6 +88,7 @@ impl Default for PointGoalParams {
             shaping_scale: 0.0025,
             progress_scale: 3.0,
             reward_scale: 1.0,
+            normalised_obs: false,
         }
     }
 }
@@ -288,10 +292,11 @@ impl World for PointGoal {
         let out: &mut [f32] = bytemuck::cast_slice_mut(out);
         let d = self.goal - self.pos;
         let clipped = d * self.params.d_max / self.params.d_max.max(d.norm());
-        out[0] = clipped.x;
-        out[1] = clipped.y;
-        out[2] = self.vel.x;
-        out[3] = self.vel.y;
+        let (gs, vs) = if self.params.normalised_obs { (1.0 / self.params.d_max, 1.0 / self.params.v_max) } else { (1.0, 1.0) };
+        out[0] = clipped.x * gs;
+        out[1] = clipped.y * gs;
+        out[2] = self.vel.x * vs;
+        out[3] = self.vel.y * vs;
         for (o, l) in out[4..].iter_mut().zip(&self.lattice) {
             *o = self.lattice_bit(self.pos + l) as u8 as f32;
         }

@@ -123,3 +123,28 @@ fn a_hand_written_controller_reaches_the_goal_in_most_maps() {
     // Measured: 140/200 with seeds 0..200. A potential field gets stuck behind some obstacles.
     assert!(reached * 10 >= n * 6, "only {reached}/{n}");
 }
+
+#[test]
+fn normalised_observations_are_the_metric_ones_over_d_max_and_v_max_and_the_reward_scale_multiplies() {
+    let mut metric = PointGoal::new(PointGoalParams::default());
+    let mut scaled = PointGoal::new(PointGoalParams { normalised_obs: true, reward_scale: 0.1, ..PointGoalParams::default() });
+    // One map for both (obstacles follow from the seed alone) with (1, 1)–(3, 1) free.
+    let seed = (0..1000).find(|&s| {
+        metric.reset(s, 0);
+        (0..=4).all(|k| !metric.crashes_at(Vector2::new(1.0 + 0.5 * k as f32, 1.0)))
+    });
+    scaled.reset(seed.expect("an open map"), 0);
+    // A goal 8 m away: the goal vector is clipped to d_max = 5 m.
+    let (pos, vel, goal) = (Vector2::new(1.0, 1.0), Vector2::new(1.0, -0.5), Vector2::new(9.0, 1.0));
+    metric.set_state(pos, vel, goal);
+    scaled.set_state(pos, vel, goal);
+    let (mut a, mut b) = (vec![0u8; metric.spec().obs_bytes()], vec![0u8; scaled.spec().obs_bytes()]);
+    metric.observe(&mut a);
+    scaled.observe(&mut b);
+    let (a, b): (&[f32], &[f32]) = (bytemuck::cast_slice(&a), bytemuck::cast_slice(&b));
+    assert_eq!(&a[..4], &[5.0, 0.0, 1.0, -0.5]);
+    assert_eq!(&b[..4], &[1.0, 0.0, 0.5, -0.25]);
+    assert_eq!(a[4..], b[4..], "the lattice is 0/1 either way");
+    let (ra, rb) = (metric.step(0).reward, scaled.step(0).reward);
+    assert!((rb - 0.1 * ra).abs() < 1e-6, "{ra} {rb}");
+}

@@ -220,7 +220,7 @@ fn evaluate_final(run_dir: &Path, c: &Comparison) -> Result<EvalResult> {
     let mut cache = read_eval_cache(&cache_path)?;
     // The step limit is part of what was evaluated (the episodes' seed is EVAL_SEED, fixed).
     let key = (format!("{}@{}", meta.tensors, c.eval_max_steps), 0);
-    if let Some(r) = cache.get(&key).filter(|r| r.episodes == c.eval_episodes && r.policy == c.eval_policy) {
+    if let Some(r) = cache.get(&key).filter(|r| r.episodes == c.eval_episodes && r.policy == c.eval_policy && !r.timed_out.is_nan()) {
         return Ok(*r);
     }
     let policy = crate::experiment::evaluated_policy(model, cfg.learner.algorithm);
@@ -256,12 +256,13 @@ fn by_algorithm<'a>(outcomes: &'a [Outcome], c: &Comparison) -> Vec<(AlgorithmKi
 
 /// A row per run, then the uniformly random policy's on the same episodes (algorithm `random`).
 fn write_results(path: &Path, outcomes: &[Outcome], random: &EvalResult) -> Result<()> {
-    let mut s = String::from("algorithm,seed,env_steps,train_wall_s,s_per_1m_steps,completed,avg_score,spl,mean_length,eval_episodes\n");
-    let _ = writeln!(s, "random,,0,0,0,{:.4},{:.4},{:.4},{:.1},{}", random.success, random.mean_reward, random.spl, random.mean_length, random.episodes);
+    let mut s = String::from("algorithm,seed,env_steps,train_wall_s,s_per_1m_steps,completed,avg_score,spl,mean_length,eval_episodes,ended_unsuccessful,timed_out\n");
+    let r = random;
+    let _ = writeln!(s, "random,,0,0,0,{:.4},{:.4},{:.4},{:.1},{},{:.4},{:.4}", r.success, r.mean_reward, r.spl, r.mean_length, r.episodes, r.ended_unsuccessful, r.timed_out);
     for o in outcomes {
         let e = &o.eval;
         let per_m = s_per_1m(&o.summary);
-        let _ = writeln!(s, "{},{},{},{:.1},{:.1},{:.4},{:.4},{:.4},{:.1},{}", o.run.algorithm.name(), o.run.seed, o.summary.env_steps, o.summary.wall_s, per_m, e.success, e.mean_reward, e.spl, e.mean_length, e.episodes);
+        let _ = writeln!(s, "{},{},{},{:.1},{:.1},{:.4},{:.4},{:.4},{:.1},{},{:.4},{:.4}", o.run.algorithm.name(), o.run.seed, o.summary.env_steps, o.summary.wall_s, per_m, e.success, e.mean_reward, e.spl, e.mean_length, e.episodes, e.ended_unsuccessful, e.timed_out);
     }
     std::fs::write(path, s).with_context(|| format!("writing {}", path.display()))
 }
@@ -274,8 +275,8 @@ fn write_table(path: &Path, outcomes: &[Outcome], failed: &[String], c: &Compari
         "{} agents, {} env steps per run, seeds {:?}. Each run's final weights are evaluated ({}) on the same {} episodes (≤ {} steps); a uniformly random policy completes {:.0} % of them (average score {:.3}). Reliability: share of seeds completing ≥ {:.0} % of the evaluation episodes. Average score: reward per evaluation step. Std: over seeds (n − 1). Wall clock (training + evaluation, this machine): {:.0} s.\n",
         base.run.agents, base.learner.max_env_steps, c.seeds, c.eval_policy.name(), c.eval_episodes, c.eval_max_steps, random.success * 100.0, random.mean_reward, c.reliable_completed * 100.0, wall_s
     );
-    let _ = writeln!(s, "| algorithm | reliability | time per 1 M steps (s) | avg. score (best seed) | completed (best seed) | completed, mean ± std over seeds |");
-    let _ = writeln!(s, "|---|---|---|---|---|---|");
+    let _ = writeln!(s, "| algorithm | reliability | time per 1 M steps (s) | avg. score (best seed) | completed (best seed) | completed, mean ± std over seeds | failed: ended / timed out (mean) |");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
     for (algorithm, os) in by_algorithm(outcomes, c) {
         let completed: Vec<f64> = os.iter().map(|o| o.eval.success).collect();
         let reliable = completed.iter().filter(|&&x| x >= c.reliable_completed).count();
@@ -283,9 +284,11 @@ fn write_table(path: &Path, outcomes: &[Outcome], failed: &[String], c: &Compari
         // Ties go to the higher score, then to the first seed.
         let best = os.iter().rev().max_by(|a, b| a.eval.success.total_cmp(&b.eval.success).then(a.eval.mean_reward.total_cmp(&b.eval.mean_reward))).expect("one run at least");
         let (m, sd) = mean_std(&completed);
+        let ended = mean_std(&os.iter().map(|o| o.eval.ended_unsuccessful).collect::<Vec<_>>()).0;
+        let timed_out = mean_std(&os.iter().map(|o| o.eval.timed_out).collect::<Vec<_>>()).0;
         let _ = writeln!(
             s,
-            "| {} | {:.0} % ({reliable}/{}) | {:.1} | {:.3} (seed {}) | {:.0} % | {:.1} ± {:.1} % |",
+            "| {} | {:.0} % ({reliable}/{}) | {:.1} | {:.3} (seed {}) | {:.0} % | {:.1} ± {:.1} % | {:.1} % / {:.1} % |",
             algorithm.name().to_uppercase(),
             100.0 * reliable as f64 / os.len() as f64,
             os.len(),
@@ -294,7 +297,9 @@ fn write_table(path: &Path, outcomes: &[Outcome], failed: &[String], c: &Compari
             best.run.seed,
             best.eval.success * 100.0,
             m * 100.0,
-            sd * 100.0
+            sd * 100.0,
+            ended * 100.0,
+            timed_out * 100.0
         );
     }
     let _ = writeln!(s, "\nThe paper (one GPU box, its reward): DQN 100 % / 3380 s / −1.156 / 85 %, A2C 100 % / 2450 s / −0.957 / 88 %, ACER 40 % / 2859 s / −0.990 / 87 %, ACKTR 100 % / 2097 s / −1.190 / 86 %. Average scores are not comparable: this world scales eq. 5 and pays for approach (see `actor/src/pointgoal.rs`).\n");
@@ -305,10 +310,11 @@ fn write_table(path: &Path, outcomes: &[Outcome], failed: &[String], c: &Compari
         }
         let _ = writeln!(s);
     }
-    let _ = writeln!(s, "## Every run\n\n| algorithm | seed | env steps | train s | completed | avg. score | SPL | mean length |\n|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "Failed: share of evaluation episodes the world ended without success (on pointgoal a crash) / stopped at the step limit.\n");
+    let _ = writeln!(s, "## Every run\n\n| algorithm | seed | env steps | train s | completed | avg. score | SPL | mean length | ended unsuccessful | timed out |\n|---|---|---|---|---|---|---|---|---|---|");
     for o in outcomes {
         let e = &o.eval;
-        let _ = writeln!(s, "| {} | {} | {} | {:.1} | {:.0} % | {:.3} | {:.3} | {:.1} |", o.run.algorithm.name(), o.run.seed, o.summary.env_steps, o.summary.wall_s, e.success * 100.0, e.mean_reward, e.spl, e.mean_length);
+        let _ = writeln!(s, "| {} | {} | {} | {:.1} | {:.0} % | {:.3} | {:.3} | {:.1} | {:.0} % | {:.0} % |", o.run.algorithm.name(), o.run.seed, o.summary.env_steps, o.summary.wall_s, e.success * 100.0, e.mean_reward, e.spl, e.mean_length, e.ended_unsuccessful * 100.0, e.timed_out * 100.0);
     }
     std::fs::write(path, s).with_context(|| format!("writing {}", path.display()))
 }

@@ -222,7 +222,7 @@ pub(crate) fn read_eval_cache(path: &Path) -> Result<EvalCache> {
     let Ok(text) = std::fs::read_to_string(path) else { return Ok(cache) };
     for line in text.lines().skip(1) {
         let f: Vec<&str> = line.split(',').collect();
-        if (6..=11).contains(&f.len()) {
+        if (6..=13).contains(&f.len()) {
             let bad = || format!("{}: bad line {line:?}", path.display());
             let r = EvalResult {
                 target: f[1].parse().with_context(bad)?,
@@ -235,6 +235,9 @@ pub(crate) fn read_eval_cache(path: &Path) -> Result<EvalCache> {
                 long_episodes: f.get(8).map_or(Ok(0), |v| v.parse()).with_context(bad)?,
                 long_success: f.get(9).map_or(Ok(0.0), |v| v.parse()).with_context(bad)?,
                 long_spl: f.get(10).map_or(Ok(0.0), |v| v.parse()).with_context(bad)?,
+                // NaN: an evaluation from before these columns (a comparison evaluates it again).
+                ended_unsuccessful: f.get(11).map_or(Ok(f64::NAN), |v| v.parse()).with_context(bad)?,
+                timed_out: f.get(12).map_or(Ok(f64::NAN), |v| v.parse()).with_context(bad)?,
             };
             cache.insert((f[0].to_string(), r.target), r);
         }
@@ -243,9 +246,9 @@ pub(crate) fn read_eval_cache(path: &Path) -> Result<EvalCache> {
 }
 
 pub(crate) fn write_eval_cache(path: &Path, cache: &EvalCache) -> Result<()> {
-    let mut out = String::from("file,target,episodes,success,spl,mean_length,mean_reward,policy,long_episodes,long_success,long_spl\n");
+    let mut out = String::from("file,target,episodes,success,spl,mean_length,mean_reward,policy,long_episodes,long_success,long_spl,ended_unsuccessful,timed_out\n");
     for ((file, _), r) in cache {
-        let _ = writeln!(out, "{file},{},{},{},{},{},{},{},{},{},{}", r.target, r.episodes, r.success, r.spl, r.mean_length, r.mean_reward, r.policy.name(), r.long_episodes, r.long_success, r.long_spl);
+        let _ = writeln!(out, "{file},{},{},{},{},{},{},{},{},{},{},{},{}", r.target, r.episodes, r.success, r.spl, r.mean_length, r.mean_reward, r.policy.name(), r.long_episodes, r.long_success, r.long_spl, r.ended_unsuccessful, r.timed_out);
     }
     std::fs::write(path, out).with_context(|| format!("writing {}", path.display()))
 }
@@ -573,7 +576,7 @@ pub fn replot(dir: &Path) -> Result<Vec<PathBuf>> {
         }
         order[stage] = stage_target;
         let snap = SnapshotEntry { stage, target: stage_target, point: f[5].parse().with_context(bad)?, env_steps: f[6].parse().with_context(bad)?, stage_steps: 0, file: String::new() };
-        let result = EvalResult { target: target_id(f[7])?, episodes: f[8].parse().with_context(bad)?, success: f[9].parse().with_context(bad)?, spl: f[10].parse().with_context(bad)?, mean_length: f[11].parse().with_context(bad)?, mean_reward: 0.0, long_episodes: 0, long_success: 0.0, long_spl: 0.0, policy: f.get(13).map_or(Ok(EvalPolicy::Greedy), |v| v.parse()).map_err(anyhow::Error::msg).with_context(bad)? };
+        let result = EvalResult { target: target_id(f[7])?, episodes: f[8].parse().with_context(bad)?, success: f[9].parse().with_context(bad)?, spl: f[10].parse().with_context(bad)?, mean_length: f[11].parse().with_context(bad)?, mean_reward: 0.0, ended_unsuccessful: f64::NAN, timed_out: f64::NAN, long_episodes: 0, long_success: 0.0, long_spl: 0.0, policy: f.get(13).map_or(Ok(EvalPolicy::Greedy), |v| v.parse()).map_err(anyhow::Error::msg).with_context(bad)? };
         let point = Point { snap, result, last: f[12] == "1" };
         match runs.iter_mut().find(|(s, _)| s.dir_name() == spec.dir_name()) {
             Some((_, points)) => points.push(point),

@@ -517,6 +517,10 @@ impl Algorithm for A2c {
         Ok(stats)
     }
 
+    fn set_lr_factor(&mut self, factor: f64) {
+        self.opt.lr = self.config.lr * factor;
+    }
+
     fn optimiser(&self) -> &Adam {
         &self.opt
     }

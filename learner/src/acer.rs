@@ -287,6 +287,10 @@ impl Algorithm for Acer {
         Ok(stats)
     }
 
+    fn set_lr_factor(&mut self, factor: f64) {
+        self.a2c.set_lr_factor(factor);
+    }
+
     fn optimiser(&self) -> &Adam {
         &self.a2c.opt
     }

@@ -65,6 +65,8 @@ pub struct Acktr {
     layers: Vec<LayerState>,
     /// Updates taken (the inverses' refresh clock; checkpointed).
     updates: u64,
+    /// `learner.lr_schedule`'s factor on `config.lr`.
+    lr_factor: f64,
 }
 
 fn dims(v: &Var) -> (usize, usize) {
@@ -117,7 +119,7 @@ impl Acktr {
                 Ok(LayerState { weight, bias, a: eye(inp + 1), g: eye(out), a_inv: eye(inp + 1), g_inv: eye(out), velocity: DMatrix::zeros(out, inp + 1) })
             })
             .collect::<Result<Vec<_>, LearnerError>>()?;
-        Ok(Self { a2c, config, layers, updates: 0 })
+        Ok(Self { a2c, config, layers, updates: 0, lr_factor: 1.0 })
     }
 
     /// Folds this batch's factors into the running averages: `inputs[l]` [rows, in], `out_grads[l]`
@@ -178,8 +180,10 @@ impl Acktr {
             sq += grad.norm_squared() as f64;
             nat.push(Some(delta));
         }
-        let scale = kl_scale(self.config.lr, self.config.kl_clip, v_f_v) as f32;
-        let (lr, momentum) = (self.config.lr as f32, self.config.momentum as f32);
+        // As baselines' K-FAC, the KL limit is taken at the scheduled rate.
+        let lr = self.config.lr * self.lr_factor;
+        let scale = kl_scale(lr, self.config.kl_clip, v_f_v) as f32;
+        let (lr, momentum) = (lr as f32, self.config.momentum as f32);
         for (l, delta) in self.layers.iter_mut().zip(nat) {
             let Some(delta) = delta else { continue };
             // As baselines' ACKTR: a momentum optimiser of step η(1 − μ) on the scaled natural gradient.
@@ -228,6 +232,10 @@ impl Algorithm for Acktr {
         stats.grad_norm = self.step(&grads)?;
         self.a2c.track_entropy(stats.entropy);
         Ok(stats)
+    }
+
+    fn set_lr_factor(&mut self, factor: f64) {
+        self.lr_factor = factor;
     }
 
     fn optimiser(&self) -> &Adam {

@@ -88,6 +88,10 @@ pub trait Algorithm: Send {
         opr_proto::params::Behaviour::SamplePolicy
     }
 
+    /// Multiplies its configured learning rate by `factor` from the next step on (the core's
+    /// `learner.lr_schedule`; the factor follows from the counters, so it is not checkpointed).
+    fn set_lr_factor(&mut self, factor: f64);
+
     /// The optimiser (its moments are part of every checkpoint).
     fn optimiser(&self) -> &Adam;
 

@@ -53,11 +53,34 @@ pub struct LearnerConfig {
     pub acktr: AcktrConfig,
     /// Targets one after another, and the method that keeps the earlier ones.
     pub curriculum: CurriculumConfig,
+    /// How the learning rate changes over training: `constant`, or `linear` from the configured
+    /// rate to 0 at the end of the step budget (of each target's stage in a curriculum), as
+    /// OpenAI baselines' A2C, ACKTR and PPO anneal it: late updates then refine rather than jump.
+    pub lr_schedule: LrSchedule,
+}
+
+/// `learner.lr_schedule`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LrSchedule {
+    #[default]
+    Constant,
+    Linear,
+}
+
+impl LrSchedule {
+    /// The factor on the configured learning rate after `done` of `total` env steps.
+    pub fn factor(self, done: u64, total: u64) -> f64 {
+        match self {
+            Self::Constant => 1.0,
+            Self::Linear => 1.0 - done.min(total) as f64 / total.max(1) as f64,
+        }
+    }
 }
 
 impl Default for LearnerConfig {
     fn default() -> Self {
-        Self { hidden: 64, memory: Memory::None, hase: HaseConfig::default(), rollouts_per_update: 0, max_env_steps: 3_000_000, solve_return: 475.0, solve_window: 20, checkpoint_every: 200, metrics_every_steps: 20_000, algorithm: AlgorithmKind::default(), a2c: A2cConfig::default(), ppo: PpoConfig::default(), dqn: DqnConfig::default(), acktr: AcktrConfig::default(), curriculum: Default::default() }
+        Self { hidden: 64, memory: Memory::None, hase: HaseConfig::default(), rollouts_per_update: 0, max_env_steps: 3_000_000, solve_return: 475.0, solve_window: 20, checkpoint_every: 200, metrics_every_steps: 20_000, algorithm: AlgorithmKind::default(), a2c: A2cConfig::default(), ppo: PpoConfig::default(), dqn: DqnConfig::default(), acktr: AcktrConfig::default(), curriculum: Default::default(), lr_schedule: LrSchedule::Constant }
     }
 }
 
@@ -264,6 +287,18 @@ mod tests {
         let mut c = LearnerConfig::default();
         edit(&mut c);
         c.validate().expect_err("an invalid value passes").to_string()
+    }
+
+    #[test]
+    fn the_linear_schedule_falls_from_one_to_zero_over_the_budget_and_stays_there() {
+        let f = |done| LrSchedule::Linear.factor(done, 400);
+        assert_eq!((f(0), f(100), f(200), f(400), f(900)), (1.0, 0.75, 0.5, 0.0, 0.0));
+        assert_eq!(LrSchedule::Constant.factor(399, 400), 1.0);
+        assert_eq!(LrSchedule::Linear.factor(0, 0), 1.0, "an empty budget divides by nothing");
+        let c: LearnerConfig = serde_json::from_str(r#"{"lr_schedule": "linear"}"#).unwrap();
+        assert_eq!(c.lr_schedule, LrSchedule::Linear);
+        let e = serde_json::from_str::<LearnerConfig>(r#"{"lr_schedule": "cosine"}"#).unwrap_err().to_string();
+        assert!(e.contains("cosine") && e.contains("constant") && e.contains("linear"), "{e}");
     }
 
     #[test]

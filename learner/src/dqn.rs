@@ -169,6 +169,10 @@ impl Algorithm for Dqn {
         Behaviour::EpsilonGreedy(epsilon(&self.config, env_steps, self.budget))
     }
 
+    fn set_lr_factor(&mut self, factor: f64) {
+        self.a2c.set_lr_factor(factor);
+    }
+
     fn optimiser(&self) -> &Adam {
         &self.a2c.opt
     }

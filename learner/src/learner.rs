@@ -310,6 +310,7 @@ impl Learner {
         }
         let update = self.progress.updates + 1;
         let mut rng = StdRng::seed_from_u64(splitmix64(self.seed ^ RNG_SALT) ^ splitmix64(update));
+        self.algorithm.set_lr_factor(self.lr_factor());
         // A store that cannot say how full it is: the env steps trained on stand in.
         let env_steps = self.progress.env_steps;
         let plan = self.algorithm.transition_plan(batch.samples(), &mut || replay.stored_transitions().unwrap_or(env_steps));
@@ -394,6 +395,13 @@ impl Learner {
             return Some(Finish::Solved { mean_return, window: cfg.solve_window });
         }
         (self.progress.env_steps >= cfg.max_env_steps).then(|| Finish::BudgetSpent { env_steps: cfg.max_env_steps })
+    }
+
+    /// `learner.lr_schedule`'s factor now: over the step budget, or the stage's in a curriculum.
+    fn lr_factor(&self) -> f64 {
+        let (cfg, p) = (&self.config, &self.progress);
+        let (done, total) = if self.curriculum() { (p.stage_steps, cfg.curriculum.steps_per_target) } else { (p.env_steps, cfg.max_env_steps) };
+        cfg.lr_schedule.factor(done, total)
     }
 
     fn on_policy_step(&mut self, batch: &RolloutBatch, update: u64) -> Result<UpdateStats, LearnerError> {
@@ -664,6 +672,23 @@ mod tests {
         let curriculum = CurriculumConfig { targets: vec![1, 0], steps_per_target: 24, snapshots_per_target, method: Method::None, ..Default::default() };
         let config = LearnerConfig { rollouts_per_update: 2, curriculum, ..Default::default() };
         Learner::new(NetConfig::mlp(2, 2, 2, 4), config, 3).unwrap()
+    }
+
+    #[test]
+    fn a_linear_schedule_lowers_the_rate_over_each_stage_and_starts_the_next_stage_at_full_rate() {
+        let mut l = learner(1);
+        l.config.lr_schedule = crate::config::LrSchedule::Linear;
+        l.algorithm.set_lr_factor(1.0);
+        let base = l.config.a2c.lr;
+        let mut rates = Vec::new();
+        for _ in 0..4 {
+            l.on_policy_update(&batch(l.target()), &mut NoReplay).unwrap();
+            rates.push(l.algorithm.optimiser().lr / base);
+        }
+        // 8 env steps per update of a 24-step stage: each update's rate from the steps before it.
+        let want = [1.0, 2.0 / 3.0, 1.0 / 3.0, 1.0];
+        assert!(rates.iter().zip(want).all(|(r, w)| (r - w).abs() < 1e-12), "{rates:?}");
+        assert_eq!(l.progress().stage, 1);
     }
 
     #[test]

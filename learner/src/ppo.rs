@@ -166,6 +166,10 @@ impl Algorithm for Ppo {
         Ok(stats)
     }
 
+    fn set_lr_factor(&mut self, factor: f64) {
+        self.a2c.set_lr_factor(factor);
+    }
+
     fn optimiser(&self) -> &Adam {
         &self.a2c.opt
     }
