@@ -45,11 +45,39 @@ pub struct A2cConfig {
     pub hbsr_gap: usize,
     /// Global gradient-norm clip.
     pub max_grad_norm: f32,
+    /// What the critic loss regresses on the return (see [`Critic`]).
+    pub critic: Critic,
+    /// GAE's λ for the advantage (Schulman et al. 2016); 1: the n-step return minus V(s), A3C's.
+    pub gae_lambda: f32,
+}
+
+/// `learner.a2c.critic`: which estimate ½(R − ·)² trains. The network has one Q head (ACER needs
+/// Q(s,a)); V(s) = Σ_a π(a|s)·Q(s,a).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Critic {
+    /// Q(s,a) of the taken action: each action's value learns from its own samples only.
+    #[default]
+    Q,
+    /// V(s) with π held fixed (a state-value critic, as A2C's and PPO's own): every action's Q
+    /// moves with weight π(a|s) on every sample.
+    V,
+}
+
+impl Critic {
+    /// The critic's estimate of each step, from the heads' rows of the steps: `pi` and `q` [n, N],
+    /// `q_a` [n] (Q of the taken action).
+    pub fn estimate(self, pi: &Tensor, q: &Tensor, q_a: Tensor) -> Result<Tensor> {
+        match self {
+            Self::Q => Ok(q_a),
+            Self::V => (pi.detach() * q)?.sum(D::Minus1),
+        }
+    }
 }
 
 impl Default for A2cConfig {
     fn default() -> Self {
-        Self { lr: 4e-3, gamma: 0.99, entropy_coef: 0.01, entropy_floor: 0.0, entropy_floor_rate: 0.05, value_coef: 0.5, hbsr_coef: 0.0, hbsr_gap: 1, max_grad_norm: 0.5 }
+        Self { lr: 4e-3, gamma: 0.99, entropy_coef: 0.01, entropy_floor: 0.0, entropy_floor_rate: 0.05, value_coef: 0.5, hbsr_coef: 0.0, hbsr_gap: 1, max_grad_norm: 0.5, critic: Critic::Q, gae_lambda: 1.0 }
     }
 }
 
@@ -441,6 +469,22 @@ impl A2c {
         Ok(stats)
     }
 
+    /// Each step's advantage and the return its critic regresses on, from V(s) of every row: GAE
+    /// at λ < 1, else the n-step return R and R − V(s).
+    pub fn advantages(&self, batch: &RolloutBatch, values: &[f32]) -> (Vec<f32>, Vec<f32>) {
+        let (t_n, gamma) = (batch.steps, self.config.gamma);
+        let value_of = |i: usize| values[i / t_n * (t_n + 1) + i % t_n];
+        if self.config.gae_lambda < 1.0 {
+            let adv = crate::ppo::gae(&batch.rewards, &batch.flags, values, t_n, gamma, self.config.gae_lambda);
+            let returns = adv.iter().enumerate().map(|(i, a)| a + value_of(i)).collect();
+            (adv, returns)
+        } else {
+            let returns = n_step_returns(&batch.rewards, &batch.flags, values, t_n, gamma);
+            let adv = returns.iter().enumerate().map(|(i, r)| r - value_of(i)).collect();
+            (adv, returns)
+        }
+    }
+
     /// The on-policy loss of the batch and its statistics (`grad_norm` 0: no step taken yet).
     pub fn loss(&self, model: &Model, batch: &RolloutBatch) -> Result<(Tensor, UpdateStats)> {
         self.loss_with(model, batch, |x| batch.forward(model, x))
@@ -453,7 +497,7 @@ impl A2c {
         let targets_rows: Vec<u32> = batch.targets.iter().flat_map(|&t| std::iter::repeat_n(t, t_n + 1)).collect();
         let heads = forward(&model.input(&batch.obs, &targets_rows)?)?;
         let values: Vec<f32> = heads.value()?.detach().to_vec1()?;
-        let returns = n_step_returns(&batch.rewards, &batch.flags, &values, t_n, self.config.gamma);
+        let (adv, returns) = self.advantages(batch, &values);
 
         // Rows of the taken steps (every row but each rollout's bootstrap row).
         let step_rows: Vec<u32> = (0..b_n).flat_map(|b| (0..t_n).map(move |t| (b * (t_n + 1) + t) as u32)).collect();
@@ -467,7 +511,6 @@ impl A2c {
 
         let pi_a: Vec<f32> = log_pi_a.detach().exp()?.to_vec1()?;
         let rho: Vec<f32> = pi_a.iter().zip(&batch.mu_taken).map(|(p, m)| (p / m.max(1e-8)).min(1.0)).collect();
-        let adv: Vec<f32> = step_rows.iter().zip(&returns).map(|(&row, r)| r - values[row as usize]).collect();
         let weighted_adv: Vec<f32> = rho.iter().zip(&adv).map(|(r, a)| r * a).collect();
 
         let n = step_rows.len();
@@ -475,7 +518,7 @@ impl A2c {
         let returns_t = Tensor::from_vec(returns, n, dev)?;
         let policy_loss = (log_pi_a * weighted_adv)?.mean_all()?.neg()?;
         let entropy = (&pi * &log_pi)?.sum(D::Minus1)?.mean_all()?.neg()?;
-        let value_loss = ((returns_t - q_a)?.sqr()?.mean_all()? * 0.5)?;
+        let value_loss = ((returns_t - self.config.critic.estimate(&pi, &q, q_a)?)?.sqr()?.mean_all()? * 0.5)?;
         let beta = self.entropy_weight();
         let mut loss = ((&policy_loss + (&value_loss * self.config.value_coef as f64)?)? - (&entropy * self.config.entropy_coef as f64)?)?;
         if self.entropy_extra > 0.0 {
@@ -654,5 +697,38 @@ mod tests {
         assert_eq!(r, vec![1.5, 1.0, 6.0]);
         let r = n_step_returns(&[1.0, 1.0, 1.0], &[0, FLAG_TRUNCATED, 0], &values, 3, 0.5);
         assert_eq!(r, vec![1.0 + 0.5 * 2.0, 2.0, 6.0]);
+    }
+
+    #[test]
+    fn the_v_critic_is_the_policy_weighted_q_and_moves_every_action_by_its_probability() {
+        let dev = candle_core::Device::Cpu;
+        let pi = candle_core::Var::from_slice(&[0.25f32, 0.75], (1, 2), &dev).unwrap();
+        let q = candle_core::Var::from_slice(&[1.0f32, 3.0], (1, 2), &dev).unwrap();
+        let q_a = q.as_tensor().narrow(1, 0, 1).unwrap().squeeze(1).unwrap();
+        let taken = Critic::Q.estimate(pi.as_tensor(), q.as_tensor(), q_a.clone()).unwrap();
+        assert_eq!(taken.to_vec1::<f32>().unwrap(), vec![1.0]);
+        let v = Critic::V.estimate(pi.as_tensor(), q.as_tensor(), q_a).unwrap();
+        assert_eq!(v.to_vec1::<f32>().unwrap(), vec![0.25 + 0.75 * 3.0]);
+        // ∂V/∂Q(s,a) = π(a|s); π is held fixed, so the critic loss does not move the policy.
+        let grads = v.sum_all().unwrap().backward().unwrap();
+        assert_eq!(grads.get(q.as_tensor()).unwrap().to_vec2::<f32>().unwrap(), vec![vec![0.25, 0.75]]);
+        assert!(grads.get(pi.as_tensor()).is_none());
+    }
+
+    #[test]
+    fn advantages_are_the_n_step_ones_at_lambda_one_and_gae_below() {
+        let model = Model::new(crate::net::NetConfig::mlp(1, 2, 1, 4), 1).unwrap();
+        // Two rollouts of 3 steps; the second ends its episode at step 1.
+        let batch = RolloutBatch { steps: 3, obs_len: 1, rollouts: 2, obs: vec![0.0; 8], targets: vec![0, 0], actions: vec![0; 6], rewards: vec![1.0, 0.0, 2.0, 1.0, 1.0, 1.0], flags: vec![0, 0, 0, 0, FLAG_DONE, 0], mu_taken: vec![0.5; 6], policy_versions: vec![0, 0], hosts: vec![0, 0], ..Default::default() };
+        let values = [1.0, 2.0, 3.0, 10.0, 0.5, 0.5, 0.5, 4.0];
+        let a2c = |gae_lambda| A2c::new(&model, A2cConfig { gamma: 0.5, gae_lambda, ..Default::default() }).unwrap();
+        let (adv, returns) = a2c(1.0).advantages(&batch, &values);
+        assert_eq!(returns, n_step_returns(&batch.rewards, &batch.flags, &values, 3, 0.5));
+        assert_eq!(adv, vec![returns[0] - 1.0, returns[1] - 2.0, returns[2] - 3.0, returns[3] - 0.5, returns[4] - 0.5, returns[5] - 0.5]);
+        let (adv, returns) = a2c(0.5).advantages(&batch, &values);
+        assert_eq!(adv, crate::ppo::gae(&batch.rewards, &batch.flags, &values, 3, 0.5, 0.5));
+        // The critic's target is the λ-return A + V(s).
+        assert_eq!(returns[2], adv[2] + 3.0);
+        assert_eq!(returns[5], adv[5] + 0.5);
     }
 }

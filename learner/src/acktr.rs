@@ -138,17 +138,19 @@ impl Acktr {
     }
 
     /// ACKTR's sampled Fisher loss over the batch's steps: −mean log π(a_t) (the actions were drawn
-    /// from the behaviour policy, ≈ π) − mean (Q(s,a) − sg(Q(s,a) + ε))², ε ~ N(0, 1).
-    fn fisher_loss(&self, log_pi: &Tensor, q: &Tensor, batch: &RolloutBatch) -> candle_core::Result<Tensor> {
+    /// from the behaviour policy, ≈ π) − mean (c − sg(c + ε))², ε ~ N(0, 1), with c the critic's
+    /// estimate (`learner.a2c.critic`: Q(s,a) or V(s)).
+    fn fisher_loss(&self, (log_pi, pi, q): &(Tensor, Tensor, Tensor), batch: &RolloutBatch) -> candle_core::Result<Tensor> {
         let (dev, rows) = (log_pi.device(), step_rows(batch, log_pi.device())?);
         let n = rows.dims1()?;
         let actions = Tensor::from_slice(&batch.actions, (n, 1), dev)?;
         let log_pi_a = log_pi.index_select(&rows, 0)?.gather(&actions, 1)?.squeeze(1)?;
-        let q_a = q.index_select(&rows, 0)?.gather(&actions, 1)?.squeeze(1)?;
+        let (pi, q) = (pi.index_select(&rows, 0)?, q.index_select(&rows, 0)?);
+        let c = self.a2c.config.critic.estimate(&pi, &q, q.gather(&actions, 1)?.squeeze(1)?)?;
         let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0xf15e ^ self.updates);
         let noise: Vec<f32> = (0..n).map(|_| rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut rng)).collect();
-        let sample = (q_a.detach() + Tensor::from_vec(noise, n, dev)?)?;
-        log_pi_a.mean_all()?.neg()? - (q_a - sample)?.sqr()?.mean_all()?
+        let sample = (c.detach() + Tensor::from_vec(noise, n, dev)?)?;
+        log_pi_a.mean_all()?.neg()? - (c - sample)?.sqr()?.mean_all()?
     }
 
     /// Damped inverses with the damping split by π = √((tr A / dim A) / (tr G / dim G)).
@@ -208,12 +210,13 @@ impl Algorithm for Acktr {
         let (mut taps, mut inputs, mut outputs) = (Vec::new(), Vec::new(), None);
         let (loss, mut stats) = self.a2c.loss_with(model, batch, |x| {
             let (heads, layer_inputs, layer_taps) = model.net.forward_tapped(x)?;
-            (inputs, taps, outputs) = (layer_inputs, layer_taps, Some((heads.log_pi.clone(), heads.q.clone())));
+            (inputs, taps, outputs) = (layer_inputs, layer_taps, Some((heads.log_pi.clone(), heads.pi.clone(), heads.q.clone())));
             Ok(heads)
         })?;
         guard("on-policy loss", stats.loss)?;
-        let (log_pi, q) = outputs.expect("the loss ran the forward pass");
-        let fisher = self.fisher_loss(&log_pi, &q, batch)?;
+        let outputs = outputs.expect("the loss ran the forward pass");
+        let fisher = self.fisher_loss(&outputs, batch)?;
+        let log_pi = &outputs.0;
         let fisher_grads = fisher.backward()?;
         // The factors of the rows the Fisher loss averages over: the steps, not the bootstrap rows.
         let rows = step_rows(batch, log_pi.device())?;

@@ -160,6 +160,7 @@ fn validate_a2c(c: &A2cConfig) -> Result<(), ConfigError> {
     non_negative("learner.a2c.value_coef", c.value_coef, d.value_coef)?;
     non_negative("learner.a2c.hbsr_coef", c.hbsr_coef, d.hbsr_coef)?;
     count("learner.a2c.hbsr_gap", c.hbsr_gap, 0, 1_000_000)?;
+    in_range("learner.a2c.gae_lambda", c.gae_lambda, Closed(0.0), Closed(1.0), d.gae_lambda)?;
     positive("learner.a2c.max_grad_norm", c.max_grad_norm, d.max_grad_norm)
 }
 

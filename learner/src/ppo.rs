@@ -104,7 +104,8 @@ impl Ppo {
         let clipped = ratio.clamp(1.0 - self.config.clip, 1.0 + self.config.clip)?;
         let surrogate = (&ratio * &adv_t)?.minimum(&(clipped * &adv_t)?)?;
         let policy_loss = surrogate.mean_all()?.neg()?;
-        let value_loss = ((Tensor::from_vec(pick(returns), n, dev)? - q_a)?.sqr()?.mean_all()? * 0.5)?;
+        let critic = self.a2c.config.critic.estimate(&heads.pi, &heads.q, q_a)?;
+        let value_loss = ((Tensor::from_vec(pick(returns), n, dev)? - critic)?.sqr()?.mean_all()? * 0.5)?;
         let entropy = (&heads.pi * &heads.log_pi)?.sum(D::Minus1)?.mean_all()?.neg()?;
         let loss = ((&policy_loss + (&value_loss * self.a2c.config.value_coef as f64)?)? - (&entropy * self.config.entropy_coef as f64)?)?;
         let stats = UpdateStats {
