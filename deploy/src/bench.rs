@@ -329,10 +329,10 @@ fn bench_learner(seconds: f64, set: &[String], algo: Option<AlgoArg>) -> Result<
     let no_penalty = || Ok(None);
     // An algorithm that learns from replayed transitions (DQN) trains on a sample of its batch size.
     let transitions = match algorithm.transition_plan(batch.samples(), &mut || u64::MAX) {
-        Some((count, _)) => {
+        Some(plan) => {
             let mut table = opr_replay::transitions::TransitionTable::new(1 << 20);
             table.push(&TrajView::parse(buf.as_bytes(), &Expect::any())?);
-            Some(crate::serial::transition_batch(&table, 1, count, 3).context("a chunk is stored")?)
+            Some(crate::serial::transition_batch(&table, 1, plan.windows, plan.window, 3).context("a chunk is stored")?)
         }
         None => None,
     };

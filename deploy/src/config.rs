@@ -197,6 +197,9 @@ impl RunConfig {
         if !dqn && self.replay.transitions > 0 {
             bail!("key `replay.transitions`: only learner.algorithm = \"dqn\" replays transitions; leave it out (0) with {}", self.learner.algorithm.name());
         }
+        if dqn && self.learner.dqn.n_step as usize > self.actor.t_max {
+            bail!("key `learner.dqn.n_step`: windows of {} transitions, but the actors' chunks (actor.t_max) hold {} steps and a window lies within one; set it to at most {}", self.learner.dqn.n_step, self.actor.t_max, self.actor.t_max);
+        }
         if dqn && self.cluster.replay_index() != 0 {
             bail!("key `cluster.replay_host`: DQN's replay server reads the actors' chunks beside the learner; leave replay_host out (the main host)");
         }
@@ -286,6 +289,16 @@ mod tests {
         assert_eq!(sizes, vec![10, 11, 11]);
         let all: Vec<u32> = (0..3).flat_map(|i| c.agents_of(i)).collect();
         assert_eq!(all, (0..32).collect::<Vec<u32>>());
+    }
+
+    #[test]
+    fn dqn_windows_lie_within_one_chunk() {
+        let dqn = |n: &str| RunConfig::load(None, &["learner.algorithm=\"dqn\"".into(), "replay.transitions=1000".into(), "actor.t_max=5".into(), format!("learner.dqn.n_step={n}")]);
+        assert!(dqn("5").is_ok());
+        let e = format!("{:#}", dqn("6").unwrap_err());
+        assert!(e.contains("learner.dqn.n_step") && e.contains("actor.t_max") && e.contains("at most 5"), "{e}");
+        let e = format!("{:#}", dqn("0").unwrap_err());
+        assert!(e.contains("learner.dqn.n_step"), "{e}");
     }
 
     #[test]

@@ -38,16 +38,17 @@ impl ReplaySource for StoreReplay<'_> {
         self.transitions.map(|t| t.steps() as u64)
     }
 
-    fn sample_transitions(&mut self, mask: u64, count: u32, seed: u64) -> Option<RolloutBatch> {
-        transition_batch(self.transitions?, mask, count, seed)
+    fn sample_transitions(&mut self, mask: u64, count: u32, window: u32, seed: u64) -> Option<RolloutBatch> {
+        transition_batch(self.transitions?, mask, count, window, seed)
     }
 }
 
-/// `count` transitions of the target in `mask` sampled from `table` with `seed`, as the learner
-/// reads the replay server's reply (a chunk of one-step rollouts); None when none are stored.
-pub fn transition_batch(table: &TransitionTable, mask: u64, count: u32, seed: u64) -> Option<RolloutBatch> {
-    let mut buf = AlignedBuf::zeroed(table.sample_shape(count as usize)?.total_len());
-    table.sample_into(mask, count as usize, &mut rand::rngs::StdRng::seed_from_u64(seed), buf.as_mut_bytes()).ok()?;
+/// `count` windows of `window` transitions of the target in `mask` sampled from `table` with
+/// `seed`, as the learner reads the replay server's reply (a chunk of `window`-step rollouts);
+/// None when none are stored.
+pub fn transition_batch(table: &TransitionTable, mask: u64, count: u32, window: u32, seed: u64) -> Option<RolloutBatch> {
+    let mut buf = AlignedBuf::zeroed(table.sample_shape(count as usize, window as usize)?.total_len());
+    table.sample_into(mask, count as usize, window as usize, &mut rand::rngs::StdRng::seed_from_u64(seed), buf.as_mut_bytes()).ok()?;
     let mut batch = RolloutBatch::default();
     batch.push_chunk(&TrajView::parse(buf.as_bytes(), &opr_proto::traj::Expect::any()).ok()?).ok()?;
     Some(batch)

@@ -13,6 +13,17 @@ use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 
+/// What an algorithm that learns from replayed transitions asks of the replay per update.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TransitionPlan {
+    /// Windows of consecutive transitions per gradient step.
+    pub windows: u32,
+    /// Transitions per window (n-step Q-learning's n; 1: single transitions).
+    pub window: u32,
+    /// Gradient steps this update.
+    pub steps: u32,
+}
+
 /// Which algorithm a run trains with (`learner.algorithm`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -70,15 +81,16 @@ pub trait Algorithm: Send {
         Err(LearnerError::Usage(format!("{} does not learn from replayed episodes", self.kind().name())))
     }
 
-    /// Where it learns from replayed transitions instead of fresh rollouts (DQN): transitions per
-    /// gradient step, and the gradient steps an update that received `fresh` env steps takes
-    /// while the replay holds `stored()` transitions (0 while it fills; asked only by an algorithm
-    /// that replays). None: it learns from rollouts.
-    fn transition_plan(&self, _fresh: usize, _stored: &mut dyn FnMut() -> u64) -> Option<(u32, u32)> {
+    /// Where it learns from replayed transitions instead of fresh rollouts (DQN): what it asks of
+    /// the replay for an update that received `fresh` env steps while the replay holds `stored()`
+    /// transitions (no gradient steps while it fills; asked only by an algorithm that replays).
+    /// None: it learns from rollouts.
+    fn transition_plan(&self, _fresh: usize, _stored: &mut dyn FnMut() -> u64) -> Option<TransitionPlan> {
         None
     }
 
-    /// One gradient step on replayed transitions (a batch of one-step rollouts: rows s and s′).
+    /// One gradient step on replayed transitions (a batch of rollouts of `window` steps each: for
+    /// single transitions rows s and s′).
     fn transition_update(&mut self, _model: &Model, _batch: &RolloutBatch, _penalty: &Penalty, _guard: &LossGuard) -> Result<UpdateStats, LearnerError> {
         Err(LearnerError::Usage(format!("{} does not learn from replayed transitions", self.kind().name())))
     }

@@ -179,6 +179,12 @@ fn validate_acktr(c: &AcktrConfig) -> Result<(), ConfigError> {
 fn validate_dqn(c: &DqnConfig) -> Result<(), ConfigError> {
     let d = DqnConfig::default();
     count("learner.dqn.batch_size", c.batch_size, 1, opr_proto::sample::SampleRequest::MAX_COUNT)?;
+    count("learner.dqn.n_step", c.n_step, 1, opr_proto::sample::SampleRequest::MAX_WINDOW)?;
+    // A gradient step's windows are one sample request: at most MAX_COUNT transitions in all.
+    let per_step = c.batch_size.div_ceil(c.n_step) * c.n_step;
+    if per_step > opr_proto::sample::SampleRequest::MAX_COUNT {
+        return Err(ConfigError::new("learner.dqn.batch_size", format!("{} rounds up to {per_step} transitions in windows of learner.dqn.n_step = {}, more than the {} of one sample request", c.batch_size, c.n_step, opr_proto::sample::SampleRequest::MAX_COUNT)));
+    }
     positive("learner.dqn.replay_ratio", c.replay_ratio, d.replay_ratio)?;
     in_range("learner.dqn.epsilon_start", c.epsilon_start, Closed(0.0), Closed(1.0), d.epsilon_start)?;
     in_range("learner.dqn.epsilon_end", c.epsilon_end, Closed(0.0), Closed(1.0), d.epsilon_end)?;

@@ -1,11 +1,14 @@
 //! DQN (Mnih et al. 2015) as seed 003 configures it: Q-learning on transitions the replay server
 //! keeps FIFO and samples uniformly over steps, actors ε-greedy on Q with a linear schedule
 //! (1.0 → 0.1 over the first half of training there), an optional target network refreshed every
-//! k gradient steps, optional double DQN (van Hasselt et al. 2016), Huber or squared TD loss.
+//! k gradient steps, optional double DQN (van Hasselt et al. 2016), Huber or squared TD loss, and
+//! optional n-step targets: windows of n consecutive transitions of one agent, each step's target
+//! its return to the window's end plus the discounted bootstrap there (the backward view of A3C's
+//! n-step Q-learning, Mnih et al. 2016).
 //! The network is the actor-critic's; DQN trains its Q head and torso (the policy head is unused).
 
 use crate::a2c::{Adam, A2c, RolloutBatch, UpdateStats};
-use crate::algorithm::{Algorithm, AlgorithmKind, LossGuard, Penalty};
+use crate::algorithm::{Algorithm, AlgorithmKind, LossGuard, Penalty, TransitionPlan};
 use crate::checkpoint::{CheckpointMeta, CheckpointTensors};
 use crate::error::LearnerError;
 use crate::net::Model;
@@ -49,11 +52,15 @@ pub struct DqnConfig {
     /// Transitions the replay must hold before gradient steps are taken (it fills meanwhile, and
     /// again after a replay server restart: its transitions are kept in memory only).
     pub learning_starts: u64,
+    /// n of the n-step targets: transitions are replayed in windows of this many consecutive steps
+    /// (at most `actor.t_max`, the stored chunks' length), `batch_size / n_step` windows (rounded
+    /// up) per gradient step; 1: one-step Q-learning.
+    pub n_step: u32,
 }
 
 impl Default for DqnConfig {
     fn default() -> Self {
-        Self { batch_size: 64, replay_ratio: 4.0, target_update_every: 250, double: true, loss: TdLoss::Huber, epsilon_start: 1.0, epsilon_end: 0.05, epsilon_fraction: 0.5, learning_starts: 1000 }
+        Self { batch_size: 64, replay_ratio: 4.0, target_update_every: 250, double: true, loss: TdLoss::Huber, epsilon_start: 1.0, epsilon_end: 0.05, epsilon_fraction: 0.5, learning_starts: 1000, n_step: 1 }
     }
 }
 
@@ -71,8 +78,16 @@ pub fn td_target(reward: f32, flags: u8, next_online: &[f32], next_target: &[f32
     if flags & FLAG_DONE != 0 {
         return reward;
     }
-    let next = if double { next_target[opr_policy::net::argmax(next_online)] } else { next_target.iter().copied().fold(f32::NEG_INFINITY, f32::max) };
-    reward + gamma * next
+    reward + gamma * bootstrap_value(next_online, next_target, double)
+}
+
+/// Q̂(s) of a state bootstrapped from, given Q(s,·) of the online and the target network.
+pub fn bootstrap_value(online: &[f32], target: &[f32], double: bool) -> f32 {
+    if double {
+        target[opr_policy::net::argmax(online)]
+    } else {
+        target.iter().copied().fold(f32::NEG_INFINITY, f32::max)
+    }
 }
 
 pub struct Dqn {
@@ -96,23 +111,25 @@ impl Dqn {
         ((self.config.replay_ratio as f64 * fresh as f64 / self.config.batch_size as f64).round() as u32).max(1)
     }
 
-    /// The TD loss of a batch of transitions (each rollout one step: rows s and s′).
+    /// The TD loss of a batch of windows of transitions (rollouts of T steps, rows s₀ … s_T; for
+    /// single transitions s and s′): every step's target is its return to the window's end with
+    /// the bootstrap Q̂(s_T) there, cut at a terminal step; a time-out bootstraps from its own row
+    /// (its next observation is the next episode's), as A2C's n-step returns do.
     pub fn loss(&self, model: &Model, batch: &RolloutBatch) -> candle_core::Result<(Tensor, UpdateStats)> {
-        let (n, o, dev) = (batch.rollouts, batch.obs_len, &model.device);
-        let rows: Vec<u32> = batch.targets.iter().flat_map(|&t| [t, t]).collect();
+        let (t_n, dev) = (batch.steps, &model.device);
+        let rows: Vec<u32> = batch.targets.iter().flat_map(|&t| std::iter::repeat_n(t, t_n + 1)).collect();
         let q_all = model.net.forward(&model.input(&batch.obs, &rows)?)?.q;
-        let pick = |odd: u32| Tensor::from_vec((0..n as u32).map(|b| 2 * b + odd).collect::<Vec<u32>>(), n, dev);
-        let q_s = q_all.index_select(&pick(0)?, 0)?;
-        let next_online: Vec<Vec<f32>> = q_all.index_select(&pick(1)?, 0)?.detach().to_vec2()?;
-        let next_target = match &self.target {
-            Some(t) => {
-                let next_obs: Vec<f32> = (0..n).flat_map(|b| batch.obs[(2 * b + 1) * o..(2 * b + 2) * o].iter().copied()).collect();
-                t.net.forward(&t.input(&next_obs, &batch.targets)?)?.q.to_vec2()?
-            }
-            None => next_online.clone(),
+        let online: Vec<Vec<f32>> = q_all.detach().to_vec2()?;
+        let target = match &self.target {
+            // Every row, s₀ included: a time-out at the first step bootstraps from it.
+            Some(t) => t.net.forward(&t.input(&batch.obs, &rows)?)?.q.to_vec2()?,
+            None => online.clone(),
         };
-        let gamma = self.a2c.config.gamma;
-        let y: Vec<f32> = (0..n).map(|b| td_target(batch.rewards[b], batch.flags[b], &next_online[b], &next_target[b], gamma, self.config.double)).collect();
+        let bootstrap: Vec<f32> = online.iter().zip(&target).map(|(o, t)| bootstrap_value(o, t, self.config.double)).collect();
+        let y = crate::a2c::n_step_returns(&batch.rewards, &batch.flags, &bootstrap, t_n, self.a2c.config.gamma);
+        let step_rows: Vec<u32> = (0..batch.rollouts).flat_map(|b| (0..t_n).map(move |t| (b * (t_n + 1) + t) as u32)).collect();
+        let n = step_rows.len();
+        let q_s = q_all.index_select(&Tensor::from_vec(step_rows, n, dev)?, 0)?;
         let actions = Tensor::from_slice(&batch.actions, (n, 1), dev)?;
         let q_a = q_s.gather(&actions, 1)?.squeeze(1)?;
         let td = (q_a - Tensor::from_vec(y, n, dev)?)?;
@@ -147,9 +164,10 @@ impl Algorithm for Dqn {
         Err(LearnerError::Usage("dqn learns from replayed transitions (transition_update)".into()))
     }
 
-    fn transition_plan(&self, fresh_steps: usize, stored: &mut dyn FnMut() -> u64) -> Option<(u32, u32)> {
+    fn transition_plan(&self, fresh_steps: usize, stored: &mut dyn FnMut() -> u64) -> Option<TransitionPlan> {
         let steps = if stored() >= self.config.learning_starts { self.steps_for(fresh_steps) } else { 0 };
-        Some((self.config.batch_size, steps))
+        let window = self.config.n_step;
+        Some(TransitionPlan { windows: self.config.batch_size.div_ceil(window), window, steps })
     }
 
     fn transition_update(&mut self, model: &Model, batch: &RolloutBatch, penalty: &Penalty, guard: &LossGuard) -> Result<UpdateStats, LearnerError> {
@@ -233,10 +251,15 @@ mod tests {
         let a2c = A2c::new(&model, crate::a2c::A2cConfig::default()).unwrap();
         let dqn = Dqn::new(a2c, DqnConfig { batch_size: 64, replay_ratio: 4.0, learning_starts: 1000, ..Default::default() }, &model, 100).unwrap();
         // 640 fresh steps at ratio 4 and batch 64: 40 gradient steps, once the replay is full enough.
-        assert_eq!(dqn.transition_plan(640, &mut || 999), Some((64, 0)));
-        assert_eq!(dqn.transition_plan(640, &mut || 1000), Some((64, 40)));
+        let plan = |windows, window, steps| Some(TransitionPlan { windows, window, steps });
+        assert_eq!(dqn.transition_plan(640, &mut || 999), plan(64, 1, 0));
+        assert_eq!(dqn.transition_plan(640, &mut || 1000), plan(64, 1, 40));
         // A replay server restarted mid-run holds few transitions again, however long the run.
-        assert_eq!(dqn.transition_plan(640, &mut || 12), Some((64, 0)));
+        assert_eq!(dqn.transition_plan(640, &mut || 12), plan(64, 1, 0));
+        // 3-step windows: 22 of them (66 transitions) per gradient step.
+        let a2c = A2c::new(&model, crate::a2c::A2cConfig::default()).unwrap();
+        let dqn = Dqn::new(a2c, DqnConfig { batch_size: 64, replay_ratio: 4.0, learning_starts: 1000, n_step: 3, ..Default::default() }, &model, 100).unwrap();
+        assert_eq!(dqn.transition_plan(640, &mut || 1000), plan(22, 3, 40));
     }
 
     #[test]
@@ -254,5 +277,36 @@ mod tests {
         let d = (q[0][1] - y).abs();
         let huber = if d <= 1.0 { 0.5 * d * d } else { d - 0.5 };
         assert!((stats.loss - huber).abs() < 1e-5, "{} vs {huber}", stats.loss);
+    }
+
+    #[test]
+    fn n_step_targets_of_a_window_by_hand() {
+        // One window of 3 steps, no target network, squared loss, γ 0.5: each step's target is its
+        // return to the window's end plus the discounted max Q of the row after it.
+        let net = crate::net::NetConfig::mlp(2, 2, 1, 4);
+        let model = Model::new(net, 5).unwrap();
+        let a2c = A2c::new(&model, crate::a2c::A2cConfig { gamma: 0.5, ..Default::default() }).unwrap();
+        let dqn = Dqn::new(a2c, DqnConfig { target_update_every: 0, double: false, loss: TdLoss::Mse, n_step: 3, ..Default::default() }, &model, 100).unwrap();
+        let obs = vec![0.3, -0.2, 0.7, 0.1, -0.5, 0.4, 0.9, -0.8];
+        let q: Vec<Vec<f32>> = model.net.forward(&model.input(&obs, &[0; 4]).unwrap()).unwrap().q.to_vec2().unwrap();
+        let max = |r: usize| q[r][0].max(q[r][1]);
+        let actions = [1u32, 0, 1];
+        let loss_of = |flags: Vec<u8>| {
+            let batch = RolloutBatch { steps: 3, obs_len: 2, rollouts: 1, obs: obs.clone(), targets: vec![0], actions: actions.to_vec(), rewards: vec![1.0, 2.0, 3.0], flags, mu_taken: vec![0.5; 3], policy_versions: vec![0], hosts: vec![0], ..Default::default() };
+            dqn.loss(&model, &batch).unwrap().1.loss
+        };
+        let mse = |y: [f32; 3]| (0..3).map(|t| 0.5 * (q[t][actions[t] as usize] - y[t]).powi(2)).sum::<f32>() / 3.0;
+        let tail = 3.0 + 0.5 * max(3);
+        let cases = [
+            (vec![0, 0, 0], [1.0 + 0.5 * (2.0 + 0.5 * tail), 2.0 + 0.5 * tail, tail]),
+            // A terminal step at 1 cuts the return there.
+            (vec![0, FLAG_DONE, 0], [1.0 + 0.5 * 2.0, 2.0, tail]),
+            // A time-out at 0 bootstraps from its own row.
+            (vec![opr_proto::traj::FLAG_TRUNCATED, 0, 0], [1.0 + 0.5 * max(0), 2.0 + 0.5 * tail, tail]),
+        ];
+        for (flags, y) in cases {
+            let (got, want) = (loss_of(flags.clone()), mse(y));
+            assert!((got - want).abs() < 1e-5, "{flags:?}: {got} vs {want}");
+        }
     }
 }

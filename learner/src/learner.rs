@@ -9,7 +9,7 @@
 //! no generator to serialise (rand's `StdRng` has no stable serialised form).
 
 use crate::a2c::{Adam, RolloutBatch, UpdateStats};
-use crate::algorithm::Algorithm;
+use crate::algorithm::{Algorithm, TransitionPlan};
 use crate::acer::{AcerStats, StoredEpisodeBatch};
 use crate::checkpoint::{self, CheckpointMeta, CheckpointTensors};
 use crate::config::LearnerConfig;
@@ -37,9 +37,10 @@ pub trait ReplaySource {
     fn stored_transitions(&mut self) -> Option<u64> {
         None
     }
-    /// `count` transitions of the targets in `mask`, uniformly over the stored steps, as one-step
-    /// rollouts (rows s and s′); None when none are stored or the store does not answer.
-    fn sample_transitions(&mut self, _mask: u64, _count: u32, _seed: u64) -> Option<RolloutBatch> {
+    /// `count` windows of `window` consecutive transitions of one agent, of the targets in `mask`,
+    /// as rollouts of `window` steps (for single transitions rows s and s′); None when none are
+    /// stored or the store does not answer.
+    fn sample_transitions(&mut self, _mask: u64, _count: u32, _window: u32, _seed: u64) -> Option<RolloutBatch> {
         None
     }
 }
@@ -315,7 +316,7 @@ impl Learner {
         let env_steps = self.progress.env_steps;
         let plan = self.algorithm.transition_plan(batch.samples(), &mut || replay.stored_transitions().unwrap_or(env_steps));
         let stats = match plan {
-            Some((count, steps)) => self.transition_steps(count, steps, &mut rng, replay, update)?,
+            Some(plan) => self.transition_steps(plan, &mut rng, replay, update)?,
             None => self.on_policy_step(batch, update)?,
         };
         let (acer, off_policy_updates) = self.off_policy_steps(&mut rng, replay, update)?;
@@ -411,16 +412,16 @@ impl Learner {
         self.algorithm.on_policy(model, batch, &penalty, &guard)
     }
 
-    /// `steps` gradient steps on `count` replayed transitions each, of the current target (the
-    /// last step's statistics; zeros while the replay fills or has nothing yet).
-    fn transition_steps(&mut self, count: u32, steps: u32, rng: &mut StdRng, replay: &mut dyn ReplaySource, update: u64) -> Result<UpdateStats, LearnerError> {
+    /// The plan's gradient steps on its windows of replayed transitions each, of the current target
+    /// (the last step's statistics; zeros while the replay fills or has nothing yet).
+    fn transition_steps(&mut self, plan: TransitionPlan, rng: &mut StdRng, replay: &mut dyn ReplaySource, update: u64) -> Result<UpdateStats, LearnerError> {
         let mut last = UpdateStats::default();
         let (lr, ewc, model) = (self.config.a2c.lr, &self.ewc, &self.model);
         let penalty = ewc_penalty(ewc, model, lr, update);
         let guard = |what: &str, value: f32| check_finite(lr, what, value, update);
         let mask = 1u64 << self.order[self.progress.stage];
-        for _ in 0..steps {
-            let Some(batch) = replay.sample_transitions(mask, count, rng.random()) else { break };
+        for _ in 0..plan.steps {
+            let Some(batch) = replay.sample_transitions(mask, plan.windows, plan.window, rng.random()) else { break };
             last = self.algorithm.transition_update(model, &batch, &penalty, &guard)?;
         }
         Ok(last)

@@ -114,16 +114,16 @@ impl ReplaySource for BusReplay {
         self.ask(opr_proto::sample::SampleRequest::new(mask, count, seed), episodes).unwrap_or_default()
     }
 
-    /// Waits up to 1 s for the reply: one chunk of a step per transition.
-    fn sample_transitions(&mut self, mask: u64, count: u32, seed: u64) -> Option<RolloutBatch> {
+    /// Waits up to 1 s for the reply: one chunk of `window` steps per window of transitions.
+    fn sample_transitions(&mut self, mask: u64, count: u32, window: u32, seed: u64) -> Option<RolloutBatch> {
         let batch = |views: Vec<TrajView>| {
             let mut batch = RolloutBatch::default();
-            for v in views.iter().filter(|v| v.kind == opr_proto::traj::TrajKind::Chunk && v.shape.steps == 1) {
+            for v in views.iter().filter(|v| v.kind == opr_proto::traj::TrajKind::Chunk && v.shape.steps == window as usize) {
                 batch.push_chunk(v).ok()?;
             }
             (batch.rollouts > 0).then_some(batch)
         };
-        self.ask(opr_proto::sample::SampleRequest::transitions(mask, count, seed), batch).flatten()
+        self.ask(opr_proto::sample::SampleRequest::transitions(mask, count, window, seed), batch).flatten()
     }
 
     /// None: no answer in 1 s.

@@ -103,20 +103,20 @@ impl ReplaySource for MemoryReplay {
         Some(10 * target as u64 + 3)
     }
 
-    /// Transitions drawn from the request's seed (a third of them terminal).
-    fn sample_transitions(&mut self, mask: u64, count: u32, seed: u64) -> Option<RolloutBatch> {
+    /// Windows of transitions drawn from the request's seed (a third of the steps terminal).
+    fn sample_transitions(&mut self, mask: u64, count: u32, window: u32, seed: u64) -> Option<RolloutBatch> {
         self.requests.push((mask, count, seed));
-        let (mut rng, n) = (rand::rngs::StdRng::seed_from_u64(seed), count as usize);
+        let (mut rng, n, w) = (rand::rngs::StdRng::seed_from_u64(seed), count as usize, window as usize);
         Some(RolloutBatch {
-            steps: 1,
+            steps: w,
             obs_len: 3,
             rollouts: n,
-            obs: (0..n * 2 * 3).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            obs: (0..n * (w + 1) * 3).map(|_| rng.random_range(-1.0..1.0)).collect(),
             targets: vec![mask.trailing_zeros(); n],
-            actions: (0..n).map(|_| rng.random_range(0..2)).collect(),
-            rewards: (0..n).map(|_| rng.random_range(-1.0..1.0)).collect(),
-            flags: (0..n).map(|i| if i % 3 == 0 { FLAG_DONE } else { 0 }).collect(),
-            mu_taken: vec![0.5; n],
+            actions: (0..n * w).map(|_| rng.random_range(0..2)).collect(),
+            rewards: (0..n * w).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            flags: (0..n * w).map(|i| if i % 3 == 0 { FLAG_DONE } else { 0 }).collect(),
+            mu_taken: vec![0.5; n * w],
             policy_versions: vec![0; n],
             hosts: vec![0; n],
             ..Default::default()

@@ -28,20 +28,27 @@ pub struct SampleRequest {
     /// Stop adding episodes once the reply would exceed this many bytes (0: no limit).
     pub max_bytes: u32,
     pub seed: u64,
+    /// Transitions: consecutive steps of one agent per sampled window (1..=[`Self::MAX_WINDOW`];
+    /// 1: single transitions), and `count` windows of them; episodes: 0.
+    pub window: u32,
+    pub _reserved: u32,
 }
 
 impl SampleRequest {
     pub const MAX_COUNT: u32 = 4096;
     pub const EPISODES: u16 = 0;
     pub const TRANSITIONS: u16 = 1;
+    /// The longest window of consecutive transitions (n-step Q-learning's n).
+    pub const MAX_WINDOW: u32 = 64;
 
     pub fn new(target_mask: u64, count: u32, seed: u64) -> Self {
-        Self { magic: MAGIC, version: LAYOUT_VERSION, kind: Self::EPISODES, target_mask, count, max_bytes: 0, seed }
+        Self { magic: MAGIC, version: LAYOUT_VERSION, kind: Self::EPISODES, target_mask, count, max_bytes: 0, seed, window: 0, _reserved: 0 }
     }
 
-    /// `count` transitions of the targets in `target_mask`, uniformly over the stored steps.
-    pub fn transitions(target_mask: u64, count: u32, seed: u64) -> Self {
-        Self { kind: Self::TRANSITIONS, ..Self::new(target_mask, count, seed) }
+    /// `count` windows of `window` consecutive transitions of one agent each, of the targets in
+    /// `target_mask`, their first steps drawn uniformly over the stored steps that begin one.
+    pub fn transitions(target_mask: u64, count: u32, window: u32, seed: u64) -> Self {
+        Self { kind: Self::TRANSITIONS, window, ..Self::new(target_mask, count, seed) }
     }
 
     pub fn validate(&self) -> Result<(), Reject> {
@@ -55,6 +62,14 @@ impl SampleRequest {
         }
         if self.count == 0 || self.count > Self::MAX_COUNT {
             return Err(Reject::new(RejectReason::BadField, format!("count {} (1..={})", self.count, Self::MAX_COUNT)));
+        }
+        let windows = if self.kind == Self::TRANSITIONS { 1..=Self::MAX_WINDOW } else { 0..=0 };
+        if !windows.contains(&self.window) || self._reserved != 0 {
+            return Err(Reject::new(RejectReason::BadField, format!("window {} of a sample of kind {} ({windows:?}; reserved {})", self.window, self.kind, self._reserved)));
+        }
+        // Every transition of the reply counts, so a window does not multiply its size.
+        if self.kind == Self::TRANSITIONS && self.count * self.window > Self::MAX_COUNT {
+            return Err(Reject::new(RejectReason::BadField, format!("{} windows of {} transitions (at most {} in all)", self.count, self.window, Self::MAX_COUNT)));
         }
         if self.target_mask == 0 || self.target_mask >> crate::MAX_TARGETS != 0 {
             return Err(Reject::new(RejectReason::TargetOutOfRange, format!("target mask {:#x}", self.target_mask)));
@@ -120,8 +135,13 @@ mod tests {
 
     #[test]
     fn transitions_are_asked_of_one_target_and_unknown_kinds_are_refused() {
-        assert!(SampleRequest::transitions(1 << 3, 64, 1).validate().is_ok());
-        assert_eq!(SampleRequest::transitions(0b11, 64, 1).validate().unwrap_err().reason, RejectReason::BadField);
+        assert!(SampleRequest::transitions(1 << 3, 64, 1, 1).validate().is_ok());
+        assert_eq!(SampleRequest::transitions(0b11, 64, 1, 1).validate().unwrap_err().reason, RejectReason::BadField);
+        // Windows of 1..=64 transitions, at most 4096 transitions in all; episodes have none.
+        assert!(SampleRequest::transitions(1, 64, 64, 1).validate().is_ok());
+        for bad in [SampleRequest::transitions(1, 8, 0, 1), SampleRequest::transitions(1, 1, 65, 1), SampleRequest::transitions(1, 65, 64, 1), SampleRequest { window: 1, ..SampleRequest::new(1, 8, 1) }] {
+            assert_eq!(bad.validate().unwrap_err().reason, RejectReason::BadField, "{bad:?}");
+        }
         assert!(SampleRequest::new(0b11, 8, 1).validate().is_ok());
         let r = SampleRequest { kind: 7, ..SampleRequest::new(1, 8, 1) };
         assert_eq!(r.validate().unwrap_err().reason, RejectReason::BadKind);

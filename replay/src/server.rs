@@ -243,10 +243,11 @@ type SampleServer = iceoryx2::port::server::Server<opr_proto::bus::Ipc, SampleRe
 /// A sample request as the server holds it while answering.
 type SampleRequestIn = iceoryx2::active_request::ActiveRequest<opr_proto::bus::Ipc, SampleRequest, (), [u8], ()>;
 
-/// Answers a (valid) request for transitions with one chunk of a step per transition, written in
-/// place into the loaned reply; just the header (status EMPTY) when none of those targets are kept.
+/// Answers a (valid) request for transitions with one chunk of `window` steps per window of
+/// transitions, written in place into the loaned reply; just the header (status EMPTY) when none
+/// of those targets are kept, or their chunks are shorter than the window.
 fn answer_transitions(table: Option<&TransitionTable>, req: &SampleRequest, request: &SampleRequestIn, rng: &mut StdRng, rates: &mut Rates) {
-    let shape = table.and_then(|t| t.sample_shape(req.count as usize));
+    let shape = table.and_then(|t| t.sample_shape(req.count as usize, req.window as usize));
     if let (Some(table), Some(shape)) = (table, shape) {
         let total = REPLY_START + shape.total_len();
         let Ok(mut response) = request.loan_slice_uninit(total) else {
@@ -256,14 +257,14 @@ fn answer_transitions(table: Option<&TransitionTable>, req: &SampleRequest, requ
         // SAFETY: u8 has no invalid values; the header and the chunk cover all `total` bytes
         // before the response is sent.
         let buf = unsafe { &mut *(response.payload_mut() as *mut [core::mem::MaybeUninit<u8>] as *mut [u8]) };
-        let sampled = table.sample_into(req.target_mask, req.count as usize, rng, &mut buf[REPLY_START..]);
-        if let Err(e @ crate::transitions::TransitionError::MixedShapes(..)) = &sampled {
+        let sampled = table.sample_into(req.target_mask, req.count as usize, req.window as usize, rng, &mut buf[REPLY_START..]);
+        if let Err(e @ (crate::transitions::TransitionError::MixedShapes(..) | crate::transitions::TransitionError::WindowTooLong { .. })) = &sampled {
             tracing::warn!("transitions not sampled: {e}");
         }
         if sampled.is_ok() {
             write_reply_header(&mut buf[..], 1, STATUS_OK);
             rates.samples += 1;
-            rates.sampled_steps += req.count as u64;
+            rates.sampled_steps += (req.count * req.window) as u64;
             if let Err(e) = unsafe { response.assume_init() }.send() {
                 tracing::warn!("sample reply not delivered: {e:?}");
             }

@@ -1,6 +1,7 @@
 //! DQN's replay: the actors' rollout chunks kept whole in a FIFO ring bounded in steps, sampled
-//! uniformly over the stored steps. A sample is written as one chunk of a step per transition —
-//! agent i's two observations are s and s′ — so it is validated and read like any chunk.
+//! uniformly over the stored steps. A sample is written as one chunk of n steps per window of n
+//! consecutive transitions of one agent — for n = 1 agent i's two observations are s and s′ — so
+//! it is validated and read like any chunk (n-step Q-learning unrolls it as A2C does a rollout).
 
 use opr_proto::traj::{Expect, TrajKind, TrajShape, TrajView, TrajWriter, FLAG_DONE, FLAG_TRUNCATED};
 use opr_proto::AlignedBuf;
@@ -46,6 +47,8 @@ pub enum TransitionError {
     Empty,
     #[error("chunks of different shapes are stored ({0:?} and {1:?}); a run's actors share one")]
     MixedShapes(TrajShape, TrajShape),
+    #[error("windows of {window} transitions asked of chunks of {steps} steps (learner.dqn.n_step must not exceed actor.t_max)")]
+    WindowTooLong { window: usize, steps: usize },
 }
 
 impl TransitionTable {
@@ -77,21 +80,23 @@ impl TransitionTable {
         }
     }
 
-    /// The reply's shape for `count` transitions (None: nothing stored).
-    pub fn sample_shape(&self, count: usize) -> Option<TrajShape> {
+    /// The reply's shape for `count` windows of `window` transitions (None: nothing stored).
+    pub fn sample_shape(&self, count: usize, window: usize) -> Option<TrajShape> {
         let s = self.chunks.front()?.view().shape;
         // Transitions carry no recurrent state (DQN trains no recurrent network).
-        Some(TrajShape { agents: count, steps: 1, state_len: 0, ..s })
+        Some(TrajShape { agents: count, steps: window, state_len: 0, ..s })
     }
 
-    /// Writes `count` transitions of the target in `mask` (one bit; a request of several is
-    /// refused by its validation), each drawn uniformly over that target's stored steps (chunks by
-    /// their step count, then a step and an agent), into `buf` (exactly
-    /// `sample_shape(count).total_len()` bytes). A time-out's s′ is the next episode's first
-    /// observation, so such a step goes out flagged TRUNCATED with s′ = s (the learner bootstraps
-    /// from s, as A2C does there). O(count · obs).
-    pub fn sample_into(&self, mask: u64, count: usize, rng: &mut impl Rng, buf: &mut [u8]) -> Result<(), TransitionError> {
-        let shape = self.sample_shape(count).ok_or(TransitionError::Empty)?;
+    /// Writes `count` windows of `window` consecutive transitions of one agent, of the target in
+    /// `mask` (one bit; a request of several is refused by its validation), into `buf` (exactly
+    /// `sample_shape(count, window).total_len()` bytes): each window's chunk by its step count,
+    /// then its first step uniformly among those a window of the chunk can start at, and an agent.
+    /// Row `window` of an agent is the observation after its last step; when that step is a
+    /// time-out it is the next episode's first observation, so s′ = s stands in (the learner
+    /// bootstraps from s, as A2C does there; within a window a time-out's own row serves).
+    /// O(count · window · obs).
+    pub fn sample_into(&self, mask: u64, count: usize, window: usize, rng: &mut impl Rng, buf: &mut [u8]) -> Result<(), TransitionError> {
+        let shape = self.sample_shape(count, window).ok_or(TransitionError::Empty)?;
         let mut w = TrajWriter::new(buf, TrajKind::Chunk, shape).expect("buffer sized by sample_shape");
         let mut ids = Vec::with_capacity(count);
         let mut target = None;
@@ -102,13 +107,19 @@ impl TransitionTable {
                 return Err(TransitionError::MixedShapes(shape, v.shape));
             }
             let (a_n, n) = (v.shape.agents, v.shape.num_actions);
-            let (t, a) = (rng.random_range(0..v.shape.steps), rng.random_range(0..a_n));
-            let j = t * a_n + a;
+            if v.shape.steps < window {
+                return Err(TransitionError::WindowTooLong { window, steps: v.shape.steps });
+            }
+            let (t0, a) = (rng.random_range(0..=v.shape.steps - window), rng.random_range(0..a_n));
             let ob = shape.obs_len * shape.obs_dtype.size();
             let obs = |row: usize| &v.obs_bytes()[row * ob..(row + 1) * ob];
+            let mut j = t0 * a_n + a;
+            for t in 0..window {
+                j = (t0 + t) * a_n + a;
+                w.set_step(t, i, v.episode_ids()[j], obs(j), v.actions()[j], v.rewards()[j], v.flags()[j], &v.mu()[j * n..(j + 1) * n], &v.q()[j * n..(j + 1) * n]);
+            }
             let flags = v.flags()[j];
             let next = if flags & FLAG_TRUNCATED != 0 && flags & FLAG_DONE == 0 { j } else { j + a_n };
-            w.set_step(0, i, v.episode_ids()[j], obs(j), v.actions()[j], v.rewards()[j], flags, &v.mu()[j * n..(j + 1) * n], &v.q()[j * n..(j + 1) * n]);
             w.set_bootstrap_obs(i, obs(next));
             ids.push(v.agent_ids()[a]);
             target.get_or_insert(v.header.target_id);
@@ -165,9 +176,13 @@ mod tests {
     }
 
     fn sample(t: &TransitionTable, mask: u64, count: usize, seed: u64) -> Result<AlignedBuf, TransitionError> {
-        let shape = t.sample_shape(count).ok_or(TransitionError::Empty)?;
+        sample_windows(t, mask, count, 1, seed)
+    }
+
+    fn sample_windows(t: &TransitionTable, mask: u64, count: usize, window: usize, seed: u64) -> Result<AlignedBuf, TransitionError> {
+        let shape = t.sample_shape(count, window).ok_or(TransitionError::Empty)?;
         let mut buf = AlignedBuf::zeroed(shape.total_len());
-        t.sample_into(mask, count, &mut StdRng::seed_from_u64(seed), buf.as_mut_bytes())?;
+        t.sample_into(mask, count, window, &mut StdRng::seed_from_u64(seed), buf.as_mut_bytes())?;
         Ok(buf)
     }
 
@@ -245,5 +260,33 @@ mod tests {
         assert_eq!(v.header.target_id, 3);
         assert!(v.obs_f32().chunks(3).take(100).all(|o| o[0] == 2.0));
         assert_eq!(sample(&t, 1 << 5, 10, 5).unwrap_err(), TransitionError::Empty);
+    }
+
+    #[test]
+    fn a_window_is_consecutive_steps_of_one_agent_with_the_observation_after_its_last() {
+        let mut t = TransitionTable::new(1000);
+        for k in 0..3 {
+            push(&mut t, k, 0);
+        }
+        let buf = sample_windows(&t, 1, 300, 2, 9).unwrap();
+        let v = TrajView::parse(buf.as_bytes(), &Expect::any()).unwrap();
+        assert_eq!((v.shape.agents, v.shape.steps), (300, 2));
+        let obs = v.obs_f32();
+        let row = |t: usize, i: usize| &obs[(t * 300 + i) * 3..(t * 300 + i) * 3 + 3];
+        let mut starts = [0usize; 3];
+        for i in 0..300 {
+            let (k, first, a) = (row(0, i)[0], row(0, i)[1], row(0, i)[2]);
+            // The same chunk and agent, steps first and first + 1 of the stored three.
+            assert_eq!(row(1, i), &[k, first + 1.0, a][..]);
+            assert_eq!(v.rewards()[300 + i], k * 10.0 + first + 1.0);
+            starts[first as usize] += 1;
+            let last_flags = v.flags()[300 + i];
+            // After the last step: the stored next row, or s itself after a time-out.
+            let after = if last_flags == FLAG_TRUNCATED { row(1, i).to_vec() } else { vec![k, first + 2.0, a] };
+            assert_eq!(row(2, i), &after[..]);
+        }
+        // A window of 2 in 3 steps starts at step 0 or 1, never 2.
+        assert!(starts[2] == 0 && starts[0] > 100 && starts[1] > 100, "{starts:?}");
+        assert_eq!(sample_windows(&t, 1, 4, 4, 1).unwrap_err(), TransitionError::WindowTooLong { window: 4, steps: 3 });
     }
 }
