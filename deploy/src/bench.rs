@@ -257,19 +257,23 @@ fn bench_transport(seconds: f64) -> Result<Value> {
     for (name, size) in [("4kib", 4096usize), ("64kib", 65536), ("1mib", 1 << 20)] {
         // Sized for roughly `seconds` at the expected rate.
         let count = ((seconds * 2e9 / size as f64) as u64).clamp(1000, 1_000_000);
-        // Chunk path and raw bytes alternate, three runs each; the medians are reported.
+        // Chunk path and raw bytes alternate, three runs each; the medians are reported, and the
+        // ratio as the median of each adjacent pair's (this machine's load drifts between runs
+        // far more than within a pair).
         let (mut chunk, mut raw) = (Vec::new(), Vec::new());
         for _ in 0..3 {
             chunk.push(throughput(&run_id, size, false, count)?);
             raw.push(throughput(&run_id, size, true, count)?);
         }
+        let mut ratios: Vec<f64> = chunk.iter().zip(&raw).map(|(c, r)| c.1 / r.1).collect();
+        ratios.sort_by(f64::total_cmp);
         let (gbs, mps) = median_pair(chunk);
         let (raw_gbs, raw_mps) = median_pair(raw);
         out.insert(format!("gb_per_s_{name}"), json!(gbs));
         out.insert(format!("msgs_per_s_{name}"), json!(mps));
         out.insert(format!("raw_gb_per_s_{name}"), json!(raw_gbs));
         out.insert(format!("raw_msgs_per_s_{name}"), json!(raw_mps));
-        out.insert(format!("chunk_vs_raw_{name}"), json!(mps / raw_mps));
+        out.insert(format!("chunk_vs_raw_{name}"), json!(ratios[ratios.len() / 2]));
     }
     for (name, size) in [("4kib", 4096usize), ("1mib", 1 << 20)] {
         out.insert(format!("validate_gb_per_s_{name}"), json!(validation(size, seconds.min(1.0))?));
