@@ -113,11 +113,12 @@ impl TransitionTable {
             let (t0, a) = (rng.random_range(0..=v.shape.steps - window), rng.random_range(0..a_n));
             let ob = shape.obs_len * shape.obs_dtype.size();
             let obs = |row: usize| &v.obs_bytes()[row * ob..(row + 1) * ob];
-            let mut j = t0 * a_n + a;
             for t in 0..window {
-                j = (t0 + t) * a_n + a;
+                let j = (t0 + t) * a_n + a;
                 w.set_step(t, i, v.episode_ids()[j], obs(j), v.actions()[j], v.rewards()[j], v.flags()[j], &v.mu()[j * n..(j + 1) * n], &v.q()[j * n..(j + 1) * n]);
             }
+            // The window's last step.
+            let j = (t0 + window - 1) * a_n + a;
             let flags = v.flags()[j];
             let next = if flags & FLAG_TRUNCATED != 0 && flags & FLAG_DONE == 0 { j } else { j + a_n };
             w.set_bootstrap_obs(i, obs(next));
