@@ -136,6 +136,16 @@ fn episode_view<R>(bytes: &[u8], f: impl FnOnce(&opr_proto::traj::TrajView) -> R
 }
 
 /// Segment files of a run's episode folder, in order.
+/// Syncs the directory holding `path`, so a name just linked there survives a crash.
+fn sync_parent(path: &Path) -> Result<(), PersistError> {
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    File::open(dir).and_then(|d| d.sync_all()).map_err(|err| io_error(dir, err))
+}
+
+fn io_error(path: &Path, err: std::io::Error) -> PersistError {
+    PersistError::Io { path: path.into(), err }
+}
+
 pub fn segments(dir: &Path) -> Vec<PathBuf> {
     let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
         .map(|d| {
@@ -167,13 +177,39 @@ impl EpisodeLog {
         Self::create_file(&dir.join(format!("segment-{next:04}.mcap")))
     }
 
-    /// Opens a new log file at `path` (which must not exist). On failure nothing is left behind:
-    /// an empty or half-written file would be one more segment for every failed restart.
+    /// Opens a new log file at `path` (which must not exist). Its magic, header, schemas and
+    /// channels are written and synced under a temporary name (`<path>.part`) first, and only
+    /// then linked to `path`: a process killed in between leaves no segment that is not yet an
+    /// MCAP file (an empty one was left before, which recovery reads but no MCAP reader opens),
+    /// only a `.part` file that no listing counts and the next start at that name removes. On
+    /// failure nothing is left behind: an empty or half-written file would be one more segment
+    /// for every failed restart.
     pub fn create_file(path: &Path) -> Result<Self, PersistError> {
-        let file = std::fs::OpenOptions::new().create_new(true).write(true).open(path).map_err(|err| PersistError::Io { path: path.into(), err })?;
-        Self::start_file(path, file).inspect_err(|_| {
-            if let Err(e) = std::fs::remove_file(path) {
-                tracing::warn!("{}: cannot remove the segment that failed to start: {e}", path.display());
+        let mut part = path.as_os_str().to_owned();
+        part.push(".part");
+        let part = PathBuf::from(part);
+        match std::fs::remove_file(&part) {
+            Ok(()) => tracing::info!("{}: removed, a segment start cut short", part.display()),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(err) => return Err(PersistError::Io { path: part, err }),
+        }
+        let file = std::fs::OpenOptions::new().create_new(true).write(true).open(&part).map_err(|err| io_error(&part, err))?;
+        let mut linked = false;
+        let started = Self::start_file(path, file).and_then(|log| {
+            // A hard link, not a rename: it fails where `path` exists instead of replacing it.
+            std::fs::hard_link(&part, path).map_err(|err| io_error(path, err))?;
+            linked = true;
+            std::fs::remove_file(&part).map_err(|err| io_error(&part, err))?;
+            sync_parent(path)?;
+            Ok(log)
+        });
+        started.inspect_err(|_| {
+            // What this call created, and only that (never a `path` that was there before).
+            for p in [part.as_path()].into_iter().chain(linked.then_some(path)) {
+                match std::fs::remove_file(p) {
+                    Err(e) if e.kind() != std::io::ErrorKind::NotFound => tracing::warn!("{}: cannot remove the segment that failed to start: {e}", p.display()),
+                    _ => {}
+                }
             }
         })
     }
@@ -1143,6 +1179,28 @@ mod tests {
         t.note(&evicted(99)); // unknown episodes (stored and evicted in one batch) are ignored
         assert!(t.collectable().is_empty(), "the current segment is never collected");
         assert_eq!(t.targets, vec![0]);
+    }
+
+    #[test]
+    fn a_segment_appears_only_as_an_mcap_file_and_a_start_cut_short_leaves_none() {
+        let dir = tempfile::tempdir().unwrap();
+        // A start killed before its header reached the disk: the partial file under `.part`.
+        std::fs::write(dir.path().join("segment-0001.mcap.part"), b"\x89MC").unwrap();
+        assert!(segments(dir.path()).is_empty(), "a .part is not a segment");
+        let log = EpisodeLog::create(dir.path()).unwrap();
+        let path = dir.path().join("segment-0001.mcap");
+        assert_eq!(log.path(), path);
+        // Before any episode: already a whole MCAP start, synced, and the stale part is gone.
+        assert_eq!(&std::fs::read(&path).unwrap()[..8], MAGIC);
+        assert!(!dir.path().join("segment-0001.mcap.part").exists());
+        assert_eq!(segments(dir.path()), vec![path.clone()]);
+        log.finish().unwrap();
+        // A name that is taken stays as it was, and nothing else is left.
+        let before = std::fs::read(&path).unwrap();
+        assert!(matches!(EpisodeLog::create_file(&path), Err(PersistError::Io { .. })));
+        assert_eq!(std::fs::read(&path).unwrap(), before);
+        let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(names, vec![std::ffi::OsString::from("segment-0001.mcap")]);
     }
 
     #[test]
