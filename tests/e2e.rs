@@ -810,7 +810,8 @@ fn opr_keeps_earlier_targets_that_sequential_a3c_forgets() {
 /// final weights, evaluated greedily on 100 episodes, must complete clearly more of them than
 /// random actions on the same episodes, and ACER (no curriculum) must have replayed episodes.
 /// Measured: A2C 66 / 67 %, ACER 62 / 65 %, DQN at 300 k 45 / 25 %, at 500 k 61 / 65 % and
-/// 76 / 14 % (two sweeps); random 0 %.
+/// 76 / 14 % (two sweeps); random 0 %. With today's settings (2026-12-21): A2C 66 / 66 %, DQN
+/// 78 / 74 %, ACER 77 / 89 %.
 #[test]
 fn a2c_and_dqn_on_pointgoal_beat_a_random_policy_clearly() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
