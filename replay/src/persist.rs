@@ -135,7 +135,6 @@ fn episode_view<R>(bytes: &[u8], f: impl FnOnce(&opr_proto::traj::TrajView) -> R
     Ok(f(&view))
 }
 
-/// Segment files of a run's episode folder, in order.
 /// Syncs the directory holding `path`, so a name just linked there survives a crash.
 fn sync_parent(path: &Path) -> Result<(), PersistError> {
     let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
@@ -146,6 +145,7 @@ fn io_error(path: &Path, err: std::io::Error) -> PersistError {
     PersistError::Io { path: path.into(), err }
 }
 
+/// Segment files of a run's episode folder, in order.
 pub fn segments(dir: &Path) -> Vec<PathBuf> {
     let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
         .map(|d| {
