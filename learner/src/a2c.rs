@@ -215,6 +215,23 @@ pub fn n_step_returns(rewards: &[f32], flags: &[u8], values: &[f32], steps: usiz
     out
 }
 
+/// Each step's advantage and the return its critic regresses on, from V(s) of every row of the
+/// batch (T + 1 a rollout): GAE's at λ < 1 with the λ-return A + V(s), else the n-step return R
+/// and R − V(s) (A2C's and PPO's).
+pub fn advantages(batch: &RolloutBatch, values: &[f32], gamma: f32, lambda: f32) -> (Vec<f32>, Vec<f32>) {
+    let t_n = batch.steps;
+    let value_of = |i: usize| values[i / t_n * (t_n + 1) + i % t_n];
+    if lambda < 1.0 {
+        let adv = crate::ppo::gae(&batch.rewards, &batch.flags, values, t_n, gamma, lambda);
+        let returns = adv.iter().enumerate().map(|(i, a)| a + value_of(i)).collect();
+        (adv, returns)
+    } else {
+        let returns = n_step_returns(&batch.rewards, &batch.flags, values, t_n, gamma);
+        let adv = returns.iter().enumerate().map(|(i, r)| r - value_of(i)).collect();
+        (adv, returns)
+    }
+}
+
 #[derive(Clone, Copy, Debug, Default, Serialize)]
 pub struct UpdateStats {
     pub loss: f32,
@@ -469,22 +486,6 @@ impl A2c {
         Ok(stats)
     }
 
-    /// Each step's advantage and the return its critic regresses on, from V(s) of every row: GAE
-    /// at λ < 1, else the n-step return R and R − V(s).
-    pub fn advantages(&self, batch: &RolloutBatch, values: &[f32]) -> (Vec<f32>, Vec<f32>) {
-        let (t_n, gamma) = (batch.steps, self.config.gamma);
-        let value_of = |i: usize| values[i / t_n * (t_n + 1) + i % t_n];
-        if self.config.gae_lambda < 1.0 {
-            let adv = crate::ppo::gae(&batch.rewards, &batch.flags, values, t_n, gamma, self.config.gae_lambda);
-            let returns = adv.iter().enumerate().map(|(i, a)| a + value_of(i)).collect();
-            (adv, returns)
-        } else {
-            let returns = n_step_returns(&batch.rewards, &batch.flags, values, t_n, gamma);
-            let adv = returns.iter().enumerate().map(|(i, r)| r - value_of(i)).collect();
-            (adv, returns)
-        }
-    }
-
     /// The on-policy loss of the batch and its statistics (`grad_norm` 0: no step taken yet).
     pub fn loss(&self, model: &Model, batch: &RolloutBatch) -> Result<(Tensor, UpdateStats)> {
         self.loss_with(model, batch, |x| batch.forward(model, x))
@@ -497,7 +498,7 @@ impl A2c {
         let targets_rows: Vec<u32> = batch.targets.iter().flat_map(|&t| std::iter::repeat_n(t, t_n + 1)).collect();
         let heads = forward(&model.input(&batch.obs, &targets_rows)?)?;
         let values: Vec<f32> = heads.value()?.detach().to_vec1()?;
-        let (adv, returns) = self.advantages(batch, &values);
+        let (adv, returns) = advantages(batch, &values, self.config.gamma, self.config.gae_lambda);
 
         // Rows of the taken steps (every row but each rollout's bootstrap row).
         let step_rows: Vec<u32> = (0..b_n).flat_map(|b| (0..t_n).map(move |t| (b * (t_n + 1) + t) as u32)).collect();
@@ -717,15 +718,13 @@ mod tests {
 
     #[test]
     fn advantages_are_the_n_step_ones_at_lambda_one_and_gae_below() {
-        let model = Model::new(crate::net::NetConfig::mlp(1, 2, 1, 4), 1).unwrap();
         // Two rollouts of 3 steps; the second ends its episode at step 1.
         let batch = RolloutBatch { steps: 3, obs_len: 1, rollouts: 2, obs: vec![0.0; 8], targets: vec![0, 0], actions: vec![0; 6], rewards: vec![1.0, 0.0, 2.0, 1.0, 1.0, 1.0], flags: vec![0, 0, 0, 0, FLAG_DONE, 0], mu_taken: vec![0.5; 6], policy_versions: vec![0, 0], hosts: vec![0, 0], ..Default::default() };
         let values = [1.0, 2.0, 3.0, 10.0, 0.5, 0.5, 0.5, 4.0];
-        let a2c = |gae_lambda| A2c::new(&model, A2cConfig { gamma: 0.5, gae_lambda, ..Default::default() }).unwrap();
-        let (adv, returns) = a2c(1.0).advantages(&batch, &values);
+        let (adv, returns) = advantages(&batch, &values, 0.5, 1.0);
         assert_eq!(returns, n_step_returns(&batch.rewards, &batch.flags, &values, 3, 0.5));
         assert_eq!(adv, vec![returns[0] - 1.0, returns[1] - 2.0, returns[2] - 3.0, returns[3] - 0.5, returns[4] - 0.5, returns[5] - 0.5]);
-        let (adv, returns) = a2c(0.5).advantages(&batch, &values);
+        let (adv, returns) = advantages(&batch, &values, 0.5, 0.5);
         assert_eq!(adv, crate::ppo::gae(&batch.rewards, &batch.flags, &values, 3, 0.5, 0.5));
         // The critic's target is the λ-return A + V(s).
         assert_eq!(returns[2], adv[2] + 3.0);

@@ -127,8 +127,7 @@ impl Ppo {
         let t_n = batch.steps;
         let rows: Vec<u32> = batch.targets.iter().flat_map(|&t| std::iter::repeat_n(t, t_n + 1)).collect();
         let values: Vec<f32> = model.net.forward(&model.input(&batch.obs, &rows)?)?.value()?.to_vec1()?;
-        let mut adv = gae(&batch.rewards, &batch.flags, &values, t_n, self.a2c.config.gamma, self.config.gae_lambda);
-        let returns: Vec<f32> = adv.iter().enumerate().map(|(i, a)| a + values[i / t_n * (t_n + 1) + i % t_n]).collect();
+        let (mut adv, returns) = crate::a2c::advantages(batch, &values, self.a2c.config.gamma, self.config.gae_lambda);
         if self.config.normalize_advantages && adv.len() > 1 {
             let mean = adv.iter().sum::<f32>() / adv.len() as f32;
             let std = (adv.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / adv.len() as f32).sqrt();
