@@ -23,6 +23,7 @@ const LEN_BYTES: usize = 4;
 pub struct BatchWriter {
     buf: Vec<u8>,
     frames: usize,
+    last_len: usize,
 }
 
 impl BatchWriter {
@@ -40,6 +41,12 @@ impl BatchWriter {
         self.buf.extend_from_slice(&len.to_le_bytes());
         self.buf.extend_from_slice(message);
         self.frames += 1;
+        self.last_len = message.len();
+    }
+
+    /// The length of the frame pushed last.
+    pub fn last_len(&self) -> usize {
+        self.last_len
     }
 
     pub fn is_empty(&self) -> bool {
@@ -182,5 +189,10 @@ mod tests {
         w.push(&vec![0u8; MAX_BATCH_BYTES - 100]);
         // The header, its frame's length and the next length take 16 bytes of the 100 left.
         assert!(w.fits(84) && !w.fits(85));
+        // Another frame as long as the last does not fit: the bridge sends without waiting.
+        assert!(!w.fits(w.last_len()));
+        w.take();
+        w.push(&[0u8; 4096]);
+        assert!(w.last_len() == 4096 && w.fits(w.last_len()));
     }
 }

@@ -67,6 +67,10 @@ pub fn zenoh_config(c: &ClusterConfig) -> Result<zenoh::Config, BridgeError> {
     set("scouting/gossip/enabled", (c.mode != Mode::Client).to_string())?;
     set("listen/endpoints", json(&serde_json::json!(c.listen)))?;
     set("connect/endpoints", json(&serde_json::json!(c.connect)))?;
+    // Room for a whole 1 MiB batch (16 batches of 64 KiB) in the link's queue rather than 2: the
+    // put no longer waits on the transmitting thread for every second fragment (measured: 1 MiB
+    // chunks 0.76 → 1.04 GB/s through the bridges, raw zenoh 0.98 → 1.42; memory is taken lazily).
+    set("transport/link/tx/queue/size/data", "16".into())?;
     // Keep retrying a connect endpoint that is not up yet (hosts start in any order).
     set("connect/timeout_ms", "-1".into())?;
     set("connect/exit_on_failure", "false".into())?;
@@ -641,13 +645,35 @@ fn actor_outbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool
         .wait()
         .map_err(z)?;
     let mut batch = BatchWriter::default();
+    // When the batch being filled got its first frame.
+    let mut since: Option<Instant> = None;
     while !stop.load(Ordering::Relaxed) {
-        if !send_batched(&traj, &z_traj, &mut batch, traffic)? {
-            wait_for(&wake, Duration::from_millis(5));
+        let took = take_into(&traj, &z_traj, &mut batch, traffic)?;
+        if batch.is_empty() {
+            if !took {
+                wait_for(&wake, Duration::from_millis(5));
+            }
+            continue;
         }
+        // Large chunks fill a batch at once: waiting for another that cannot fit only delays it.
+        if !batch.fits(batch.last_len()) || since.get_or_insert_with(Instant::now).elapsed() >= CHUNK_LINGER {
+            z_traj.put(batch.take()).wait().map_err(z)?;
+            since = None;
+        } else {
+            std::thread::sleep(CHUNK_LINGER / 4);
+        }
+    }
+    if !batch.is_empty() {
+        z_traj.put(batch.take()).wait().map_err(z)?;
     }
     Ok(())
 }
+
+/// How long the chunks of one batch wait for more once it has its first. Small chunks come
+/// faster than a subscriber's buffer holds them: waiting, one put carries a hundred 4 KiB chunks
+/// instead of eight (zenoh's, the kernel's and the wake-ups' cost is per put), and 100 µs is
+/// little beside a network's latency and an actor's rollout.
+const CHUNK_LINGER: Duration = Duration::from_micros(100);
 
 /// A host without the replay server, outbound: its episodes (reliably, in order) and each of its
 /// processes' status (stamped with this host's index) to the replay server's host; this host's
@@ -724,6 +750,16 @@ fn replay_outbound(plan: &BridgePlan, host_index: u32, session: &zenoh::Session,
 /// Sends what `from` holds now (at most 64 messages) to `to` in batches; whether there was any.
 /// A lone message still goes at once: nothing waits for a batch to fill.
 fn send_batched(from: &opr_proto::bus::BytesSubscriber, to: &zenoh::pubsub::Publisher, batch: &mut BatchWriter, traffic: &Traffic) -> Result<bool, BridgeError> {
+    let any = take_into(from, to, batch, traffic)?;
+    if !batch.is_empty() {
+        to.put(batch.take()).wait().map_err(z)?;
+    }
+    Ok(any)
+}
+
+/// Moves what `from` holds now (at most 64 messages) into `batch`, putting it to `to` whenever
+/// it is full; whether there was any.
+fn take_into(from: &opr_proto::bus::BytesSubscriber, to: &zenoh::pubsub::Publisher, batch: &mut BatchWriter, traffic: &Traffic) -> Result<bool, BridgeError> {
     let mut any = false;
     for _ in 0..64 {
         let Ok(Some(s)) = from.receive() else { break };
@@ -733,9 +769,6 @@ fn send_batched(from: &opr_proto::bus::BytesSubscriber, to: &zenoh::pubsub::Publ
         batch.push(s.payload());
         traffic.sent(s.payload().len());
         any = true;
-    }
-    if !batch.is_empty() {
-        to.put(batch.take()).wait().map_err(z)?;
     }
     Ok(any)
 }

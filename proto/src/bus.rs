@@ -42,8 +42,14 @@ pub enum BusError {
     ForeignFile { path: String, uid: u32 },
 }
 
-/// Chunks the learner's trajectory subscriber holds before a publisher waits.
-pub const TRAJ_BUFFER: usize = 16;
+/// Chunks a trajectory subscriber (the learner, an actor host's bridge) holds before a publisher
+/// waits. Deep enough that a bridge gathering small chunks into one network message for 100 µs
+/// does not stall the actors; the credits, not this buffer, bound the chunks in flight.
+pub const TRAJ_BUFFER: usize = 64;
+/// Trajectory subscribers at once: the learner, the replay server (DQN's transitions) or a
+/// bridge, and one more while a restarted one's dead port is cleaned up. Every publisher's shared
+/// memory holds `subscribers × (buffer + borrowed)` chunks, so this is kept small.
+const TRAJ_SUBSCRIBERS: usize = 4;
 /// Episodes the replay server's subscriber holds before a publisher waits.
 pub const EPISODE_BUFFER: usize = 64;
 
@@ -130,7 +136,7 @@ impl Bus {
 
     /// A lossless byte topic (trajectories, episodes, benchmarks): a full subscriber buffer makes the
     /// publisher wait rather than drop.
-    fn lossless_bytes(&self, topic: &str, buffer: usize) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], ()>, BusError> {
+    fn lossless_bytes(&self, topic: &str, buffer: usize, subscribers: usize) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, [u8], ()>, BusError> {
         self.node
             .service_builder(&Self::name(topic)?)
             .publish_subscribe::<[u8]>()
@@ -140,7 +146,7 @@ impl Bus {
             .subscriber_max_borrowed_samples(4)
             .history_size(0)
             .max_publishers(MAX_PORTS)
-            .max_subscribers(8)
+            .max_subscribers(subscribers)
             .max_nodes(MAX_PORTS)
             .open_or_create()
             .map_err(ice("open byte topic"))
@@ -178,22 +184,22 @@ impl Bus {
     }
 
     pub fn traj_publisher(&self, initial_len: usize) -> Result<BytesPublisher, BusError> {
-        Self::bytes_publisher(self.lossless_bytes(topic::TRAJ, TRAJ_BUFFER)?, initial_len)
+        Self::bytes_publisher(self.lossless_bytes(topic::TRAJ, TRAJ_BUFFER, TRAJ_SUBSCRIBERS)?, initial_len)
     }
     pub fn traj_subscriber(&self) -> Result<BytesSubscriber, BusError> {
-        self.lossless_bytes(topic::TRAJ, TRAJ_BUFFER)?.subscriber_builder().buffer_size(TRAJ_BUFFER).create().map_err(ice("create subscriber"))
+        self.lossless_bytes(topic::TRAJ, TRAJ_BUFFER, TRAJ_SUBSCRIBERS)?.subscriber_builder().buffer_size(TRAJ_BUFFER).create().map_err(ice("create subscriber"))
     }
     pub fn episode_publisher(&self, initial_len: usize) -> Result<BytesPublisher, BusError> {
-        Self::bytes_publisher(self.lossless_bytes(topic::EPISODES, EPISODE_BUFFER)?, initial_len)
+        Self::bytes_publisher(self.lossless_bytes(topic::EPISODES, EPISODE_BUFFER, 8)?, initial_len)
     }
     pub fn episode_subscriber(&self) -> Result<BytesSubscriber, BusError> {
-        self.lossless_bytes(topic::EPISODES, EPISODE_BUFFER)?.subscriber_builder().buffer_size(EPISODE_BUFFER).create().map_err(ice("create subscriber"))
+        self.lossless_bytes(topic::EPISODES, EPISODE_BUFFER, 8)?.subscriber_builder().buffer_size(EPISODE_BUFFER).create().map_err(ice("create subscriber"))
     }
     pub fn bench_publisher(&self, topic: &str, initial_len: usize) -> Result<BytesPublisher, BusError> {
-        Self::bytes_publisher(self.lossless_bytes(topic, 16)?, initial_len)
+        Self::bytes_publisher(self.lossless_bytes(topic, 16, 8)?, initial_len)
     }
     pub fn bench_subscriber(&self, topic: &str) -> Result<BytesSubscriber, BusError> {
-        self.lossless_bytes(topic, 16)?.subscriber_builder().buffer_size(16).create().map_err(ice("create subscriber"))
+        self.lossless_bytes(topic, 16, 8)?.subscriber_builder().buffer_size(16).create().map_err(ice("create subscriber"))
     }
     pub fn params_publisher(&self, initial_len: usize) -> Result<BytesPublisher, BusError> {
         Self::bytes_publisher(self.latest_bytes(topic::PARAMS)?, initial_len)
