@@ -9,7 +9,7 @@
 //! `Σ_a [1 − c/ρ(a)]₊ π(a)(Q(x,a) − V(x))·∇log π(a)`; critic `½(Q_ret − Q(x,a))²`;
 //! CLEAR `0.01·KL(μ ‖ π) + 0.005·(V − V_stored)²`.
 
-use crate::a2c::{Adam, A2c, RolloutBatch, UpdateStats};
+use crate::a2c::{A2c, RolloutBatch, UpdateStats};
 use crate::algorithm::{Algorithm, AlgorithmKind, LossGuard, Penalty};
 use crate::checkpoint::{CheckpointError, CheckpointMeta, CheckpointTensors};
 use crate::error::LearnerError;
@@ -287,13 +287,7 @@ impl Algorithm for Acer {
         Ok(stats)
     }
 
-    fn set_lr_factor(&mut self, factor: f64) {
-        self.a2c.set_lr_factor(factor);
-    }
-
-    fn optimiser(&self) -> &Adam {
-        &self.a2c.opt
-    }
+    crate::algorithm::optimiser_of_its_a2c!();
 
     fn average(&self) -> Option<&Model> {
         self.average.as_ref()

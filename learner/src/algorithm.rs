@@ -136,3 +136,18 @@ pub fn make(kind: AlgorithmKind, model: &Model, config: &crate::config::LearnerC
         AlgorithmKind::Acktr => Box::new(crate::acktr::Acktr::new(a2c, config.acktr, model)?),
     })
 }
+
+/// `set_lr_factor` and `optimiser` for an algorithm that trains through the Adam of its `a2c`
+/// field (ACER, PPO, DQN): the one place that delegation is written.
+macro_rules! optimiser_of_its_a2c {
+    () => {
+        fn set_lr_factor(&mut self, factor: f64) {
+            self.a2c.set_lr_factor(factor);
+        }
+
+        fn optimiser(&self) -> &$crate::a2c::Adam {
+            &self.a2c.opt
+        }
+    };
+}
+pub(crate) use optimiser_of_its_a2c;

@@ -7,7 +7,7 @@
 //! n-step Q-learning, Mnih et al. 2016).
 //! The network is the actor-critic's; DQN trains its Q head and torso (the policy head is unused).
 
-use crate::a2c::{Adam, A2c, RolloutBatch, UpdateStats};
+use crate::a2c::{A2c, RolloutBatch, UpdateStats};
 use crate::algorithm::{Algorithm, AlgorithmKind, LossGuard, Penalty, TransitionPlan};
 use crate::checkpoint::{CheckpointMeta, CheckpointTensors};
 use crate::error::LearnerError;
@@ -187,13 +187,7 @@ impl Algorithm for Dqn {
         Behaviour::EpsilonGreedy(epsilon(&self.config, env_steps, self.budget))
     }
 
-    fn set_lr_factor(&mut self, factor: f64) {
-        self.a2c.set_lr_factor(factor);
-    }
-
-    fn optimiser(&self) -> &Adam {
-        &self.a2c.opt
-    }
+    crate::algorithm::optimiser_of_its_a2c!();
 
     fn save(&self, tensors: &mut HashMap<String, Tensor>, meta: &mut CheckpointMeta) {
         self.a2c.save(tensors, meta);

@@ -3,7 +3,7 @@
 //! advantages normalised per batch. The probability ratio is π/μ against the behaviour policy μ the
 //! actors recorded with every step, so lagging asynchronous actors are clipped like stale data.
 
-use crate::a2c::{Adam, A2c, RolloutBatch, UpdateStats};
+use crate::a2c::{A2c, RolloutBatch, UpdateStats};
 use crate::algorithm::{Algorithm, AlgorithmKind, LossGuard, Penalty};
 use crate::checkpoint::{CheckpointMeta, CheckpointTensors};
 use crate::error::LearnerError;
@@ -166,13 +166,7 @@ impl Algorithm for Ppo {
         Ok(stats)
     }
 
-    fn set_lr_factor(&mut self, factor: f64) {
-        self.a2c.set_lr_factor(factor);
-    }
-
-    fn optimiser(&self) -> &Adam {
-        &self.a2c.opt
-    }
+    crate::algorithm::optimiser_of_its_a2c!();
 
     fn save(&self, tensors: &mut HashMap<String, Tensor>, meta: &mut CheckpointMeta) {
         self.a2c.save(tensors, meta);
