@@ -53,6 +53,11 @@ impl BatchWriter {
         self.frames == 0
     }
 
+    /// How many frames the batch holds.
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
     /// The batch's bytes; the writer is empty again.
     pub fn take(&mut self) -> Vec<u8> {
         self.frames = 0;
@@ -146,8 +151,9 @@ mod tests {
             assert!(w.fits(m.len()));
             w.push(m);
         }
+        assert_eq!(w.frames(), 5);
         let bytes = w.take();
-        assert!(w.is_empty() && w.take().is_empty());
+        assert!(w.is_empty() && w.frames() == 0 && w.take().is_empty());
         assert_eq!(frames(&ZBytes::from(bytes.clone())), (messages.clone(), None));
         // The same batch as zenoh hands over a fragmented message: in pieces that split lengths.
         let mut writer = ZBytes::writer();

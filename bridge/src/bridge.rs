@@ -645,8 +645,9 @@ fn actor_outbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool
         .wait()
         .map_err(z)?;
     let mut batch = BatchWriter::default();
-    // When the batch being filled got its first frame.
-    let mut since: Option<Instant> = None;
+    // When the batch being filled got its first frame, and whether chunks come densely enough to
+    // gather (the last batch sent held more than one): a lone chunk now and then goes at once.
+    let (mut since, mut gathering): (Option<Instant>, bool) = (None, false);
     while !stop.load(Ordering::Relaxed) {
         let took = take_into(&traj, &z_traj, &mut batch, traffic)?;
         if batch.is_empty() {
@@ -656,7 +657,9 @@ fn actor_outbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool
             continue;
         }
         // Large chunks fill a batch at once: waiting for another that cannot fit only delays it.
-        if !batch.fits(batch.last_len()) || since.get_or_insert_with(Instant::now).elapsed() >= CHUNK_LINGER {
+        let due = !gathering || !batch.fits(batch.last_len()) || since.get_or_insert_with(Instant::now).elapsed() >= CHUNK_LINGER;
+        if due {
+            gathering = batch.frames() > 1;
             z_traj.put(batch.take()).wait().map_err(z)?;
             since = None;
         } else {
@@ -669,10 +672,10 @@ fn actor_outbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool
     Ok(())
 }
 
-/// How long the chunks of one batch wait for more once it has its first. Small chunks come
-/// faster than a subscriber's buffer holds them: waiting, one put carries a hundred 4 KiB chunks
-/// instead of eight (zenoh's, the kernel's and the wake-ups' cost is per put), and 100 µs is
-/// little beside a network's latency and an actor's rollout.
+/// How long the chunks of one batch wait for more once it has its first, while they come densely.
+/// Small chunks then come faster than a subscriber's buffer holds them: waiting, one put carries
+/// a hundred 4 KiB chunks instead of eight (zenoh's, the kernel's and the wake-ups' cost is per
+/// put), and 100 µs is little beside a network's latency and an actor's rollout.
 const CHUNK_LINGER: Duration = Duration::from_micros(100);
 
 /// A host without the replay server, outbound: its episodes (reliably, in order) and each of its
