@@ -15,7 +15,7 @@ use std::sync::atomic::{AtomicBool, AtomicU16, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::time::{Duration, Instant};
-use zenoh::qos::CongestionControl;
+use zenoh::qos::{CongestionControl, Priority};
 use zenoh::sample::SampleKind;
 use zenoh::Wait;
 
@@ -67,9 +67,10 @@ pub fn zenoh_config(c: &ClusterConfig) -> Result<zenoh::Config, BridgeError> {
     set("scouting/gossip/enabled", (c.mode != Mode::Client).to_string())?;
     set("listen/endpoints", json(&serde_json::json!(c.listen)))?;
     set("connect/endpoints", json(&serde_json::json!(c.connect)))?;
-    // Room for a whole 1 MiB batch (16 batches of 64 KiB) in the link's queue rather than 2: the
-    // put no longer waits on the transmitting thread for every second fragment (measured: 1 MiB
-    // chunks 0.76 → 1.04 GB/s through the bridges, raw zenoh 0.98 → 1.42; memory is taken lazily).
+    // Room for a whole 1 MiB batch (16 batches of 64 KiB) in the link's queue of the default
+    // priority (trajectories, episodes) rather than 2: the put no longer waits on the transmitting
+    // thread for every second fragment (measured: 1 MiB chunks 0.76 → 1.04 GB/s through the
+    // bridges, raw zenoh 0.98 → 1.42; memory is taken lazily). Params have their own priority.
     set("transport/link/tx/queue/size/data", "16".into())?;
     // Keep retrying a connect endpoint that is not up yet (hosts start in any order).
     set("connect/timeout_ms", "-1".into())?;
@@ -493,7 +494,11 @@ fn main_outbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool,
     let credits = bus.credits_subscriber()?;
     let wake = bus.listener(topic::WAKE_ACTORS)?;
     let put = |topic, cc| publisher(session, run, topic, cc);
-    let (z_params, z_control, z_credits) = (put("params", CongestionControl::Drop)?, put("control", CongestionControl::Block)?, put("credits", CongestionControl::Block)?);
+    // Params go at a priority of their own, whose queue keeps zenoh's 2 batches: behind a busy
+    // link (or a transmitting thread short of CPU) they are dropped, the latest winning, rather
+    // than queued 16 deep as the trajectories' priority is ([`zenoh_config`]).
+    let z_params = session.declare_publisher(key(run, "params")).congestion_control(CongestionControl::Drop).priority(Priority::DataHigh).wait().map_err(z)?;
+    let (z_control, z_credits) = (put("control", CongestionControl::Block)?, put("credits", CongestionControl::Block)?);
     let mut last_control: Option<Control> = None;
     while !stop.load(Ordering::Relaxed) {
         let mut busy = false;
