@@ -67,9 +67,9 @@ pub fn zenoh_config(c: &ClusterConfig) -> Result<zenoh::Config, BridgeError> {
     set("scouting/gossip/enabled", (c.mode != Mode::Client).to_string())?;
     set("listen/endpoints", json(&serde_json::json!(c.listen)))?;
     set("connect/endpoints", json(&serde_json::json!(c.connect)))?;
-    // Room for a whole 1 MiB batch (16 batches of 64 KiB) in the link's queue of the default
-    // priority (trajectories, episodes) rather than 2: the put no longer waits on the transmitting
-    // thread for every second fragment (measured: 1 MiB chunks 0.76 → 1.04 GB/s through the
+    // Room for nearly a whole 1 MiB batch (16 batches of 64 KiB, zenoh's most) in the link's queue
+    // of the default priority (trajectories, episodes) rather than 2: the put no longer waits on
+    // the transmitting thread for every second fragment (measured: 1 MiB chunks 0.76 → 1.04 GB/s through the
     // bridges, raw zenoh 0.98 → 1.42; memory is taken lazily). Params have their own priority.
     set("transport/link/tx/queue/size/data", "16".into())?;
     // Keep retrying a connect endpoint that is not up yet (hosts start in any order).
@@ -493,12 +493,14 @@ fn main_outbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool,
     let control = bus.control_subscriber()?;
     let credits = bus.credits_subscriber()?;
     let wake = bus.listener(topic::WAKE_ACTORS)?;
-    let put = |topic, cc| publisher(session, run, topic, cc);
     // Params go at a priority of their own, whose queue keeps zenoh's 2 batches: behind a busy
     // link (or a transmitting thread short of CPU) they are dropped, the latest winning, rather
     // than queued 16 deep as the trajectories' priority is ([`zenoh_config`]).
-    let z_params = session.declare_publisher(key(run, "params")).congestion_control(CongestionControl::Drop).priority(Priority::DataHigh).wait().map_err(z)?;
-    let (z_control, z_credits) = (put("control", CongestionControl::Block)?, put("credits", CongestionControl::Block)?);
+    // Control and credits, a few bytes each, go ahead of params: actors waiting on credits must
+    // not wait behind a queue of params (zenoh sends the higher priority's queue first).
+    let put = |topic, cc, priority| session.declare_publisher(key(run, topic)).congestion_control(cc).priority(priority).wait().map_err(z);
+    let z_params = put("params", CongestionControl::Drop, Priority::DataHigh)?;
+    let (z_control, z_credits) = (put("control", CongestionControl::Block, Priority::InteractiveLow)?, put("credits", CongestionControl::Block, Priority::InteractiveLow)?);
     let mut last_control: Option<Control> = None;
     while !stop.load(Ordering::Relaxed) {
         let mut busy = false;
