@@ -170,7 +170,12 @@ fn queryable(session: &zenoh::Session, run: &str, topic: &'static str, tx: &Sync
 
 /// A publisher on the run's `topic` with the congestion control that fits it.
 pub(crate) fn publisher<'a>(session: &'a zenoh::Session, run: &str, topic: &str, cc: CongestionControl) -> Result<zenoh::pubsub::Publisher<'a>, BridgeError> {
-    session.declare_publisher(key(run, topic)).congestion_control(cc).wait().map_err(z)
+    publisher_at(session, run, topic, cc, Priority::default())
+}
+
+/// [`publisher`] at a zenoh priority (each has its own queue on a link; higher ones go first).
+fn publisher_at<'a>(session: &'a zenoh::Session, run: &str, topic: &str, cc: CongestionControl, priority: Priority) -> Result<zenoh::pubsub::Publisher<'a>, BridgeError> {
+    session.declare_publisher(key(run, topic)).congestion_control(cc).priority(priority).wait().map_err(z)
 }
 
 /// The next queued arrivals: waits up to 100 ms for the first (so the loop still sees `stop` and
@@ -498,7 +503,7 @@ fn main_outbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool,
     // than queued 16 deep as the trajectories' priority is ([`zenoh_config`]).
     // Control and credits, a few bytes each, go ahead of params: actors waiting on credits must
     // not wait behind a queue of params (zenoh sends the higher priority's queue first).
-    let put = |topic, cc, priority| session.declare_publisher(key(run, topic)).congestion_control(cc).priority(priority).wait().map_err(z);
+    let put = |topic, cc, priority| publisher_at(session, run, topic, cc, priority);
     let z_params = put("params", CongestionControl::Drop, Priority::DataHigh)?;
     let (z_control, z_credits) = (put("control", CongestionControl::Block, Priority::InteractiveLow)?, put("credits", CongestionControl::Block, Priority::InteractiveLow)?);
     let mut last_control: Option<Control> = None;
