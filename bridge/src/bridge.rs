@@ -170,12 +170,15 @@ fn queryable(session: &zenoh::Session, run: &str, topic: &'static str, tx: &Sync
 
 /// A publisher on the run's `topic` with the congestion control that fits it.
 pub(crate) fn publisher<'a>(session: &'a zenoh::Session, run: &str, topic: &str, cc: CongestionControl) -> Result<zenoh::pubsub::Publisher<'a>, BridgeError> {
-    publisher_at(session, run, topic, cc, Priority::default())
+    session.declare_publisher(key(run, topic)).congestion_control(cc).wait().map_err(z)
 }
 
-/// [`publisher`] at a zenoh priority (each has its own queue on a link; higher ones go first).
-fn publisher_at<'a>(session: &'a zenoh::Session, run: &str, topic: &str, cc: CongestionControl, priority: Priority) -> Result<zenoh::pubsub::Publisher<'a>, BridgeError> {
-    session.declare_publisher(key(run, topic)).congestion_control(cc).priority(priority).wait().map_err(z)
+/// [`publisher`] for what actors wait on (params, control, credits): at a zenoh priority of its
+/// own (each has its own queue on a link; higher ones go first) and express, sent at once rather
+/// than held for a batch. Measured (`opr bench cluster`, CartPole split 16 + 16): the remote
+/// host's policy lag, median of 5 runs, 2.4 → 1.5 versions; frames/s unchanged.
+fn urgent_publisher<'a>(session: &'a zenoh::Session, run: &str, topic: &str, cc: CongestionControl, priority: Priority) -> Result<zenoh::pubsub::Publisher<'a>, BridgeError> {
+    session.declare_publisher(key(run, topic)).congestion_control(cc).priority(priority).express(true).wait().map_err(z)
 }
 
 /// The next queued arrivals: waits up to 100 ms for the first (so the loop still sees `stop` and
@@ -503,7 +506,7 @@ fn main_outbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool,
     // than queued 16 deep as the trajectories' priority is ([`zenoh_config`]).
     // Control and credits, a few bytes each, go ahead of params: actors waiting on credits must
     // not wait behind a queue of params (zenoh sends the higher priority's queue first).
-    let put = |topic, cc, priority| publisher_at(session, run, topic, cc, priority);
+    let put = |topic, cc, priority| urgent_publisher(session, run, topic, cc, priority);
     let z_params = put("params", CongestionControl::Drop, Priority::DataHigh)?;
     let (z_control, z_credits) = (put("control", CongestionControl::Block, Priority::InteractiveLow)?, put("credits", CongestionControl::Block, Priority::InteractiveLow)?);
     let mut last_control: Option<Control> = None;

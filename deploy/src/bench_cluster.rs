@@ -2,7 +2,8 @@
 //! pair, each process with its host's own shared memory), so everything that crosses goes through
 //! TCP and zenoh as between two machines. Measures trajectory chunks through the two bridges
 //! against raw zenoh put/subscribe on the same endpoints, alternating, three runs each (medians),
-//! and CartPole frames/s with half the agents on the other host against all of them local.
+//! and CartPole frames/s with half the agents on the other host against all of them local (also
+//! alternating, three runs each).
 
 use crate::config::RunConfig;
 use anyhow::{bail, Context, Result};
@@ -201,6 +202,16 @@ fn median(mut runs: Vec<Received>) -> (f64, f64) {
     rates(&runs[runs.len() / 2])
 }
 
+fn frames(summary: &Value) -> f64 {
+    summary["frames_per_s"].as_f64().unwrap_or(f64::NAN)
+}
+
+/// The `opr up` summary with the median frames/s (its lag figures go with it).
+fn median_run(mut runs: Vec<Value>) -> Value {
+    runs.sort_by(|a, b| frames(a).total_cmp(&frames(b)));
+    runs.swap_remove(runs.len() / 2)
+}
+
 /// Bytes a chunk carries per env step of each world (16 agents × 20 steps, as an actor process
 /// of 16 agents with t_max 20 sends them): what the capacity model multiplies by frames/s.
 fn bytes_per_env_step() -> Result<serde_json::Map<String, Value>> {
@@ -219,7 +230,7 @@ pub fn run(seconds: f64) -> Result<Value> {
     }
     let mut bench = Bench::new()?;
     let mut out = bytes_per_env_step()?;
-    let pb = indicatif::ProgressBar::new(14).with_message("opr bench cluster");
+    let pb = indicatif::ProgressBar::new(18).with_message("opr bench cluster");
     pb.set_style(indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {elapsed}").expect("template").progress_chars("=> "));
     for (name, size, rate) in [("1mib", 1usize << 20, 1000.0), ("4kib", 4096, 100_000.0)] {
         let count = ((seconds * rate) as u64).max(200);
@@ -240,14 +251,20 @@ pub fn run(seconds: f64) -> Result<Value> {
         out.insert(format!("bridge_vs_raw_{name}"), json!(mps / raw_mps));
         out.insert(format!("bridge_us_per_msg_{name}"), json!(1e6 / mps));
     }
-    pb.set_message("CartPole, 32 agents local");
-    let local = bench.frames_per_s(false, 3_000_000)?;
-    pb.inc(1);
-    pb.set_message("CartPole, 16 + 16 agents on two hosts");
-    let split = bench.frames_per_s(true, 3_000_000)?;
-    pb.inc(1);
+    // Alternating, three of each: the machine drifts within a minute, and one pair can land on
+    // either side of it.
+    let (mut local, mut split) = (Vec::new(), Vec::new());
+    for _ in 0..3 {
+        pb.set_message("CartPole, 32 agents local");
+        local.push(bench.frames_per_s(false, 3_000_000)?);
+        pb.inc(1);
+        pb.set_message("CartPole, 16 + 16 agents on two hosts");
+        split.push(bench.frames_per_s(true, 3_000_000)?);
+        pb.inc(1);
+    }
     pb.finish_and_clear();
-    let (fl, fs) = (local["frames_per_s"].as_f64().unwrap_or(f64::NAN), split["frames_per_s"].as_f64().unwrap_or(f64::NAN));
+    let (local, split) = (median_run(local), median_run(split));
+    let (fl, fs) = (frames(&local), frames(&split));
     out.insert("frames_per_s_local".into(), json!(fl));
     out.insert("frames_per_s_split".into(), json!(fs));
     out.insert("split_vs_local".into(), json!(fs / fl));
