@@ -72,6 +72,10 @@ pub fn zenoh_config(c: &ClusterConfig) -> Result<zenoh::Config, BridgeError> {
     // the transmitting thread for every second fragment (measured: 1 MiB chunks 0.76 → 1.04 GB/s through the
     // bridges, raw zenoh 0.98 → 1.42; memory is taken lazily). Params have their own priority.
     set("transport/link/tx/queue/size/data", "16".into())?;
+    // A link reads into a pool of rx_buffer_size / 64 KiB buffers, one by default: while a batch's
+    // fragments are held (a 1 MiB chunk is 16) each read took a fresh buffer, zeroed (memset was
+    // 1.4 % of the 1 MiB phase's profile, gone with 64 pooled; at most 4 MiB per link).
+    set("transport/link/rx/buffer_size", (4usize << 20).to_string())?;
     // Keep retrying a connect endpoint that is not up yet (hosts start in any order).
     set("connect/timeout_ms", "-1".into())?;
     set("connect/exit_on_failure", "false".into())?;
