@@ -33,12 +33,10 @@ impl BatchWriter {
     }
 
     pub fn push(&mut self, message: &[u8]) {
-        let len = u32::try_from(message.len()).expect("a trajectory is under 4 GiB (proto's layouts are)");
         if self.buf.is_empty() {
-            self.buf.extend_from_slice(&BATCH_MAGIC.to_le_bytes());
-            self.buf.extend_from_slice(&BATCH_VERSION.to_le_bytes());
+            self.buf.extend_from_slice(&header());
         }
-        self.buf.extend_from_slice(&len.to_le_bytes());
+        self.buf.extend_from_slice(&frame_len(message.len()));
         self.buf.extend_from_slice(message);
         self.frames += 1;
         self.last_len = message.len();
@@ -63,6 +61,26 @@ impl BatchWriter {
         self.frames = 0;
         std::mem::take(&mut self.buf)
     }
+}
+
+fn header() -> [u8; HEADER_BYTES] {
+    let mut h = [0u8; HEADER_BYTES];
+    h[..4].copy_from_slice(&BATCH_MAGIC.to_le_bytes());
+    h[4..].copy_from_slice(&BATCH_VERSION.to_le_bytes());
+    h
+}
+
+fn frame_len(len: usize) -> [u8; LEN_BYTES] {
+    u32::try_from(len).expect("a trajectory is under 4 GiB (proto's layouts are)").to_le_bytes()
+}
+
+/// What precedes a frame `len` bytes long sent as a batch of its own: the batch's header and the
+/// frame's length (the frame itself then follows from where it lies, not copied into a writer).
+pub fn lone_frame_prefix(len: usize) -> [u8; HEADER_BYTES + LEN_BYTES] {
+    let mut p = [0u8; HEADER_BYTES + LEN_BYTES];
+    p[..HEADER_BYTES].copy_from_slice(&header());
+    p[HEADER_BYTES..].copy_from_slice(&frame_len(len));
+    p
 }
 
 /// A batch's framing is broken from some frame on: what is left of it cannot be split.
@@ -123,11 +141,12 @@ impl<'a> BatchReader<'a> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use zenoh::bytes::ZBytes;
 
-    fn frames(payload: &ZBytes) -> (Vec<Vec<u8>>, Option<BrokenFrame>) {
+    /// A batch's frames, and where its framing broke if it did.
+    pub(crate) fn frames(payload: &ZBytes) -> (Vec<Vec<u8>>, Option<BrokenFrame>) {
         let mut r = BatchReader::new(payload).unwrap();
         let mut out = Vec::new();
         loop {
@@ -161,6 +180,18 @@ mod tests {
             writer.append(ZBytes::from(piece.to_vec()));
         }
         assert_eq!(frames(&writer.finish()), (messages, None));
+    }
+
+    #[test]
+    fn a_lone_frame_after_its_prefix_is_the_batch_a_writer_makes_of_it() {
+        let message = vec![7u8; 3000];
+        let mut w = BatchWriter::default();
+        w.push(&message);
+        assert_eq!([lone_frame_prefix(message.len()).as_slice(), &message].concat(), w.take());
+        let mut writer = ZBytes::writer();
+        writer.append(ZBytes::from(lone_frame_prefix(message.len()).to_vec()));
+        writer.append(ZBytes::from(message.clone()));
+        assert_eq!(frames(&writer.finish()), (vec![message], None));
     }
 
     #[test]

@@ -1,6 +1,6 @@
 //! The bridge process: local iceoryx2 topics ⇄ zenoh, one loop, no protocol of our own.
 
-use crate::batch::{BatchReader, BatchWriter};
+use crate::batch::{lone_frame_prefix, BatchReader, BatchWriter, MAX_BATCH_BYTES};
 use crate::config::{ClusterConfig, Mode};
 use iceoryx2::port::update_connections::UpdateConnections;
 use opr_proto::bus::{send_in_place, topic, wait_for, Bus, BytesPublisher};
@@ -180,7 +180,7 @@ pub(crate) fn publisher<'a>(session: &'a zenoh::Session, run: &str, topic: &str,
 /// [`publisher`] for what actors wait on (params, control, credits): at a zenoh priority of its
 /// own (each has its own queue on a link; higher ones go first) and express, sent at once rather
 /// than held for a batch. Measured (`opr bench cluster`, CartPole split 16 + 16): the remote
-/// host's policy lag, median of 5 runs, 2.4 → 1.5 versions; frames/s unchanged.
+/// host's policy lag, medians of 5 alternating runs, 2.61 → 1.43 updates; frames/s unchanged.
 fn urgent_publisher<'a>(session: &'a zenoh::Session, run: &str, topic: &str, cc: CongestionControl, priority: Priority) -> Result<zenoh::pubsub::Publisher<'a>, BridgeError> {
     session.declare_publisher(key(run, topic)).congestion_control(cc).priority(priority).express(true).wait().map_err(z)
 }
@@ -785,19 +785,110 @@ fn take_into(from: &opr_proto::bus::BytesSubscriber, to: &zenoh::pubsub::Publish
     let mut any = false;
     for _ in 0..64 {
         let Ok(Some(s)) = from.receive() else { break };
-        if !batch.fits(s.payload().len()) {
+        let len = s.payload().len();
+        traffic.sent(len);
+        any = true;
+        if len >= ALONE_BYTES {
+            if !batch.is_empty() {
+                to.put(batch.take()).wait().map_err(z)?;
+            }
+            put_lent(to, s)?;
+            continue;
+        }
+        if !batch.fits(len) {
             to.put(batch.take()).wait().map_err(z)?;
         }
         batch.push(s.payload());
-        traffic.sent(s.payload().len());
-        any = true;
     }
     Ok(any)
+}
+
+/// Trajectories at least this long go as a batch of their own (a second would not fit beside
+/// one), put straight from their shared-memory sample rather than copied into a batch first.
+const ALONE_BYTES: usize = MAX_BATCH_BYTES / 2;
+
+/// A received sample's bytes lent to zenoh for one put: zenoh takes an owner it can move between
+/// threads, and an iceoryx2 sample is not `Send`. Each view zenoh keeps holds `_lent`.
+struct LentSample {
+    ptr: *const u8,
+    len: usize,
+    _lent: Arc<()>,
+}
+
+// SAFETY: the bytes are shared memory this process only reads, mapped and unchanged while the
+// sample is held; `put_lent` holds the sample until no `LentSample` is left.
+unsafe impl Send for LentSample {}
+
+impl AsRef<[u8]> for LentSample {
+    fn as_ref(&self) -> &[u8] {
+        // SAFETY: `ptr` and `len` are the held sample's payload (see the `Send` impl).
+        unsafe { std::slice::from_raw_parts(self.ptr, self.len) }
+    }
+}
+
+/// Puts `sample` as a batch of its own without copying it here: zenoh copies it into its batches
+/// (or fragments) during the put and lets go of it then, and only then is the sample released.
+/// Should zenoh keep a view for seconds, the process aborts rather than let that memory be
+/// reused or unmapped under it (the supervisor restarts the bridge).
+fn put_lent(to: &zenoh::pubsub::Publisher, sample: iceoryx2::sample::Sample<opr_proto::bus::Ipc, [u8], ()>) -> Result<(), BridgeError> {
+    let payload = sample.payload();
+    let lent = Arc::new(());
+    let view = LentSample { ptr: payload.as_ptr(), len: payload.len(), _lent: lent.clone() };
+    let mut message = zenoh::bytes::ZBytes::writer();
+    message.append(lone_frame_prefix(payload.len()).to_vec().into());
+    message.append(bytes::Bytes::from_owner(view).into());
+    let put = to.put(message.finish()).wait().map_err(z);
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while Arc::strong_count(&lent) > 1 {
+        if Instant::now() > deadline {
+            tracing::error!("zenoh still holds a trajectory's shared memory 5 s after its put; aborting so that it is not reused under zenoh");
+            std::process::abort();
+        }
+        std::thread::sleep(Duration::from_micros(20));
+    }
+    drop(sample);
+    put
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Large trajectories go from their shared-memory samples without a copy: each arrives whole,
+    /// as a batch of one frame, and each sample is released after its put (more of them pass than
+    /// a subscriber may hold borrowed at once).
+    #[test]
+    fn large_trajectories_are_put_from_their_samples_and_the_samples_released() {
+        let run = format!("bridge-lent-{}", std::process::id());
+        let bus = Bus::open(&run, "lent-test").unwrap();
+        let (traj, from) = (bus.traj_publisher(1 << 20).unwrap(), bus.traj_subscriber().unwrap());
+        let config = zenoh_config(&ClusterConfig { mode: Mode::Peer, ..ClusterConfig::default() }).unwrap();
+        let session = zenoh::open(config).wait().unwrap();
+        let got = Arc::new(std::sync::Mutex::new(Vec::new()));
+        let sink = got.clone();
+        let _sub = session.declare_subscriber(key(&run, "traj")).callback(move |s| sink.lock().unwrap().push(s.payload().to_bytes().into_owned())).wait().unwrap();
+        let to = publisher(&session, &run, "traj", CongestionControl::Block).unwrap();
+        let (mut batch, traffic) = (BatchWriter::default(), Traffic::default());
+        let sizes = [ALONE_BYTES, 3000, ALONE_BYTES + 7, 1 << 20, ALONE_BYTES, ALONE_BYTES, ALONE_BYTES];
+        for (i, &len) in sizes.iter().enumerate() {
+            send_in_place(&traj, len, |b| {
+                b.fill(i as u8);
+                Ok::<(), std::convert::Infallible>(())
+            })
+            .unwrap()
+            .unwrap();
+            while take_into(&from, &to, &mut batch, &traffic).unwrap() {}
+        }
+        if !batch.is_empty() {
+            to.put(batch.take()).wait().unwrap();
+        }
+        let frames: Vec<Vec<u8>> = got.lock().unwrap().iter().flat_map(|m| crate::batch::tests::frames(&m.clone().into()).0).collect();
+        let want: Vec<Vec<u8>> = sizes.iter().enumerate().map(|(i, &len)| vec![i as u8; len]).collect();
+        assert_eq!(frames.len(), want.len());
+        assert!(frames == want, "the frames came back changed or out of order");
+        drop((traj, from, bus));
+        opr_proto::bus::remove_run_files(&run);
+    }
 
     #[test]
     fn every_relayed_credit_carries_this_bridges_route_epoch_not_the_remote_value() {
