@@ -19,8 +19,9 @@ use opr_proto::control::{Control, Credits, Phase};
 use opr_proto::params::{params_len, write_params};
 use opr_proto::status::{rss_bytes, ProcessStatus, Role};
 use opr_proto::traj::{Expect, TrajView};
-use opr_proto::RejectCounts;
+use opr_proto::{AlignedBuf, RejectCounts};
 use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -217,6 +218,9 @@ struct Shell<'p> {
     metrics_path: PathBuf,
     expect: Expect,
     batch: RolloutBatch,
+    /// Chunks that came while the batch was full, oldest first ([`Shell::receive_chunks`]); at
+    /// most what the actors' credits let be in flight.
+    held: VecDeque<AlignedBuf>,
     rejects: RejectCounts,
     last: UpdateStats,
     last_acer: AcerStats,
@@ -284,6 +288,7 @@ impl<'p> Shell<'p> {
             metrics_path,
             expect,
             batch: RolloutBatch::default(),
+            held: VecDeque::new(),
             rejects: RejectCounts::default(),
             last: UpdateStats::default(),
             last_acer: AcerStats::default(),
@@ -341,36 +346,54 @@ impl<'p> Shell<'p> {
         Ok(())
     }
 
-    /// Drains the trajectory topic until a batch is full. Returns whether anything arrived.
+    /// Fills the batch, first from the chunks held back earlier (oldest first), then from the
+    /// trajectory topic; what else the topic holds once the batch is full is held back (copied) for
+    /// the next. iceoryx2 hands a subscriber its samples publisher by publisher, always starting
+    /// with the same one: a learner that stopped at a full batch left the later publishers' chunks
+    /// waiting behind the first one's fresh ones, many updates long (a remote host's chunks 3–6
+    /// updates old in some runs). Returns whether anything arrived.
     fn receive_chunks(&mut self) -> bool {
-        let Self { traj, learner, batch, rejects, ports, expect, plan, .. } = self;
+        let full = |s: &Self| s.batch.rollouts >= s.plan.config.rollouts_per_update;
         let mut got = false;
-        while let Ok(Some(sample)) = traj.receive() {
+        while !full(self) {
+            let Some(chunk) = self.held.pop_front() else { break };
             got = true;
-            match TrajView::parse(sample.payload(), expect) {
-                Ok(view) => {
-                    if let Some(c) = ports.credits.consumed.get_mut(view.header.actor_id as usize) {
-                        *c += 1;
-                    }
-                    if !learner.accepts(view.header.target_id) {
-                        continue;
-                    }
-                    learner.observe_episodes(&view);
-                    if let Err(e) = batch.push_chunk(&view) {
-                        rejects.count(opr_proto::RejectReason::BadShape);
-                        tracing::warn!("chunk refused: {e}");
-                    }
-                }
-                Err(r) => {
-                    rejects.count(r.reason);
-                    tracing::warn!("trajectory chunk rejected: {r}");
-                }
-            }
-            if batch.rollouts >= plan.config.rollouts_per_update {
-                break;
+            self.take_chunk(chunk.as_bytes());
+        }
+        while let Ok(Some(sample)) = self.traj.receive() {
+            got = true;
+            if full(self) {
+                self.held.push_back(AlignedBuf::from_bytes(sample.payload()));
+            } else {
+                self.take_chunk(sample.payload());
             }
         }
         got
+    }
+
+    /// Validates a chunk, counts it consumed (its actor's credit) and adds it to the batch if it is
+    /// of the target being trained.
+    fn take_chunk(&mut self, bytes: &[u8]) {
+        let Self { learner, batch, rejects, ports, expect, .. } = self;
+        match TrajView::parse(bytes, expect) {
+            Ok(view) => {
+                if let Some(c) = ports.credits.consumed.get_mut(view.header.actor_id as usize) {
+                    *c += 1;
+                }
+                if !learner.accepts(view.header.target_id) {
+                    return;
+                }
+                learner.observe_episodes(&view);
+                if let Err(e) = batch.push_chunk(&view) {
+                    rejects.count(opr_proto::RejectReason::BadShape);
+                    tracing::warn!("chunk refused: {e}");
+                }
+            }
+            Err(r) => {
+                rejects.count(r.reason);
+                tracing::warn!("trajectory chunk rejected: {r}");
+            }
+        }
     }
 
     fn update(&mut self) -> Result<(), LearnerError> {
