@@ -816,7 +816,7 @@ struct LentSample {
 }
 
 // SAFETY: the bytes are shared memory this process only reads, mapped and unchanged while the
-// sample is held; `put_lent` holds the sample until no `LentSample` is left.
+// sample is held; `LentUntilReleased` holds the sample until no `LentSample` is left.
 unsafe impl Send for LentSample {}
 
 impl AsRef<[u8]> for LentSample {
@@ -827,27 +827,43 @@ impl AsRef<[u8]> for LentSample {
 }
 
 /// Puts `sample` as a batch of its own without copying it here: zenoh copies it into its batches
-/// (or fragments) during the put and lets go of it then, and only then is the sample released.
-/// Should zenoh keep a view for seconds, the process aborts rather than let that memory be
-/// reused or unmapped under it (the supervisor restarts the bridge).
+/// (or fragments) during the put and lets go of it then; [`LentUntilReleased`] keeps the sample
+/// until it has.
 fn put_lent(to: &zenoh::pubsub::Publisher, sample: iceoryx2::sample::Sample<opr_proto::bus::Ipc, [u8], ()>) -> Result<(), BridgeError> {
     let payload = sample.payload();
-    let lent = Arc::new(());
-    let view = LentSample { ptr: payload.as_ptr(), len: payload.len(), _lent: lent.clone() };
+    let (ptr, len) = (payload.as_ptr(), payload.len());
+    let held = LentUntilReleased { sample: Some(sample), lent: Arc::new(()) };
+    let view = LentSample { ptr, len, _lent: held.lent.clone() };
     let mut message = zenoh::bytes::ZBytes::writer();
-    message.append(lone_frame_prefix(payload.len()).to_vec().into());
+    message.append(lone_frame_prefix(len).to_vec().into());
     message.append(bytes::Bytes::from_owner(view).into());
-    let put = to.put(message.finish()).wait().map_err(z);
-    let deadline = Instant::now() + Duration::from_secs(5);
-    while Arc::strong_count(&lent) > 1 {
-        if Instant::now() > deadline {
-            tracing::error!("zenoh still holds a trajectory's shared memory 5 s after its put; aborting so that it is not reused under zenoh");
-            std::process::abort();
+    to.put(message.finish()).wait().map_err(z)
+}
+
+/// A lent sample, released only once no [`LentSample`] view of it is left, however the put ended
+/// (a panic included). A put that gave up on a stalled link can leave zenoh's fragmenting stage
+/// holding the view until the link's transport is closed: meanwhile this waits, as a blocked put
+/// would have, and says so every 5 s.
+struct LentUntilReleased {
+    sample: Option<iceoryx2::sample::Sample<opr_proto::bus::Ipc, [u8], ()>>,
+    lent: Arc<()>,
+}
+
+impl Drop for LentUntilReleased {
+    fn drop(&mut self) {
+        let since = Instant::now();
+        let mut warned = 0;
+        // `get_mut` succeeds once this is the last reference, with acquire ordering: zenoh's
+        // reads of the bytes happen before the sample goes back.
+        while Arc::get_mut(&mut self.lent).is_none() {
+            if since.elapsed() >= Duration::from_secs(5 * (warned + 1)) {
+                warned += 1;
+                tracing::warn!("zenoh still holds a trajectory's shared memory {} s after its put (a stalled link?); the bridge waits for it", 5 * warned);
+            }
+            std::thread::sleep(Duration::from_micros(20));
         }
-        std::thread::sleep(Duration::from_micros(20));
+        self.sample.take();
     }
-    drop(sample);
-    put
 }
 
 #[cfg(test)]

@@ -219,7 +219,7 @@ struct Shell<'p> {
     expect: Expect,
     batch: RolloutBatch,
     /// Chunks that came while the batch was full, oldest first ([`Shell::receive_chunks`]); at
-    /// most what the actors' credits let be in flight.
+    /// most a trajectory subscriber's buffer of them.
     held: VecDeque<AlignedBuf>,
     rejects: RejectCounts,
     last: UpdateStats,
@@ -360,7 +360,10 @@ impl<'p> Shell<'p> {
             got = true;
             self.take_chunk(chunk.as_bytes());
         }
-        while let Ok(Some(sample)) = self.traj.receive() {
+        // Held back at most a subscriber's buffer more: past that (actors that wrote off chunks
+        // the learner was slow to credit, and sent more) the topic's own back-pressure rules again.
+        while !(full(self) && self.held.len() >= opr_proto::bus::TRAJ_BUFFER) {
+            let Ok(Some(sample)) = self.traj.receive() else { break };
             got = true;
             if full(self) {
                 self.held.push_back(AlignedBuf::from_bytes(sample.payload()));
