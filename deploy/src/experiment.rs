@@ -438,21 +438,42 @@ fn fmt(x: Option<f64>) -> String {
     x.map(|v| format!("{v:.3}")).unwrap_or_else(|| "–".into())
 }
 
+/// The mean over seeds, with "± std" (n − 1) when there are several.
+fn fmt_seeds(xs: impl Iterator<Item = f64>) -> String {
+    let v: Vec<f64> = xs.collect();
+    match v.len() {
+        0 => "–".into(),
+        1 => format!("{:.3}", v[0]),
+        _ => {
+            let (m, sd) = crate::compare::mean_std(&v);
+            format!("{m:.3} ± {sd:.3}")
+        }
+    }
+}
+
+/// A stage's target counts as learned when its stage-end success is at least this.
+const LEARNED_IN_STAGE: f64 = 0.8;
+
+/// How many targets reached `LEARNED_IN_STAGE` at the end of their own stage (the diagonal).
+fn learned_in_stage(m: &[Vec<Option<EvalResult>>]) -> usize {
+    (0..m.len()).filter(|&st| m[st][st].is_some_and(|r| r.success >= LEARNED_IN_STAGE)).count()
+}
+
 fn write_table(path: &Path, results: &[(RunSpec, Vec<Point>, Summary)], order: &[u32], base: &crate::config::RunConfig, sweep: &Sweep, wall_s: f64) -> Result<()> {
     let cur = &base.learner.curriculum;
     let mut s = String::new();
     let _ = writeln!(s, "# Target-incremental objnav: average success (AS) after each stage\n");
     let _ = writeln!(
         s,
-        "World `{}`, {} agents, {} env steps per target, replay ratio {} ({} episodes per off-policy update), {} collected episodes per target (OPR), {} evaluation: {} episodes per target at each stage's end (≤ {} steps), seeds {:?}. Wall clock for this table (training + evaluation, 2 cores): {:.0} s.\n",
-        base.run.world, base.run.agents, cur.steps_per_target, cur.replay_ratio, cur.replay_batch, cur.collect_episodes, sweep.eval_policy.name(), sweep.eval_episodes, sweep.eval_max_steps, sweep.seeds, wall_s
+        "World `{}`, {} agents, {} env steps per target, replay ratio {} ({} episodes per off-policy update), {} collected episodes per target (OPR), {} evaluation: {} episodes per target at each stage's end (≤ {} steps), seeds {:?}. Training: {:.0} s over all runs; this invocation (training what was missing, evaluating what was not cached; 2 cores): {:.0} s.\n",
+        base.run.world, base.run.agents, cur.steps_per_target, cur.replay_ratio, cur.replay_batch, cur.collect_episodes, sweep.eval_policy.name(), sweep.eval_episodes, sweep.eval_max_steps, sweep.seeds, results.iter().map(|r| r.2.wall_s).sum::<f64>(), wall_s
     );
     let _ = write!(s, "| method |");
     for &t in order {
         let _ = write!(s, " {} |", target_name(t));
     }
-    let _ = writeln!(s, " final SPL | mean forgetting | train wall s |");
-    let _ = writeln!(s, "|---|{}---|---|---|", "---|".repeat(order.len()));
+    let _ = writeln!(s, " final SPL | mean forgetting | learned in stage (≥ {LEARNED_IN_STAGE}), per seed | train wall s |");
+    let _ = writeln!(s, "|---|{}---|---|---|---|", "---|".repeat(order.len()));
     let rows = by_label(results, |points, summary| {
         let m = success_matrix(points, order);
         let last = order.len() - 1;
@@ -461,16 +482,17 @@ fn write_table(path: &Path, results: &[(RunSpec, Vec<Point>, Summary)], order: &
             let best = (i..=last).filter_map(|st| m[st][i].map(|r| r.success)).fold(None, |a: Option<f64>, x| Some(a.map_or(x, |a| a.max(x))))?;
             Some(best - m[last][i]?.success)
         }));
-        (average_success(&m), spl, forgetting, summary.wall_s)
+        (average_success(&m), spl, forgetting, summary.wall_s, learned_in_stage(&m))
     });
     for (label, runs) in &rows {
         let _ = write!(s, "| {label} |");
         for st in 0..order.len() {
-            let _ = write!(s, " {} |", fmt(mean(runs.iter().filter_map(|r| r.0[st]))));
+            let _ = write!(s, " {} |", fmt_seeds(runs.iter().filter_map(|r| r.0[st])));
         }
-        let _ = writeln!(s, " {} | {} | {:.0} |", fmt(mean(runs.iter().filter_map(|r| r.1))), fmt(mean(runs.iter().filter_map(|r| r.2))), mean(runs.iter().map(|r| r.3)).unwrap_or(0.0));
+        let learned: Vec<String> = runs.iter().map(|r| format!("{}/{}", r.4, order.len())).collect();
+        let _ = writeln!(s, " {} | {} | {} | {:.0} |", fmt_seeds(runs.iter().filter_map(|r| r.1)), fmt_seeds(runs.iter().filter_map(|r| r.2)), learned.join(", "), mean(runs.iter().map(|r| r.3)).unwrap_or(0.0));
     }
-    let _ = writeln!(s, "\nColumn *T*: AS over the targets learned up to and including *T*. Forgetting: best success of a target at any stage minus its final success, averaged over all but the last target.\n");
+    let _ = writeln!(s, "\nColumn *T*: AS over the targets learned up to and including *T*, mean ± std (n − 1) over seeds where there are several. Forgetting: best success of a target at any stage minus its final success, averaged over all but the last target. Learned in stage: the targets whose success at the end of their own stage was at least {LEARNED_IN_STAGE}.\n");
     for (spec, points, _) in results {
         let m = success_matrix(points, order);
         let _ = writeln!(s, "## Success matrix: {} (seed {})\n", spec.label(), spec.seed);
@@ -608,6 +630,20 @@ fn policy_of(points: &[Point]) -> EvalPolicy {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_target_counts_as_learned_by_its_own_stage_end_and_seeds_show_their_spread() {
+        let r = |success| Some(EvalResult { success, ..Default::default() });
+        // Stage 0 learned its target (0.9); stage 1 did not (0.5), though a later stage reached 0.95 on
+        // it; stage 2's own point is missing: one of three counts.
+        let m = vec![vec![r(0.9), None, None], vec![r(1.0), r(0.5), None], vec![r(0.8), r(0.95), None]];
+        assert_eq!(learned_in_stage(&m), 1);
+        let m = vec![vec![r(0.8), None], vec![r(0.1), r(0.79)]];
+        assert_eq!(learned_in_stage(&m), 1, "exactly the threshold counts, just below does not");
+        assert_eq!(fmt_seeds([0.5].into_iter()), "0.500");
+        assert_eq!(fmt_seeds([0.8, 1.0].into_iter()), "0.900 ± 0.141");
+        assert_eq!(fmt_seeds(std::iter::empty()), "–");
+    }
 
     #[test]
     fn the_eval_cache_keeps_how_each_result_was_evaluated_and_reads_older_rows_as_greedy() {
