@@ -540,7 +540,9 @@ fn plot_curves(path: &Path, title: &str, points: &[Point], order: &[u32], steps_
     Ok(())
 }
 
-/// AS against stage, one line per run label (mean over its seeds), in sweep order.
+/// AS against stage, one line per run label (mean over its seeds, a ± std band where several), in
+/// sweep order. The legend sits lower left: AS starts high (the first target learned) and falls, if
+/// at all, later.
 fn plot_as(path: &Path, runs: &[(RunSpec, Vec<Point>)], order: &[u32]) -> Result<()> {
     crate::plot::register_font()?;
     let root = BitMapBackend::new(path, (760, 460)).into_drawing_area();
@@ -566,11 +568,26 @@ fn plot_as(path: &Path, runs: &[(RunSpec, Vec<Point>)], order: &[u32]) -> Result
     for (i, label) in labels.iter().enumerate() {
         let per_seed: Vec<Vec<Option<f64>>> = runs.iter().filter(|(s, _)| s.label() == *label).map(|(_, points)| average_success(&success_matrix(points, order))).collect();
         let c = PALETTE[i % PALETTE.len()];
-        let line: Vec<(f64, f64)> = (0..order.len()).filter_map(|st| mean(per_seed.iter().filter_map(|r| r[st])).map(|v| (st as f64, v))).collect();
-        chart.draw_series(LineSeries::new(line.iter().copied(), c.stroke_width(3)))?.label(label.clone()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3)));
+        // Mean and (several seeds) std (n − 1) over seeds at each stage.
+        let stats: Vec<(f64, f64, f64)> = (0..order.len())
+            .filter_map(|st| {
+                let v: Vec<f64> = per_seed.iter().filter_map(|r| r[st]).collect();
+                (!v.is_empty()).then(|| {
+                    let (m, sd) = crate::compare::mean_std(&v);
+                    (st as f64, m, if v.len() > 1 { sd } else { 0.0 })
+                })
+            })
+            .collect();
+        if per_seed.len() > 1 {
+            let band: Vec<(f64, f64)> = stats.iter().map(|&(x, m, sd)| (x, (m + sd).min(1.02))).chain(stats.iter().rev().map(|&(x, m, sd)| (x, (m - sd).max(0.0)))).collect();
+            chart.draw_series(std::iter::once(Polygon::new(band, c.mix(0.15).filled())))?;
+        }
+        let line: Vec<(f64, f64)> = stats.iter().map(|&(x, m, _)| (x, m)).collect();
+        let legend = if per_seed.len() > 1 { format!("{label} (mean ± std, {} seeds)", per_seed.len()) } else { label.clone() };
+        chart.draw_series(LineSeries::new(line.iter().copied(), c.stroke_width(3)))?.label(legend).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(3)));
         chart.draw_series(line.iter().map(|&p| Circle::new(p, 4, c.filled())))?;
     }
-    chart.configure_series_labels().position(SeriesLabelPosition::UpperRight).label_font((FONT, 13)).background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
+    chart.configure_series_labels().position(SeriesLabelPosition::LowerLeft).label_font((FONT, 13)).background_style(WHITE.mix(0.85)).border_style(BLACK).draw()?;
     root.present()?;
     Ok(())
 }
