@@ -568,13 +568,13 @@ fn plot_as(path: &Path, runs: &[(RunSpec, Vec<Point>)], order: &[u32]) -> Result
     for (i, label) in labels.iter().enumerate() {
         let per_seed: Vec<Vec<Option<f64>>> = runs.iter().filter(|(s, _)| s.label() == *label).map(|(_, points)| average_success(&success_matrix(points, order))).collect();
         let c = PALETTE[i % PALETTE.len()];
-        // Mean and (several seeds) std (n − 1) over seeds at each stage.
+        // Mean and std (n − 1; 0 for one seed) over seeds at each stage.
         let stats: Vec<(f64, f64, f64)> = (0..order.len())
             .filter_map(|st| {
                 let v: Vec<f64> = per_seed.iter().filter_map(|r| r[st]).collect();
                 (!v.is_empty()).then(|| {
                     let (m, sd) = crate::compare::mean_std(&v);
-                    (st as f64, m, if v.len() > 1 { sd } else { 0.0 })
+                    (st as f64, m, sd)
                 })
             })
             .collect();
