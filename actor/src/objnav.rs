@@ -726,6 +726,11 @@ impl World for ObjNav {
         self.params.max_steps = steps;
     }
 
+    /// The grid cell: turning and looking are not new places, so only moving explores.
+    fn place(&self) -> Option<u64> {
+        Some((self.pose.j * self.scene.nx + self.pose.i) as u64)
+    }
+
     fn episode_info(&self) -> EpisodeInfo {
         EpisodeInfo { success: self.success, path_length: self.path_length, shortest_path: Some(self.shortest), shortest_steps: self.shortest_steps }
     }

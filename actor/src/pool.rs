@@ -9,8 +9,9 @@ use candle_core::{Result, Tensor};
 use opr_policy::infer::Inference;
 use opr_policy::net::{argmax, Model};
 use opr_proto::params::Behaviour;
-use opr_proto::traj::{TrajKind, TrajShape, TrajWriter, FLAG_DONE, FLAG_SUCCESS, FLAG_TRUNCATED};
+use opr_proto::traj::{TrajKind, TrajShape, TrajWriter, FLAG_DONE, FLAG_NEW_PLACE, FLAG_SUCCESS, FLAG_TRUNCATED};
 use rand::{rngs::StdRng, Rng, SeedableRng};
+use std::collections::HashSet;
 
 /// A finished episode, structure-of-arrays like its wire layout (1 agent × len steps).
 #[derive(Clone, Debug, Default)]
@@ -184,6 +185,8 @@ pub struct AgentPool {
     outcomes: Vec<StepOutcome>,
     /// A recurrent policy's state per agent ([A × state_len]), zeroed as its episode starts.
     state: Vec<f32>,
+    /// The places each agent's episode has been in (empty for worlds without places).
+    visited: Vec<HashSet<u64>>,
 }
 
 impl AgentPool {
@@ -211,6 +214,7 @@ impl AgentPool {
             reset_seeds: vec![0; n],
             outcomes: vec![StepOutcome::default(); n],
             state: Vec::new(),
+            visited: vec![HashSet::new(); n],
         };
         for a in 0..n {
             pool.reset_agent(a)?;
@@ -253,6 +257,8 @@ impl AgentPool {
         self.worlds.reset(a, seed, self.target)?;
         let b = self.spec.obs_bytes();
         self.worlds.observe(a, &mut self.obs_wire[a * b..(a + 1) * b]);
+        self.visited[a].clear();
+        self.visited[a].extend(self.worlds.place(a));
         self.current[a].agent_id = self.agent_ids[a];
         self.current[a].episode_id = self.episode_ids[a];
         self.current[a].target_id = self.target;
@@ -305,6 +311,9 @@ impl AgentPool {
                 let mut flags = if out.terminal { FLAG_DONE } else if out.truncated { FLAG_TRUNCATED } else { 0 };
                 if out.ended() && self.worlds.episode_info(a).success {
                     flags |= FLAG_SUCCESS;
+                }
+                if self.worlds.place(a).is_some_and(|p| self.visited[a].insert(p)) {
+                    flags |= FLAG_NEW_PLACE;
                 }
                 let qa = &q[a * n_act..(a + 1) * n_act];
                 writer.set_step(t, a, self.episode_ids[a], obs, action, out.reward, flags, probs, qa);

@@ -61,6 +61,11 @@ pub trait World: Send {
     /// Sets the step limit of the following episodes (evaluation runs longer ones); worlds with
     /// a fixed limit ignore it.
     fn set_episode_limit(&mut self, _steps: usize) {}
+    /// Where the agent is, as a discrete place (objnav: its grid cell), for counting first visits
+    /// within an episode ([`opr_proto::traj::FLAG_NEW_PLACE`]); None where the world has no such notion.
+    fn place(&self) -> Option<u64> {
+        None
+    }
 }
 
 /// A world could not be stepped (a gymnasium worker failed or went away).
@@ -92,6 +97,11 @@ pub trait Worlds {
     fn observe(&self, a: usize, out: &mut [u8]);
     fn episode_info(&self, a: usize) -> EpisodeInfo;
     fn set_episode_limit(&mut self, steps: usize);
+    /// Agent `a`'s place ([`World::place`]); None where the worlds have none.
+    fn place(&self, a: usize) -> Option<u64> {
+        let _ = a;
+        None
+    }
 }
 
 /// Worlds of this process, stepped one after another.
@@ -126,6 +136,9 @@ impl Worlds for Vec<Box<dyn World>> {
     }
     fn set_episode_limit(&mut self, steps: usize) {
         self.iter_mut().for_each(|w| w.set_episode_limit(steps));
+    }
+    fn place(&self, a: usize) -> Option<u64> {
+        self[a].place()
     }
 }
 

@@ -158,3 +158,88 @@ fn a_world_over_several_scenes_draws_a_scene_and_a_target_per_episode_and_names_
         assert!(ok * 100 >= n * 99, "{name}: the oracle succeeded {ok}/{n}");
     }
 }
+
+/// An objnav world that logs its place at every reset and step (true: a reset).
+struct Logged {
+    inner: ObjNav,
+    log: Arc<std::sync::Mutex<Vec<(bool, u64)>>>,
+}
+
+impl World for Logged {
+    fn spec(&self) -> opr_actor::world::WorldSpec {
+        self.inner.spec()
+    }
+    fn reset(&mut self, seed: u64, target: u32) {
+        self.inner.reset(seed, target);
+        self.log.lock().unwrap().push((true, self.inner.place().unwrap()));
+    }
+    fn step(&mut self, action: u8) -> opr_actor::world::StepOutcome {
+        let out = self.inner.step(action);
+        self.log.lock().unwrap().push((false, self.inner.place().unwrap()));
+        out
+    }
+    fn observe(&self, out: &mut [u8]) {
+        self.inner.observe(out)
+    }
+    fn episode_info(&self) -> opr_actor::world::EpisodeInfo {
+        self.inner.episode_info()
+    }
+    fn place(&self) -> Option<u64> {
+        self.inner.place()
+    }
+}
+
+#[test]
+fn a_step_is_flagged_new_place_exactly_when_its_cell_is_new_to_the_episode() {
+    use opr_actor::pool::{AgentPool, Policy};
+    use opr_learner::net::{Model, NetConfig};
+    use opr_proto::traj::{Expect, TrajKind, TrajView, TrajWriter, FLAG_DONE, FLAG_NEW_PLACE, FLAG_TRUNCATED};
+    let log = Arc::new(std::sync::Mutex::new(Vec::new()));
+    let worlds: Vec<Box<dyn World>> = vec![Box::new(Logged { inner: world(0), log: log.clone() })];
+    let mut pool = AgentPool::new(Box::new(worlds), vec![0], 5, 2).unwrap();
+    let spec = pool.spec();
+    let policy = Policy::new(Model::new(NetConfig::new(&spec, 16), 5).unwrap());
+    let shape = pool.chunk_shape(300, 0);
+    let mut buf = opr_proto::AlignedBuf::zeroed(shape.total_len());
+    let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Chunk, shape).unwrap();
+    pool.rollout(&policy, &mut w, 0).unwrap();
+    let view = TrajView::parse(buf.as_bytes(), &Expect::any()).unwrap();
+    let flags = view.flags();
+    // The log's steps in order are the chunk's; each reset starts a new set of visited cells.
+    let mut visited = std::collections::HashSet::new();
+    let (mut t, mut new_places, mut episodes) = (0, 0, 0);
+    for &(reset, place) in log.lock().unwrap().iter() {
+        if reset {
+            visited.clear();
+            visited.insert(place);
+            episodes += 1;
+            continue;
+        }
+        let expect_new = visited.insert(place);
+        assert_eq!(flags[t] & FLAG_NEW_PLACE != 0, expect_new, "step {t}");
+        new_places += expect_new as usize;
+        t += 1;
+    }
+    assert_eq!(t, 300);
+    assert!(episodes > 2 && new_places > 10, "{episodes} episodes, {new_places} new places: the check saw too little");
+    assert!(flags.iter().any(|f| f & (FLAG_DONE | FLAG_TRUNCATED) != 0));
+    // Episodes sent to the replay server carry the same flags.
+    let eps = pool.take_finished();
+    assert!(eps.iter().flat_map(|e| &e.flags).any(|f| f & FLAG_NEW_PLACE != 0));
+}
+
+#[test]
+fn worlds_without_places_never_flag_a_new_place() {
+    use opr_actor::pool::{AgentPool, Policy};
+    use opr_learner::net::{Model, NetConfig};
+    use opr_proto::traj::{Expect, TrajKind, TrajView, TrajWriter, FLAG_NEW_PLACE};
+    let worlds = opr_actor::world::make_worlds("cartpole", 2).unwrap();
+    let mut pool = AgentPool::new(Box::new(worlds), vec![0, 1], 5, 0).unwrap();
+    let policy = Policy::new(Model::new(NetConfig::new(&pool.spec(), 16), 5).unwrap());
+    let shape = pool.chunk_shape(50, 0);
+    let mut buf = opr_proto::AlignedBuf::zeroed(shape.total_len());
+    let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Chunk, shape).unwrap();
+    pool.rollout(&policy, &mut w, 0).unwrap();
+    let view = TrajView::parse(buf.as_bytes(), &Expect::any()).unwrap();
+    assert!(view.flags().iter().all(|f| f & FLAG_NEW_PLACE == 0));
+}

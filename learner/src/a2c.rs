@@ -10,7 +10,8 @@ use crate::error::LearnerError;
 use crate::net::{Input, Model, Sequences};
 use std::collections::HashMap;
 use candle_core::{Result, Tensor, D};
-use opr_proto::traj::{TrajView, FLAG_DONE, FLAG_TRUNCATED};
+use opr_proto::traj::{TrajView, FLAG_DONE, FLAG_NEW_PLACE, FLAG_TRUNCATED};
+use std::borrow::Cow;
 use serde::{Deserialize, Serialize};
 
 /// Hyperparameters of the on-policy update (A3C's defaults; see DESIGN.md §3).
@@ -49,6 +50,12 @@ pub struct A2cConfig {
     pub critic: Critic,
     /// GAE's λ for the advantage (Schulman et al. 2016); 1: the n-step return minus V(s), A3C's.
     pub gae_lambda: f32,
+    /// Added to the reward of each on-policy step that reached a place not yet visited in its
+    /// episode (the world's [`FLAG_NEW_PLACE`]; objnav's grid cells), for the returns and
+    /// advantages only: metrics and stored episodes keep the world's reward. 0: off. Tried on
+    /// objnav's stages that learn an early unsuccessful Done, it did not help (README, "Table I
+    /// with memory").
+    pub novelty_bonus: f32,
 }
 
 /// `learner.a2c.critic`: which estimate ½(R − ·)² trains. The network has one Q head (ACER needs
@@ -77,7 +84,7 @@ impl Critic {
 
 impl Default for A2cConfig {
     fn default() -> Self {
-        Self { lr: 4e-3, gamma: 0.99, entropy_coef: 0.01, entropy_floor: 0.0, entropy_floor_rate: 0.05, value_coef: 0.5, hbsr_coef: 0.0, hbsr_gap: 1, max_grad_norm: 0.5, critic: Critic::Q, gae_lambda: 1.0 }
+        Self { lr: 4e-3, gamma: 0.99, entropy_coef: 0.01, entropy_floor: 0.0, entropy_floor_rate: 0.05, value_coef: 0.5, hbsr_coef: 0.0, hbsr_gap: 1, max_grad_norm: 0.5, critic: Critic::Q, gae_lambda: 1.0, novelty_bonus: 0.0 }
     }
 }
 
@@ -174,6 +181,15 @@ impl RolloutBatch {
         self.rollouts * self.steps
     }
 
+    /// The rewards returns are computed from: the world's, plus `novelty_bonus` on each step that
+    /// reached a new place of its episode.
+    pub fn rewards_with_novelty(&self, novelty_bonus: f32) -> Cow<'_, [f32]> {
+        if novelty_bonus == 0.0 {
+            return Cow::Borrowed(&self.rewards);
+        }
+        Cow::Owned(self.rewards.iter().zip(&self.flags).map(|(&r, &f)| if f & FLAG_NEW_PLACE != 0 { r + novelty_bonus } else { r }).collect())
+    }
+
     /// The rollouts as sequences for a recurrent forward pass: T+1 rows each (the bootstrap
     /// observation last), from the state the actor carried in, zeroed after each episode's end.
     pub fn sequences(&self) -> Sequences {
@@ -217,16 +233,17 @@ pub fn n_step_returns(rewards: &[f32], flags: &[u8], values: &[f32], steps: usiz
 
 /// Each step's advantage and the return its critic regresses on, from V(s) of every row of the
 /// batch (T + 1 a rollout): GAE's at λ < 1 with the λ-return A + V(s), else the n-step return R
-/// and R − V(s) (A2C's and PPO's).
-pub fn advantages(batch: &RolloutBatch, values: &[f32], gamma: f32, lambda: f32) -> (Vec<f32>, Vec<f32>) {
+/// and R − V(s) (A2C's and PPO's); rewards with `novelty_bonus` on new places.
+pub fn advantages(batch: &RolloutBatch, values: &[f32], gamma: f32, lambda: f32, novelty_bonus: f32) -> (Vec<f32>, Vec<f32>) {
     let t_n = batch.steps;
     let value_of = |i: usize| values[i / t_n * (t_n + 1) + i % t_n];
+    let rewards = batch.rewards_with_novelty(novelty_bonus);
     if lambda < 1.0 {
-        let adv = crate::ppo::gae(&batch.rewards, &batch.flags, values, t_n, gamma, lambda);
+        let adv = crate::ppo::gae(&rewards, &batch.flags, values, t_n, gamma, lambda);
         let returns = adv.iter().enumerate().map(|(i, a)| a + value_of(i)).collect();
         (adv, returns)
     } else {
-        let returns = n_step_returns(&batch.rewards, &batch.flags, values, t_n, gamma);
+        let returns = n_step_returns(&rewards, &batch.flags, values, t_n, gamma);
         let adv = returns.iter().enumerate().map(|(i, r)| r - value_of(i)).collect();
         (adv, returns)
     }
@@ -498,7 +515,7 @@ impl A2c {
         let targets_rows: Vec<u32> = batch.targets.iter().flat_map(|&t| std::iter::repeat_n(t, t_n + 1)).collect();
         let heads = forward(&model.input(&batch.obs, &targets_rows)?)?;
         let values: Vec<f32> = heads.value()?.detach().to_vec1()?;
-        let (adv, returns) = advantages(batch, &values, self.config.gamma, self.config.gae_lambda);
+        let (adv, returns) = advantages(batch, &values, self.config.gamma, self.config.gae_lambda, self.config.novelty_bonus);
 
         // Rows of the taken steps (every row but each rollout's bootstrap row).
         let step_rows: Vec<u32> = (0..b_n).flat_map(|b| (0..t_n).map(move |t| (b * (t_n + 1) + t) as u32)).collect();
@@ -721,13 +738,29 @@ mod tests {
         // Two rollouts of 3 steps; the second ends its episode at step 1.
         let batch = RolloutBatch { steps: 3, obs_len: 1, rollouts: 2, obs: vec![0.0; 8], targets: vec![0, 0], actions: vec![0; 6], rewards: vec![1.0, 0.0, 2.0, 1.0, 1.0, 1.0], flags: vec![0, 0, 0, 0, FLAG_DONE, 0], mu_taken: vec![0.5; 6], policy_versions: vec![0, 0], hosts: vec![0, 0], ..Default::default() };
         let values = [1.0, 2.0, 3.0, 10.0, 0.5, 0.5, 0.5, 4.0];
-        let (adv, returns) = advantages(&batch, &values, 0.5, 1.0);
+        let (adv, returns) = advantages(&batch, &values, 0.5, 1.0, 0.0);
         assert_eq!(returns, n_step_returns(&batch.rewards, &batch.flags, &values, 3, 0.5));
         assert_eq!(adv, vec![returns[0] - 1.0, returns[1] - 2.0, returns[2] - 3.0, returns[3] - 0.5, returns[4] - 0.5, returns[5] - 0.5]);
-        let (adv, returns) = advantages(&batch, &values, 0.5, 0.5);
+        let (adv, returns) = advantages(&batch, &values, 0.5, 0.5, 0.0);
         assert_eq!(adv, crate::ppo::gae(&batch.rewards, &batch.flags, &values, 3, 0.5, 0.5));
         // The critic's target is the λ-return A + V(s).
         assert_eq!(returns[2], adv[2] + 3.0);
         assert_eq!(returns[5], adv[5] + 0.5);
+    }
+
+    #[test]
+    fn the_novelty_bonus_is_paid_on_new_places_only_and_leaves_the_batch_rewards_as_they_were() {
+        // One rollout of 3 steps ending in an unsuccessful Done; the first two reached new cells.
+        let flags = vec![FLAG_NEW_PLACE, FLAG_NEW_PLACE, FLAG_DONE];
+        let batch = RolloutBatch { steps: 3, obs_len: 1, rollouts: 1, obs: vec![0.0; 4], targets: vec![0], actions: vec![0, 0, 5], rewards: vec![-0.01; 3], flags, mu_taken: vec![0.5; 3], policy_versions: vec![0], hosts: vec![0], ..Default::default() };
+        let values = [0.0, 0.0, 0.0, 7.0];
+        let (_, plain) = advantages(&batch, &values, 0.5, 1.0, 0.0);
+        let (_, bonus) = advantages(&batch, &values, 0.5, 1.0, 0.02);
+        // By hand: R₂ = −0.01 (Done: no bootstrap), R₁ = 0.01 + 0.5·R₂, R₀ = 0.01 + 0.5·R₁.
+        let r2 = -0.01f32;
+        let r1 = 0.01 + 0.5 * r2;
+        assert_eq!(bonus, vec![0.01 + 0.5 * r1, r1, r2]);
+        assert_eq!(plain, vec![-0.01 + 0.5 * (-0.01 + 0.5 * -0.01), -0.01 + 0.5 * -0.01, -0.01]);
+        assert_eq!(batch.rewards, vec![-0.01; 3]);
     }
 }

@@ -158,6 +158,7 @@ fn validate_a2c(c: &A2cConfig) -> Result<(), ConfigError> {
     non_negative("learner.a2c.entropy_floor", c.entropy_floor, d.entropy_floor)?;
     non_negative("learner.a2c.entropy_floor_rate", c.entropy_floor_rate, d.entropy_floor_rate)?;
     non_negative("learner.a2c.value_coef", c.value_coef, d.value_coef)?;
+    in_range("learner.a2c.novelty_bonus", c.novelty_bonus, Closed(0.0), Closed(10.0), d.novelty_bonus)?;
     non_negative("learner.a2c.hbsr_coef", c.hbsr_coef, d.hbsr_coef)?;
     count("learner.a2c.hbsr_gap", c.hbsr_gap, 0, 1_000_000)?;
     in_range("learner.a2c.gae_lambda", c.gae_lambda, Closed(0.0), Closed(1.0), d.gae_lambda)?;

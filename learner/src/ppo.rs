@@ -127,7 +127,7 @@ impl Ppo {
         let t_n = batch.steps;
         let rows: Vec<u32> = batch.targets.iter().flat_map(|&t| std::iter::repeat_n(t, t_n + 1)).collect();
         let values: Vec<f32> = model.net.forward(&model.input(&batch.obs, &rows)?)?.value()?.to_vec1()?;
-        let (mut adv, returns) = crate::a2c::advantages(batch, &values, self.a2c.config.gamma, self.config.gae_lambda);
+        let (mut adv, returns) = crate::a2c::advantages(batch, &values, self.a2c.config.gamma, self.config.gae_lambda, self.a2c.config.novelty_bonus);
         if self.config.normalize_advantages && adv.len() > 1 {
             let mean = adv.iter().sum::<f32>() / adv.len() as f32;
             let std = (adv.iter().map(|a| (a - mean).powi(2)).sum::<f32>() / adv.len() as f32).sqrt();

@@ -28,6 +28,11 @@ pub const FLAG_DONE: u8 = 1;
 pub const FLAG_TRUNCATED: u8 = 2;
 /// Set with DONE or TRUNCATED on the last step of an episode that met the world's success condition.
 pub const FLAG_SUCCESS: u8 = 4;
+/// Set on a step that brought the agent to a place it had not been in during this episode, in a
+/// world that reports places (objnav: its grid cell). A learner may pay a novelty bonus on it.
+pub const FLAG_NEW_PLACE: u8 = 8;
+/// Every flag bit a valid step may carry.
+pub const FLAGS_KNOWN: u8 = FLAG_DONE | FLAG_TRUNCATED | FLAG_SUCCESS | FLAG_NEW_PLACE;
 
 /// How observations are stored on the wire: u8 where the sensor is quantised.
 #[repr(u8)]
@@ -416,7 +421,7 @@ impl<'a> TrajView<'a> {
             let i = self.actions().iter().position(|&a| a >= n).unwrap_or(0);
             return Err(Reject::new(RejectReason::ActionOutOfRange, format!("action {} at step {} of {} actions", self.actions()[i], i, n)));
         }
-        if self.flags().iter().fold(0u8, |m, &f| m | f) & !(FLAG_DONE | FLAG_TRUNCATED | FLAG_SUCCESS) != 0 {
+        if self.flags().iter().fold(0u8, |m, &f| m | f) & !FLAGS_KNOWN != 0 {
             return Err(Reject::new(RejectReason::BadField, "unknown step flag bits"));
         }
         let scan_obs = self.shape.obs_dtype == ObsDtype::F32 && !expect.skip_obs_scan;
