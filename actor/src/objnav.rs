@@ -7,8 +7,9 @@
 //! to [−30°, 60°], positive looks down as in AI2-THOR), Done. The sensor is a semantic-depth camera:
 //! a grid of rays over a 90° horizontal field of view (square pixels), per ray the distance along the
 //! ray quantised to u8 over 0–5 m (255 = nothing within 5 m) and the class id of what it hit.
-//! Reward +5 on success, −0.01 per step; Done always ends the episode and succeeds iff a ray of the
+//! Reward +5 on success, −0.01 per step; Done ends the episode and succeeds iff a ray of the
 //! camera hits an instance of the target class within the success distance (1.0 m; 1.5 m in HiNL).
+//! Optionally (`wrong_done_cost`) an unsuccessful Done costs more than its step.
 //!
 //! A world may span several scenes (one drawn per episode: training on some, evaluating on
 //! held-out ones, as HiNL does) and draw its target per episode, naming it in the observation.
@@ -89,11 +90,16 @@ pub struct ObjNavParams {
     pub success_distance: f32,
     /// Episode limit in training (running out is a failure); 200 in evaluation.
     pub max_steps: usize,
+    /// What an unsuccessful Done costs besides its step (0: the papers' reward). At 0, ending early
+    /// by a failed Done beats walking on at −0.01 a step while a new target is not found, so a
+    /// stage can learn to stop instead of to search; above 1 (−0.01 a step for ever at γ = 0.99,
+    /// as the learners bootstrap a time-out) walking on is worth more.
+    pub wrong_done_cost: f32,
 }
 
 impl Default for ObjNavParams {
     fn default() -> Self {
-        Self { scene: 0, scenes: 1, random_target: false, randomize_objects: false, cols: 32, rows: 12, success_distance: 1.0, max_steps: 100 }
+        Self { scene: 0, scenes: 1, random_target: false, randomize_objects: false, cols: 32, rows: 12, success_distance: 1.0, max_steps: 100, wrong_done_cost: 0.0 }
     }
 }
 
@@ -696,9 +702,7 @@ impl World for ObjNav {
         if a == Action::Done {
             self.done = true;
             self.success = self.scene.success_at(self.pose, self.target);
-            if self.success {
-                reward += 5.0;
-            }
+            reward += if self.success { 5.0 } else { -self.params.wrong_done_cost };
         } else {
             let next = self.scene.apply(self.pose, a);
             if (next.i, next.j) != (self.pose.i, self.pose.j) {

@@ -50,10 +50,9 @@ fn rotations_and_looks_change_the_pose_exactly() {
     assert_eq!(w.pose().horizon, 3); // clamped at 60°
 }
 
-/// A 3 m × 3 m room with one target (a Kettle, id 4) at the given distance in front of the agent,
-/// optionally behind a thin wall.
-fn done_in_front(distance: f32, occluded: bool) -> bool {
-    let params = ObjNavParams::default();
+/// A 3 m × 3 m room with one target (a Kettle, id 4) at the given distance in front of the agent
+/// (at cell (5, 2), facing it), optionally behind a thin wall.
+fn kettle_room(params: ObjNavParams, distance: f32, occluded: bool) -> ObjNav {
     let mut boxes = vec![cuboid([-1.0, -0.1, -1.0], [4.0, 0.0, 4.0], class::FLOOR)];
     // Agent at cell (5, 2) → (1.375, 0.625); the kettle at camera height, straight ahead in +z.
     let (x, z) = (1.375, 0.625 + distance);
@@ -65,6 +64,11 @@ fn done_in_front(distance: f32, occluded: bool) -> bool {
     let mut w = ObjNav::with_scene(scene);
     w.reset(1, 4);
     w.set_pose(GridPose { i: 5, j: 2, heading: 0, horizon: 1 });
+    w
+}
+
+fn done_in_front(distance: f32, occluded: bool) -> bool {
+    let mut w = kettle_room(ObjNavParams::default(), distance, occluded);
     let out = w.step(Action::Done as u8);
     assert!(out.terminal, "Done always ends the episode");
     w.episode_info().success
@@ -75,6 +79,21 @@ fn done_succeeds_only_for_a_visible_target_within_the_threshold() {
     assert!(done_in_front(0.6, false), "visible at 0.6 m");
     assert!(!done_in_front(1.6, false), "too far at 1.6 m");
     assert!(!done_in_front(0.6, true), "occluded by a wall");
+}
+
+#[test]
+fn a_wrong_done_costs_what_the_world_says_and_a_successful_one_pays_as_ever() {
+    let costly = ObjNavParams { wrong_done_cost: 0.75, ..Default::default() };
+    for (params, cost) in [(ObjNavParams::default(), 0.0), (costly, 0.75)] {
+        let mut far = kettle_room(params, 1.6, false);
+        let out = far.step(Action::Done as u8);
+        assert!(out.terminal && !far.episode_info().success, "a failed Done ends the episode");
+        assert!((out.reward - (-0.01 - cost)).abs() < 1e-6, "step and cost {cost}: {}", out.reward);
+        let mut near = kettle_room(params, 0.6, false);
+        let out = near.step(Action::Done as u8);
+        assert!(out.terminal && near.episode_info().success);
+        assert!((out.reward - 4.99).abs() < 1e-6, "success pays +5 whatever the cost: {}", out.reward);
+    }
 }
 
 #[test]
