@@ -9,7 +9,9 @@
 //! ray quantised to u8 over 0–5 m (255 = nothing within 5 m) and the class id of what it hit.
 //! Reward +5 on success, −0.01 per step; Done ends the episode and succeeds iff a ray of the
 //! camera hits an instance of the target class within the success distance (1.0 m; 1.5 m in HiNL).
-//! Optionally (`wrong_done_cost`) an unsuccessful Done costs more than its step.
+//! Optionally (`wrong_done_cost`) an unsuccessful Done costs more than its step, and
+//! (`progress_reward`) each action is paid for the actions of approach it made, Habitat's
+//! distance reward measured in actions.
 //!
 //! A world may span several scenes (one drawn per episode: training on some, evaluating on
 //! held-out ones, as HiNL does) and draw its target per episode, naming it in the observation.
@@ -95,11 +97,17 @@ pub struct ObjNavParams {
     /// stage can learn to stop instead of to search; above 1 (−0.01 a step for ever at γ = 0.99,
     /// as the learners bootstrap a time-out) walking on is worth more.
     pub wrong_done_cost: f32,
+    /// Paid per action of approach: how many actions nearer the nearest success pose an action
+    /// brought the agent (the BFS of `Scene::action_distances`; −1 for one away, so a detour pays
+    /// nothing in sum). 0: the papers' reward. Habitat's ObjectNav pays the change in geodesic
+    /// metres; actions count turning and looking too, which the last metre of an approach needs.
+    /// It tells a stage where the new target is before any Done has found it.
+    pub progress_reward: f32,
 }
 
 impl Default for ObjNavParams {
     fn default() -> Self {
-        Self { scene: 0, scenes: 1, random_target: false, randomize_objects: false, cols: 32, rows: 12, success_distance: 1.0, max_steps: 100, wrong_done_cost: 0.0 }
+        Self { scene: 0, scenes: 1, random_target: false, randomize_objects: false, cols: 32, rows: 12, success_distance: 1.0, max_steps: 100, wrong_done_cost: 0.0, progress_reward: 0.0 }
     }
 }
 
@@ -632,6 +640,16 @@ impl ObjNav {
     pub fn set_max_steps(&mut self, n: usize) {
         self.params.max_steps = n;
     }
+
+    /// Actions nearer the target's nearest success pose at `next` than now (0 where either pose
+    /// cannot reach one).
+    fn approach(&self, next: GridPose) -> f32 {
+        let dist = self.scene.action_distances(self.target);
+        match (dist[self.scene.pose_index(self.pose)], dist[self.scene.pose_index(next)]) {
+            (from, to) if from != u16::MAX && to != u16::MAX => from as f32 - to as f32,
+            _ => 0.0,
+        }
+    }
 }
 
 impl ObjNavParams {
@@ -707,6 +725,9 @@ impl World for ObjNav {
             let next = self.scene.apply(self.pose, a);
             if (next.i, next.j) != (self.pose.i, self.pose.j) {
                 self.path_length += if next.heading % 2 == 1 { GRID * std::f32::consts::SQRT_2 } else { GRID };
+            }
+            if self.params.progress_reward != 0.0 {
+                reward += self.params.progress_reward * self.approach(next);
             }
             self.pose = next;
         }

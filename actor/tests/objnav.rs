@@ -97,6 +97,40 @@ fn a_wrong_done_costs_what_the_world_says_and_a_successful_one_pays_as_ever() {
 }
 
 #[test]
+fn the_progress_reward_pays_each_action_of_approach_and_a_detour_nothing() {
+    let k = 0.05;
+    let mut w = ObjNav::new(ObjNavParams { scene: 1, progress_reward: k, ..Default::default() });
+    for (ep, target) in [(3u64, 0usize), (4, 4), (5, 9)] {
+        w.reset(ep, target as u32);
+        let s = w.scene().clone();
+        let start = s.action_distances(target)[s.pose_index(w.pose())];
+        assert!(start > 0 && start != u16::MAX, "episode {ep}: a reachable start");
+        // A turn there and back: one action away, one nearer (or the reverse); in sum only the steps.
+        let there = w.step(Action::RotateLeft as u8).reward;
+        let back = w.step(Action::RotateRight as u8).reward;
+        assert!((there + back + 0.02).abs() < 1e-6, "a detour pays nothing: {there} + {back}");
+        // The oracle nears the goal by one action a step, then Done succeeds.
+        let mut steps = 0;
+        loop {
+            let a = s.oracle_action(w.pose(), target);
+            let out = w.step(a as u8);
+            steps += 1;
+            if a == Action::Done {
+                assert!(out.terminal && w.episode_info().success);
+                assert!((out.reward - 4.99).abs() < 1e-6, "Done leaves the pose: no progress on it");
+                break;
+            }
+            assert!((out.reward - (k - 0.01)).abs() < 1e-6, "step {steps} of the oracle: {}", out.reward);
+        }
+        assert_eq!(steps, start as usize + 1, "episode {ep}: the oracle takes the shortest path");
+    }
+    let mut plain = ObjNav::new(ObjNavParams { scene: 1, ..Default::default() });
+    plain.reset(3, 0);
+    let a = plain.scene().oracle_action(plain.pose(), 0);
+    assert!((plain.step(a as u8).reward + 0.01).abs() < 1e-6, "without the option the papers' reward");
+}
+
+#[test]
 fn every_target_is_reachable_and_visible_in_every_scene() {
     // The training scenes of deploy/hinl.toml begin at 0, its held-out ones are 20–29.
     for scene in (0..8).chain(20..30) {
