@@ -165,7 +165,9 @@ fn a_killed_actor_is_restarted_and_the_run_goes_on() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let tmp = tempfile::tempdir().unwrap();
     let run_dir = tmp.path().join("kill");
-    let child = spawn_up(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=1500000"]);
+    // Long enough that the run outlasts the kill and the restart: 1.5 M steps (3 s at today's
+    // speed) could end before the restarted actor was seen.
+    let child = spawn_up(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=6000000"]);
     wait_until("actor 1 to start", Duration::from_secs(60), || !pids_with(&run_dir, "--index 1").is_empty());
     std::thread::sleep(Duration::from_millis(1500));
     let victim = pids_with(&run_dir, "--index 1")[0];
@@ -176,7 +178,7 @@ fn a_killed_actor_is_restarted_and_the_run_goes_on() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(stderr.contains("actor-1 exited (signal 9)"), "{stderr}");
     assert!(s["restarts"].as_u64().unwrap() >= 1, "{s}");
-    assert!(s["env_steps"].as_u64().unwrap() >= 1_500_000, "{s}");
+    assert!(s["env_steps"].as_u64().unwrap() >= 6_000_000, "{s}");
 }
 
 fn chunk(edit: impl FnOnce(&mut [u8], &TrajShape)) -> AlignedBuf {

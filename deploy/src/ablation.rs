@@ -168,7 +168,9 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let wall_s = started.elapsed().as_secs_f64();
     write_results(&out.join("results.csv"), &outcomes, &a)?;
     write_table(&out.join("table.md"), &outcomes, &failed, &a, &base, &random, wall_s)?;
-    let groups: Vec<(String, Vec<&[(f64, f64, f64)]>)> = by_variant(&outcomes, &a).into_iter().map(|(v, os)| (a.variants[v].name.clone(), os.iter().map(|o| o.curve.as_slice()).collect())).collect();
+    // A variant with fewer finished seeds than the sweep's says how many its curve is.
+    let label = |v: usize, n: usize| if n < a.seeds.len() { format!("{} ({n} of {} seeds)", a.variants[v].name, a.seeds.len()) } else { a.variants[v].name.clone() };
+    let groups: Vec<(String, Vec<&[(f64, f64, f64)]>)> = by_variant(&outcomes, &a).into_iter().map(|(v, os)| (label(v, os.len()), os.iter().map(|o| o.curve.as_slice()).collect())).collect();
     let title = format!("{}: {} agents, seeds {:?} (mean ± 0.5 σ over seeds)", base.run.world, base.run.agents, a.seeds);
     plot_seed_curves(&out.join("curves.png"), &title, "success (share of the last training episodes)", &groups)?;
     eprintln!("ablation done in {wall_s:.0} s: {}/table.md, results.csv, curves.png", out.display());
@@ -244,9 +246,12 @@ fn write_results(path: &Path, outcomes: &[Outcome], a: &Ablation) -> Result<()> 
     std::fs::write(path, s).with_context(|| format!("writing {}", path.display()))
 }
 
-/// "m ± sd" in percent over the seeds' values.
+/// "m ± sd" in percent over the seeds' values (the value alone for one seed: no spread to show).
 fn pct(xs: &[f64]) -> String {
     let (m, sd) = mean_std(xs);
+    if xs.len() < 2 {
+        return format!("{:.1}", m * 100.0);
+    }
     format!("{:.1} ± {:.1}", m * 100.0, sd * 100.0)
 }
 
@@ -293,6 +298,12 @@ fn write_table(path: &Path, outcomes: &[Outcome], failed: &[String], a: &Ablatio
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_variant_of_one_seed_shows_no_spread() {
+        assert_eq!(pct(&[0.828]), "82.8");
+        assert_eq!(pct(&[0.8, 0.9]), "85.0 ± 7.1");
+    }
 
     #[test]
     fn an_ablation_names_what_is_wrong() {
