@@ -177,16 +177,17 @@ fn recv_bytes(sub: &BytesSubscriber, timeout: Duration) -> Result<Vec<u8>> {
     }
 }
 
-/// Writes a complete chunk of `shape` into `buf`: header, every section, observations filled.
-fn write_chunk(buf: &mut [u8], shape: TrajShape, stamp: u64) {
+/// Writes a complete chunk of `shape` into `buf` as an actor does, step by step: header, every
+/// section, each step's observation copied from `obs` (a prepared row, as the raw baseline
+/// copies a prepared buffer).
+fn write_chunk(buf: &mut [u8], shape: TrajShape, obs: &[u8], stamp: u64) {
     let mut w = TrajWriter::new(buf, TrajKind::Chunk, shape).expect("shape fits");
     w.set_meta(0, 0, stamp);
     w.set_agent_ids(&[0]);
-    let obs = vec![(stamp & 0xff) as u8; shape.obs_len];
     for t in 0..shape.steps {
-        w.set_step(t, 0, 1, &obs, 1, 1.0, 0, &[0.5, 0.5], &[0.0, 0.0]);
+        w.set_step(t, 0, 1, obs, 1, 1.0, 0, &[0.5, 0.5], &[0.0, 0.0]);
     }
-    w.set_bootstrap_obs(0, &obs);
+    w.set_bootstrap_obs(0, obs);
 }
 
 fn checksum(bytes: &[u8]) -> u64 {
@@ -205,12 +206,13 @@ fn throughput(run_id: &str, size: usize, raw: bool, count: u64) -> Result<(f64, 
     let len = if raw { size } else { shape.total_len() };
     // The raw baseline copies a prepared buffer, as a sender of real data would.
     let source = vec![3u8; len];
+    let obs = &source[..shape.obs_len];
     let t0 = Instant::now();
     for i in 0..count {
         if raw {
             send_bytes(&publisher, len, |b| b.copy_from_slice(&source))?;
         } else {
-            send_bytes(&publisher, len, |b| write_chunk(b, shape, i))?;
+            send_bytes(&publisher, len, |b| write_chunk(b, shape, obs, i))?;
         }
     }
     let report: Value = serde_json::from_slice(&recv_bytes(&acks, Duration::from_secs(60))?)?;
@@ -230,9 +232,10 @@ fn latency(run_id: &str, count: u64) -> Result<(f64, f64)> {
     let mut peer = spawn_peer(run_id, "recv", &["--count".into(), count.to_string(), "--latency".into()])?;
     recv_bytes(&acks, Duration::from_secs(10))?;
     let shape = TrajShape::for_message_size(4096);
+    let obs = vec![3u8; shape.obs_len];
     let mut report = Value::Null;
     for _ in 0..count {
-        send_bytes(&publisher, shape.total_len(), |b| write_chunk(b, shape, monotonic_ns()))?;
+        send_bytes(&publisher, shape.total_len(), |b| write_chunk(b, shape, &obs, monotonic_ns()))?;
         let ack = recv_bytes(&acks, Duration::from_secs(10))?;
         if ack.len() > 8 {
             report = serde_json::from_slice(&ack)?;

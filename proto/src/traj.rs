@@ -323,9 +323,9 @@ fn section<T: Pod>(bytes: &[u8], offset: usize, count: usize) -> &[T] {
 const F32_EXPONENT: u32 = 0x7f80_0000;
 
 fn all_finite(xs: &[f32]) -> bool {
-    // NaN and ±inf have every exponent bit set. An integer max over the exponents vectorises; a
-    // float fold would not (its order of additions is fixed), nor would an early-exit loop.
-    xs.chunks(1024).all(|c| c.iter().fold(0u32, |m, x| m.max(x.to_bits() & F32_EXPONENT)) != F32_EXPONENT)
+    // NaN and ±inf have every exponent bit set. An OR of lane-wise compares vectorises even on
+    // baseline x86-64 (SSE2 has no unsigned max); a float fold would not, nor an early-exit loop.
+    xs.chunks(1024).all(|c| c.iter().fold(0u32, |n, x| n | ((x.to_bits() & F32_EXPONENT) == F32_EXPONENT) as u32) == 0)
 }
 
 /// Whether every row of `n` sums to 1 within 1e-3. The usual action counts get a row length the
@@ -344,11 +344,11 @@ fn rows_sum_to_one(xs: &[f32], n: usize) -> bool {
     }
 }
 
-/// Whether every (finite) value is in [0, 1]: as bits, a non-negative float at most 1.0 is at
-/// most 1.0's bits, and a negative one (sign bit set) is above them; −0.0 counts as 0.
+/// Whether every value is in [0, 1] (so finite): as bits, a non-negative float at most 1.0 is at
+/// most 1.0's bits, and a negative one, NaN or ±inf is above them; −0.0 counts as 0.
 fn all_unit_interval(xs: &[f32]) -> bool {
     let one = 1.0f32.to_bits();
-    xs.chunks(1024).all(|c| c.iter().fold(0u32, |m, x| m.max(if x.to_bits() == 0x8000_0000 { 0 } else { x.to_bits() })) <= one)
+    xs.chunks(1024).all(|c| c.iter().fold(0u32, |bad, x| bad | ((x.to_bits() > one) & (x.to_bits() != 0x8000_0000)) as u32) == 0)
 }
 
 impl<'a> TrajView<'a> {
@@ -361,6 +361,7 @@ impl<'a> TrajView<'a> {
 
     /// Header, shape and length only, not the values: for bytes this process validated with
     /// [`TrajView::parse`] once already and kept (a store's own copies). O(1).
+    #[inline]
     pub fn parse_layout(bytes: &'a [u8], expect: &Expect) -> Result<Self, Reject> {
         let kind = if bytes.len() >= MsgHeader::SIZE && bytemuck::pod_read_unaligned::<MsgHeader>(&bytes[..MsgHeader::SIZE]).kind == MsgKind::Episode as u16 {
             TrajKind::Episode
@@ -414,6 +415,7 @@ impl<'a> TrajView<'a> {
         Ok(Self { bytes, kind, header, shape, layout })
     }
 
+    #[inline]
     fn check_values(&self, expect: &Expect) -> Result<(), Reject> {
         let n = self.shape.num_actions as u8;
         // Folds first (they vectorise); the position of a bad value is looked for only when there is one.
@@ -425,8 +427,10 @@ impl<'a> TrajView<'a> {
             return Err(Reject::new(RejectReason::BadField, "unknown step flag bits"));
         }
         let scan_obs = self.shape.obs_dtype == ObsDtype::F32 && !expect.skip_obs_scan;
+        // μ in [0, 1] implies μ finite: its scan is the distribution check below.
+        let mu_ok = all_unit_interval(self.mu()) && rows_sum_to_one(self.mu(), self.shape.num_actions);
         let finite = all_finite(self.rewards())
-            && all_finite(self.mu())
+            && (mu_ok || all_finite(self.mu()))
             && all_finite(self.q())
             && self.header.episode_return.is_finite()
             && self.header.path_length.is_finite()
@@ -437,7 +441,7 @@ impl<'a> TrajView<'a> {
         }
         let n = self.shape.num_actions;
         let sum_is_one = |row: &[f32]| (row.iter().sum::<f32>() - 1.0).abs() <= 1e-3;
-        if !all_unit_interval(self.mu()) || !rows_sum_to_one(self.mu(), n) {
+        if !mu_ok {
             let i = self.mu().chunks_exact(n).position(|row| row.iter().any(|&p| !(0.0..=1.0).contains(&p)) || !sum_is_one(row)).unwrap_or(0);
             let sum: f32 = self.mu().chunks_exact(n).nth(i).map_or(f32::NAN, |row| row.iter().sum());
             return Err(Reject::new(RejectReason::BadPolicy, format!("mu at row {i} is not a distribution (sum {sum})")));
@@ -504,9 +508,8 @@ mod tests {
                 let mut xs = vec![0.25f32; 3000];
                 xs[at] = x;
                 assert_eq!(all_finite(&xs), x.is_finite(), "{x} at {at}");
-                if x.is_finite() {
-                    assert_eq!(all_unit_interval(&xs), (0.0..=1.0).contains(&x), "{x} at {at}");
-                }
+                // NaN and ±inf are outside [0, 1] too: μ's interval check stands for its finiteness.
+                assert_eq!(all_unit_interval(&xs), (0.0..=1.0).contains(&x), "{x} at {at}");
             }
             assert_eq!(all_finite(&[x]), x.is_finite(), "{x}");
         }
@@ -607,6 +610,10 @@ mod tests {
         assert_eq!(reason_after(|b| b[l.rewards..l.rewards + 4].copy_from_slice(&f32::NAN.to_ne_bytes())), RejectReason::NonFinite);
         assert_eq!(reason_after(|b| b[l.obs..l.obs + 4].copy_from_slice(&f32::INFINITY.to_ne_bytes())), RejectReason::NonFinite);
         assert_eq!(reason_after(|b| b[l.mu..l.mu + 4].copy_from_slice(&0.9f32.to_ne_bytes())), RejectReason::BadPolicy);
+        assert_eq!(reason_after(|b| b[l.mu + 4..l.mu + 8].copy_from_slice(&(-0.25f32).to_ne_bytes())), RejectReason::BadPolicy);
+        // A NaN in μ fails its interval check and is named for what it is.
+        assert_eq!(reason_after(|b| b[l.mu + 4..l.mu + 8].copy_from_slice(&f32::NAN.to_ne_bytes())), RejectReason::NonFinite);
+        assert_eq!(reason_after(|b| b[l.q..l.q + 4].copy_from_slice(&f32::NEG_INFINITY.to_ne_bytes())), RejectReason::NonFinite);
         // target_id lives at MsgHeader::SIZE + 12
         assert_eq!(reason_after(|b| b[MsgHeader::SIZE + 12] = 5), RejectReason::TargetOutOfRange);
         assert_eq!(reason_after(|b| b[MsgHeader::SIZE] = 0), RejectReason::BadShape);
