@@ -44,6 +44,8 @@ pub struct A2cConfig {
     pub hbsr_coef: f32,
     /// ξ: pairs at most this many steps apart are not regularised (HiNL: 1).
     pub hbsr_gap: usize,
+    /// Which pairs HbSR sums over (see [`HbsrScope`]).
+    pub hbsr_scope: HbsrScope,
     /// Global gradient-norm clip.
     pub max_grad_norm: f32,
     /// What the critic loss regresses on the return (see [`Critic`]).
@@ -56,6 +58,20 @@ pub struct A2cConfig {
     /// objnav's stages that learn an early unsuccessful Done, it did not help (README, "Table I
     /// with memory").
     pub novelty_bonus: f32,
+}
+
+/// `learner.a2c.hbsr_scope`: which pairs of an episode's states HbSR regularises.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum HbsrScope {
+    /// The pairs within one chunk (`actor.t_max` steps): the states the update back-propagates through.
+    #[default]
+    Chunk,
+    /// Every pair of the episode so far, as eq. 8 sums over a whole episode: a chunk's states
+    /// are also paired with the states of its episode's earlier chunks, which the learner kept
+    /// from the updates that trained on them (constants now: their graphs are gone), so the
+    /// gradient moves this chunk's states away from the episode's earlier ones.
+    Episode,
 }
 
 /// `learner.a2c.critic`: which estimate ½(R − ·)² trains. The network has one Q head (ACER needs
@@ -84,7 +100,7 @@ impl Critic {
 
 impl Default for A2cConfig {
     fn default() -> Self {
-        Self { lr: 4e-3, gamma: 0.99, entropy_coef: 0.01, entropy_floor: 0.0, entropy_floor_rate: 0.05, value_coef: 0.5, hbsr_coef: 0.0, hbsr_gap: 1, max_grad_norm: 0.5, critic: Critic::Q, gae_lambda: 1.0, novelty_bonus: 0.0 }
+        Self { lr: 4e-3, gamma: 0.99, entropy_coef: 0.01, entropy_floor: 0.0, entropy_floor_rate: 0.05, value_coef: 0.5, hbsr_coef: 0.0, hbsr_gap: 1, hbsr_scope: HbsrScope::Chunk, max_grad_norm: 0.5, critic: Critic::Q, gae_lambda: 1.0, novelty_bonus: 0.0 }
     }
 }
 
@@ -121,6 +137,10 @@ pub struct RolloutBatch {
     /// before its first step (`rollouts × state_len`): where the actor's unroll began.
     pub state_len: usize,
     pub state: Vec<f32>,
+    /// Each rollout's agent (run-wide id) and each step's episode id (`rollouts × steps`), for
+    /// what follows one agent's episode from chunk to chunk (HbSR over episodes).
+    pub agent_ids: Vec<u32>,
+    pub episode_ids: Vec<u32>,
 }
 
 impl RolloutBatch {
@@ -136,6 +156,8 @@ impl RolloutBatch {
         self.policy_versions.clear();
         self.hosts.clear();
         self.state.clear();
+        self.agent_ids.clear();
+        self.episode_ids.clear();
     }
 
     /// Appends every agent of a validated chunk. Chunks of another length than the first start a
@@ -168,7 +190,9 @@ impl RolloutBatch {
                 self.rewards.push(v.rewards()[i]);
                 self.flags.push(v.flags()[i]);
                 self.mu_taken.push(v.mu()[i * n + act as usize]);
+                self.episode_ids.push(v.episode_ids()[i]);
             }
+            self.agent_ids.push(v.agent_ids()[a]);
             self.targets.push(v.header.target_id);
             self.policy_versions.push(v.header.policy_version);
             self.hosts.push(v.header.actor_id / opr_proto::status::ACTOR_PROCS_PER_HOST);
@@ -419,16 +443,13 @@ impl candle_core::InplaceOp1 for AdamInPlace<'_> {
 /// HiNL's HbSR (seed 004, eq. 8) over the batch's navigation states `torso` (B·(T+1) rows,
 /// rollout-major): Σ max(0, ρ(sₜ, sᵢ)) over the pairs of steps t > i + ξ of one episode within one
 /// rollout, ρ the Pearson correlation of the two state vectors, divided by the B·T steps (the
-/// policy loss is a mean over them; HiNL's A3C sums both over a rollout, the same ratio). The
-/// learner sees an episode a chunk at a time, so only pairs within one chunk are regularised.
+/// policy loss is a mean over them; HiNL's A3C sums both over a rollout, the same ratio). Only
+/// pairs within one chunk ([`HbsrScope::Chunk`]; [`hbsr_loss_over_episodes`] adds the rest).
 /// O(B·T²·H).
 pub fn hbsr_loss(torso: &Tensor, batch: &RolloutBatch, gap: usize) -> Result<Tensor> {
     let (b_n, t_n, dev) = (batch.rollouts, batch.steps, torso.device());
     let h = torso.dim(1)?;
-    let states = torso.reshape((b_n, t_n + 1, h))?.narrow(1, 0, t_n)?;
-    let centred = states.broadcast_sub(&states.mean_keepdim(2)?)?;
-    // ε inside the root: a state of zero variance has a finite gradient there.
-    let unit = centred.broadcast_div(&(centred.sqr()?.sum_keepdim(2)? + 1e-12)?.sqrt()?)?;
+    let unit = unit_states(&torso.reshape((b_n, t_n + 1, h))?.narrow(1, 0, t_n)?)?;
     let rho = unit.matmul(&unit.t()?)?;
     // Pair (t, i) counts when t − i > ξ and no episode starts in (i, t].
     let seqs = batch.sequences();
@@ -447,6 +468,95 @@ pub fn hbsr_loss(torso: &Tensor, batch: &RolloutBatch, gap: usize) -> Result<Ten
     (rho.relu()? * mask)?.sum_all()? / (b_n * t_n).max(1) as f64
 }
 
+/// The most states kept per agent for HbSR over episodes (objnav's episodes end at 200 steps).
+const EPISODE_STATES_MAX: usize = 1024;
+
+/// Each agent's current episode: its id and the unit-normalised (centred, length 1) states of
+/// its steps so far, oldest first, `hidden` floats each.
+#[derive(Debug, Default)]
+pub struct EpisodeStates {
+    by_agent: HashMap<u32, (u32, Vec<f32>)>,
+}
+
+impl EpisodeStates {
+    /// The earlier states of the episode rollout `b` starts in (empty if it starts a new one).
+    fn before(&self, batch: &RolloutBatch, b: usize) -> &[f32] {
+        match self.by_agent.get(&batch.agent_ids[b]) {
+            Some((episode, rows)) if *episode == batch.episode_ids[b * batch.steps] => rows,
+            _ => &[],
+        }
+    }
+
+    /// Records rollout `b`'s steps (`unit`: its T rows): they continue the agent's episode, or the
+    /// last episode that starts in the chunk replaces it; an episode ended at the last step is dropped.
+    fn record(&mut self, batch: &RolloutBatch, b: usize, unit: &[f32], hidden: usize) {
+        let (t_n, agent) = (batch.steps, batch.agent_ids[b]);
+        let ids = &batch.episode_ids[b * t_n..(b + 1) * t_n];
+        if batch.flags[b * t_n + t_n - 1] & (FLAG_DONE | FLAG_TRUNCATED) != 0 {
+            self.by_agent.remove(&agent);
+            return;
+        }
+        let last = ids[t_n - 1];
+        let first = ids.iter().position(|&e| e == last).unwrap_or(0);
+        let entry = self.by_agent.entry(agent).or_insert((last, Vec::new()));
+        if first > 0 || entry.0 != last {
+            *entry = (last, Vec::new());
+        }
+        entry.1.extend_from_slice(&unit[first * hidden..]);
+        let excess = entry.1.len().saturating_sub(EPISODE_STATES_MAX * hidden);
+        entry.1.drain(..excess);
+    }
+}
+
+/// HbSR over whole episodes ([`HbsrScope::Episode`]): [`hbsr_loss`]'s pairs within each chunk
+/// plus each step's pairs with the earlier steps of its episode from chunks already trained on
+/// (`history`, constants), more than ξ = `gap` steps apart; divided by the batch's B·T steps as
+/// [`hbsr_loss`] is. Records the batch's states into `history`, in batch order (so an agent's
+/// two chunks in one batch pair with each other too). O(B·T·L·H), L the longest history.
+pub fn hbsr_loss_over_episodes(torso: &Tensor, batch: &RolloutBatch, gap: usize, history: &mut EpisodeStates) -> Result<Tensor> {
+    let within = hbsr_loss(torso, batch, gap)?;
+    let (b_n, t_n, h, dev) = (batch.rollouts, batch.steps, torso.dim(1)?, torso.device());
+    if batch.agent_ids.len() != b_n || batch.episode_ids.len() != b_n * t_n || b_n * t_n == 0 {
+        return Ok(within);
+    }
+    let unit = unit_states(&torso.reshape((b_n, t_n + 1, h))?.narrow(1, 0, t_n)?)?;
+    let unit_rows: Vec<f32> = unit.detach().flatten_all()?.to_vec1()?;
+    // Each rollout's earlier states, padded to the longest; the mask keeps real pairs far enough apart.
+    let mut past = Vec::with_capacity(b_n);
+    for b in 0..b_n {
+        past.push(history.before(batch, b).to_vec());
+        history.record(batch, b, &unit_rows[b * t_n * h..(b + 1) * t_n * h], h);
+    }
+    let l_max = past.iter().map(|p| p.len() / h).max().unwrap_or(0);
+    if l_max == 0 {
+        return Ok(within);
+    }
+    let (mut padded, mut mask) = (vec![0.0f32; b_n * l_max * h], vec![0.0f32; b_n * t_n * l_max]);
+    for (b, p) in past.iter().enumerate() {
+        let l = p.len() / h;
+        padded[b * l_max * h..b * l_max * h + p.len()].copy_from_slice(p);
+        let episode = batch.episode_ids[b * t_n];
+        for t in (0..t_n).take_while(|&t| batch.episode_ids[b * t_n + t] == episode) {
+            // Step t is l + t steps into the history's frame; pair i counts when (l + t) − i > ξ.
+            for i in 0..(l + t).saturating_sub(gap).min(l) {
+                mask[(b * t_n + t) * l_max + i] = 1.0;
+            }
+        }
+    }
+    let past = Tensor::from_vec(padded, (b_n, l_max, h), dev)?;
+    let mask = Tensor::from_vec(mask, (b_n, t_n, l_max), dev)?;
+    let across = (unit.matmul(&past.t()?)?.relu()? * mask)?.sum_all()? / (b_n * t_n) as f64;
+    within + across?
+}
+
+/// Each state (last dimension) centred on its mean and scaled to length 1, so the dot product
+/// of two is their Pearson correlation.
+fn unit_states(states: &Tensor) -> Result<Tensor> {
+    let centred = states.broadcast_sub(&states.mean_keepdim(D::Minus1)?)?;
+    // ε inside the root: a state of zero variance has a finite gradient there.
+    centred.broadcast_div(&(centred.sqr()?.sum_keepdim(D::Minus1)? + 1e-12)?.sqrt()?)
+}
+
 /// The mean over rows of KL(uniform ‖ π) = −ln K − (1/K)·Σₐ log π(a) from log-probabilities
 /// `[rows, K]`: the entropy floor's pull, whose gradient on the logits is π − 1/K.
 fn kl_from_uniform(log_pi: &Tensor) -> Result<Tensor> {
@@ -461,13 +571,16 @@ pub struct A2c {
     vars: Vec<candle_core::Var>,
     /// The entropy floor's extra weight λ (0 without a floor); checkpointed.
     pub entropy_extra: f32,
+    /// The states of each agent's current episode from earlier updates (HbSR over episodes);
+    /// not checkpointed: after a restart the first chunk of each episode pairs within itself.
+    episode_states: std::cell::RefCell<EpisodeStates>,
 }
 
 impl A2c {
     pub fn new(model: &Model, config: A2cConfig) -> Result<Self> {
         let opt = Adam::new(model, config.lr)?;
         let vars = opt.state.iter().map(|(_, v, _, _)| v.clone()).collect();
-        Ok(Self { config, opt, vars, entropy_extra: 0.0 })
+        Ok(Self { config, opt, vars, entropy_extra: 0.0, episode_states: Default::default() })
     }
 
     /// The entropy weight of the next update: β plus the floor's λ.
@@ -544,7 +657,10 @@ impl A2c {
         }
         let mut hbsr_value = 0.0;
         if self.config.hbsr_coef > 0.0 {
-            let hbsr = hbsr_loss(&heads.torso, batch, self.config.hbsr_gap)?;
+            let hbsr = match self.config.hbsr_scope {
+                HbsrScope::Chunk => hbsr_loss(&heads.torso, batch, self.config.hbsr_gap)?,
+                HbsrScope::Episode => hbsr_loss_over_episodes(&heads.torso, batch, self.config.hbsr_gap, &mut self.episode_states.borrow_mut())?,
+            };
             hbsr_value = hbsr.to_scalar()?;
             loss = (loss + (hbsr * self.config.hbsr_coef as f64)?)?;
         }
@@ -671,6 +787,56 @@ mod tests {
         let grads = hbsr_loss(var.as_tensor(), &b, 1).unwrap().backward().unwrap();
         let stepped = (var.as_tensor() - (grads.get(var.as_tensor()).unwrap() * 0.1).unwrap()).unwrap();
         assert!(hbsr_loss(&stepped, &b, 1).unwrap().to_scalar::<f32>().unwrap() < hbsr(&b, 1));
+    }
+
+    #[test]
+    fn hbsr_over_episodes_pairs_a_chunk_with_its_episodes_earlier_chunks_as_one_long_chunk_would() {
+        let dev = candle_core::Device::Cpu;
+        let rows = [[1.0f32, 2.0, 3.0], [3.0, 2.0, 1.0], [1.0, 2.0, 3.0], [1.0, 3.0, 2.0]];
+        let boot = [9.0f32, 0.0, 9.0];
+        // The episode as one 4-step chunk: Σ over its pairs more than ξ = 1 apart is 1.5 (test above).
+        let whole = Tensor::from_vec([rows.concat(), boot.to_vec()].concat(), (5, 3), &dev).unwrap();
+        let one = RolloutBatch { steps: 4, rollouts: 1, flags: vec![0; 4], agent_ids: vec![7], episode_ids: vec![3; 4], ..Default::default() };
+        let sum_whole = hbsr_loss(&whole, &one, 1).unwrap().to_scalar::<f32>().unwrap() * 4.0;
+        // The same steps as two 2-step chunks of agent 7's episode 3, one update each.
+        let half = |k: usize, episode: u32| {
+            let torso = Tensor::from_vec([rows[2 * k].to_vec(), rows[2 * k + 1].to_vec(), boot.to_vec()].concat(), (3, 3), &dev).unwrap();
+            (torso, RolloutBatch { steps: 2, rollouts: 1, flags: vec![0; 2], agent_ids: vec![7], episode_ids: vec![episode; 2], ..Default::default() })
+        };
+        let mut history = EpisodeStates::default();
+        let mut sum_halves = 0.0;
+        for k in 0..2 {
+            let (torso, b) = half(k, 3);
+            sum_halves += hbsr_loss_over_episodes(&torso, &b, 1, &mut history).unwrap().to_scalar::<f32>().unwrap() * 2.0;
+        }
+        assert!((sum_halves - sum_whole).abs() < 1e-5 && (sum_whole - 1.5).abs() < 1e-5, "{sum_halves} against {sum_whole}");
+        // By chunk, the pairs across the boundary are missing: (2,0) ρ = 1 and (3,0) ρ = 0.5.
+        let by_chunk: f32 = (0..2).map(|k| { let (t, b) = half(k, 3); hbsr_loss(&t, &b, 1).unwrap().to_scalar::<f32>().unwrap() * 2.0 }).sum();
+        assert!(by_chunk.abs() < 1e-5, "{by_chunk}");
+        // A chunk of another episode of the agent pairs with nothing before it.
+        let (torso, b) = half(1, 4);
+        let mut fresh = EpisodeStates::default();
+        let (t0, b0) = half(0, 3);
+        hbsr_loss_over_episodes(&t0, &b0, 1, &mut fresh).unwrap();
+        assert!(hbsr_loss_over_episodes(&torso, &b, 1, &mut fresh).unwrap().to_scalar::<f32>().unwrap().abs() < 1e-5);
+        // An episode that ended at a chunk's last step leaves nothing to pair with.
+        let mut ended = EpisodeStates::default();
+        let (t0, mut b0) = half(0, 3);
+        b0.flags[1] = FLAG_DONE;
+        hbsr_loss_over_episodes(&t0, &b0, 1, &mut ended).unwrap();
+        assert!(ended.by_agent.is_empty());
+        // The gradient reaches only this chunk's states, and lowers the correlation across the boundary.
+        let (t1, b1) = half(1, 3);
+        let var = candle_core::Var::from_tensor(&t1).unwrap();
+        let mut h = EpisodeStates::default();
+        let (t0, b0) = half(0, 3);
+        hbsr_loss_over_episodes(&t0, &b0, 1, &mut h).unwrap();
+        let before = h.by_agent[&7].1.clone();
+        let loss = hbsr_loss_over_episodes(var.as_tensor(), &b1, 1, &mut EpisodeStates { by_agent: [(7, (3, before.clone()))].into() }).unwrap();
+        let grads = loss.backward().unwrap();
+        let stepped = (var.as_tensor() - (grads.get(var.as_tensor()).unwrap() * 0.1).unwrap()).unwrap();
+        let after = hbsr_loss_over_episodes(&stepped, &b1, 1, &mut EpisodeStates { by_agent: [(7, (3, before))].into() }).unwrap();
+        assert!(after.to_scalar::<f32>().unwrap() < loss.to_scalar::<f32>().unwrap());
     }
 
     #[test]
