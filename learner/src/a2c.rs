@@ -447,9 +447,18 @@ impl candle_core::InplaceOp1 for AdamInPlace<'_> {
 /// pairs within one chunk ([`HbsrScope::Chunk`]; [`hbsr_loss_over_episodes`] adds the rest).
 /// O(B·T²·H).
 pub fn hbsr_loss(torso: &Tensor, batch: &RolloutBatch, gap: usize) -> Result<Tensor> {
-    let (b_n, t_n, dev) = (batch.rollouts, batch.steps, torso.device());
-    let h = torso.dim(1)?;
-    let unit = unit_states(&torso.reshape((b_n, t_n + 1, h))?.narrow(1, 0, t_n)?)?;
+    hbsr_within_chunks(&step_units(torso, batch)?, batch, gap)
+}
+
+/// The unit-normalised states of the batch's steps, [B, T, H] (each rollout's bootstrap row dropped).
+fn step_units(torso: &Tensor, batch: &RolloutBatch) -> Result<Tensor> {
+    let (b_n, t_n) = (batch.rollouts, batch.steps);
+    unit_states(&torso.reshape((b_n, t_n + 1, torso.dim(1)?))?.narrow(1, 0, t_n)?)
+}
+
+/// [`hbsr_loss`] from the steps' unit-normalised states `unit` [B, T, H].
+fn hbsr_within_chunks(unit: &Tensor, batch: &RolloutBatch, gap: usize) -> Result<Tensor> {
+    let (b_n, t_n, dev) = (batch.rollouts, batch.steps, unit.device());
     let rho = unit.matmul(&unit.t()?)?;
     // Pair (t, i) counts when t − i > ξ and no episode starts in (i, t].
     let seqs = batch.sequences();
@@ -514,12 +523,12 @@ impl EpisodeStates {
 /// [`hbsr_loss`] is. Records the batch's states into `history`, in batch order (so an agent's
 /// two chunks in one batch pair with each other too). O(B·T·L·H), L the longest history.
 pub fn hbsr_loss_over_episodes(torso: &Tensor, batch: &RolloutBatch, gap: usize, history: &mut EpisodeStates) -> Result<Tensor> {
-    let within = hbsr_loss(torso, batch, gap)?;
+    let unit = step_units(torso, batch)?;
+    let within = hbsr_within_chunks(&unit, batch, gap)?;
     let (b_n, t_n, h, dev) = (batch.rollouts, batch.steps, torso.dim(1)?, torso.device());
     if batch.agent_ids.len() != b_n || batch.episode_ids.len() != b_n * t_n || b_n * t_n == 0 {
         return Ok(within);
     }
-    let unit = unit_states(&torso.reshape((b_n, t_n + 1, h))?.narrow(1, 0, t_n)?)?;
     let unit_rows: Vec<f32> = unit.detach().flatten_all()?.to_vec1()?;
     // Each rollout's earlier states, padded to the longest; the mask keeps real pairs far enough apart.
     let mut past = Vec::with_capacity(b_n);
@@ -622,6 +631,8 @@ impl A2c {
     }
 
     /// [`A2c::loss`] with the network's outputs from `forward` (ACKTR's tapped forward pass).
+    /// With HbSR over episodes it also records the batch's states as their episodes' history:
+    /// one call per batch trained on.
     pub fn loss_with(&self, model: &Model, batch: &RolloutBatch, mut forward: impl FnMut(&Input) -> Result<crate::net::Heads>) -> Result<(Tensor, UpdateStats)> {
         let (t_n, b_n) = (batch.steps, batch.rollouts);
         let dev = &model.device;
