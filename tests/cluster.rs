@@ -416,7 +416,9 @@ fn a_remote_host_sending_malformed_chunks_is_rejected_counted_and_training_goes_
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let hosts = new_hosts("junk");
     let dir = tmp("junk");
-    let budget = ["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=2500000"];
+    // A budget no run here reaches: the run must still be up when the junk is counted (with 2.5 M
+    // steps CI's run ended before the junk tool had sent its rounds); it is stopped as Ctrl-C does.
+    let budget = ["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=200000000"];
     let main = Running(Some(opr_on(&hosts, 0, &cluster_args(&hosts, "cl-junk", &dir.join("a"), 0, &budget)).spawn().unwrap()));
     let actors = Running(Some(opr_on(&hosts, 1, &cluster_args(&hosts, "cl-junk", &dir.join("b"), 1, &budget)).spawn().unwrap()));
     wait_for_chunks_from_b(&main, "cl-junk");
@@ -432,8 +434,13 @@ fn a_remote_host_sending_malformed_chunks_is_rejected_counted_and_training_goes_
     });
     let r = &v["rejected_all_processes"];
     assert!(r["bad_magic"].as_u64().unwrap() >= 10 && r["non_finite"].as_u64().unwrap() >= 10, "{r}");
-    let m = summary(&finish_within(main.take(), Duration::from_secs(120)));
-    assert!(m["env_steps"].as_u64().unwrap() >= 2_500_000 && m["restarts"] == 0, "{m}");
+    // Training goes on after the junk: the learner keeps updating and host b's chunks keep arriving.
+    let (u0, b0) = (learner_updates(main.id(), "cl-junk").unwrap(), received_by_main_bridge(main.id(), "cl-junk").unwrap());
+    wait_for("learner updates after the junk", Duration::from_secs(30), &mut || learner_updates(main.id(), "cl-junk").is_some_and(|u| u > u0 + 20));
+    wait_for("host b's chunks after the junk", Duration::from_secs(30), &mut || received_by_main_bridge(main.id(), "cl-junk").is_some_and(|n| n > b0 + 100));
+    let out = stop_run(main);
+    let m: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("a/summary.json")).unwrap()).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&out.stderr)));
+    assert!(m["restarts"] == 0, "no process of the main host may have died of the junk: {m}");
     assert!(finish_within(actors.take(), Duration::from_secs(60)).status.success());
     let _ = std::fs::remove_dir_all(&dir);
 }
