@@ -42,12 +42,10 @@ impl Default for AcktrConfig {
     }
 }
 
-/// The network's linear layers in forward order, as `opr_policy::net::ActorCritic::forward_tapped`
-/// taps them.
-pub const LAYERS: [&str; 4] = ["torso.fc1", "torso.fc2", "policy", "q"];
-
 /// One layer's K-FAC state: factors, their damped inverses, the momentum of its step.
 struct LayerState {
+    /// As `opr_policy::net::ActorCritic::tapped_layers` names it (checkpoint keys).
+    name: &'static str,
     weight: Var,
     bias: Var,
     a: DMatrix<f32>,
@@ -110,13 +108,15 @@ impl Acktr {
     pub fn new(a2c: A2c, config: AcktrConfig, model: &Model) -> Result<Self, LearnerError> {
         let vars: HashMap<String, Var> = model.sorted_vars().into_iter().collect();
         let var = |name: String| vars.get(&name).cloned().ok_or_else(|| LearnerError::Usage(format!("ACKTR: the network has no variable {name}")));
-        let layers = LAYERS
-            .iter()
+        let layers = model
+            .net
+            .tapped_layers()
+            .into_iter()
             .map(|l| {
                 let (weight, bias) = (var(format!("{l}.weight"))?, var(format!("{l}.bias"))?);
                 let (out, inp) = dims(&weight);
                 let eye = |n| DMatrix::<f32>::identity(n, n);
-                Ok(LayerState { weight, bias, a: eye(inp + 1), g: eye(out), a_inv: eye(inp + 1), g_inv: eye(out), velocity: DMatrix::zeros(out, inp + 1) })
+                Ok(LayerState { name: l, weight, bias, a: eye(inp + 1), g: eye(out), a_inv: eye(inp + 1), g_inv: eye(out), velocity: DMatrix::zeros(out, inp + 1) })
             })
             .collect::<Result<Vec<_>, LearnerError>>()?;
         Ok(Self { a2c, config, layers, updates: 0, lr_factor: 1.0 })
@@ -248,7 +248,8 @@ impl Algorithm for Acktr {
     fn save(&self, tensors: &mut HashMap<String, Tensor>, meta: &mut CheckpointMeta) {
         self.a2c.save(tensors, meta);
         let t = |m: &DMatrix<f32>| Tensor::from_vec(m.transpose().as_slice().to_vec(), (m.nrows(), m.ncols()), &candle_core::Device::Cpu).expect("a matrix fits");
-        for (name, l) in LAYERS.iter().zip(&self.layers) {
+        for l in &self.layers {
+            let name = l.name;
             for (part, m) in [("a", &l.a), ("g", &l.g), ("a_inv", &l.a_inv), ("g_inv", &l.g_inv), ("velocity", &l.velocity)] {
                 tensors.insert(format!("kfac.{name}.{part}"), t(m));
             }
@@ -258,7 +259,8 @@ impl Algorithm for Acktr {
 
     fn load(&mut self, tensors: &CheckpointTensors, meta: &CheckpointMeta, model: &Model) -> Result<(), LearnerError> {
         self.a2c.load(tensors, meta, model)?;
-        for (name, l) in LAYERS.iter().zip(&mut self.layers) {
+        for l in &mut self.layers {
+            let name = l.name;
             for (part, m) in [("a", &mut l.a), ("g", &mut l.g), ("a_inv", &mut l.a_inv), ("g_inv", &mut l.g_inv), ("velocity", &mut l.velocity)] {
                 let t = tensors.get(&format!("kfac.{name}.{part}"), &[m.nrows(), m.ncols()])?;
                 *m = matrix(&t)?;

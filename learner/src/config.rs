@@ -11,7 +11,7 @@ use crate::dqn::DqnConfig;
 use crate::ppo::PpoConfig;
 use crate::acer::AcerConfig;
 use crate::curriculum::CurriculumConfig;
-use crate::net::{HaseConfig, Memory};
+use crate::net::{CriticTorso, HaseConfig, Memory};
 use serde::{Deserialize, Serialize};
 
 /// The `[learner]` section of a run config.
@@ -26,6 +26,9 @@ pub struct LearnerConfig {
     pub memory: Memory,
     /// HaSE's τ and temporal embedding (with `memory = "hase"`).
     pub hase: HaseConfig,
+    /// What the Q head reads: `shared` (the policy's torso) or `separate` (two layers of its
+    /// own, as Stable Baselines' MlpPolicy gives π and V; networks without memory only).
+    pub critic_torso: CriticTorso,
     /// Agent-rollouts (of t_max steps) per gradient step: 32 = one rollout of each of A3C's 32 agents.
     /// 0 (the default) means `run.agents`: the launcher resolves it to the agent count before any
     /// process reads the config, so the learner never sees 0.
@@ -80,7 +83,7 @@ impl LrSchedule {
 
 impl Default for LearnerConfig {
     fn default() -> Self {
-        Self { hidden: 64, memory: Memory::None, hase: HaseConfig::default(), rollouts_per_update: 0, max_env_steps: 3_000_000, solve_return: 475.0, solve_window: 20, checkpoint_every: 200, metrics_every_steps: 20_000, algorithm: AlgorithmKind::default(), a2c: A2cConfig::default(), ppo: PpoConfig::default(), dqn: DqnConfig::default(), acktr: AcktrConfig::default(), curriculum: Default::default(), lr_schedule: LrSchedule::Constant }
+        Self { hidden: 64, memory: Memory::None, hase: HaseConfig::default(), critic_torso: CriticTorso::Shared, rollouts_per_update: 0, max_env_steps: 3_000_000, solve_return: 475.0, solve_window: 20, checkpoint_every: 200, metrics_every_steps: 20_000, algorithm: AlgorithmKind::default(), a2c: A2cConfig::default(), ppo: PpoConfig::default(), dqn: DqnConfig::default(), acktr: AcktrConfig::default(), curriculum: Default::default(), lr_schedule: LrSchedule::Constant }
     }
 }
 
@@ -112,6 +115,9 @@ impl LearnerConfig {
         validate_acktr(&self.acktr)?;
         let method = self.curriculum.method;
         if self.memory != Memory::None {
+            if self.critic_torso == CriticTorso::Separate {
+                return Err(ConfigError::new("learner.critic_torso", "a separate critic torso is built for networks without memory in this version; use learner.critic_torso = \"shared\" with a recurrent memory".to_string()));
+            }
             if !matches!(self.algorithm, AlgorithmKind::A2c | AlgorithmKind::Acer) {
                 return Err(ConfigError::new("learner.memory", format!("a recurrent network trains with \"a2c\" or \"acer\" in this version, not {}; use learner.memory = \"none\" with it", self.algorithm.name())));
             }
@@ -140,7 +146,7 @@ impl LearnerConfig {
 
     /// `base` (a world's network) with this section's memory settings.
     pub fn net_for(&self, base: opr_policy::net::NetConfig) -> opr_policy::net::NetConfig {
-        opr_policy::net::NetConfig { memory: self.memory, hase: self.hase, ..base }
+        opr_policy::net::NetConfig { memory: self.memory, hase: self.hase, critic_torso: self.critic_torso, ..base }
     }
 
     /// [`LearnerConfig::validate`], and every curriculum target exists in a world of `num_targets`.
@@ -350,6 +356,13 @@ mod tests {
         let e = err(|c| c.a2c.hbsr_coef = 1.0);
         assert!(e.contains("learner.a2c.hbsr_coef") && e.contains("learner.memory"), "{e}");
         LearnerConfig { memory: Memory::Gru, a2c: A2cConfig { hbsr_coef: 1.0, ..Default::default() }, ..Default::default() }.validate().unwrap();
+        // A critic torso of its own is built beside two dense layers only.
+        let e = err(|c| {
+            gru(c);
+            c.critic_torso = CriticTorso::Separate;
+        });
+        assert!(e.contains("learner.critic_torso") && e.contains("shared"), "{e}");
+        LearnerConfig { critic_torso: CriticTorso::Separate, ..Default::default() }.validate().unwrap();
     }
 
     #[test]

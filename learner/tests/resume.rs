@@ -187,7 +187,7 @@ fn finish(learner: &mut Learner) {
 fn resumed_equals_uninterrupted(cfg: &LearnerConfig, k: usize) -> State {
     let dir = tempfile::tempdir().unwrap();
     let (cfg, method, trust_region) = (cfg.clone(), cfg.curriculum.method, cfg.curriculum.acer.trust_region);
-    let mut whole = Learner::new(net(), cfg.clone(), SEED).unwrap();
+    let mut whole = Learner::new(cfg.net_for(net()), cfg.clone(), SEED).unwrap();
     let mut replay = MemoryReplay::new();
     drive(&mut whole, &mut replay, 0, k);
     whole.save_checkpoint(dir.path(), 1.5).unwrap();
@@ -195,7 +195,7 @@ fn resumed_equals_uninterrupted(cfg: &LearnerConfig, k: usize) -> State {
     let penalties = drive(&mut whole, &mut replay, k, UPDATES);
     finish(&mut whole);
 
-    let mut resumed = Learner::new(net(), cfg, SEED).unwrap();
+    let mut resumed = Learner::new(cfg.net_for(net()), cfg, SEED).unwrap();
     let meta = resumed.load_checkpoint(dir.path()).unwrap().expect("a checkpoint");
     assert_eq!(meta.progress.updates, k as u64);
     let mut replay2 = MemoryReplay::new();
@@ -291,6 +291,18 @@ fn resume_acktr_with_its_kronecker_factors_inverses_and_momentum() {
     let acktr = opr_learner::acktr::AcktrConfig { inverse_every: 4, ..Default::default() };
     let s = every_stop_point_of(&LearnerConfig { algorithm: AlgorithmKind::Acktr, acktr, ..config(Method::None, false) });
     assert_eq!(s.adam_t, 0, "ACKTR steps by K-FAC, not Adam");
+}
+
+#[test]
+fn resume_acktr_with_a_critic_torso_of_its_own() {
+    // Six preconditioned layers (critic.fc1 and critic.fc2 besides the four), each layer's factors
+    // under its own name in the checkpoint.
+    let acktr = opr_learner::acktr::AcktrConfig { inverse_every: 4, ..Default::default() };
+    let cfg = LearnerConfig { algorithm: AlgorithmKind::Acktr, acktr, critic_torso: opr_learner::net::CriticTorso::Separate, ..config(Method::None, false) };
+    let s = every_stop_point_of(&cfg);
+    let shared = Learner::new(net(), config(Method::None, false), SEED).unwrap().model().flat_params().unwrap().len();
+    // critic.fc1 (3 inputs + 3 targets one-hot → 8) and critic.fc2 (8 → 8), with their biases.
+    assert_eq!(s.weights.len(), shared + (6 * 8 + 8) + (8 * 8 + 8));
 }
 
 #[test]

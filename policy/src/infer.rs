@@ -107,14 +107,20 @@ pub struct Inference {
     fc2: Layer,
     policy: Layer,
     q: Layer,
+    /// The critic's own fc1 and fc2 (`learner.critic_torso = "separate"`).
+    critic: Option<(Layer, Layer)>,
 }
 
 impl Inference {
     /// The network's weights as they are now; `None` for a network with memory (its state
     /// update stays candle's).
     pub fn of(net: &ActorCritic) -> Result<Option<Self>> {
-        let Some((fc1, fc2, policy, q)) = net.dense_layers() else { return Ok(None) };
-        Ok(Some(Self { fc1: Layer::of(fc1, true)?, fc2: Layer::of(fc2, false)?, policy: Layer::of(policy, false)?, q: Layer::of(q, false)? }))
+        let Some(l) = net.dense_layers() else { return Ok(None) };
+        let critic = match l.critic {
+            Some((c1, c2)) => Some((Layer::of(c1, true)?, Layer::of(c2, false)?)),
+            None => None,
+        };
+        Ok(Some(Self { fc1: Layer::of(l.fc1, true)?, fc2: Layer::of(l.fc2, false)?, policy: Layer::of(l.policy, false)?, q: Layer::of(l.q, false)?, critic }))
     }
 
     /// π(·|s) and Q(s,·) of every row of `x`, each [rows × actions] row-major into `pi` and `q`.
@@ -142,6 +148,10 @@ impl Inference {
     fn forward_any(&self, x: &SparseRows, pi: &mut Vec<f32>, q: &mut Vec<f32>) {
         let n = self.policy.outputs;
         let (mut h1, mut h2) = (vec![0.0; self.fc1.outputs], vec![0.0; self.fc2.outputs]);
+        let (mut g1, mut g2) = match &self.critic {
+            Some((c1, c2)) => (vec![0.0; c1.outputs], vec![0.0; c2.outputs]),
+            None => (Vec::new(), Vec::new()),
+        };
         pi.resize(x.rows() * n, 0.0);
         q.resize(x.rows() * n, 0.0);
         for r in 0..x.rows() {
@@ -153,7 +163,17 @@ impl Inference {
             let logits = &mut pi[r * n..(r + 1) * n];
             self.policy.forward(&h2, logits);
             softmax_in_place(logits);
-            self.q.forward(&h2, &mut q[r * n..(r + 1) * n]);
+            let critic_features = match &self.critic {
+                None => &h2,
+                Some((c1, c2)) => {
+                    c1.sums(x.row(r), &mut g1);
+                    crate::tanh::tanh_in_place(&mut g1);
+                    c2.forward(&g1, &mut g2);
+                    crate::tanh::tanh_in_place(&mut g2);
+                    &g2
+                }
+            };
+            self.q.forward(critic_features, &mut q[r * n..(r + 1) * n]);
         }
     }
 }
@@ -171,7 +191,7 @@ fn softmax_in_place(x: &mut [f32]) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::net::{HaseConfig, Memory, Model, NetConfig};
+    use crate::net::{CriticTorso, HaseConfig, Memory, Model, NetConfig};
 
     /// Observations of `rows` agents: a camera's depth bytes and class ids where the network has
     /// one, then varied plain values.
@@ -186,12 +206,15 @@ mod tests {
             .collect()
     }
 
-    /// CartPole's, pointgoal's and objnav's shapes of network: [`Inference`] against candle's
-    /// forward on the same 16 rows, and again after new weights.
+    /// CartPole's, pointgoal's and objnav's shapes of network (the last two with a critic torso
+    /// of its own): [`Inference`] against candle's forward on the same 16 rows, and again after
+    /// new weights.
     #[test]
     fn inference_equals_the_candle_forward() {
-        let objnav = NetConfig { obs_len: 32 * 12 * 2 + 1, num_actions: 6, num_targets: 10, hidden: 128, camera_cols: 32, camera_rows: 12, camera_classes: 20, prev_action: true, target_in_obs: false, memory: Memory::None, hase: HaseConfig::default() };
-        for (k, net) in [NetConfig::mlp(4, 2, 1, 64), NetConfig::mlp(28, 4, 3, 64), NetConfig::mlp(5, 3, 2, 12), objnav].into_iter().enumerate() {
+        let objnav = NetConfig { obs_len: 32 * 12 * 2 + 1, num_actions: 6, num_targets: 10, hidden: 128, camera_cols: 32, camera_rows: 12, camera_classes: 20, prev_action: true, target_in_obs: false, memory: Memory::None, hase: HaseConfig::default(), critic_torso: CriticTorso::Shared };
+        let separate = |c: NetConfig| NetConfig { critic_torso: CriticTorso::Separate, ..c };
+        let nets = [NetConfig::mlp(4, 2, 1, 64), NetConfig::mlp(28, 4, 3, 64), NetConfig::mlp(5, 3, 2, 12), objnav, separate(NetConfig::mlp(28, 4, 3, 64)), separate(objnav)];
+        for (k, net) in nets.into_iter().enumerate() {
             let model = Model::new(net, 3 + k as u64).unwrap();
             let obs = observations(&net, 16);
             let targets: Vec<u32> = (0..16).map(|r| r % net.num_targets as u32).collect();

@@ -34,6 +34,20 @@ pub enum Memory {
     Hase,
 }
 
+/// What the Q head (the critic) reads.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CriticTorso {
+    /// The policy's torso: one set of features serves π and Q.
+    #[default]
+    Shared,
+    /// Two dense layers of its own (`critic.fc1`, `critic.fc2`, as wide as the torso's) over the
+    /// same input, as Stable Baselines' `MlpPolicy` (the implementations behind seed 001's Table I)
+    /// gives π and V separate 64 × 64 networks: the value loss's gradient then never moves the
+    /// policy's features. Networks without memory only.
+    Separate,
+}
+
 /// HaSE's settings (`[learner.hase]`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -89,6 +103,8 @@ pub struct NetConfig {
     /// With `memory = Hase`.
     #[serde(default)]
     pub hase: HaseConfig,
+    #[serde(default)]
+    pub critic_torso: CriticTorso,
 }
 
 impl NetConfig {
@@ -106,12 +122,13 @@ impl NetConfig {
             target_in_obs: obs.target_in_obs,
             memory: Memory::None,
             hase: HaseConfig::default(),
+            critic_torso: CriticTorso::Shared,
         }
     }
 
     /// A plain MLP over `obs_len` features.
     pub fn mlp(obs_len: usize, num_actions: usize, num_targets: usize, hidden: usize) -> Self {
-        Self { obs_len, num_actions, num_targets, hidden, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false, target_in_obs: false, memory: Memory::None, hase: HaseConfig::default() }
+        Self { obs_len, num_actions, num_targets, hidden, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false, target_in_obs: false, memory: Memory::None, hase: HaseConfig::default(), critic_torso: CriticTorso::Shared }
     }
 
     /// The recurrent state's floats per agent (0 without memory).
@@ -169,7 +186,10 @@ impl NetConfig {
         };
         // So does one that takes its target from the chunk.
         let target_in_obs: &[usize] = if self.target_in_obs { &[3] } else { &[] };
-        for v in [self.obs_len, self.num_actions, self.num_targets, self.hidden, self.camera_cols, self.camera_rows, self.camera_classes, self.prev_action as usize].into_iter().chain(memory.iter().copied()).chain(target_in_obs.iter().copied()) {
+        // And one whose critic shares the torso.
+        let critic: &[usize] = if self.critic_torso == CriticTorso::Separate { &[4] } else { &[] };
+        let dims = [self.obs_len, self.num_actions, self.num_targets, self.hidden, self.camera_cols, self.camera_rows, self.camera_classes, self.prev_action as usize];
+        for v in dims.into_iter().chain(memory.iter().copied()).chain(target_in_obs.iter().copied()).chain(critic.iter().copied()) {
             for b in (v as u64).to_le_bytes() {
                 h = (h ^ b as u32).wrapping_mul(0x0100_0193);
             }
@@ -410,6 +430,17 @@ pub struct ActorCritic {
     torso2: Torso2,
     policy: Linear,
     q: Linear,
+    /// With [`CriticTorso::Separate`]: the Q head's own two layers.
+    critic: Option<(Linear, Linear)>,
+}
+
+/// The linear layers of a network without memory, as an actor's inference reads them.
+pub(crate) struct DenseLayers<'a> {
+    pub fc1: &'a Linear,
+    pub fc2: &'a Linear,
+    pub policy: &'a Linear,
+    pub q: &'a Linear,
+    pub critic: Option<(&'a Linear, &'a Linear)>,
 }
 
 impl ActorCritic {
@@ -420,21 +451,37 @@ impl ActorCritic {
             Memory::Gru => Torso2::Gru(GruCell { ih: linear(h, 3 * h, vb.pp("torso.gru.ih"))?, hh: linear(h, 3 * h, vb.pp("torso.gru.hh"))? }),
             Memory::Hase => Torso2::Hase(HaseCell::new(h, config.hase, &vb)?),
         };
+        let critic = match (config.critic_torso, config.memory) {
+            (CriticTorso::Shared, _) => None,
+            (CriticTorso::Separate, Memory::None) => Some((linear(config.input_len(), h, vb.pp("critic.fc1"))?, linear(h, h, vb.pp("critic.fc2"))?)),
+            (CriticTorso::Separate, _) => candle_core::bail!("a separate critic torso is built for networks without memory only"),
+        };
         Ok(Self {
             config,
             fc1: linear(config.input_len(), h, vb.pp("torso.fc1"))?,
             torso2,
             policy: linear(h, config.num_actions, vb.pp("policy"))?,
             q: linear(h, config.num_actions, vb.pp("q"))?,
+            critic,
         })
     }
 
-    /// fc1, fc2, the policy head and the Q head of a network without memory.
-    pub(crate) fn dense_layers(&self) -> Option<(&Linear, &Linear, &Linear, &Linear)> {
+    /// The layers of a network without memory.
+    pub(crate) fn dense_layers(&self) -> Option<DenseLayers<'_>> {
         match &self.torso2 {
-            Torso2::Dense(fc2) => Some((&self.fc1, fc2, &self.policy, &self.q)),
+            Torso2::Dense(fc2) => Some(DenseLayers { fc1: &self.fc1, fc2, policy: &self.policy, q: &self.q, critic: self.critic.as_ref().map(|(a, b)| (a, b)) }),
             _ => None,
         }
+    }
+
+    /// The linear layers [`ActorCritic::forward_tapped`] taps, in the order of its taps (their
+    /// variables are `<name>.weight` and `<name>.bias`).
+    pub fn tapped_layers(&self) -> Vec<&'static str> {
+        let mut names = vec!["torso.fc1", "torso.fc2", "policy", "q"];
+        if self.critic.is_some() {
+            names.extend(["critic.fc1", "critic.fc2"]);
+        }
+        names
     }
 
     pub fn is_recurrent(&self) -> bool {
@@ -498,11 +545,16 @@ impl ActorCritic {
     /// fc1. Over a camera's pooled cells (mostly zeros) in a learner's batch, by the product that
     /// skips zero inputs ([`crate::sparse`]); other inputs are dense.
     fn first_layer(&self, x: &Input) -> Result<Tensor> {
+        Self::input_layer(&self.fc1, x)
+    }
+
+    /// A layer over the network's input (fc1, critic.fc1): sparse inputs by the product that skips zeros.
+    fn input_layer(layer: &Linear, x: &Input) -> Result<Tensor> {
         let y = match x {
-            Input::Dense(x) => return self.fc1.forward(x),
-            Input::Sparse(x) => self.fc1.weight().apply_op1(SparseInputMatmul::new(x.clone()))?,
+            Input::Dense(x) => return layer.forward(x),
+            Input::Sparse(x) => layer.weight().apply_op1(SparseInputMatmul::new(x.clone()))?,
         };
-        match self.fc1.bias() {
+        match layer.bias() {
             Some(b) => add_bias(&y, b),
             None => Ok(y),
         }
@@ -519,8 +571,8 @@ impl ActorCritic {
     /// layer's input (its A factor), detached.
     pub fn forward_tapped(&self, x: &Input) -> Result<(Heads, Vec<Tensor>, Vec<Var>)> {
         let (rows, h, n) = (x.rows()?, self.config.hidden, self.config.num_actions);
-        let taps = [h, h, n, n].map(|w| Var::zeros((rows, w), DType::F32, self.fc1.weight().device()));
-        let taps: Vec<Var> = taps.into_iter().collect::<Result<_>>()?;
+        let widths = [h, h, n, n, h, h];
+        let taps: Vec<Var> = widths[..self.tapped_layers().len()].iter().map(|&w| Var::zeros((rows, w), DType::F32, self.fc1.weight().device())).collect::<Result<_>>()?;
         let (heads, inputs) = self.forward_inner(x, Some(&taps))?;
         Ok((heads, inputs, taps))
     }
@@ -537,8 +589,26 @@ impl ActorCritic {
         let logits = tapped(self.policy.forward(&h2)?, 2)?;
         let log_pi = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
         let pi = log_pi.exp()?;
-        let q = tapped(self.q.forward(&h2)?, 3)?;
-        let inputs = if taps.is_some() { vec![x.to_dense(self.fc1.weight().device())?.detach(), h1.detach(), h2.detach(), h2.detach()] } else { Vec::new() };
+        let mut inputs = Vec::new();
+        if taps.is_some() {
+            inputs = vec![x.to_dense(self.fc1.weight().device())?.detach(), h1.detach(), h2.detach()];
+        }
+        let critic_features = match &self.critic {
+            None => h2.clone(),
+            Some((c1, c2)) => {
+                let g1 = tanh(&tapped(Self::input_layer(c1, x)?, 4)?)?;
+                let g2 = tanh(&tapped(c2.forward(&g1)?, 5)?)?;
+                if taps.is_some() {
+                    // Inputs in tap order: q reads g2, critic.fc1 the input, critic.fc2 g1.
+                    inputs.extend([g2.detach(), inputs[0].clone(), g1.detach()]);
+                }
+                g2
+            }
+        };
+        if taps.is_some() && self.critic.is_none() {
+            inputs.push(h2.detach());
+        }
+        let q = tapped(self.q.forward(&critic_features)?, 3)?;
         Ok((Heads { log_pi, pi, q, torso: h2 }, inputs))
     }
 }
@@ -738,7 +808,7 @@ mod tests {
     #[test]
     fn camera_input_pools_cells_and_adds_the_previous_action_and_target() {
         // A 4×2 camera (2 cells), 4 classes, previous action byte, 2 targets.
-        let c = NetConfig { obs_len: 17, num_actions: 2, num_targets: 2, hidden: 8, camera_cols: 4, camera_rows: 2, camera_classes: 4, prev_action: true, target_in_obs: false, memory: Memory::None, hase: HaseConfig::default() };
+        let c = NetConfig { obs_len: 17, num_actions: 2, num_targets: 2, hidden: 8, camera_cols: 4, camera_rows: 2, camera_classes: 4, prev_action: true, target_in_obs: false, memory: Memory::None, hase: HaseConfig::default(), critic_torso: CriticTorso::Shared };
         let m = Model::new(c, 1).unwrap();
         let depth = [10u8, 20, 30, 40, 50, 60, 70, 80];
         let class = [1u8, 1, 3, 9, 0, 2, 3, 3];
@@ -777,7 +847,7 @@ mod tests {
 
     fn sparse_batch_equals_dense(cols: usize, cam_rows: usize, target_in_obs: bool) {
         let rays = cols * cam_rows;
-        let c = NetConfig { obs_len: rays * 2 + 1 + target_in_obs as usize, num_actions: 6, num_targets: 10, hidden: 16, camera_cols: cols, camera_rows: cam_rows, camera_classes: 20, prev_action: true, target_in_obs, memory: Memory::Gru, hase: HaseConfig::default() };
+        let c = NetConfig { obs_len: rays * 2 + 1 + target_in_obs as usize, num_actions: 6, num_targets: 10, hidden: 16, camera_cols: cols, camera_rows: cam_rows, camera_classes: 20, prev_action: true, target_in_obs, memory: Memory::Gru, hase: HaseConfig::default(), critic_torso: CriticTorso::Shared };
         let m = Model::new(c, 5).unwrap();
         let rows = SPARSE_FROM_ROWS;
         let obs: Vec<f32> = (0..rows * c.obs_len).map(|k| {
@@ -936,6 +1006,36 @@ mod tests {
         assert!(grad_of("torso.fc1.weight") > 0.0, "the first row's input reaches the last row's loss");
         assert_ne!(cfg.arch_hash(), NetConfig::mlp(2, 2, 1, 4).arch_hash());
       }
+    }
+
+    #[test]
+    fn a_separate_critic_torso_keeps_the_value_loss_out_of_the_policys_features_and_back() {
+        let shared = Model::new(cfg(), 1).unwrap();
+        let m = Model::new(NetConfig { critic_torso: CriticTorso::Separate, ..cfg() }, 1).unwrap();
+        assert_eq!(m.num_params(), shared.num_params() + (4 * 8 + 8) + (8 * 8 + 8), "critic.fc1 and critic.fc2, as wide as the torso");
+        assert_ne!(m.net.config.arch_hash(), shared.net.config.arch_hash());
+        let x = m.input(&[0.1, -0.2, 0.3, 0.0, 1.0, 1.0, 1.0, 1.0], &[0, 0]).unwrap();
+        let vars = m.sorted_vars();
+        let grad = |loss: Tensor, name: &str| {
+            let grads = loss.backward().unwrap();
+            grads.get(vars.iter().find(|(n, _)| n == name).unwrap().1.as_tensor()).map_or(0.0, |g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap())
+        };
+        let heads = || m.net.forward(&x).unwrap();
+        for name in ["critic.fc1.weight", "critic.fc2.weight", "q.weight"] {
+            assert!(grad(heads().q.sum_all().unwrap(), name) > 0.0, "the Q loss trains {name}");
+            assert_eq!(grad(heads().log_pi.sum_all().unwrap(), name), 0.0, "the policy loss leaves {name}");
+        }
+        for name in ["torso.fc1.weight", "torso.fc2.weight", "policy.weight"] {
+            assert_eq!(grad(heads().q.sum_all().unwrap(), name), 0.0, "the Q loss leaves {name}");
+            assert!(grad(heads().log_pi.narrow(1, 0, 1).unwrap().sum_all().unwrap(), name) > 0.0, "the policy loss trains {name}");
+        }
+        // K-FAC taps the critic's layers too, each with its own input.
+        let (_, inputs, taps) = m.net.forward_tapped(&x).unwrap();
+        assert_eq!(m.net.tapped_layers(), ["torso.fc1", "torso.fc2", "policy", "q", "critic.fc1", "critic.fc2"]);
+        assert_eq!((inputs.len(), taps.len()), (6, 6));
+        assert_eq!(inputs[4].dims(), inputs[0].dims());
+        let gru = NetConfig { memory: Memory::Gru, critic_torso: CriticTorso::Separate, ..cfg() };
+        assert!(Model::new(gru, 1).is_err(), "with memory the critic shares the torso");
     }
 
     #[test]
