@@ -134,6 +134,9 @@ impl LearnerConfig {
                 return Err(ConfigError::new("learner.memory", format!("method {} (a Fisher penalty over single steps) does not run a recurrent network; use learner.memory = \"none\" or another method", method.name())));
             }
         }
+        if self.dqn.dueling && self.algorithm != AlgorithmKind::Dqn {
+            return Err(ConfigError::new("learner.dqn.dueling", format!("a dueling Q head is DQN's (the other algorithms' updates do not train its value output); use learner.algorithm = \"dqn\" or dueling = false, not {}", self.algorithm.name())));
+        }
         if self.a2c.hbsr_coef > 0.0 && self.memory == Memory::None {
             return Err(ConfigError::new("learner.a2c.hbsr_coef", "HbSR regularises the correlation of navigation states, and a network without memory has none; set learner.memory = \"gru\" or \"hase\", or hbsr_coef = 0".to_string()));
         }
@@ -146,7 +149,7 @@ impl LearnerConfig {
 
     /// `base` (a world's network) with this section's memory settings.
     pub fn net_for(&self, base: opr_policy::net::NetConfig) -> opr_policy::net::NetConfig {
-        opr_policy::net::NetConfig { memory: self.memory, hase: self.hase, critic_torso: self.critic_torso, ..base }
+        opr_policy::net::NetConfig { memory: self.memory, hase: self.hase, critic_torso: self.critic_torso, dueling: self.dqn.dueling, ..base }
     }
 
     /// [`LearnerConfig::validate`], and every curriculum target exists in a world of `num_targets`.
@@ -363,6 +366,10 @@ mod tests {
         });
         assert!(e.contains("learner.critic_torso") && e.contains("shared"), "{e}");
         LearnerConfig { critic_torso: CriticTorso::Separate, ..Default::default() }.validate().unwrap();
+        // A dueling head is DQN's.
+        let e = err(|c| c.dqn.dueling = true);
+        assert!(e.contains("learner.dqn.dueling") && e.contains("acer"), "{e}");
+        LearnerConfig { algorithm: AlgorithmKind::Dqn, dqn: crate::dqn::DqnConfig { dueling: true, ..Default::default() }, ..Default::default() }.validate().unwrap();
     }
 
     #[test]

@@ -56,11 +56,13 @@ pub struct DqnConfig {
     /// (at most `actor.t_max`, the stored chunks' length), `batch_size / n_step` windows (rounded
     /// up) per gradient step; 1: one-step Q-learning.
     pub n_step: u32,
+    /// A dueling Q head (V(s) + A(s,·) − mean A, Wang et al. 2016; Stable Baselines' DQN default).
+    pub dueling: bool,
 }
 
 impl Default for DqnConfig {
     fn default() -> Self {
-        Self { batch_size: 64, replay_ratio: 4.0, target_update_every: 250, double: true, loss: TdLoss::Huber, epsilon_start: 1.0, epsilon_end: 0.05, epsilon_fraction: 0.5, learning_starts: 1000, n_step: 1 }
+        Self { batch_size: 64, replay_ratio: 4.0, target_update_every: 250, double: true, loss: TdLoss::Huber, epsilon_start: 1.0, epsilon_end: 0.05, epsilon_fraction: 0.5, learning_starts: 1000, n_step: 1, dueling: false }
     }
 }
 

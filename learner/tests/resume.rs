@@ -285,6 +285,14 @@ fn resume_dqn_with_its_target_network_and_epsilon() {
 }
 
 #[test]
+fn resume_dqn_with_a_dueling_head() {
+    let dqn = opr_learner::dqn::DqnConfig { batch_size: 4, replay_ratio: 1.0, target_update_every: 7, learning_starts: 0, dueling: true, ..Default::default() };
+    let s = every_stop_point_of(&LearnerConfig { algorithm: AlgorithmKind::Dqn, dqn, ..config(Method::None, false) });
+    let plain = Learner::new(net(), config(Method::None, false), SEED).unwrap().model().flat_params().unwrap().len();
+    assert_eq!(s.weights.len(), plain + 8 + 1, "q_value's weights and bias are trained and restored");
+}
+
+#[test]
 fn resume_acktr_with_its_kronecker_factors_inverses_and_momentum() {
     // Inverses refreshed every 4 updates: the stop points 3, 5 and 9 resume between refreshes, so
     // the steps after them use the restored inverses (and factors, and momentum).

@@ -109,6 +109,8 @@ pub struct Inference {
     q: Layer,
     /// The critic's own fc1 and fc2 (`learner.critic_torso = "separate"`).
     critic: Option<(Layer, Layer)>,
+    /// A dueling head's V (`learner.dqn.dueling`).
+    q_value: Option<Layer>,
 }
 
 impl Inference {
@@ -120,7 +122,8 @@ impl Inference {
             Some((c1, c2)) => Some((Layer::of(c1, true)?, Layer::of(c2, false)?)),
             None => None,
         };
-        Ok(Some(Self { fc1: Layer::of(l.fc1, true)?, fc2: Layer::of(l.fc2, false)?, policy: Layer::of(l.policy, false)?, q: Layer::of(l.q, false)?, critic }))
+        let q_value = l.q_value.map(|v| Layer::of(v, false)).transpose()?;
+        Ok(Some(Self { fc1: Layer::of(l.fc1, true)?, fc2: Layer::of(l.fc2, false)?, policy: Layer::of(l.policy, false)?, q: Layer::of(l.q, false)?, critic, q_value }))
     }
 
     /// π(·|s) and Q(s,·) of every row of `x`, each [rows × actions] row-major into `pi` and `q`.
@@ -173,7 +176,14 @@ impl Inference {
                     &g2
                 }
             };
-            self.q.forward(critic_features, &mut q[r * n..(r + 1) * n]);
+            let q_row = &mut q[r * n..(r + 1) * n];
+            self.q.forward(critic_features, q_row);
+            if let Some(v) = &self.q_value {
+                let mut value = [0.0f32];
+                v.forward(critic_features, &mut value);
+                let mean = q_row.iter().sum::<f32>() / n as f32;
+                q_row.iter_mut().for_each(|a| *a += value[0] - mean);
+            }
         }
     }
 }
@@ -206,14 +216,15 @@ mod tests {
             .collect()
     }
 
-    /// CartPole's, pointgoal's and objnav's shapes of network (the last two with a critic torso
-    /// of its own): [`Inference`] against candle's forward on the same 16 rows, and again after
+    /// CartPole's, pointgoal's and objnav's shapes of network (then with a critic torso of its
+    /// own, a dueling Q head, both): [`Inference`] against candle's forward on the same 16 rows, and again after
     /// new weights.
     #[test]
     fn inference_equals_the_candle_forward() {
-        let objnav = NetConfig { obs_len: 32 * 12 * 2 + 1, num_actions: 6, num_targets: 10, hidden: 128, camera_cols: 32, camera_rows: 12, camera_classes: 20, prev_action: true, target_in_obs: false, memory: Memory::None, hase: HaseConfig::default(), critic_torso: CriticTorso::Shared };
+        let objnav = NetConfig { obs_len: 32 * 12 * 2 + 1, num_actions: 6, num_targets: 10, hidden: 128, camera_cols: 32, camera_rows: 12, camera_classes: 20, prev_action: true, target_in_obs: false, memory: Memory::None, hase: HaseConfig::default(), critic_torso: CriticTorso::Shared, dueling: false };
         let separate = |c: NetConfig| NetConfig { critic_torso: CriticTorso::Separate, ..c };
-        let nets = [NetConfig::mlp(4, 2, 1, 64), NetConfig::mlp(28, 4, 3, 64), NetConfig::mlp(5, 3, 2, 12), objnav, separate(NetConfig::mlp(28, 4, 3, 64)), separate(objnav)];
+        let dueling = |c: NetConfig| NetConfig { dueling: true, ..c };
+        let nets = [NetConfig::mlp(4, 2, 1, 64), NetConfig::mlp(28, 4, 3, 64), NetConfig::mlp(5, 3, 2, 12), objnav, separate(NetConfig::mlp(28, 4, 3, 64)), separate(objnav), dueling(NetConfig::mlp(28, 4, 3, 64)), dueling(separate(objnav))];
         for (k, net) in nets.into_iter().enumerate() {
             let model = Model::new(net, 3 + k as u64).unwrap();
             let obs = observations(&net, 16);

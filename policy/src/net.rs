@@ -105,6 +105,10 @@ pub struct NetConfig {
     pub hase: HaseConfig,
     #[serde(default)]
     pub critic_torso: CriticTorso,
+    /// The Q head as V(s) + A(s,·) − mean_a A(s,a) (Wang et al.'s dueling network, Stable
+    /// Baselines' DQN default): `q` gives A, `q_value` (one output) V. Networks without memory only.
+    #[serde(default)]
+    pub dueling: bool,
 }
 
 impl NetConfig {
@@ -123,12 +127,13 @@ impl NetConfig {
             memory: Memory::None,
             hase: HaseConfig::default(),
             critic_torso: CriticTorso::Shared,
+            dueling: false,
         }
     }
 
     /// A plain MLP over `obs_len` features.
     pub fn mlp(obs_len: usize, num_actions: usize, num_targets: usize, hidden: usize) -> Self {
-        Self { obs_len, num_actions, num_targets, hidden, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false, target_in_obs: false, memory: Memory::None, hase: HaseConfig::default(), critic_torso: CriticTorso::Shared }
+        Self { obs_len, num_actions, num_targets, hidden, camera_cols: 0, camera_rows: 0, camera_classes: 0, prev_action: false, target_in_obs: false, memory: Memory::None, hase: HaseConfig::default(), critic_torso: CriticTorso::Shared, dueling: false }
     }
 
     /// The recurrent state's floats per agent (0 without memory).
@@ -187,7 +192,12 @@ impl NetConfig {
         // So does one that takes its target from the chunk.
         let target_in_obs: &[usize] = if self.target_in_obs { &[3] } else { &[] };
         // And one whose critic shares the torso.
-        let critic: &[usize] = if self.critic_torso == CriticTorso::Separate { &[4] } else { &[] };
+        let critic: &[usize] = match (self.critic_torso, self.dueling) {
+            (CriticTorso::Shared, false) => &[],
+            (CriticTorso::Separate, false) => &[4],
+            (CriticTorso::Shared, true) => &[5],
+            (CriticTorso::Separate, true) => &[4, 5],
+        };
         let dims = [self.obs_len, self.num_actions, self.num_targets, self.hidden, self.camera_cols, self.camera_rows, self.camera_classes, self.prev_action as usize];
         for v in dims.into_iter().chain(memory.iter().copied()).chain(target_in_obs.iter().copied()).chain(critic.iter().copied()) {
             for b in (v as u64).to_le_bytes() {
@@ -432,6 +442,8 @@ pub struct ActorCritic {
     q: Linear,
     /// With [`CriticTorso::Separate`]: the Q head's own two layers.
     critic: Option<(Linear, Linear)>,
+    /// With [`NetConfig::dueling`]: V(s), one output.
+    q_value: Option<Linear>,
 }
 
 /// The linear layers of a network without memory, as an actor's inference reads them.
@@ -441,6 +453,7 @@ pub(crate) struct DenseLayers<'a> {
     pub policy: &'a Linear,
     pub q: &'a Linear,
     pub critic: Option<(&'a Linear, &'a Linear)>,
+    pub q_value: Option<&'a Linear>,
 }
 
 impl ActorCritic {
@@ -456,6 +469,11 @@ impl ActorCritic {
             (CriticTorso::Separate, Memory::None) => Some((linear(config.input_len(), h, vb.pp("critic.fc1"))?, linear(h, h, vb.pp("critic.fc2"))?)),
             (CriticTorso::Separate, _) => candle_core::bail!("a separate critic torso is built for networks without memory only"),
         };
+        let q_value = match (config.dueling, config.memory) {
+            (false, _) => None,
+            (true, Memory::None) => Some(linear(h, 1, vb.pp("q_value"))?),
+            (true, _) => candle_core::bail!("a dueling Q head is built for networks without memory only"),
+        };
         Ok(Self {
             config,
             fc1: linear(config.input_len(), h, vb.pp("torso.fc1"))?,
@@ -463,13 +481,14 @@ impl ActorCritic {
             policy: linear(h, config.num_actions, vb.pp("policy"))?,
             q: linear(h, config.num_actions, vb.pp("q"))?,
             critic,
+            q_value,
         })
     }
 
     /// The layers of a network without memory.
     pub(crate) fn dense_layers(&self) -> Option<DenseLayers<'_>> {
         match &self.torso2 {
-            Torso2::Dense(fc2) => Some(DenseLayers { fc1: &self.fc1, fc2, policy: &self.policy, q: &self.q, critic: self.critic.as_ref().map(|(a, b)| (a, b)) }),
+            Torso2::Dense(fc2) => Some(DenseLayers { fc1: &self.fc1, fc2, policy: &self.policy, q: &self.q, critic: self.critic.as_ref().map(|(a, b)| (a, b)), q_value: self.q_value.as_ref() }),
             _ => None,
         }
     }
@@ -608,7 +627,10 @@ impl ActorCritic {
         if taps.is_some() && self.critic.is_none() {
             inputs.push(h2.detach());
         }
-        let q = tapped(self.q.forward(&critic_features)?, 3)?;
+        let mut q = tapped(self.q.forward(&critic_features)?, 3)?;
+        if let Some(v) = &self.q_value {
+            q = q.broadcast_sub(&q.mean_keepdim(D::Minus1)?)?.broadcast_add(&v.forward(&critic_features)?)?;
+        }
         Ok((Heads { log_pi, pi, q, torso: h2 }, inputs))
     }
 }
@@ -808,7 +830,7 @@ mod tests {
     #[test]
     fn camera_input_pools_cells_and_adds_the_previous_action_and_target() {
         // A 4×2 camera (2 cells), 4 classes, previous action byte, 2 targets.
-        let c = NetConfig { obs_len: 17, num_actions: 2, num_targets: 2, hidden: 8, camera_cols: 4, camera_rows: 2, camera_classes: 4, prev_action: true, target_in_obs: false, memory: Memory::None, hase: HaseConfig::default(), critic_torso: CriticTorso::Shared };
+        let c = NetConfig { obs_len: 17, num_actions: 2, num_targets: 2, hidden: 8, camera_cols: 4, camera_rows: 2, camera_classes: 4, prev_action: true, target_in_obs: false, memory: Memory::None, hase: HaseConfig::default(), critic_torso: CriticTorso::Shared, dueling: false };
         let m = Model::new(c, 1).unwrap();
         let depth = [10u8, 20, 30, 40, 50, 60, 70, 80];
         let class = [1u8, 1, 3, 9, 0, 2, 3, 3];
@@ -847,7 +869,7 @@ mod tests {
 
     fn sparse_batch_equals_dense(cols: usize, cam_rows: usize, target_in_obs: bool) {
         let rays = cols * cam_rows;
-        let c = NetConfig { obs_len: rays * 2 + 1 + target_in_obs as usize, num_actions: 6, num_targets: 10, hidden: 16, camera_cols: cols, camera_rows: cam_rows, camera_classes: 20, prev_action: true, target_in_obs, memory: Memory::Gru, hase: HaseConfig::default(), critic_torso: CriticTorso::Shared };
+        let c = NetConfig { obs_len: rays * 2 + 1 + target_in_obs as usize, num_actions: 6, num_targets: 10, hidden: 16, camera_cols: cols, camera_rows: cam_rows, camera_classes: 20, prev_action: true, target_in_obs, memory: Memory::Gru, hase: HaseConfig::default(), critic_torso: CriticTorso::Shared, dueling: false };
         let m = Model::new(c, 5).unwrap();
         let rows = SPARSE_FROM_ROWS;
         let obs: Vec<f32> = (0..rows * c.obs_len).map(|k| {
@@ -1036,6 +1058,27 @@ mod tests {
         assert_eq!(inputs[4].dims(), inputs[0].dims());
         let gru = NetConfig { memory: Memory::Gru, critic_torso: CriticTorso::Separate, ..cfg() };
         assert!(Model::new(gru, 1).is_err(), "with memory the critic shares the torso");
+    }
+
+    #[test]
+    fn a_dueling_q_head_is_its_value_plus_the_advantages_centred() {
+        let plain = Model::new(cfg(), 1).unwrap();
+        let m = Model::new(NetConfig { dueling: true, ..cfg() }, 1).unwrap();
+        assert_eq!(m.num_params(), plain.num_params() + 8 + 1, "q_value: one output over the torso");
+        assert_ne!(m.net.config.arch_hash(), plain.net.config.arch_hash());
+        let x = m.input(&[0.1, -0.2, 0.3, 0.0, 1.0, 1.0, 1.0, 1.0], &[0, 0]).unwrap();
+        let heads = m.net.forward(&x).unwrap();
+        let v: Vec<f32> = m.net.q_value.as_ref().unwrap().forward(&heads.torso).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let a: Vec<f32> = m.net.q.forward(&heads.torso).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let q: Vec<f32> = heads.q.flatten_all().unwrap().to_vec1().unwrap();
+        for r in 0..2 {
+            let mean_a = (a[2 * r] + a[2 * r + 1]) / 2.0;
+            for k in 0..2 {
+                assert!((q[2 * r + k] - (v[r] + a[2 * r + k] - mean_a)).abs() < 1e-6, "row {r} action {k}");
+            }
+            assert!(((q[2 * r] + q[2 * r + 1]) / 2.0 - v[r]).abs() < 1e-6, "the mean of Q over actions is V");
+        }
+        assert!(Model::new(NetConfig { memory: Memory::Gru, dueling: true, ..cfg() }, 1).is_err());
     }
 
     #[test]
