@@ -109,10 +109,13 @@ pub fn is_comparison(path: &Path) -> Result<bool> {
 pub fn load(path: &Path) -> Result<(Comparison, String, crate::config::RunConfig, Vec<Run>)> {
     let (file, text, dir) = crate::experiment::read_sweep_file::<ComparisonFile>(path)?;
     let c = file.comparison;
-    let base = crate::config::RunConfig::load(Some(&dir.join(&c.base)), &c.set)?;
     if c.algorithms.is_empty() || c.seeds.is_empty() {
         bail!("{}: comparison.algorithms and comparison.seeds must not be empty", path.display());
     }
+    // With the sweep's first algorithm: `set` may hold keys only some algorithms take (a DQN
+    // sweep's `learner.dqn.dueling`), which the base's own algorithm would refuse.
+    let base_set: Vec<String> = c.set.iter().cloned().chain([format!("learner.algorithm={:?}", c.algorithms[0].name())]).collect();
+    let base = crate::config::RunConfig::load(Some(&dir.join(&c.base)), &base_set)?;
     if let Some(name) = c.per_algorithm.keys().find(|k| !c.algorithms.iter().any(|a| a.name() == k.as_str())) {
         bail!("{}: comparison.per_algorithm.{name} names no algorithm of comparison.algorithms ({})", path.display(), c.algorithms.iter().map(|a| a.name()).collect::<Vec<_>>().join(", "));
     }
@@ -414,6 +417,9 @@ mod tests {
         assert!(e.contains("learner.a2c.lr"), "{e}");
         let (_, _, _, runs) = load(&write("algorithms = [\"a2c\", \"dqn\"]\nseeds = [3, 4]\nper_algorithm = { dqn = [\"replay.transitions=100000\"] }")).unwrap();
         assert_eq!(runs.iter().map(Run::dir_name).collect::<Vec<_>>(), ["a2c-s3", "a2c-s4", "dqn-s3", "dqn-s4"]);
+        // A key of the sweep's algorithm in `set`, which the base's A2C alone would refuse.
+        let (_, _, base, _) = load(&write("algorithms = [\"dqn\"]\nset = [\"learner.dqn.dueling=true\", \"replay.transitions=100000\"]")).unwrap();
+        assert!(base.learner.dqn.dueling);
     }
 }
 
