@@ -112,10 +112,10 @@ pub fn load(path: &Path) -> Result<(Comparison, String, crate::config::RunConfig
     if c.algorithms.is_empty() || c.seeds.is_empty() {
         bail!("{}: comparison.algorithms and comparison.seeds must not be empty", path.display());
     }
-    // With the sweep's first algorithm: `set` may hold keys only some algorithms take (a DQN
-    // sweep's `learner.dqn.dueling`), which the base's own algorithm would refuse.
-    let base_set: Vec<String> = c.set.iter().cloned().chain([format!("learner.algorithm={:?}", c.algorithms[0].name())]).collect();
-    let base = crate::config::RunConfig::load(Some(&dir.join(&c.base)), &base_set)?;
+    // As the first run reads it: `set` may hold keys only some algorithms take (a DQN sweep's
+    // `learner.dqn.dueling`), which the base's own algorithm would refuse.
+    let first = Run { algorithm: c.algorithms[0], seed: c.seeds[0] };
+    let base = crate::config::RunConfig::load(Some(&dir.join(&c.base)), &first.overrides(&c))?;
     if let Some(name) = c.per_algorithm.keys().find(|k| !c.algorithms.iter().any(|a| a.name() == k.as_str())) {
         bail!("{}: comparison.per_algorithm.{name} names no algorithm of comparison.algorithms ({})", path.display(), c.algorithms.iter().map(|a| a.name()).collect::<Vec<_>>().join(", "));
     }
@@ -420,6 +420,10 @@ mod tests {
         // A key of the sweep's algorithm in `set`, which the base's A2C alone would refuse.
         let (_, _, base, _) = load(&write("algorithms = [\"dqn\"]\nset = [\"learner.dqn.dueling=true\", \"replay.transitions=100000\"]")).unwrap();
         assert!(base.learner.dqn.dueling);
+        // The project's own sweeps load (the full one starts with DQN, its transitions in per_algorithm).
+        for sweep in ["pointgoal-table1.toml", "pointgoal-table1-short.toml"] {
+            load(&Path::new(env!("CARGO_MANIFEST_DIR")).join(sweep)).unwrap_or_else(|e| panic!("{sweep}: {e:#}"));
+        }
     }
 }
 

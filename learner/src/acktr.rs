@@ -108,6 +108,10 @@ impl Acktr {
     pub fn new(a2c: A2c, config: AcktrConfig, model: &Model) -> Result<Self, LearnerError> {
         let vars: HashMap<String, Var> = model.sorted_vars().into_iter().collect();
         let var = |name: String| vars.get(&name).cloned().ok_or_else(|| LearnerError::Usage(format!("ACKTR: the network has no variable {name}")));
+        let tapped = model.net.tapped_layers();
+        if let Some(name) = vars.keys().find(|v| !tapped.iter().any(|l| v.strip_prefix(l).is_some_and(|rest| rest == ".weight" || rest == ".bias"))) {
+            return Err(LearnerError::Usage(format!("ACKTR: variable {name} is in no layer K-FAC preconditions, so it would never be stepped")));
+        }
         let layers = model
             .net
             .tapped_layers()
@@ -274,6 +278,16 @@ impl Algorithm for Acktr {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_network_with_a_layer_kfac_does_not_precondition_is_refused_by_name() {
+        let config = crate::config::LearnerConfig::default();
+        let ok = Model::new(crate::net::NetConfig { critic_torso: crate::net::CriticTorso::Separate, ..crate::net::NetConfig::mlp(3, 2, 1, 4) }, 1).unwrap();
+        assert!(crate::algorithm::make(crate::algorithm::AlgorithmKind::Acktr, &ok, &config, 1).is_ok());
+        let dueling = Model::new(crate::net::NetConfig { dueling: true, ..crate::net::NetConfig::mlp(3, 2, 1, 4) }, 1).unwrap();
+        let e = crate::algorithm::make(crate::algorithm::AlgorithmKind::Acktr, &dueling, &config, 1).err().expect("refused").to_string();
+        assert!(e.contains("q_value"), "{e}");
+    }
 
     #[test]
     fn a_kfac_preconditioned_gradient_by_hand() {

@@ -134,6 +134,9 @@ impl LearnerConfig {
                 return Err(ConfigError::new("learner.memory", format!("method {} (a Fisher penalty over single steps) does not run a recurrent network; use learner.memory = \"none\" or another method", method.name())));
             }
         }
+        if self.critic_torso == CriticTorso::Separate && self.algorithm == AlgorithmKind::Dqn {
+            return Err(ConfigError::new("learner.critic_torso", "DQN trains the Q head alone, so a policy torso beside a separate critic's would never learn; use learner.critic_torso = \"shared\" with DQN".to_string()));
+        }
         if self.dqn.dueling && self.algorithm != AlgorithmKind::Dqn {
             return Err(ConfigError::new("learner.dqn.dueling", format!("a dueling Q head is DQN's (the other algorithms' updates do not train its value output); use learner.algorithm = \"dqn\" or dueling = false, not {}", self.algorithm.name())));
         }
@@ -366,6 +369,11 @@ mod tests {
         });
         assert!(e.contains("learner.critic_torso") && e.contains("shared"), "{e}");
         LearnerConfig { critic_torso: CriticTorso::Separate, ..Default::default() }.validate().unwrap();
+        let e = err(|c| {
+            c.algorithm = AlgorithmKind::Dqn;
+            c.critic_torso = CriticTorso::Separate;
+        });
+        assert!(e.contains("learner.critic_torso") && e.contains("DQN"), "{e}");
         // A dueling head is DQN's.
         let e = err(|c| c.dqn.dueling = true);
         assert!(e.contains("learner.dqn.dueling") && e.contains("acer"), "{e}");

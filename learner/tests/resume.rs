@@ -289,7 +289,7 @@ fn resume_dqn_with_a_dueling_head() {
     let dqn = opr_learner::dqn::DqnConfig { batch_size: 4, replay_ratio: 1.0, target_update_every: 7, learning_starts: 0, dueling: true, ..Default::default() };
     let s = every_stop_point_of(&LearnerConfig { algorithm: AlgorithmKind::Dqn, dqn, ..config(Method::None, false) });
     let plain = Learner::new(net(), config(Method::None, false), SEED).unwrap().model().flat_params().unwrap().len();
-    assert_eq!(s.weights.len(), plain + 8 + 1, "q_value's weights and bias are trained and restored");
+    assert_eq!(s.weights.len(), plain + 8 + 1, "q_value's weights and bias, restored with the rest");
 }
 
 #[test]

@@ -585,8 +585,8 @@ impl ActorCritic {
         Ok(Heads { pi: log_pi.exp()?, log_pi, q: self.q.forward(h2)?, torso: h2.clone() })
     }
 
-    /// [`ActorCritic::forward`] with a zero "tap" added to the output of each linear layer (fc1, fc2,
-    /// policy, q): a tap's gradient is ∂L/∂s at that layer (K-FAC's G factor), returned with each
+    /// [`ActorCritic::forward`] with a zero "tap" added to the output of each linear layer of
+    /// [`ActorCritic::tapped_layers`] (fc1, fc2, policy, q, then a separate critic's two): a tap's gradient is ∂L/∂s at that layer (K-FAC's G factor), returned with each
     /// layer's input (its A factor), detached.
     pub fn forward_tapped(&self, x: &Input) -> Result<(Heads, Vec<Tensor>, Vec<Var>)> {
         let (rows, h, n) = (x.rows()?, self.config.hidden, self.config.num_actions);
