@@ -191,7 +191,7 @@ impl NetConfig {
         };
         // So does one that takes its target from the chunk.
         let target_in_obs: &[usize] = if self.target_in_obs { &[3] } else { &[] };
-        // And one whose critic shares the torso.
+        // And one whose critic shares the torso through a plain Q head.
         let critic: &[usize] = match (self.critic_torso, self.dueling) {
             (CriticTorso::Shared, false) => &[],
             (CriticTorso::Separate, false) => &[4],
