@@ -608,28 +608,26 @@ impl ActorCritic {
         let logits = tapped(self.policy.forward(&h2)?, 2)?;
         let log_pi = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
         let pi = log_pi.exp()?;
-        let mut inputs = Vec::new();
-        if taps.is_some() {
-            inputs = vec![x.to_dense(self.fc1.weight().device())?.detach(), h1.detach(), h2.detach()];
-        }
-        let critic_features = match &self.critic {
-            None => h2.clone(),
+        // The Q head's features, and with a separate critic its second layer's input.
+        let (critic_features, critic_hidden) = match &self.critic {
+            None => (h2.clone(), None),
             Some((c1, c2)) => {
                 let g1 = tanh(&tapped(Self::input_layer(c1, x)?, 4)?)?;
-                let g2 = tanh(&tapped(c2.forward(&g1)?, 5)?)?;
-                if taps.is_some() {
-                    // Inputs in tap order: q reads g2, critic.fc1 the input, critic.fc2 g1.
-                    inputs.extend([g2.detach(), inputs[0].clone(), g1.detach()]);
-                }
-                g2
+                (tanh(&tapped(c2.forward(&g1)?, 5)?)?, Some(g1))
             }
         };
-        if taps.is_some() && self.critic.is_none() {
-            inputs.push(h2.detach());
-        }
         let mut q = tapped(self.q.forward(&critic_features)?, 3)?;
         if let Some(v) = &self.q_value {
             q = q.broadcast_sub(&q.mean_keepdim(D::Minus1)?)?.broadcast_add(&v.forward(&critic_features)?)?;
+        }
+        // Each tapped layer's input, in tap order (`tapped_layers`).
+        let mut inputs = Vec::new();
+        if taps.is_some() {
+            let x = x.to_dense(self.fc1.weight().device())?.detach();
+            inputs = vec![x.clone(), h1.detach(), h2.detach(), critic_features.detach()];
+            if let Some(g1) = critic_hidden {
+                inputs.extend([x, g1.detach()]);
+            }
         }
         Ok((Heads { log_pi, pi, q, torso: h2 }, inputs))
     }
