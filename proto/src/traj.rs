@@ -181,9 +181,11 @@ pub struct TrajWriter<'a> {
     layout: TrajLayout,
 }
 
-/// Buffers up to this size are zeroed whole by [`TrajWriter::new`]; at 64 KiB the extra pass
-/// cost more than the stalls it saved (`msgs_per_s_64kib` median 193 k → 127 k).
-const ZERO_WHOLE_UP_TO: usize = 16 << 10;
+/// Buffers up to this size are zeroed whole by [`TrajWriter::new`]. At 64 KiB it is a pass more
+/// but it takes the lines without fetching them from the reader's core; measured both ways
+/// (`chunk_vs_raw_64kib`: one machine lost by it, 193 k → 127 k msg/s; a later one gained, median
+/// 0.53 → 0.74 over seven alternating runs): kept at 64 KiB, where pointgoal's chunks are.
+const ZERO_WHOLE_UP_TO: usize = 64 << 10;
 
 fn put<T: Pod>(buf: &mut [u8], offset: usize, values: &[T]) {
     let bytes: &[u8] = bytemuck::cast_slice(values);
