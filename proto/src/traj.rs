@@ -181,10 +181,11 @@ pub struct TrajWriter<'a> {
     layout: TrajLayout,
 }
 
-/// Buffers up to this size are zeroed whole by [`TrajWriter::new`]. At 64 KiB it is a pass more
-/// but it takes the lines without fetching them from the reader's core; measured both ways
-/// (`chunk_vs_raw_64kib`: one machine lost by it, 193 k → 127 k msg/s; a later one gained, median
-/// 0.53 → 0.74 over seven alternating runs): kept at 64 KiB, where pointgoal's chunks are.
+/// Buffers up to this size are zeroed whole by [`TrajWriter::new`]. At 64 KiB it is a pass more,
+/// likely repaid by taking the lines without fetching what the reader's core held; measured both
+/// ways: one machine lost by it (`msgs_per_s_64kib` median 193 k → 127 k), a later one gained
+/// (`chunk_vs_raw_64kib` median 0.53 → 0.74 over seven alternating runs). Pointgoal's chunks
+/// (51 KB for 16 agents) are under it.
 const ZERO_WHOLE_UP_TO: usize = 64 << 10;
 
 fn put<T: Pod>(buf: &mut [u8], offset: usize, values: &[T]) {
