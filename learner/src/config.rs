@@ -58,7 +58,8 @@ pub struct LearnerConfig {
     pub curriculum: CurriculumConfig,
     /// How the learning rate changes over training: `constant`, or `linear` from the configured
     /// rate to 0 at the end of the step budget (of each target's stage in a curriculum), as
-    /// OpenAI baselines' A2C, ACKTR and PPO anneal it: late updates then refine rather than jump.
+    /// OpenAI baselines' A2C, ACKTR and PPO anneal it: late updates then refine rather than jump;
+    /// `linear_on_policy` anneals the on-policy update alone, replayed updates keep the full rate.
     pub lr_schedule: LrSchedule,
 }
 
@@ -69,14 +70,29 @@ pub enum LrSchedule {
     #[default]
     Constant,
     Linear,
+    /// The on-policy update's rate falls as `linear`'s; the updates on replayed episodes (OPR's,
+    /// ACER's) keep the full rate. In a curriculum a stage's A3C then settles once its target is
+    /// learned (at a constant rate a learned stage can come apart), while replay goes on repairing
+    /// what the new target's updates did to the earlier ones (with `linear` it fades with them).
+    #[serde(rename = "linear_on_policy")]
+    LinearOnPolicy,
 }
 
 impl LrSchedule {
-    /// The factor on the configured learning rate after `done` of `total` env steps.
+    /// The factor on the configured learning rate of an on-policy update after `done` of `total`
+    /// env steps.
     pub fn factor(self, done: u64, total: u64) -> f64 {
         match self {
             Self::Constant => 1.0,
-            Self::Linear => 1.0 - done.min(total) as f64 / total.max(1) as f64,
+            Self::Linear | Self::LinearOnPolicy => 1.0 - done.min(total) as f64 / total.max(1) as f64,
+        }
+    }
+
+    /// The factor of an update on replayed episodes at the same point.
+    pub fn replay_factor(self, done: u64, total: u64) -> f64 {
+        match self {
+            Self::LinearOnPolicy => 1.0,
+            other => other.factor(done, total),
         }
     }
 }
@@ -317,6 +333,12 @@ mod tests {
         assert_eq!(LrSchedule::Linear.factor(0, 0), 1.0, "an empty budget divides by nothing");
         let c: LearnerConfig = serde_json::from_str(r#"{"lr_schedule": "linear"}"#).unwrap();
         assert_eq!(c.lr_schedule, LrSchedule::Linear);
+        // Replayed updates fall with `linear`, keep the full rate with `linear_on_policy`.
+        assert_eq!(LrSchedule::Linear.replay_factor(100, 400), 0.75);
+        assert_eq!((LrSchedule::LinearOnPolicy.factor(100, 400), LrSchedule::LinearOnPolicy.replay_factor(100, 400)), (0.75, 1.0));
+        assert_eq!(LrSchedule::Constant.replay_factor(100, 400), 1.0);
+        let c: LearnerConfig = serde_json::from_str(r#"{"lr_schedule": "linear_on_policy"}"#).unwrap();
+        assert_eq!(c.lr_schedule, LrSchedule::LinearOnPolicy);
         let e = serde_json::from_str::<LearnerConfig>(r#"{"lr_schedule": "cosine"}"#).unwrap_err().to_string();
         assert!(e.contains("cosine") && e.contains("constant") && e.contains("linear"), "{e}");
     }

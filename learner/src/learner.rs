@@ -400,9 +400,20 @@ impl Learner {
 
     /// `learner.lr_schedule`'s factor now: over the step budget, or the stage's in a curriculum.
     fn lr_factor(&self) -> f64 {
+        let (done, total) = self.schedule_position();
+        self.config.lr_schedule.factor(done, total)
+    }
+
+    /// The factor of the updates on replayed episodes now.
+    fn replay_lr_factor(&self) -> f64 {
+        let (done, total) = self.schedule_position();
+        self.config.lr_schedule.replay_factor(done, total)
+    }
+
+    /// (env steps done, budget) that the schedule runs over.
+    fn schedule_position(&self) -> (u64, u64) {
         let (cfg, p) = (&self.config, &self.progress);
-        let (done, total) = if self.curriculum() { (p.stage_steps, cfg.curriculum.steps_per_target) } else { (p.env_steps, cfg.max_env_steps) };
-        cfg.lr_schedule.factor(done, total)
+        if self.curriculum() { (p.stage_steps, cfg.curriculum.steps_per_target) } else { (p.env_steps, cfg.max_env_steps) }
     }
 
     fn on_policy_step(&mut self, batch: &RolloutBatch, update: u64) -> Result<UpdateStats, LearnerError> {
@@ -437,6 +448,7 @@ impl Learner {
         if mask == 0 {
             return Ok((last, done));
         }
+        self.algorithm.set_lr_factor(self.replay_lr_factor());
         for _ in 0..crate::acer::poisson(rng, cur.replay_ratio) {
             let eps = replay.sample(mask, cur.replay_batch, rng.random());
             if eps.is_empty() {
@@ -690,6 +702,32 @@ mod tests {
         let want = [1.0, 2.0 / 3.0, 1.0 / 3.0, 1.0];
         assert!(rates.iter().zip(want).all(|(r, w)| (r - w).abs() < 1e-12), "{rates:?}");
         assert_eq!(l.progress().stage, 1);
+    }
+
+    /// OPR in its second stage, a third of it done: `linear` sets both kinds of update to 2/3 of
+    /// the rate, `linear_on_policy` the on-policy one alone (the replayed ones run at the full
+    /// rate, which the optimiser holds after them).
+    #[test]
+    fn linear_on_policy_anneals_the_on_policy_update_alone() {
+        struct OneEpisode;
+        impl ReplaySource for OneEpisode {
+            fn sample(&mut self, mask: u64, count: u32, _: u64) -> Vec<StoredEpisodeBatch> {
+                let episode = StoredEpisodeBatch { obs: vec![0.1, -0.2, 0.3, 0.0, -0.1, 0.2], target: mask.trailing_zeros(), actions: vec![0, 1], rewards: vec![0.0, 1.0], mu: vec![0.5; 4], q_stored: vec![0.0; 4], terminal: true };
+                vec![episode; count as usize]
+            }
+        }
+        use crate::config::LrSchedule;
+        for (schedule, replayed_at) in [(LrSchedule::Linear, 2.0 / 3.0), (LrSchedule::LinearOnPolicy, 1.0)] {
+            let curriculum = CurriculumConfig { targets: vec![1, 0], steps_per_target: 24, method: Method::Opr, replay_ratio: 8.0, ..Default::default() };
+            let config = LearnerConfig { rollouts_per_update: 2, curriculum, algorithm: crate::algorithm::AlgorithmKind::Acer, lr_schedule: schedule, ..Default::default() };
+            let mut l = Learner::new(NetConfig::mlp(2, 2, 2, 4), config, 3).unwrap();
+            (l.progress.stage, l.progress.stage_steps) = (1, 8);
+            let base = l.config.a2c.lr;
+            assert!((l.lr_factor() - 2.0 / 3.0).abs() < 1e-12, "{schedule:?}");
+            let out = l.on_policy_update(&batch(l.target()), &mut OneEpisode).unwrap();
+            assert!(out.off_policy_updates > 0, "{schedule:?}: nothing replayed");
+            assert!((l.algorithm.optimiser().lr / base - replayed_at).abs() < 1e-12, "{schedule:?}: replayed at {}", l.algorithm.optimiser().lr / base);
+        }
     }
 
     #[test]
