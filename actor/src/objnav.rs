@@ -11,7 +11,8 @@
 //! camera hits an instance of the target class within the success distance (1.0 m; 1.5 m in HiNL).
 //! Optionally (`wrong_done_cost`) an unsuccessful Done costs more than its step, and
 //! (`progress_reward`) each action is paid for the actions of approach it made, Habitat's
-//! distance reward measured in actions.
+//! distance reward measured in actions, and (`done_novelty`) a failed Done in a cell where the
+//! agent has not tried one for this target is paid a bonus.
 //!
 //! A world may span several scenes (one drawn per episode: training on some, evaluating on
 //! held-out ones, as HiNL does) and draw its target per episode, naming it in the observation.
@@ -103,11 +104,16 @@ pub struct ObjNavParams {
     /// metres; actions count turning and looking too, which the last metre of an approach needs.
     /// It tells a stage where the new target is before any Done has found it.
     pub progress_reward: f32,
+    /// Paid for an unsuccessful Done in a grid cell where this agent has not tried a Done for this
+    /// target before (count-based exploration aimed at the Done: a target is found only by a Done
+    /// at it, and a stage that has not found it learns either to stop early or never to stop).
+    /// 0: the papers' reward.
+    pub done_novelty: f32,
 }
 
 impl Default for ObjNavParams {
     fn default() -> Self {
-        Self { scene: 0, scenes: 1, random_target: false, randomize_objects: false, cols: 32, rows: 12, success_distance: 1.0, max_steps: 100, wrong_done_cost: 0.0, progress_reward: 0.0 }
+        Self { scene: 0, scenes: 1, random_target: false, randomize_objects: false, cols: 32, rows: 12, success_distance: 1.0, max_steps: 100, wrong_done_cost: 0.0, progress_reward: 0.0, done_novelty: 0.0 }
     }
 }
 
@@ -600,6 +606,9 @@ pub struct ObjNav {
     path_length: f32,
     shortest: f32,
     last_action: u8,
+    /// (target, cell) of every unsuccessful Done this agent has made, across its episodes
+    /// (`done_novelty`).
+    dones_tried: std::collections::HashSet<(usize, usize)>,
 }
 
 impl ObjNav {
@@ -621,7 +630,7 @@ impl ObjNav {
     pub fn with_scene(scene: Arc<Scene>) -> Self {
         let start = scene.start_cells[0];
         let pose = GridPose { i: start % scene.nx, j: start / scene.nx, heading: 0, horizon: HORIZON0 };
-        Self { params: scene.params, scene, scene_set: Arc::from(Vec::new()), shortest_steps: None, pose, target: 0, steps: 0, done: false, success: false, path_length: 0.0, shortest: 0.0, last_action: Action::ALL.len() as u8 }
+        Self { params: scene.params, scene, scene_set: Arc::from(Vec::new()), shortest_steps: None, pose, target: 0, steps: 0, done: false, success: false, path_length: 0.0, shortest: 0.0, last_action: Action::ALL.len() as u8, dones_tried: Default::default() }
     }
 
     pub fn scene(&self) -> &Arc<Scene> {
@@ -721,6 +730,9 @@ impl World for ObjNav {
             self.done = true;
             self.success = self.scene.success_at(self.pose, self.target);
             reward += if self.success { 5.0 } else { -self.params.wrong_done_cost };
+            if !self.success && self.params.done_novelty != 0.0 && self.dones_tried.insert((self.target, self.pose.j * self.scene.nx + self.pose.i)) {
+                reward += self.params.done_novelty;
+            }
         } else {
             let next = self.scene.apply(self.pose, a);
             if (next.i, next.j) != (self.pose.i, self.pose.j) {

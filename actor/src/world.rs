@@ -161,8 +161,9 @@ pub fn decode_obs(dtype: ObsDtype, bytes: &[u8], out: &mut [f32]) {
 /// `objnav:<first>-<last>` (scenes first..=last, one drawn per episode), then any of `:random`
 /// (objects re-placed every episode), `:anytarget` (a target drawn per episode, named in the
 /// observation), `:reach=<metres>` (the success distance; 1.5 is HiNL's), `:wrongdone=<cost>`
-/// (what an unsuccessful Done costs besides its step, 0..=5) and `:progress=<reward>` (paid per
-/// action of approach to the target, 0..=1).
+/// (what an unsuccessful Done costs besides its step, 0..=5), `:progress=<reward>` (paid per
+/// action of approach to the target, 0..=1) and `:donenovelty=<bonus>` (paid for an unsuccessful
+/// Done in a cell where the agent has not tried one for its target, 0..=5).
 /// Its spec is known without building it; a world is built only to be stepped.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(try_from = "String", into = "String")]
@@ -178,7 +179,7 @@ pub enum WorldName {
 
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum UnknownWorld {
-    #[error("unknown world {0:?} (available: cartpole, pointgoal[:shaping=<0..1>][:progress=<0..100>][:points=<1..64>][:rings=<1..8>][:spacing=<0.05..2 m>][:reward=<scale>][:normalised], objnav, objnav:<scene>|<first>-<last>[:random][:anytarget][:reach=<0.25..5 m>][:wrongdone=<0..5>][:progress=<0..1>], recall[:<delay 1..1000>], gym:<gymnasium id>)")]
+    #[error("unknown world {0:?} (available: cartpole, pointgoal[:shaping=<0..1>][:progress=<0..100>][:points=<1..64>][:rings=<1..8>][:spacing=<0.05..2 m>][:reward=<scale>][:normalised], objnav, objnav:<scene>|<first>-<last>[:random][:anytarget][:reach=<0.25..5 m>][:wrongdone=<0..5>][:progress=<0..1>][:donenovelty=<0..5>], recall[:<delay 1..1000>], gym:<gymnasium id>)")]
     Name(String),
     #[error("{0}")]
     Gym(String),
@@ -269,6 +270,9 @@ impl std::fmt::Display for WorldName {
                 }
                 if p.progress_reward != 0.0 {
                     write!(f, ":progress={}", p.progress_reward)?;
+                }
+                if p.done_novelty != 0.0 {
+                    write!(f, ":donenovelty={}", p.done_novelty)?;
                 }
                 Ok(())
             }
@@ -374,6 +378,7 @@ fn objnav_params(name: &str) -> Option<crate::objnav::ObjNavParams> {
             Some(("reach", m)) => p.success_distance = m.parse().ok().filter(|d: &f32| (0.25..=5.0).contains(d))?,
             Some(("wrongdone", c)) => p.wrong_done_cost = c.parse().ok().filter(|c: &f32| (0.0..=5.0).contains(c))?,
             Some(("progress", k)) => p.progress_reward = k.parse().ok().filter(|k: &f32| (0.0..=1.0).contains(k))?,
+            Some(("donenovelty", b)) => p.done_novelty = b.parse().ok().filter(|b: &f32| (0.0..=5.0).contains(b))?,
             _ => return None,
         }
     }
@@ -404,7 +409,7 @@ mod tests {
 
     #[test]
     fn a_world_name_round_trips_and_its_spec_is_the_built_worlds() {
-        for name in ["cartpole", "recall", "recall:30", "pointgoal", "pointgoal:shaping=0.01", "pointgoal:shaping=1:progress=0", "pointgoal:points=16:rings=4:spacing=0.375", "pointgoal:reward=0.1:normalised", "objnav:0", "objnav:3:random", "objnav:1:reach=1.5", "objnav:2:random:reach=0.5", "objnav:0-19:random:anytarget:reach=1.5", "objnav:20-29:anytarget", "objnav:0:reach=1.5:wrongdone=1", "objnav:2:wrongdone=0.5", "objnav:0:progress=0.05", "objnav:0-19:anytarget:wrongdone=0.5:progress=0.1"] {
+        for name in ["cartpole", "recall", "recall:30", "pointgoal", "pointgoal:shaping=0.01", "pointgoal:shaping=1:progress=0", "pointgoal:points=16:rings=4:spacing=0.375", "pointgoal:reward=0.1:normalised", "objnav:0", "objnav:3:random", "objnav:1:reach=1.5", "objnav:2:random:reach=0.5", "objnav:0-19:random:anytarget:reach=1.5", "objnav:20-29:anytarget", "objnav:0:reach=1.5:wrongdone=1", "objnav:2:wrongdone=0.5", "objnav:0:progress=0.05", "objnav:0-19:anytarget:wrongdone=0.5:progress=0.1", "objnav:0:donenovelty=0.5"] {
             let w: WorldName = name.parse().unwrap();
             assert_eq!(w.to_string(), name);
             assert_eq!(w.to_string().parse::<WorldName>().unwrap(), w);

@@ -96,6 +96,31 @@ fn a_wrong_done_costs_what_the_world_says_and_a_successful_one_pays_as_ever() {
     }
 }
 
+/// `:donenovelty`: the first failed Done of an agent in a cell, per target, is paid the bonus,
+/// across its episodes; a second there is not, another cell or another target is again, and a
+/// successful Done pays +5 alone.
+#[test]
+fn a_failed_done_in_a_cell_new_to_the_agent_and_target_is_paid_the_bonus_once() {
+    let mut w = kettle_room(ObjNavParams { done_novelty: 0.5, ..Default::default() }, 1.6, false);
+    let done_at = |w: &mut ObjNav, target: u32, i: usize| {
+        w.reset(1, target);
+        w.set_pose(GridPose { i, j: 2, heading: 0, horizon: 1 });
+        let out = w.step(Action::Done as u8);
+        assert!(out.terminal && !w.episode_info().success);
+        out.reward
+    };
+    let close = |a: f32, b: f32| (a - b).abs() < 1e-6;
+    assert!(close(done_at(&mut w, 4, 5), 0.49), "new cell");
+    assert!(close(done_at(&mut w, 4, 5), -0.01), "the same cell, a later episode");
+    assert!(close(done_at(&mut w, 4, 6), 0.49), "another cell");
+    assert!(close(done_at(&mut w, 3, 5), 0.49), "another target, the same cell");
+    let mut near = kettle_room(ObjNavParams { done_novelty: 0.5, ..Default::default() }, 0.6, false);
+    let out = near.step(Action::Done as u8);
+    assert!(near.episode_info().success && close(out.reward, 4.99), "success pays +5 alone: {}", out.reward);
+    let mut plain = kettle_room(ObjNavParams::default(), 1.6, false);
+    assert!(close(done_at(&mut plain, 4, 5), -0.01), "0: the papers' reward");
+}
+
 #[test]
 fn the_progress_reward_pays_each_action_of_approach_and_a_detour_nothing() {
     let k = 0.05;
