@@ -636,6 +636,10 @@ impl ObjNav {
     pub fn scene(&self) -> &Arc<Scene> {
         &self.scene
     }
+    /// The grid cell the agent stands in.
+    fn cell(&self) -> usize {
+        self.pose.j * self.scene.nx + self.pose.i
+    }
     pub fn pose(&self) -> GridPose {
         self.pose
     }
@@ -730,7 +734,7 @@ impl World for ObjNav {
             self.done = true;
             self.success = self.scene.success_at(self.pose, self.target);
             reward += if self.success { 5.0 } else { -self.params.wrong_done_cost };
-            if !self.success && self.params.done_novelty != 0.0 && self.dones_tried.insert((self.target, self.pose.j * self.scene.nx + self.pose.i)) {
+            if !self.success && self.params.done_novelty != 0.0 && self.dones_tried.insert((self.target, self.cell())) {
                 reward += self.params.done_novelty;
             }
         } else {
@@ -765,7 +769,7 @@ impl World for ObjNav {
 
     /// The grid cell: turning and looking are not new places, so only moving explores.
     fn place(&self) -> Option<u64> {
-        Some((self.pose.j * self.scene.nx + self.pose.i) as u64)
+        Some(self.cell() as u64)
     }
 
     fn episode_info(&self) -> EpisodeInfo {
