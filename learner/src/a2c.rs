@@ -583,13 +583,15 @@ pub struct A2c {
     /// The states of each agent's current episode from earlier updates (HbSR over episodes);
     /// not checkpointed: after a restart the first chunk of each episode pairs within itself.
     episode_states: std::cell::RefCell<EpisodeStates>,
+    /// While set, the on-policy loss is the critic's alone (the curriculum's critic warm-up).
+    pub critic_only: bool,
 }
 
 impl A2c {
     pub fn new(model: &Model, config: A2cConfig) -> Result<Self> {
         let opt = Adam::new(model, config.lr)?;
         let vars = opt.state.iter().map(|(_, v, _, _)| v.clone()).collect();
-        Ok(Self { config, opt, vars, entropy_extra: 0.0, episode_states: Default::default() })
+        Ok(Self { config, opt, vars, entropy_extra: 0.0, episode_states: Default::default(), critic_only: false })
     }
 
     /// The entropy weight of the next update: β plus the floor's λ.
@@ -621,7 +623,9 @@ impl A2c {
     pub fn update(&mut self, model: &Model, batch: &RolloutBatch, penalty: Option<Tensor>) -> Result<UpdateStats> {
         let (loss, mut stats) = self.loss(model, batch)?;
         stats.grad_norm = self.step(&loss, penalty)?;
-        self.track_entropy(stats.entropy);
+        if !self.critic_only {
+            self.track_entropy(stats.entropy);
+        }
         Ok(stats)
     }
 
@@ -662,12 +666,13 @@ impl A2c {
         let entropy = (&pi * &log_pi)?.sum(D::Minus1)?.mean_all()?.neg()?;
         let value_loss = ((returns_t - self.config.critic.estimate(&pi, &q, q_a)?)?.sqr()?.mean_all()? * 0.5)?;
         let beta = self.entropy_weight();
-        let mut loss = ((&policy_loss + (&value_loss * self.config.value_coef as f64)?)? - (&entropy * self.config.entropy_coef as f64)?)?;
-        if self.entropy_extra > 0.0 {
+        let critic_loss = (&value_loss * self.config.value_coef as f64)?;
+        let mut loss = if self.critic_only { critic_loss } else { ((&policy_loss + critic_loss)? - (&entropy * self.config.entropy_coef as f64)?)? };
+        if self.entropy_extra > 0.0 && !self.critic_only {
             loss = (loss + (kl_from_uniform(&log_pi)? * self.entropy_extra as f64)?)?;
         }
         let mut hbsr_value = 0.0;
-        if self.config.hbsr_coef > 0.0 {
+        if self.config.hbsr_coef > 0.0 && !self.critic_only {
             let hbsr = match self.config.hbsr_scope {
                 HbsrScope::Chunk => hbsr_loss(&heads.torso, batch, self.config.hbsr_gap)?,
                 HbsrScope::Episode => hbsr_loss_over_episodes(&heads.torso, batch, self.config.hbsr_gap, &mut self.episode_states.borrow_mut())?,
@@ -707,6 +712,10 @@ impl Algorithm for A2c {
 
     fn set_lr_factor(&mut self, factor: f64) {
         self.opt.lr = self.config.lr * factor;
+    }
+
+    fn set_critic_only(&mut self, on: bool) {
+        self.critic_only = on;
     }
 
     fn optimiser(&self) -> &Adam {
@@ -753,6 +762,29 @@ mod tests {
         let mut off = A2c::new(&model, A2cConfig::default()).unwrap();
         off.track_entropy(0.0);
         assert_eq!((off.entropy_extra, off.entropy_weight()), (0.0, 0.01), "no floor, no λ");
+    }
+
+    #[test]
+    fn a_critic_only_update_is_the_value_loss_and_leaves_the_policy_head_untouched() {
+        let model = Model::new(crate::net::NetConfig::mlp(4, 2, 1, 8), 1).unwrap();
+        let batch = RolloutBatch { steps: 2, obs_len: 4, rollouts: 1, obs: vec![0.3; 12], targets: vec![0], actions: vec![1, 0], rewards: vec![-1.0, 5.0], flags: vec![0, 0], mu_taken: vec![0.5, 0.5], policy_versions: vec![0], hosts: vec![0], ..Default::default() };
+        let mut a2c = A2c::new(&model, A2cConfig { entropy_floor: 0.3, ..Default::default() }).unwrap();
+        a2c.entropy_extra = 0.5;
+        let (full, full_stats) = a2c.loss(&model, &batch).unwrap();
+        a2c.set_critic_only(true);
+        let (critic, stats) = a2c.loss(&model, &batch).unwrap();
+        let value_part = stats.value_loss * a2c.config.value_coef;
+        assert!((critic.to_scalar::<f32>().unwrap() - value_part).abs() < 1e-6, "{} against {value_part}", critic.to_scalar::<f32>().unwrap());
+        assert!((full.to_scalar::<f32>().unwrap() - full_stats.loss).abs() < 1e-6 && (full_stats.loss - value_part).abs() > 1e-3);
+        let grads = critic.backward().unwrap();
+        let vars = model.sorted_vars();
+        let head = |suffix: &str| vars.iter().find(|(name, _)| name.ends_with(suffix)).unwrap().1.clone();
+        let policy_grad = grads.get(head("policy.weight").as_tensor()).map(|g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap()).unwrap_or(0.0);
+        assert_eq!(policy_grad, 0.0, "the critic's loss moved the policy head");
+        assert!(grads.get(head("q.weight").as_tensor()).is_some(), "the critic's head did not learn");
+        // The floor's λ does not move on a step that did not train the policy.
+        a2c.update(&model, &batch, None).unwrap();
+        assert_eq!(a2c.entropy_extra, 0.5);
     }
 
     #[test]

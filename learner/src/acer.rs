@@ -289,6 +289,10 @@ impl Algorithm for Acer {
 
     crate::algorithm::optimiser_of_its_a2c!();
 
+    fn set_critic_only(&mut self, on: bool) {
+        self.a2c.critic_only = on;
+    }
+
     fn average(&self) -> Option<&Model> {
         self.average.as_ref()
     }

@@ -104,6 +104,10 @@ pub trait Algorithm: Send {
     /// `learner.lr_schedule`; the factor follows from the counters, so it is not checkpointed).
     fn set_lr_factor(&mut self, factor: f64);
 
+    /// While `on`, its on-policy updates train the critic alone (the curriculum's critic warm-up at
+    /// a target switch). Only A2C and ACER do; the config refuses a warm-up with the others.
+    fn set_critic_only(&mut self, _on: bool) {}
+
     /// The optimiser (its moments are part of every checkpoint).
     fn optimiser(&self) -> &Adam;
 

@@ -153,6 +153,9 @@ impl LearnerConfig {
         if self.critic_torso == CriticTorso::Separate && self.algorithm == AlgorithmKind::Dqn {
             return Err(ConfigError::new("learner.critic_torso", "DQN trains the Q head alone, so a policy torso beside a separate critic's would never learn; use learner.critic_torso = \"shared\" with DQN".to_string()));
         }
+        if self.curriculum.critic_warmup_steps > 0 && !matches!(self.algorithm, AlgorithmKind::A2c | AlgorithmKind::Acer) {
+            return Err(ConfigError::new("learner.curriculum.critic_warmup_steps", format!("a critic-only warm-up is A2C's and ACER's on-policy update, not {}'s; use 0 with it", self.algorithm.name())));
+        }
         if self.dqn.dueling && self.algorithm != AlgorithmKind::Dqn {
             return Err(ConfigError::new("learner.dqn.dueling", format!("a dueling Q head is DQN's (the other algorithms' updates do not train its value output); use learner.algorithm = \"dqn\" or dueling = false, not {}", self.algorithm.name())));
         }

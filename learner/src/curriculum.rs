@@ -103,6 +103,12 @@ pub struct CurriculumConfig {
     pub replay_ratio: f64,
     /// Episodes per off-policy update.
     pub replay_batch: u32,
+    /// The first env steps of every stage after the first in which the on-policy update trains
+    /// the critic alone. The critic carried over from the last target expects its returns (+5
+    /// within ~20 steps), so a new target's first updates see every action as far worse than
+    /// expected, a Done (which ends the episode at once) worst of all; without the warm-up a stage
+    /// can learn never to choose Done before it finds its target. 0: off. A2C and ACER only.
+    pub critic_warmup_steps: u64,
     /// Episodes the trained policy runs at the end of each target (OPR's collection).
     pub collect_episodes: u64,
     /// Give up waiting for the collection after this long (the stage still ends).
@@ -128,6 +134,7 @@ impl Default for CurriculumConfig {
             online: false,
             replay_ratio: 2.0,
             replay_batch: 16,
+            critic_warmup_steps: 0,
             collect_episodes: 1000,
             collect_timeout_s: 120.0,
             snapshots_per_target: 4,
@@ -165,6 +172,9 @@ impl CurriculumConfig {
         let mut seen = std::collections::HashSet::new();
         if let Some(t) = self.targets.iter().find(|t| !seen.insert(**t)) {
             return Err(ConfigError::new("learner.curriculum.targets", format!("target {t} appears twice (a target is never revisited)")));
+        }
+        if self.critic_warmup_steps > 0 && self.critic_warmup_steps >= self.steps_per_target {
+            return Err(ConfigError::new("learner.curriculum.critic_warmup_steps", format!("{} is the whole stage (steps_per_target {}): the policy would never train; use a few percent of it", self.critic_warmup_steps, self.steps_per_target)));
         }
         if self.enabled() && self.steps_per_target == 0 {
             return Err(ConfigError::new("learner.curriculum.steps_per_target", "must be at least 1"));

@@ -417,10 +417,19 @@ impl Learner {
     }
 
     fn on_policy_step(&mut self, batch: &RolloutBatch, update: u64) -> Result<UpdateStats, LearnerError> {
+        self.algorithm.set_critic_only(self.critic_warming_up());
         let (lr, ewc, model) = (self.config.a2c.lr, &self.ewc, &self.model);
         let penalty = ewc_penalty(ewc, model, lr, update);
         let guard = |what: &str, value: f32| check_finite(lr, what, value, update);
         self.algorithm.on_policy(model, batch, &penalty, &guard)
+    }
+
+    /// Whether this stage's on-policy updates still train the critic alone
+    /// (`learner.curriculum.critic_warmup_steps`; the first stage's critic has no earlier target's
+    /// returns to unlearn).
+    fn critic_warming_up(&self) -> bool {
+        let p = &self.progress;
+        self.curriculum() && p.stage > 0 && p.stage_steps < self.config.curriculum.critic_warmup_steps
     }
 
     /// The plan's gradient steps on its windows of replayed transitions each, of the current target
@@ -728,6 +737,26 @@ mod tests {
             assert!(out.off_policy_updates > 0, "{schedule:?}: nothing replayed");
             assert!((l.algorithm.optimiser().lr / base - replayed_at).abs() < 1e-12, "{schedule:?}: replayed at {}", l.algorithm.optimiser().lr / base);
         }
+    }
+
+    /// `critic_warmup_steps = 10` of 24-step stages, 8 env steps an update: the first stage's
+    /// updates all train the policy; the second stage's first two (0 and 8 steps in) train the
+    /// critic alone, and its policy head does not move in them.
+    #[test]
+    fn the_critic_warms_up_alone_at_the_start_of_every_stage_after_the_first() {
+        let mut l = learner(1);
+        l.config.curriculum.critic_warmup_steps = 10;
+        let policy_head = |l: &Learner| {
+            let vars = l.model.sorted_vars();
+            vars.iter().find(|(name, _)| name == "policy.weight").unwrap().1.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        };
+        let mut moved = Vec::new();
+        for _ in 0..6 {
+            let (stage, before) = (l.progress().stage, policy_head(&l));
+            l.on_policy_update(&batch(l.target()), &mut NoReplay).unwrap();
+            moved.push((stage, before != policy_head(&l)));
+        }
+        assert_eq!(moved, [(0, true), (0, true), (0, true), (1, false), (1, false), (1, true)]);
     }
 
     #[test]
