@@ -600,10 +600,10 @@ impl A2c {
     }
 
     /// Moves the floor's λ after an update whose batch had mean entropy `entropy` (dual ascent on
-    /// the constraint H ≥ floor). O(1).
+    /// the constraint H ≥ floor); not after a critic-only update, which did not train the policy. O(1).
     pub fn track_entropy(&mut self, entropy: f32) {
         let c = &self.config;
-        if c.entropy_floor > 0.0 && entropy.is_finite() {
+        if c.entropy_floor > 0.0 && entropy.is_finite() && !self.critic_only {
             self.entropy_extra = (self.entropy_extra + c.entropy_floor_rate * (c.entropy_floor - entropy)).clamp(0.0, 1.0);
         }
     }
@@ -623,9 +623,7 @@ impl A2c {
     pub fn update(&mut self, model: &Model, batch: &RolloutBatch, penalty: Option<Tensor>) -> Result<UpdateStats> {
         let (loss, mut stats) = self.loss(model, batch)?;
         stats.grad_norm = self.step(&loss, penalty)?;
-        if !self.critic_only {
-            self.track_entropy(stats.entropy);
-        }
+        self.track_entropy(stats.entropy);
         Ok(stats)
     }
 
@@ -782,9 +780,15 @@ mod tests {
         let policy_grad = grads.get(head("policy.weight").as_tensor()).map(|g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap()).unwrap_or(0.0);
         assert_eq!(policy_grad, 0.0, "the critic's loss moved the policy head");
         assert!(grads.get(head("q.weight").as_tensor()).is_some(), "the critic's head did not learn");
-        // The floor's λ does not move on a step that did not train the policy.
-        a2c.update(&model, &batch, None).unwrap();
+        // The floor's λ does not move on an update that did not train the policy (the core's path).
+        // (Its entropy, ≈ ln 2, is above the floor: a step that tracked it would lower λ.)
+        let no_penalty = || -> std::result::Result<Option<Tensor>, LearnerError> { Ok(None) };
+        let no_guard = |_: &str, _: f32| -> std::result::Result<(), LearnerError> { Ok(()) };
+        Algorithm::on_policy(&mut a2c, &model, &batch, &no_penalty, &no_guard).unwrap();
         assert_eq!(a2c.entropy_extra, 0.5);
+        a2c.set_critic_only(false);
+        a2c.track_entropy(0.0);
+        assert!(a2c.entropy_extra > 0.5, "below the floor λ grows once the policy trains again");
     }
 
     #[test]

@@ -173,11 +173,11 @@ impl CurriculumConfig {
         if let Some(t) = self.targets.iter().find(|t| !seen.insert(**t)) {
             return Err(ConfigError::new("learner.curriculum.targets", format!("target {t} appears twice (a target is never revisited)")));
         }
-        if self.critic_warmup_steps > 0 && self.critic_warmup_steps >= self.steps_per_target {
-            return Err(ConfigError::new("learner.curriculum.critic_warmup_steps", format!("{} is the whole stage (steps_per_target {}): the policy would never train; use a few percent of it", self.critic_warmup_steps, self.steps_per_target)));
-        }
         if self.enabled() && self.steps_per_target == 0 {
             return Err(ConfigError::new("learner.curriculum.steps_per_target", "must be at least 1"));
+        }
+        if self.enabled() && self.critic_warmup_steps > 0 && self.critic_warmup_steps >= self.steps_per_target {
+            return Err(ConfigError::new("learner.curriculum.critic_warmup_steps", format!("{} is the whole stage (steps_per_target {}): the policy would never train; use a few percent of it", self.critic_warmup_steps, self.steps_per_target)));
         }
         let d = Self::default();
         in_range("learner.curriculum.replay_ratio", self.replay_ratio, Closed(0.0), Closed(64.0), d.replay_ratio)?;
@@ -212,5 +212,9 @@ mod tests {
         assert!(c.validate(10).unwrap_err().to_string().contains("appears twice"));
         let c = CurriculumConfig { targets: vec![12], ..Default::default() };
         assert!(c.validate(10).unwrap_err().to_string().contains("learner.curriculum.targets"));
+        let warmup = |targets: Vec<u32>, critic_warmup_steps: u64| CurriculumConfig { targets, steps_per_target: 1000, critic_warmup_steps, ..Default::default() }.validate(10);
+        assert!(warmup(vec![0, 1], 1000).unwrap_err().to_string().contains("learner.curriculum.critic_warmup_steps"));
+        assert!(warmup(vec![0, 1], 999).is_ok());
+        assert!(warmup(vec![], 5000).is_ok(), "without a curriculum there is no stage to compare with");
     }
 }
