@@ -176,7 +176,7 @@ impl CurriculumConfig {
         if self.enabled() && self.steps_per_target == 0 {
             return Err(ConfigError::new("learner.curriculum.steps_per_target", "must be at least 1"));
         }
-        if self.enabled() && self.critic_warmup_steps > 0 && self.critic_warmup_steps >= self.steps_per_target {
+        if self.enabled() && self.critic_warmup_steps >= self.steps_per_target {
             return Err(ConfigError::new("learner.curriculum.critic_warmup_steps", format!("{} is the whole stage (steps_per_target {}): the policy would never train; use a few percent of it", self.critic_warmup_steps, self.steps_per_target)));
         }
         let d = Self::default();
