@@ -61,6 +61,8 @@ pub struct PointGoalParams {
     /// more than one far away: not strictly policy-invariant. Eq. 5 barely changes beyond 2 m
     /// from the goal, so without it exploration rarely finds the goal in 1 M steps.
     pub progress_scale: f32,
+    /// What a crash costs (eq. 6: 10; `pointgoal:crash=<c>`).
+    pub crash_penalty: f32,
     /// Multiplies every reward (1.0 with `shaping_scale` 1.0 = eq. 5/6 exactly).
     pub reward_scale: f32,
     /// Observe the goal vector in units of `d_max` and the velocity in units of `v_max` (both
@@ -87,6 +89,7 @@ impl Default for PointGoalParams {
             max_steps: 500,
             shaping_scale: 0.0025,
             progress_scale: 3.0,
+            crash_penalty: 10.0,
             reward_scale: 1.0,
             normalised_obs: false,
         }
@@ -197,7 +200,7 @@ impl PointGoal {
     /// Eq. 6 at the current state (crash first, then goal, then eq. 5), times the scale.
     pub fn reward_now(&self) -> f32 {
         let r = if self.crashed {
-            -10.0
+            -self.params.crash_penalty
         } else if self.goal_reached() {
             10.0
         } else {

@@ -243,6 +243,9 @@ impl std::fmt::Display for WorldName {
                 if p.lattice_spacing != d.lattice_spacing {
                     write!(f, ":spacing={}", p.lattice_spacing)?;
                 }
+                if p.crash_penalty != d.crash_penalty {
+                    write!(f, ":crash={}", p.crash_penalty)?;
+                }
                 if p.reward_scale != d.reward_scale {
                     write!(f, ":reward={}", p.reward_scale)?;
                 }
@@ -347,6 +350,7 @@ fn pointgoal_params(name: &str) -> Option<crate::pointgoal::PointGoalParams> {
             Some(("points", x)) => p.lattice_points = x.parse().ok().filter(|n| (1..=64).contains(n))?,
             Some(("rings", x)) => p.lattice_rings = x.parse().ok().filter(|n| (1..=8).contains(n))?,
             Some(("spacing", x)) => p.lattice_spacing = x.parse().ok().filter(|s: &f32| (0.05..=2.0).contains(s))?,
+            Some(("crash", x)) => p.crash_penalty = x.parse().ok().filter(|c: &f32| (0.0..=1000.0).contains(c))?,
             Some(("reward", x)) => p.reward_scale = x.parse().ok().filter(|s: &f32| *s > 0.0 && *s <= 100.0)?,
             None if part == "normalised" => p.normalised_obs = true,
             _ => return None,
@@ -409,7 +413,7 @@ mod tests {
 
     #[test]
     fn a_world_name_round_trips_and_its_spec_is_the_built_worlds() {
-        for name in ["cartpole", "recall", "recall:30", "pointgoal", "pointgoal:shaping=0.01", "pointgoal:shaping=1:progress=0", "pointgoal:points=16:rings=4:spacing=0.375", "pointgoal:reward=0.1:normalised", "objnav:0", "objnav:3:random", "objnav:1:reach=1.5", "objnav:2:random:reach=0.5", "objnav:0-19:random:anytarget:reach=1.5", "objnav:20-29:anytarget", "objnav:0:reach=1.5:wrongdone=1", "objnav:2:wrongdone=0.5", "objnav:0:progress=0.05", "objnav:0-19:anytarget:wrongdone=0.5:progress=0.1", "objnav:0:donenovelty=0.5"] {
+        for name in ["cartpole", "recall", "recall:30", "pointgoal", "pointgoal:shaping=0.01", "pointgoal:shaping=1:progress=0", "pointgoal:points=16:rings=4:spacing=0.375", "pointgoal:reward=0.1:normalised", "pointgoal:crash=20", "objnav:0", "objnav:3:random", "objnav:1:reach=1.5", "objnav:2:random:reach=0.5", "objnav:0-19:random:anytarget:reach=1.5", "objnav:20-29:anytarget", "objnav:0:reach=1.5:wrongdone=1", "objnav:2:wrongdone=0.5", "objnav:0:progress=0.05", "objnav:0-19:anytarget:wrongdone=0.5:progress=0.1", "objnav:0:donenovelty=0.5"] {
             let w: WorldName = name.parse().unwrap();
             assert_eq!(w.to_string(), name);
             assert_eq!(w.to_string().parse::<WorldName>().unwrap(), w);
@@ -417,7 +421,7 @@ mod tests {
             assert!(w.slug().bytes().all(|b| b.is_ascii_alphanumeric() || b == b'-'), "{}", w.slug());
         }
         assert_eq!("objnav".parse::<WorldName>().unwrap().to_string(), "objnav:0");
-        for bad in ["chess", "pointgoal:shaping=2", "pointgoal:fast", "pointgoal:points=0", "pointgoal:rings=9", "pointgoal:reward=0", "pointgoal:normalised=1", "objnav:x", "objnav:5-2", "objnav:0-x", "objnav:0-99999", "objnav:0:reach=9", "objnav:0:wrongdone=6", "objnav:0:wrongdone=-1", "objnav:0:wrongdone", "objnav:0:progress=2", "objnav:0:progress=-0.1", "objnav:0:fast", ""] {
+        for bad in ["chess", "pointgoal:shaping=2", "pointgoal:fast", "pointgoal:points=0", "pointgoal:rings=9", "pointgoal:reward=0", "pointgoal:crash=-1", "pointgoal:normalised=1", "objnav:x", "objnav:5-2", "objnav:0-x", "objnav:0-99999", "objnav:0:reach=9", "objnav:0:wrongdone=6", "objnav:0:wrongdone=-1", "objnav:0:wrongdone", "objnav:0:progress=2", "objnav:0:progress=-0.1", "objnav:0:fast", ""] {
             let e = bad.parse::<WorldName>().unwrap_err();
             assert!(e.to_string().contains("unknown world") && e.to_string().contains("cartpole"), "{e}");
         }

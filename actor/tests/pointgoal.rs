@@ -49,6 +49,12 @@ fn rewards_equal_eq5_and_eq6_by_hand() {
     assert_ne!(w.reward_now(), 10.0, "too fast for the goal");
     w.set_state(Vector2::new(0.1, 5.0), Vector2::zeros(), Vector2::new(5.2, 5.0));
     assert_eq!(w.reward_now(), -10.0, "crash: outside the map");
+    // `pointgoal:crash=<c>` sets what a crash costs, and nothing else.
+    let mut harsh = obstacle_free_world_with(PointGoalParams { crash_penalty: 20.0, ..as_printed() });
+    harsh.set_state(Vector2::new(0.1, 5.0), Vector2::zeros(), Vector2::new(5.2, 5.0));
+    assert_eq!(harsh.reward_now(), -20.0, "crash with crash=20");
+    harsh.set_state(Vector2::new(5.0, 5.0), Vector2::new(0.3, 0.0), Vector2::new(5.2, 5.0));
+    assert_eq!(harsh.reward_now(), 10.0, "the goal unchanged");
 }
 
 #[test]

@@ -36,6 +36,18 @@ pub struct A2cConfig {
     pub entropy_floor: f32,
     /// The dual step of λ per update and nat below the floor.
     pub entropy_floor_rate: f32,
+    /// Floor on each action's mean probability over a batch's steps (0: none). While the least
+    /// likely action's mean π̄(a) is below it, a weight λ grows by dual ascent, λ ← clamp(λ +
+    /// `action_floor_rate`·(ln floor − ln π̄(a)), 0, 1), shrinking back to 0 once every action is
+    /// above; the loss adds λ·(−mean log π(a)) for each action below the floor, a pull on its
+    /// logit that does not vanish as π(a) → 0 (the entropy's does). What it is for: objnav's
+    /// Done, which a stage can suppress to π ≈ 0 while the critic still values the previous
+    /// target and every Done looks worst, after which nothing teaches it again (the never-stop
+    /// saddle, README "Table I with memory"). A policy that succeeds takes a Done once an
+    /// episode, above a floor under 1 / the episode's steps, so for it λ is 0.
+    pub action_floor: f32,
+    /// The dual step of the action floor's λ per update and nat of ln π̄(a) below ln floor.
+    pub action_floor_rate: f32,
     /// Weight of the critic loss ½(R − Q(s,a))².
     pub value_coef: f32,
     /// Weight of HiNL's History-based State Regularization (seed 004, eq. 8; HiNL: 1 beside a
@@ -100,7 +112,7 @@ impl Critic {
 
 impl Default for A2cConfig {
     fn default() -> Self {
-        Self { lr: 4e-3, gamma: 0.99, entropy_coef: 0.01, entropy_floor: 0.0, entropy_floor_rate: 0.05, value_coef: 0.5, hbsr_coef: 0.0, hbsr_gap: 1, hbsr_scope: HbsrScope::Chunk, max_grad_norm: 0.5, critic: Critic::Q, gae_lambda: 1.0, novelty_bonus: 0.0 }
+        Self { lr: 4e-3, gamma: 0.99, entropy_coef: 0.01, entropy_floor: 0.0, entropy_floor_rate: 0.05, action_floor: 0.0, action_floor_rate: 0.05, value_coef: 0.5, hbsr_coef: 0.0, hbsr_gap: 1, hbsr_scope: HbsrScope::Chunk, max_grad_norm: 0.5, critic: Critic::Q, gae_lambda: 1.0, novelty_bonus: 0.0 }
     }
 }
 
@@ -287,6 +299,11 @@ pub struct UpdateStats {
     pub samples: usize,
     /// The HbSR term before its weight (0 when off).
     pub hbsr: f32,
+    /// The least mean probability of an action over the batch's steps (`action_floor`'s measure;
+    /// 0 from algorithms without A2C's policy loss: DQN, PPO).
+    pub least_action_prob: f32,
+    /// The action floor's weight λ in this update (0 without a floor).
+    pub action_floor_weight: f32,
 }
 
 /// The global L2 norm of the gradients of `vars`. O(params), no allocation.
@@ -573,6 +590,15 @@ fn kl_from_uniform(log_pi: &Tensor) -> Result<Tensor> {
     log_pi.mean(D::Minus1)?.mean_all()?.neg()? - k.ln()
 }
 
+/// Σ over the actions whose mean probability `action_probs` is below `floor` of −mean log π(a)
+/// over the rows of `log_pi` `[rows, K]`: the action floor's pull, whose gradient on such an
+/// action's logit is −(1 − π(a)) a row, whatever π(a).
+fn floor_pull(log_pi: &Tensor, action_probs: &[f32], floor: f32) -> Result<Tensor> {
+    let below: Vec<f32> = action_probs.iter().map(|&p| if p < floor { 1.0 } else { 0.0 }).collect();
+    let mask = Tensor::from_vec(below, action_probs.len(), log_pi.device())?;
+    (log_pi.mean(0)? * mask)?.sum_all()?.neg()
+}
+
 /// The learner's optimiser state for the on-policy update.
 pub struct A2c {
     pub config: A2cConfig,
@@ -580,6 +606,8 @@ pub struct A2c {
     vars: Vec<candle_core::Var>,
     /// The entropy floor's extra weight λ (0 without a floor); checkpointed.
     pub entropy_extra: f32,
+    /// The action floor's weight λ (0 without a floor, or with every action above it); checkpointed.
+    pub action_floor_extra: f32,
     /// The states of each agent's current episode from earlier updates (HbSR over episodes);
     /// not checkpointed: after a restart the first chunk of each episode pairs within itself.
     episode_states: std::cell::RefCell<EpisodeStates>,
@@ -591,7 +619,7 @@ impl A2c {
     pub fn new(model: &Model, config: A2cConfig) -> Result<Self> {
         let opt = Adam::new(model, config.lr)?;
         let vars = opt.state.iter().map(|(_, v, _, _)| v.clone()).collect();
-        Ok(Self { config, opt, vars, entropy_extra: 0.0, episode_states: Default::default(), critic_only: false })
+        Ok(Self { config, opt, vars, entropy_extra: 0.0, action_floor_extra: 0.0, episode_states: Default::default(), critic_only: false })
     }
 
     /// The entropy weight of the next update: β plus the floor's λ.
@@ -599,12 +627,20 @@ impl A2c {
         self.config.entropy_coef + self.entropy_extra
     }
 
-    /// Moves the floor's λ after an update whose batch had mean entropy `entropy` (dual ascent on
-    /// the constraint H ≥ floor); not after a critic-only update, which did not train the policy. O(1).
-    pub fn track_entropy(&mut self, entropy: f32) {
+    /// Moves the floors' weights after an update with these statistics (dual ascent on the
+    /// constraints H ≥ `entropy_floor` and min π̄(a) ≥ `action_floor`); not after a critic-only
+    /// update, which did not train the policy. O(1).
+    pub fn track_floors(&mut self, stats: &UpdateStats) {
         let c = &self.config;
-        if c.entropy_floor > 0.0 && entropy.is_finite() && !self.critic_only {
-            self.entropy_extra = (self.entropy_extra + c.entropy_floor_rate * (c.entropy_floor - entropy)).clamp(0.0, 1.0);
+        if self.critic_only {
+            return;
+        }
+        if c.entropy_floor > 0.0 && stats.entropy.is_finite() {
+            self.entropy_extra = (self.entropy_extra + c.entropy_floor_rate * (c.entropy_floor - stats.entropy)).clamp(0.0, 1.0);
+        }
+        if c.action_floor > 0.0 && stats.least_action_prob.is_finite() {
+            let below = c.action_floor.ln() - stats.least_action_prob.max(1e-12).ln();
+            self.action_floor_extra = (self.action_floor_extra + c.action_floor_rate * below).clamp(0.0, 1.0);
         }
     }
 
@@ -623,7 +659,7 @@ impl A2c {
     pub fn update(&mut self, model: &Model, batch: &RolloutBatch, penalty: Option<Tensor>) -> Result<UpdateStats> {
         let (loss, mut stats) = self.loss(model, batch)?;
         stats.grad_norm = self.step(&loss, penalty)?;
-        self.track_entropy(stats.entropy);
+        self.track_floors(&stats);
         Ok(stats)
     }
 
@@ -669,6 +705,11 @@ impl A2c {
         if self.entropy_extra > 0.0 && !self.critic_only {
             loss = (loss + (kl_from_uniform(&log_pi)? * self.entropy_extra as f64)?)?;
         }
+        let action_probs: Vec<f32> = pi.detach().mean(0)?.to_vec1()?;
+        let least_action_prob = action_probs.iter().copied().fold(f32::INFINITY, f32::min);
+        if self.action_floor_extra > 0.0 && !self.critic_only && least_action_prob < self.config.action_floor {
+            loss = (loss + (floor_pull(&log_pi, &action_probs, self.config.action_floor)? * self.action_floor_extra as f64)?)?;
+        }
         let mut hbsr_value = 0.0;
         if self.config.hbsr_coef > 0.0 && !self.critic_only {
             let hbsr = match self.config.hbsr_scope {
@@ -689,6 +730,8 @@ impl A2c {
             grad_norm: 0.0,
             samples: n,
             hbsr: hbsr_value,
+            least_action_prob,
+            action_floor_weight: self.action_floor_extra,
         };
         Ok((loss, stats))
     }
@@ -704,7 +747,7 @@ impl Algorithm for A2c {
         let (loss, mut stats) = self.loss(model, batch)?;
         guard("on-policy loss", stats.loss)?;
         stats.grad_norm = self.step(&loss, penalty)?;
-        self.track_entropy(stats.entropy);
+        self.track_floors(&stats);
         Ok(stats)
     }
 
@@ -724,10 +767,12 @@ impl Algorithm for A2c {
         tensors.extend(crate::checkpoint::adam_tensors(&self.opt));
         meta.adam_t = self.opt.t;
         meta.entropy_extra = self.entropy_extra;
+        meta.action_floor_extra = self.action_floor_extra;
     }
 
     fn load(&mut self, tensors: &CheckpointTensors, meta: &CheckpointMeta, _model: &Model) -> std::result::Result<(), LearnerError> {
         self.entropy_extra = meta.entropy_extra;
+        self.action_floor_extra = meta.action_floor_extra;
         Ok(crate::checkpoint::restore_adam(tensors, &mut self.opt, meta.adam_t)?)
     }
 }
@@ -736,29 +781,90 @@ impl Algorithm for A2c {
 mod tests {
     use super::*;
 
+    fn with_entropy(entropy: f32) -> UpdateStats {
+        UpdateStats { entropy, ..Default::default() }
+    }
+
+    fn with_least_action_prob(least_action_prob: f32) -> UpdateStats {
+        UpdateStats { least_action_prob, entropy: 1.0, ..Default::default() }
+    }
+
+    #[test]
+    fn the_action_floor_weight_grows_while_an_action_is_below_it_and_returns_to_zero_above() {
+        let model = Model::new(crate::net::NetConfig::mlp(4, 2, 1, 8), 1).unwrap();
+        let mut a2c = A2c::new(&model, A2cConfig { action_floor: 0.01, action_floor_rate: 0.05, ..Default::default() }).unwrap();
+        a2c.track_floors(&with_least_action_prob(0.001)); // ln 10 below: λ = 0.05 · ln 10
+        assert!((a2c.action_floor_extra - 0.05 * 10f32.ln()).abs() < 1e-6, "{}", a2c.action_floor_extra);
+        a2c.track_floors(&with_least_action_prob(0.02)); // ln 2 above: back by 0.05 · ln 2
+        assert!((a2c.action_floor_extra - 0.05 * 5f32.ln()).abs() < 1e-6, "{}", a2c.action_floor_extra);
+        for _ in 0..100 {
+            a2c.track_floors(&with_least_action_prob(0.2));
+        }
+        assert_eq!(a2c.action_floor_extra, 0.0, "never below 0: with every action above the floor it is off");
+        for _ in 0..1000 {
+            a2c.track_floors(&with_least_action_prob(0.0));
+        }
+        assert_eq!(a2c.action_floor_extra, 1.0, "at most 1, and π̄ = 0 is finite");
+        a2c.track_floors(&with_least_action_prob(f32::NAN));
+        assert_eq!(a2c.action_floor_extra, 1.0, "a non-finite measure moves nothing");
+        a2c.set_critic_only(true);
+        a2c.track_floors(&with_least_action_prob(0.5));
+        assert_eq!(a2c.action_floor_extra, 1.0, "a critic-only update did not train the policy");
+        let mut off = A2c::new(&model, A2cConfig::default()).unwrap();
+        off.track_floors(&with_least_action_prob(0.0));
+        assert_eq!(off.action_floor_extra, 0.0, "no floor, no λ");
+    }
+
+    #[test]
+    fn below_the_action_floor_a_neglected_action_is_pulled_back_and_above_it_nothing_is() {
+        let model = Model::new(crate::net::NetConfig::mlp(4, 2, 1, 8), 1).unwrap();
+        let vars = model.sorted_vars();
+        let (_, bias) = vars.iter().find(|(name, _)| name.ends_with("policy.bias")).unwrap();
+        let batch = RolloutBatch { steps: 2, obs_len: 4, rollouts: 1, obs: vec![0.0; 12], targets: vec![0], actions: vec![0, 0], rewards: vec![1.0, 1.0], flags: vec![0, 0], mu_taken: vec![1.0, 1.0], policy_versions: vec![0], hosts: vec![0], ..Default::default() };
+        let bias_grad = |logits: [f32; 2], extra: f32| {
+            bias.set(&Tensor::new(&logits, &model.device).unwrap()).unwrap();
+            let mut a2c = A2c::new(&model, A2cConfig { entropy_coef: 0.0, value_coef: 0.0, action_floor: 0.01, ..Default::default() }).unwrap();
+            a2c.action_floor_extra = extra;
+            let (loss, stats) = a2c.loss(&model, &batch).unwrap();
+            (loss.backward().unwrap().get(bias.as_tensor()).unwrap().to_vec1::<f32>().unwrap(), stats.least_action_prob)
+        };
+        // Logits 40 apart: π(1) ≈ e^−40; the policy loss's gradient is ≈ 0 there, as is the entropy's.
+        let (g, least) = bias_grad([20.0, -20.0], 0.0);
+        assert!(least < 1e-12 && g.iter().all(|g| g.abs() < 1e-6), "{least} {g:?}");
+        // λ = 0.5 adds 0.5·(−log π(1)), whose gradient on the logits is 0.5·(π − e₁) = (0.5, −0.5):
+        // descent raises the neglected action whatever its probability.
+        let (g, _) = bias_grad([20.0, -20.0], 0.5);
+        assert!((g[0] - 0.5).abs() < 1e-4 && (g[1] + 0.5).abs() < 1e-4, "{g:?}");
+        // With both actions above the floor the same λ pulls nothing.
+        let (g, least) = bias_grad([0.5, -0.5], 0.5);
+        let (g0, _) = bias_grad([0.5, -0.5], 0.0);
+        assert!(least > 0.1, "{least}");
+        assert!(g.iter().zip(&g0).all(|(a, b)| (a - b).abs() < 1e-7), "{g:?} against {g0:?}");
+    }
+
     #[test]
     fn the_entropy_floor_weight_grows_below_the_floor_and_returns_to_zero_above_it() {
         let model = Model::new(crate::net::NetConfig::mlp(4, 2, 1, 8), 1).unwrap();
         let mut a2c = A2c::new(&model, A2cConfig { entropy_floor: 0.3, entropy_floor_rate: 0.05, ..Default::default() }).unwrap();
         assert_eq!(a2c.entropy_weight(), 0.01);
-        a2c.track_entropy(0.1); // 0.2 nats below: λ = 0.05 · 0.2
+        a2c.track_floors(&with_entropy(0.1)); // 0.2 nats below: λ = 0.05 · 0.2
         assert!((a2c.entropy_extra - 0.01).abs() < 1e-7 && (a2c.entropy_weight() - 0.02).abs() < 1e-7);
-        a2c.track_entropy(0.1);
+        a2c.track_floors(&with_entropy(0.1));
         assert!((a2c.entropy_extra - 0.02).abs() < 1e-7);
-        a2c.track_entropy(0.5); // 0.2 above: back by 0.01
+        a2c.track_floors(&with_entropy(0.5)); // 0.2 above: back by 0.01
         assert!((a2c.entropy_extra - 0.01).abs() < 1e-7);
         for _ in 0..10 {
-            a2c.track_entropy(1.0);
+            a2c.track_floors(&with_entropy(1.0));
         }
         assert_eq!(a2c.entropy_extra, 0.0, "never below 0: above the floor the update is β's alone");
         for _ in 0..1000 {
-            a2c.track_entropy(0.0);
+            a2c.track_floors(&with_entropy(0.0));
         }
         assert_eq!(a2c.entropy_extra, 1.0, "at most 1");
-        a2c.track_entropy(f32::NAN);
+        a2c.track_floors(&with_entropy(f32::NAN));
         assert_eq!(a2c.entropy_extra, 1.0, "a non-finite entropy moves nothing");
         let mut off = A2c::new(&model, A2cConfig::default()).unwrap();
-        off.track_entropy(0.0);
+        off.track_floors(&with_entropy(0.0));
         assert_eq!((off.entropy_extra, off.entropy_weight()), (0.0, 0.01), "no floor, no λ");
     }
 
@@ -787,7 +893,7 @@ mod tests {
         Algorithm::on_policy(&mut a2c, &model, &batch, &no_penalty, &no_guard).unwrap();
         assert_eq!(a2c.entropy_extra, 0.5);
         a2c.set_critic_only(false);
-        a2c.track_entropy(0.0);
+        a2c.track_floors(&with_entropy(0.0));
         assert!(a2c.entropy_extra > 0.5, "below the floor λ grows once the policy trains again");
     }
 

@@ -237,7 +237,7 @@ impl Algorithm for Acktr {
         }
         self.updates += 1;
         stats.grad_norm = self.step(&grads)?;
-        self.a2c.track_entropy(stats.entropy);
+        self.a2c.track_floors(&stats);
         Ok(stats)
     }
 

@@ -55,6 +55,10 @@ pub struct CheckpointMeta {
     /// older learner).
     #[serde(default)]
     pub entropy_extra: f32,
+    /// The on-policy update's action-floor weight λ (`learner.a2c.action_floor`; 0: none, or an
+    /// older learner).
+    #[serde(default)]
+    pub action_floor_extra: f32,
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -153,6 +153,9 @@ impl LearnerConfig {
         if self.critic_torso == CriticTorso::Separate && self.algorithm == AlgorithmKind::Dqn {
             return Err(ConfigError::new("learner.critic_torso", "DQN trains the Q head alone, so a policy torso beside a separate critic's would never learn; use learner.critic_torso = \"shared\" with DQN".to_string()));
         }
+        if self.a2c.action_floor > 0.0 && matches!(self.algorithm, AlgorithmKind::Dqn | AlgorithmKind::Ppo) {
+            return Err(ConfigError::new("learner.a2c.action_floor", format!("the action floor is A2C's on-policy loss (A2C, ACER, ACKTR), not {}'s; use 0 with it", self.algorithm.name())));
+        }
         if self.curriculum.critic_warmup_steps > 0 && !matches!(self.algorithm, AlgorithmKind::A2c | AlgorithmKind::Acer) {
             return Err(ConfigError::new("learner.curriculum.critic_warmup_steps", format!("a critic-only warm-up is A2C's and ACER's on-policy update, not {}'s; use 0 with it", self.algorithm.name())));
         }
@@ -188,6 +191,8 @@ fn validate_a2c(c: &A2cConfig) -> Result<(), ConfigError> {
     non_negative("learner.a2c.entropy_coef", c.entropy_coef, d.entropy_coef)?;
     non_negative("learner.a2c.entropy_floor", c.entropy_floor, d.entropy_floor)?;
     non_negative("learner.a2c.entropy_floor_rate", c.entropy_floor_rate, d.entropy_floor_rate)?;
+    in_range("learner.a2c.action_floor", c.action_floor, Closed(0.0), Closed(0.1), d.action_floor)?;
+    non_negative("learner.a2c.action_floor_rate", c.action_floor_rate, d.action_floor_rate)?;
     non_negative("learner.a2c.value_coef", c.value_coef, d.value_coef)?;
     in_range("learner.a2c.novelty_bonus", c.novelty_bonus, Closed(0.0), Closed(10.0), d.novelty_bonus)?;
     non_negative("learner.a2c.hbsr_coef", c.hbsr_coef, d.hbsr_coef)?;
@@ -434,6 +439,7 @@ mod tests {
             ("learner.curriculum.replay_ratio", Box::new(|c| c.curriculum.replay_ratio = f64::NAN)),
             ("learner.ppo.lr", Box::new(|c| c.ppo.lr = -1e-3)),
             ("learner.a2c.entropy_floor", Box::new(|c| c.a2c.entropy_floor = -0.1)),
+            ("learner.a2c.action_floor", Box::new(|c| c.a2c.action_floor = 0.2)),
             ("learner.curriculum.replay_ratio", Box::new(|c| c.curriculum.replay_ratio = -1.0)),
             ("learner.curriculum.collect_timeout_s", Box::new(|c| c.curriculum.collect_timeout_s = -1.0)),
             ("learner.curriculum.ewc_lambda", Box::new(|c| c.curriculum.ewc_lambda = f64::NEG_INFINITY)),
@@ -454,6 +460,14 @@ mod tests {
             let e = err(edit);
             assert!(e.starts_with(&format!("key `{key}`: ")), "{key}: {e}");
             assert!(e.contains("use e.g.") || e.contains("at least") || e.contains("more than") || e.contains("outside"), "{key}: {e}");
+        }
+        // The action floor is a term of A2C's loss: an algorithm without it refuses the key.
+        for algorithm in [AlgorithmKind::Dqn, AlgorithmKind::Ppo] {
+            let e = err(move |c: &mut LearnerConfig| {
+                c.a2c.action_floor = 0.01;
+                c.algorithm = algorithm;
+            });
+            assert!(e.starts_with("key `learner.a2c.action_floor`: ") && e.contains("use 0 with it"), "{e}");
         }
     }
 

@@ -145,7 +145,7 @@ impl Dqn {
         };
         let value = loss.to_scalar::<f32>()?;
         // No policy loss or entropy: the Q head is all DQN trains.
-        Ok((loss, UpdateStats { loss: value, policy_loss: 0.0, value_loss: value, entropy: 0.0, entropy_weight: 0.0, mean_rho: 1.0, grad_norm: 0.0, samples: n, hbsr: 0.0 }))
+        Ok((loss, UpdateStats { loss: value, policy_loss: 0.0, value_loss: value, entropy: 0.0, entropy_weight: 0.0, mean_rho: 1.0, grad_norm: 0.0, samples: n, hbsr: 0.0, least_action_prob: 0.0, action_floor_weight: 0.0 }))
     }
 }
 

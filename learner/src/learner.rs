@@ -595,6 +595,7 @@ impl Learner {
             tracker: Some(self.tracker.clone()),
             algorithm: self.algorithm.kind().name().into(),
             entropy_extra: 0.0,
+            action_floor_extra: 0.0,
         };
         self.algorithm.save(&mut tensors, &mut meta);
         Ok(checkpoint::save(run_dir, &tensors, meta)?)

@@ -104,11 +104,11 @@ pub struct MetricsRow {
 
 impl MetricsRow {
     pub const HEADER: &'static str =
-        "wall_s,env_steps,updates,frames_per_s,policy_lag,loss,policy_loss,value_loss,entropy,mean_rho,grad_norm,episodes,mean_return,mean_length,success,target,stage,collecting,off_updates,acer_loss,acer_q_loss,acer_kl,acer_rho,entropy_weight,hbsr";
+        "wall_s,env_steps,updates,frames_per_s,policy_lag,loss,policy_loss,value_loss,entropy,mean_rho,grad_norm,episodes,mean_return,mean_length,success,target,stage,collecting,off_updates,acer_loss,acer_q_loss,acer_kl,acer_rho,entropy_weight,hbsr,least_action_prob,action_floor_weight";
 
     fn csv(&self) -> String {
         format!(
-            "{:.3},{},{},{:.1},{:.3},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{},{:.3},{:.2},{:.3},{},{},{},{},{:.5},{:.5},{:.5},{:.4},{:.4},{:.5}",
+            "{:.3},{},{},{:.1},{:.3},{:.5},{:.5},{:.5},{:.5},{:.4},{:.4},{},{:.3},{:.2},{:.3},{},{},{},{},{:.5},{:.5},{:.5},{:.4},{:.4},{:.5},{:.6},{:.4}",
             self.wall_s,
             self.env_steps,
             self.updates,
@@ -133,7 +133,9 @@ impl MetricsRow {
             self.acer.kl,
             self.acer.mean_rho,
             self.update.entropy_weight,
-            self.update.hbsr
+            self.update.hbsr,
+            self.update.least_action_prob,
+            self.update.action_floor_weight
         )
     }
 }

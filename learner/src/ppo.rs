@@ -115,6 +115,8 @@ impl Ppo {
             entropy: entropy.to_scalar()?,
             entropy_weight: self.config.entropy_coef,
             hbsr: 0.0,
+            least_action_prob: 0.0,
+            action_floor_weight: 0.0,
             mean_rho: ratio.mean_all()?.to_scalar()?,
             grad_norm: 0.0,
             samples: n,
