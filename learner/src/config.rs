@@ -191,7 +191,7 @@ fn validate_a2c(c: &A2cConfig) -> Result<(), ConfigError> {
     non_negative("learner.a2c.entropy_coef", c.entropy_coef, d.entropy_coef)?;
     non_negative("learner.a2c.entropy_floor", c.entropy_floor, d.entropy_floor)?;
     non_negative("learner.a2c.entropy_floor_rate", c.entropy_floor_rate, d.entropy_floor_rate)?;
-    in_range("learner.a2c.action_floor", c.action_floor, Closed(0.0), Closed(0.1), d.action_floor)?;
+    in_range("learner.a2c.action_floor", c.action_floor, Closed(0.0), Closed(0.5), d.action_floor)?;
     non_negative("learner.a2c.action_floor_rate", c.action_floor_rate, d.action_floor_rate)?;
     non_negative("learner.a2c.value_coef", c.value_coef, d.value_coef)?;
     in_range("learner.a2c.novelty_bonus", c.novelty_bonus, Closed(0.0), Closed(10.0), d.novelty_bonus)?;
@@ -439,7 +439,7 @@ mod tests {
             ("learner.curriculum.replay_ratio", Box::new(|c| c.curriculum.replay_ratio = f64::NAN)),
             ("learner.ppo.lr", Box::new(|c| c.ppo.lr = -1e-3)),
             ("learner.a2c.entropy_floor", Box::new(|c| c.a2c.entropy_floor = -0.1)),
-            ("learner.a2c.action_floor", Box::new(|c| c.a2c.action_floor = 0.2)),
+            ("learner.a2c.action_floor", Box::new(|c| c.a2c.action_floor = 0.6)),
             ("learner.curriculum.replay_ratio", Box::new(|c| c.curriculum.replay_ratio = -1.0)),
             ("learner.curriculum.collect_timeout_s", Box::new(|c| c.curriculum.collect_timeout_s = -1.0)),
             ("learner.curriculum.ewc_lambda", Box::new(|c| c.curriculum.ewc_lambda = f64::NEG_INFINITY)),

@@ -261,6 +261,16 @@ fn resume_the_entropy_floors_weight() {
 }
 
 #[test]
+fn resume_the_action_floors_weight() {
+    // A floor of 0.5 with two actions: the less likely one is below it at (almost) every update,
+    // so λ grows throughout and a resumed learner that lost it would pull differently.
+    let base = config(Method::None, false);
+    let a2c = opr_learner::a2c::A2cConfig { action_floor: 0.5, action_floor_rate: 0.5, ..base.a2c };
+    let floored = every_stop_point_of(&LearnerConfig { algorithm: AlgorithmKind::A2c, a2c, ..base.clone() });
+    assert_ne!(floored, every_stop_point_of(&LearnerConfig { algorithm: AlgorithmKind::A2c, ..base }), "the floor changed the updates");
+}
+
+#[test]
 fn resume_ppo() {
     // Epochs of shuffled minibatches: the shuffle follows the optimiser's step count.
     let s = every_stop_point_of(&LearnerConfig { algorithm: AlgorithmKind::Ppo, ..config(Method::None, false) });
