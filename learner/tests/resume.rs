@@ -251,23 +251,20 @@ fn resume_a2c_alone_which_trains_as_the_acer_learner_does_when_nothing_is_replay
 }
 
 #[test]
-fn resume_the_entropy_floors_weight() {
-    // A floor above any entropy of two actions (ln 2 ≈ 0.69): λ grows at every update, so a
-    // resumed learner that lost it would weigh entropy differently and step elsewhere.
+fn resume_the_floors_weights() {
+    // Floors no batch of two actions meets: an entropy floor above ln 2 ≈ 0.69, and an action floor
+    // of 0.5, which the less likely action is below at (almost) every update. Each λ grows
+    // throughout, so a resumed learner that lost one would weigh its term differently.
     let base = config(Method::None, false);
-    let a2c = opr_learner::a2c::A2cConfig { entropy_floor: 1.0, entropy_floor_rate: 0.5, ..base.a2c };
-    let floored = every_stop_point_of(&LearnerConfig { algorithm: AlgorithmKind::A2c, a2c, ..base.clone() });
-    assert_ne!(floored, every_stop_point_of(&LearnerConfig { algorithm: AlgorithmKind::A2c, ..base }), "the floor changed the updates");
-}
-
-#[test]
-fn resume_the_action_floors_weight() {
-    // A floor of 0.5 with two actions: the less likely one is below it at (almost) every update,
-    // so λ grows throughout and a resumed learner that lost it would pull differently.
-    let base = config(Method::None, false);
-    let a2c = opr_learner::a2c::A2cConfig { action_floor: 0.5, action_floor_rate: 0.5, ..base.a2c };
-    let floored = every_stop_point_of(&LearnerConfig { algorithm: AlgorithmKind::A2c, a2c, ..base.clone() });
-    assert_ne!(floored, every_stop_point_of(&LearnerConfig { algorithm: AlgorithmKind::A2c, ..base }), "the floor changed the updates");
+    let floors = [
+        opr_learner::a2c::A2cConfig { entropy_floor: 1.0, entropy_floor_rate: 0.5, ..base.a2c },
+        opr_learner::a2c::A2cConfig { action_floor: 0.5, action_floor_rate: 0.5, ..base.a2c },
+    ];
+    let plain = every_stop_point_of(&LearnerConfig { algorithm: AlgorithmKind::A2c, ..base.clone() });
+    for a2c in floors {
+        let floored = every_stop_point_of(&LearnerConfig { algorithm: AlgorithmKind::A2c, a2c, ..base.clone() });
+        assert_ne!(floored, plain, "the floor changed the updates: {a2c:?}");
+    }
 }
 
 #[test]
