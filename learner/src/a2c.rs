@@ -599,6 +599,12 @@ fn floor_pull(log_pi: &Tensor, action_probs: &[f32], floor: f32) -> Result<Tenso
     (log_pi.mean(0)? * mask)?.sum_all()?.neg()
 }
 
+/// One step of dual ascent on a floor's weight: up by `rate` per unit the constraint is violated
+/// by, down as much per unit of slack, within [0, 1].
+fn dual_step(weight: f32, rate: f32, violation: f32) -> f32 {
+    (weight + rate * violation).clamp(0.0, 1.0)
+}
+
 /// The learner's optimiser state for the on-policy update.
 pub struct A2c {
     pub config: A2cConfig,
@@ -636,11 +642,11 @@ impl A2c {
             return;
         }
         if c.entropy_floor > 0.0 && stats.entropy.is_finite() {
-            self.entropy_extra = (self.entropy_extra + c.entropy_floor_rate * (c.entropy_floor - stats.entropy)).clamp(0.0, 1.0);
+            self.entropy_extra = dual_step(self.entropy_extra, c.entropy_floor_rate, c.entropy_floor - stats.entropy);
         }
         if c.action_floor > 0.0 && stats.least_action_prob.is_finite() {
             let below = c.action_floor.ln() - stats.least_action_prob.max(1e-12).ln();
-            self.action_floor_extra = (self.action_floor_extra + c.action_floor_rate * below).clamp(0.0, 1.0);
+            self.action_floor_extra = dual_step(self.action_floor_extra, c.action_floor_rate, below);
         }
     }
 
