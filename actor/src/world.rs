@@ -179,7 +179,7 @@ pub enum WorldName {
 
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum UnknownWorld {
-    #[error("unknown world {0:?} (available: cartpole, pointgoal[:shaping=<0..1>][:progress=<0..100>][:points=<1..64>][:rings=<1..8>][:spacing=<0.05..2 m>][:reward=<scale>][:normalised], objnav, objnav:<scene>|<first>-<last>[:random][:anytarget][:reach=<0.25..5 m>][:wrongdone=<0..5>][:progress=<0..1>][:donenovelty=<0..5>], recall[:<delay 1..1000>], gym:<gymnasium id>)")]
+    #[error("unknown world {0:?} (available: cartpole, pointgoal[:shaping=<0..1>][:progress=<0..100>][:points=<1..64>][:rings=<1..8>][:spacing=<0.05..2 m>][:crash=<0..1000>][:reward=<scale>][:normalised], objnav, objnav:<scene>|<first>-<last>[:random][:anytarget][:reach=<0.25..5 m>][:wrongdone=<0..5>][:progress=<0..1>][:donenovelty=<0..5>], recall[:<delay 1..1000>], gym:<gymnasium id>)")]
     Name(String),
     #[error("{0}")]
     Gym(String),

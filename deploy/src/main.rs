@@ -182,7 +182,7 @@ enum Cmd {
     /// eval_policy = "greedy") or algorithms compared on one task (seed 001's Table I:
     /// results.csv, table.md, curves.png; greedy unless eval_policy = "sampled").
     Experiment(experiment::ExperimentArgs),
-    /// Benchmarks: transport, learner, e2e, replay, worlds.
+    /// Benchmarks: transport, learner, e2e, replay, worlds, actor, cluster.
     Bench(bench::BenchArgs),
     /// Find the fastest packing of a run on this machine: tries actor processes (agents per
     /// process), rollouts per learner update and learner threads, one at a time, each for a short

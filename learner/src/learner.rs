@@ -392,7 +392,7 @@ impl Learner {
         }
         let cfg = &self.config;
         let (mean_return, _, _) = self.tracker.means();
-        if cfg.solve_return > 0.0 && self.tracker.full() && mean_return >= cfg.solve_return {
+        if reaches_solve_return(cfg.solve_return, self.tracker.full(), mean_return) {
             return Some(Finish::Solved { mean_return, window: cfg.solve_window });
         }
         (self.progress.env_steps >= cfg.max_env_steps).then(|| Finish::BudgetSpent { env_steps: cfg.max_env_steps })
@@ -661,10 +661,25 @@ impl Learner {
     }
 }
 
+/// `learner.solve_return` reached over a full window. 0 means never; any other value, negative
+/// ones included (pointgoal's and objnav's returns can be), is a threshold.
+fn reaches_solve_return(threshold: f64, window_full: bool, mean_return: f64) -> bool {
+    threshold != 0.0 && window_full && mean_return >= threshold
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::curriculum::{CurriculumConfig, Method};
+
+    #[test]
+    fn a_negative_solve_return_is_a_threshold_and_only_zero_means_never() {
+        assert!(reaches_solve_return(-0.5, true, -0.4));
+        assert!(!reaches_solve_return(-0.5, true, -0.6));
+        assert!(!reaches_solve_return(-0.5, false, -0.4), "the window must be full");
+        assert!(reaches_solve_return(475.0, true, 475.0));
+        assert!(!reaches_solve_return(0.0, true, 1e9), "0 is never");
+    }
 
     struct NoReplay;
     impl ReplaySource for NoReplay {
