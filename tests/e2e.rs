@@ -220,6 +220,16 @@ fn malformed_messages_on_every_topic_are_rejected_counted_and_harmless() {
     // episodes → replay
     publish(&episodes, chunk(|b, _| b[4] = 99).as_bytes());
     publish(&episodes, &[1, 2, 3]);
+    // A well-formed episode of another world (3 floats an observation, CartPole's are 4): stored,
+    // it would fail every sample reply it landed in.
+    let other_world = TrajShape { agents: 1, steps: 5, obs_len: 3, obs_dtype: ObsDtype::F32, num_actions: 2, state_len: 0 };
+    let mut ep = AlignedBuf::zeroed(other_world.total_len());
+    let mut w = TrajWriter::new(ep.as_mut_bytes(), TrajKind::Episode, other_world).unwrap();
+    w.set_episode_summary(5.0, 5.0, true);
+    for t in 0..5 {
+        w.set_step(t, 0, 1, &[0.0f32; 3], 0, 1.0, 0, &[0.5, 0.5], &[0.0, 0.0]);
+    }
+    publish(&episodes, ep.as_bytes());
     // params → actors (wrong architecture)
     let mut p = AlignedBuf::zeroed(params_len(3));
     write_params(p.as_mut_bytes(), u64::MAX, 0xdead, opr_proto::params::Behaviour::SamplePolicy, &[1.0, 2.0, 3.0]);
@@ -245,6 +255,8 @@ fn malformed_messages_on_every_topic_are_rejected_counted_and_harmless() {
         let r = &v["rejected_all_processes"];
         let n = |k: &str| r[k].as_u64().unwrap_or(0);
         n("bad_magic") >= 1 && n("non_finite") >= 1 && n("action_out_of_range") >= 1 && n("bad_version") >= 2 && n("truncated") >= 1 && n("bad_length") >= 1 && n("bad_shape") >= 2 && n("bad_field") >= 3
+            // The replay server's own count: the other world's episode was refused, not stored.
+            && v["rejected"]["bad_shape"].as_u64().unwrap_or(0) >= 1
     });
     // The documented fields of `opr stats --json`.
     for k in ["run_id", "retention", "capacity", "stored_total", "bytes_total", "inserts_total", "samples_total", "insert_rate", "sample_rate", "uptime_s", "targets", "rejected", "rejected_all_processes", "rejected_total", "processes"] {
@@ -688,7 +700,7 @@ fn fuzzing_every_decoder_finds_no_panic() {
     let out = opr().args(["fuzz", "--inputs", "20000", "--json"]).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
-    for d in ["traj_chunk", "traj_episode", "params", "sample_reply", "control", "sample_request", "stats_request", "episode_record", "mcap_recovery"] {
+    for d in ["traj_chunk", "traj_episode", "traj_prefix", "params", "sample_reply", "control", "sample_request", "stats_request", "episode_record", "mcap_recovery"] {
         assert_eq!(v[d]["panics"], 0, "{d}: {v}");
         assert!(v[d]["rejected"].as_u64().unwrap() > 0, "{d}: mutations were all accepted: {v}");
     }

@@ -129,9 +129,15 @@ impl<'a> BatchReader<'a> {
         Ok(Some(len))
     }
 
-    /// Copies the frame whose length `next_len` gave into `into` (exactly that long).
+    /// Copies the next `into.len()` bytes of the frame whose length `next_len` gave into `into`
+    /// (the whole frame, or its parts one after another).
     pub fn read_frame(&mut self, into: &mut [u8]) {
         self.reader.read_exact(into).expect("next_len checked that the frame is there");
+    }
+
+    /// Passes over the next `len` bytes of the frame (the rest of a refused one).
+    pub fn skip_frame(&mut self, len: usize) {
+        std::io::copy(&mut std::io::Read::take(&mut self.reader, len as u64), &mut std::io::sink()).expect("next_len checked that the frame is there");
     }
 
     fn give_up(&mut self, rest: usize) -> BrokenFrame {

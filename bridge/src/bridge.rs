@@ -9,8 +9,8 @@ use opr_proto::plain::Plain;
 use opr_proto::sample::{write_reply_header, SampleRequest, REPLY_START, STATUS_REJECTED};
 use opr_proto::stats::{StatsReply, StatsRequest};
 use opr_proto::status::{rss_bytes, ProcessStatus, Role};
-use opr_proto::traj::{Expect, TrajKind, TrajView};
-use opr_proto::{RejectCounts, RejectReason};
+use opr_proto::traj::{Expect, TrajKind, TrajShape, TrajView};
+use opr_proto::{Reject, RejectCounts, RejectReason};
 use std::sync::atomic::{AtomicBool, AtomicU16, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
@@ -361,20 +361,35 @@ fn republish_batch(publisher: &BytesPublisher, payload: &zenoh::bytes::ZBytes, e
             }
         };
         traffic.received(len);
+        // The header first: a frame of another shape, or whose length its header does not give,
+        // is refused before room for it is set aside (a forged length could ask for gigabytes).
+        let mut head = [0u8; TrajShape::HEADER_END];
+        let head = &mut head[..len.min(TrajShape::HEADER_END)];
+        frames.read_frame(head);
+        if let Err(r) = TrajView::check_prefix(head, len, expect).and_then(|k| if k == kind { Ok(()) } else { Err(Reject::new(RejectReason::BadKind, format!("{k:?} where {kind:?} was expected"))) }) {
+            frames.skip_frame(len - head.len());
+            rejects.count(r.reason);
+            tracing::warn!("remote {kind:?} rejected: {r}");
+            continue;
+        }
         let outcome = send_in_place(publisher, len, |buf| {
-            frames.read_frame(buf);
-            match TrajView::parse(buf, expect) {
-                Ok(v) if v.kind == kind => Ok(()),
-                Ok(_) => Err(RejectReason::BadKind),
-                Err(r) => Err(r.reason),
-            }
-        })?;
+            buf[..head.len()].copy_from_slice(head);
+            frames.read_frame(&mut buf[head.len()..]);
+            TrajView::parse(buf, expect).map(|_| ())
+        });
         match outcome {
-            Ok(()) => wake.sent(),
-            Err(reason) => {
-                rejects.count(reason);
-                tracing::warn!("remote {kind:?} rejected: {}", reason.as_str());
+            Ok(Ok(())) => wake.sent(),
+            Ok(Err(r)) => {
+                rejects.count(r.reason);
+                tracing::warn!("remote {kind:?} rejected: {r}");
             }
+            // No room for a frame this large (the rest of the batch still goes on).
+            Err(opr_proto::bus::BusError::Loan { detail, .. }) => {
+                frames.skip_frame(len - head.len());
+                rejects.count(RejectReason::BadLength);
+                tracing::warn!("remote {kind:?} of {len} bytes dropped: no shared memory for it ({detail})");
+            }
+            Err(e) => return Err(e.into()),
         }
     }
 }
@@ -446,7 +461,9 @@ fn replay_inbound(plan: &BridgePlan, session: &zenoh::Session, stop: &AtomicBool
     // The replay server's one wake-up serves its episodes, its stats queries and sample requests.
     let mut wake_replay = Wake::new(bus.notifier(topic::WAKE_REPLAY)?, opr_proto::bus::EPISODE_BUFFER);
     let (stats_client, sample_client) = (bus.stats_client()?, bus.sample_client()?);
-    let episode_expect = Expect { obs_len: None, num_actions: None, ..plan.expect };
+    // Episodes of the run's world only, as the replay server takes them (chunks' recurrent state
+    // is not checked on episodes, which carry none).
+    let episode_expect = plan.expect;
     while !stop.load(Ordering::Relaxed) {
         let mut rejects = RejectCounts::default();
         for arrival in arrivals(&rx) {
@@ -903,6 +920,46 @@ mod tests {
         assert_eq!(frames.len(), want.len());
         assert!(frames == want, "the frames came back changed or out of order");
         drop((traj, from, bus));
+        opr_proto::bus::remove_run_files(&run);
+    }
+
+    /// A remote batch with forged frames among good ones: each bad frame is refused for its own
+    /// reason from its header alone (no room set aside for it), and the good frames after it
+    /// still arrive on this host's topic.
+    #[test]
+    fn forged_frames_are_refused_by_their_headers_and_the_rest_of_the_batch_goes_on() {
+        use opr_proto::traj::{ObsDtype, TrajWriter};
+        use opr_proto::AlignedBuf;
+        let run = format!("bridge-forged-{}", std::process::id());
+        let bus = Bus::open(&run, "forged-test").unwrap();
+        let (traj, local) = (bus.traj_publisher(4096).unwrap(), bus.traj_subscriber().unwrap());
+        let chunk = |obs_len: usize| {
+            let shape = TrajShape { agents: 1, steps: 4, obs_len, obs_dtype: ObsDtype::F32, num_actions: 2, state_len: 0 };
+            let mut buf = AlignedBuf::zeroed(shape.total_len());
+            let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Chunk, shape).unwrap();
+            for t in 0..4 {
+                w.set_step(t, 0, 1, &vec![0.5f32; obs_len], 1, 0.1, 0, &[0.5, 0.5], &[0.0, 0.0]);
+            }
+            buf.as_bytes().to_vec()
+        };
+        let good = chunk(4);
+        // Its header claims twice its length (the length a forger would make huge).
+        let mut long_claim = good.clone();
+        long_claim[8..12].copy_from_slice(&(2 * good.len() as u32).to_le_bytes());
+        let mut batch = BatchWriter::default();
+        for frame in [&chunk(3), &good, &long_claim, &good[..10].to_vec(), &good] {
+            batch.push(frame);
+        }
+        let expect = Expect { obs_len: Some(4), num_actions: Some(2), ..Expect::any() };
+        let (mut wake, traffic, mut rejects) = (Wake::new(bus.notifier(topic::WAKE_LEARNER).unwrap(), 8), Traffic::default(), RejectCounts::default());
+        republish_batch(&traj, &batch.take().into(), &expect, TrajKind::Chunk, &mut wake, &traffic, &mut rejects).unwrap();
+        assert_eq!((rejects.get(RejectReason::BadShape), rejects.get(RejectReason::BadLength), rejects.get(RejectReason::Truncated)), (1, 1, 1));
+        let mut arrived = Vec::new();
+        while let Ok(Some(s)) = local.receive() {
+            arrived.push(s.payload().to_vec());
+        }
+        assert!(arrived == [good.clone(), good], "{} frames arrived", arrived.len());
+        drop((traj, local, wake, bus));
         opr_proto::bus::remove_run_files(&run);
     }
 

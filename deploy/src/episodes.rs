@@ -32,7 +32,8 @@ pub fn run(a: EpisodesArgs) -> Result<ExitCode> {
     anyhow::ensure!(dir.is_dir(), "{} has no episode log (was replay.persist off?)", dir.display());
     let (records, reports) = persist::recover(&dir)?;
     let mut store = EpisodeStore::new(cfg.replay.retention, cfg.replay.capacity, cfg.run.seed);
-    store.restore(&records).map_err(anyhow::Error::msg).with_context(|| format!("rebuilding from {}", dir.display()))?;
+    // As the replay server resumes it: episodes not of the run's world are left out (and listed).
+    let skipped = store.restore(&records, &cfg.run.world.spec().expect()).map_err(anyhow::Error::msg).with_context(|| format!("rebuilding from {}", dir.display()))?;
     let segments: Vec<_> = reports
         .iter()
         .map(|r| json!({"file": r.path.display().to_string(), "records": r.records, "episodes": r.episodes, "torn_tail": r.torn_tail, "damaged": r.damaged, "indexed": r.indexed}))
@@ -64,6 +65,7 @@ pub fn run(a: EpisodesArgs) -> Result<ExitCode> {
         "lost_records": records_exact.then_some(lost_records),
         "lost_records_at_least": lost_records,
         "torn_tails": reports.iter().filter(|r| r.torn_tail.is_some()).count(),
+        "skipped_episodes": skipped.iter().map(|s| json!({"seq": s.seq, "reason": s.reason})).collect::<Vec<_>>(),
     });
     let code = if losing.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(2) };
     if a.all {
@@ -99,6 +101,9 @@ pub fn run(a: EpisodesArgs) -> Result<ExitCode> {
             floor(records_exact),
             floor(episodes_exact)
         );
+    }
+    if let Some(first) = skipped.first() {
+        println!("{} logged episode(s) left out, not of this run's world (the first, seq {}: {})", skipped.len(), first.seq, first.reason);
     }
     println!("{:>6} {:>8} {:>8} {:>11} {:>11} {:>8}", "target", "stored", "quota", "mean ret", "mean len", "success");
     for (i, t) in store.tables.iter().enumerate().filter(|(_, t)| t.seen) {

@@ -163,8 +163,11 @@ struct Point {
 
 fn read_snapshots(run_dir: &Path) -> Result<Vec<SnapshotEntry>> {
     let path = run_dir.join("snapshots/index.jsonl");
-    let text = std::fs::read_to_string(&path).with_context(|| format!("{}: no snapshots (did the run finish?)", path.display()))?;
-    text.lines().filter(|l| !l.trim().is_empty()).map(|l| serde_json::from_str(l).with_context(|| format!("{}: bad line {l:?}", path.display()))).collect()
+    let (snaps, torn) = opr_learner::snapshot::read_index(run_dir).with_context(|| format!("{}: no snapshots (did the run finish?)", path.display()))?;
+    if let Some(first) = torn.first() {
+        tracing::warn!("{}: {} line(s) torn by a kill skipped (the first: {first:?})", path.display(), torn.len());
+    }
+    Ok(snaps)
 }
 
 /// Evaluates every snapshot of a run on every target learned by then (cached in eval.csv).

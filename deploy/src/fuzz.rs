@@ -123,6 +123,12 @@ pub fn run(a: FuzzArgs) -> Result<ExitCode> {
     let decoders: Vec<Decoder> = vec![
         ("traj_chunk", chunk.as_bytes().to_vec(), Box::new(|b| TrajView::parse(AlignedBuf::from_bytes(b).as_bytes(), &expect).is_ok())),
         ("traj_episode", episode.as_bytes().to_vec(), Box::new(|b| TrajView::parse(AlignedBuf::from_bytes(b).as_bytes(), &expect).is_ok())),
+        // The bridge's check of a frame's header before its loan: never refuses what parses.
+        ("traj_prefix", chunk.as_bytes().to_vec(), Box::new(|b| {
+            let ok = TrajView::check_prefix(&b[..b.len().min(opr_proto::traj::TrajShape::HEADER_END)], b.len(), &expect).is_ok();
+            assert!(ok || TrajView::parse(AlignedBuf::from_bytes(b).as_bytes(), &expect).is_err(), "check_prefix refused a message that parses");
+            ok
+        })),
         ("params", params.as_bytes().to_vec(), Box::new(|b| ParamsView::parse(AlignedBuf::from_bytes(b).as_bytes(), Some(0xabc)).is_ok())),
         ("sample_reply", reply.as_bytes().to_vec(), Box::new(|b| parse_reply(AlignedBuf::from_bytes(b).as_bytes(), &expect).is_ok())),
         ("control", control, Box::new(|b| typed_from::<Control>(b).is_some_and(|c| c.validate(4).is_ok()))),

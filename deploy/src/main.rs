@@ -296,7 +296,7 @@ fn run() -> Result<ExitCode> {
             let plan = opr_replay::server::ReplayPlan {
                 run_id: config.run.id.clone(),
                 seed: config.run.seed,
-                num_targets: spec.num_targets,
+                expect: spec.expect(),
                 config: config.replay.clone(),
                 episodes_dir: config.run_dir().join("episodes"),
                 resume,

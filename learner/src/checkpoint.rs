@@ -115,6 +115,20 @@ fn sync_dir(dir: &Path) {
     }
 }
 
+/// Writes `tensors` to `path` whole or not at all: a temporary file, synced, renamed into place,
+/// and the rename made durable (a kill or a full disk leaves the old file or none, never half).
+pub fn save_tensors_durably(tensors: &HashMap<String, Tensor>, path: &Path) -> Result<(), CheckpointError> {
+    let tmp = path.with_extension("tmp");
+    candle_core::safetensors::save(tensors, &tmp).map_err(|err| CheckpointError::Tensors { path: tmp.clone(), err })?;
+    let io = |err| CheckpointError::Io { path: path.to_path_buf(), err };
+    std::fs::File::open(&tmp).and_then(|f| f.sync_all()).map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(io)?;
+    if let Some(dir) = path.parent() {
+        sync_dir(dir);
+    }
+    Ok(())
+}
+
 fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
     let tmp = path.with_extension("tmp");
     let io = |err| CheckpointError::Io { path: path.to_path_buf(), err };
@@ -141,14 +155,8 @@ pub fn adam_tensors(adam: &Adam) -> HashMap<String, Tensor> {
 /// Saves `tensors` and `meta` into `run_dir` and removes older tensor files.
 pub fn save(run_dir: &Path, tensors: &HashMap<String, Tensor>, mut meta: CheckpointMeta) -> Result<(), CheckpointError> {
     meta.tensors = format!("ckpt-{:010}.safetensors", meta.progress.updates);
-    let tensor_path = run_dir.join(&meta.tensors);
-    let tmp = tensor_path.with_extension("tmp");
-    candle_core::safetensors::save(tensors, &tmp).map_err(|err| CheckpointError::Tensors { path: tmp.clone(), err })?;
-    let io = |err| CheckpointError::Io { path: tensor_path.clone(), err };
-    std::fs::File::open(&tmp).and_then(|f| f.sync_all()).map_err(io)?;
-    std::fs::rename(&tmp, &tensor_path).map_err(io)?;
     // The tensor file's name must be durable before a checkpoint.json that names it.
-    sync_dir(run_dir);
+    save_tensors_durably(tensors, &run_dir.join(&meta.tensors))?;
     let json_path = run_dir.join("checkpoint.json");
     let json = serde_json::to_vec_pretty(&meta).map_err(|err| CheckpointError::Json { path: json_path.clone(), err })?;
     write_atomically(&json_path, &json)?;

@@ -325,11 +325,14 @@ impl Learner {
         let steps_before = self.progress.stage_steps;
         self.count(batch);
         let mut events = vec![Event::Params { version: self.progress.policy_version, behaviour: self.behaviour(), weights }];
+        // The snapshot before the checkpoint: a kill between them resumes from a checkpoint
+        // before the snapshot's point, which writes it again (a checkpoint past a point never
+        // written would skip it for good).
+        events.extend(self.snapshot_due(steps_before).map(Event::Snapshot));
         let every = self.config.checkpoint_every;
         if every > 0 && self.progress.updates % every == 0 {
             events.push(Event::Checkpoint);
         }
-        events.extend(self.snapshot_due(steps_before).map(Event::Snapshot));
         if self.budget_spent() {
             let end = self.finish_training(batch, &mut rng, replay)?;
             events.extend(self.stage_events(end));

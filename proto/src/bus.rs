@@ -38,6 +38,10 @@ pub enum BusError {
     BadRunId(String),
     #[error("iceoryx2 {what}: {detail}")]
     Iceoryx { what: &'static str, detail: String },
+    /// No shared memory could be set aside for a message of `len` bytes: that message is lost,
+    /// the publisher still works for smaller ones.
+    #[error("iceoryx2 loan of {len} bytes: {detail}")]
+    Loan { len: usize, detail: String },
     #[error("{path} belongs to uid {uid}, not to you: another user runs this run id or planted the file; choose another run id, or have it removed")]
     ForeignFile { path: String, uid: u32 },
 }
@@ -368,7 +372,7 @@ impl Bus {
 /// Loans `len` bytes from `publisher`, lets `fill` write every one of them in place, and sends.
 /// An error from `fill` drops the loan unsent and is returned inside `Ok`.
 pub fn send_in_place<E>(publisher: &BytesPublisher, len: usize, fill: impl FnOnce(&mut [u8]) -> Result<(), E>) -> Result<Result<(), E>, BusError> {
-    let mut sample = publisher.loan_slice_uninit(len).map_err(ice("loan"))?;
+    let mut sample = publisher.loan_slice_uninit(len).map_err(|e| BusError::Loan { len, detail: format!("{e:?}") })?;
     // SAFETY: u8 has no invalid values, and `fill` writes every byte (the layouts' writers zero
     // their headers and padding) before the sample is sent.
     let buf = unsafe { &mut *(sample.payload_mut() as *mut [core::mem::MaybeUninit<u8>] as *mut [u8]) };

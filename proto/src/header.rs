@@ -55,10 +55,16 @@ impl MsgHeader {
     /// Reads and checks the header of `bytes`: magic, version, kind and that `total_len` is the
     /// buffer's length. O(1).
     pub fn check(bytes: &[u8], want: MsgKind) -> Result<Self, Reject> {
-        if bytes.len() < Self::SIZE {
-            return Err(Reject::new(RejectReason::Truncated, format!("{} bytes, header needs {}", bytes.len(), Self::SIZE)));
+        Self::check_prefix(bytes, bytes.len(), want)
+    }
+
+    /// [`MsgHeader::check`] of a message of `len` bytes from its first bytes alone (`prefix`, at
+    /// least the header): what a receiver can check before it sets aside room for the rest.
+    pub fn check_prefix(prefix: &[u8], len: usize, want: MsgKind) -> Result<Self, Reject> {
+        if prefix.len() < Self::SIZE || len < Self::SIZE {
+            return Err(Reject::new(RejectReason::Truncated, format!("{} bytes, header needs {}", len.min(prefix.len()), Self::SIZE)));
         }
-        let h: Self = bytemuck::pod_read_unaligned(&bytes[..Self::SIZE]);
+        let h: Self = bytemuck::pod_read_unaligned(&prefix[..Self::SIZE]);
         if h.magic != MAGIC {
             return Err(Reject::new(RejectReason::BadMagic, format!("magic {:#010x}", h.magic)));
         }
@@ -73,11 +79,8 @@ impl MsgHeader {
             Some(k) if k == want => {}
             _ => return Err(Reject::new(RejectReason::BadKind, format!("kind {} where {:?} was expected", h.kind, want))),
         }
-        if h.total_len as usize != bytes.len() {
-            return Err(Reject::new(
-                RejectReason::BadLength,
-                format!("header says {} bytes, message has {}", h.total_len, bytes.len()),
-            ));
+        if h.total_len as usize != len {
+            return Err(Reject::new(RejectReason::BadLength, format!("header says {} bytes, message has {len}", h.total_len)));
         }
         Ok(h)
     }

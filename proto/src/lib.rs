@@ -56,6 +56,12 @@ pub const MAX_TARGETS: usize = 16;
 pub const MAX_ACTIONS: usize = 16;
 /// The most recurrent-state floats per agent a chunk may carry.
 pub const MAX_STATE_LEN: usize = 4096;
+/// The largest magnitude a trajectory's rewards, Q estimates, f32 observations and recurrent
+/// state may have: finite values far beyond it (1e20) overflow the learner's squared errors to
+/// inf, which would stop training for good, so a receiver refuses them as it refuses NaN.
+pub const MAX_VALUE_MAGNITUDE: f32 = 1e6;
+/// The same for an episode's summed return and path length.
+pub const MAX_EPISODE_MAGNITUDE: f32 = 1e12;
 
 /// A byte buffer whose start is 8-byte aligned, so every section of a layout can be read in place.
 #[derive(Clone, Debug, Default)]

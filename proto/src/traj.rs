@@ -323,12 +323,15 @@ fn section<T: Pod>(bytes: &[u8], offset: usize, count: usize) -> &[T] {
     bytemuck::cast_slice(&bytes[offset..offset + count * core::mem::size_of::<T>()])
 }
 
-const F32_EXPONENT: u32 = 0x7f80_0000;
+const F32_SIGN: u32 = 0x8000_0000;
 
-fn all_finite(xs: &[f32]) -> bool {
-    // NaN and ±inf have every exponent bit set. An OR of lane-wise compares vectorises even on
-    // baseline x86-64 (SSE2 has no unsigned max); a float fold would not, nor an early-exit loop.
-    xs.chunks(1024).all(|c| c.iter().fold(0u32, |n, x| n | ((x.to_bits() & F32_EXPONENT) == F32_EXPONENT) as u32) == 0)
+/// Whether every value is within ±`bound` (NaN and ±inf are not). Without the sign bit a float's
+/// bits order as its magnitude, NaN above inf above every finite value, and fit an i32: an OR of
+/// lane-wise signed compares vectorises even on baseline x86-64 (SSE2 has no unsigned compare);
+/// a float fold would not, nor an early-exit loop.
+fn all_within(xs: &[f32], bound: f32) -> bool {
+    let limit = bound.to_bits() as i32;
+    xs.chunks(1024).all(|c| c.iter().fold(0u32, |n, x| n | (((x.to_bits() & !F32_SIGN) as i32) > limit) as u32) == 0)
 }
 
 /// Whether every row of `n` sums to 1 within 1e-3. The usual action counts get a row length the
@@ -366,19 +369,37 @@ impl<'a> TrajView<'a> {
     /// [`TrajView::parse`] once already and kept (a store's own copies). O(1).
     #[inline]
     pub fn parse_layout(bytes: &'a [u8], expect: &Expect) -> Result<Self, Reject> {
-        let kind = if bytes.len() >= MsgHeader::SIZE && bytemuck::pod_read_unaligned::<MsgHeader>(&bytes[..MsgHeader::SIZE]).kind == MsgKind::Episode as u16 {
+        if bytes.len() >= MsgHeader::SIZE && bytes.as_ptr() as usize % 8 != 0 {
+            MsgHeader::check(bytes, Self::kind_of(bytes).msg_kind())?;
+            return Err(Reject::new(RejectReason::BadLength, "message start is not 8-byte aligned"));
+        }
+        let (kind, header, shape, layout) = Self::parse_header(bytes, bytes.len(), expect)?;
+        Ok(Self { bytes, kind, header, shape, layout })
+    }
+
+    /// Every check of [`TrajView::parse_layout`] on a message of `len` bytes from its first
+    /// [`TrajShape::HEADER_END`] bytes alone (`prefix`): a receiver copying a message out of a
+    /// stream (the bridge) refuses one of another shape or a length its header does not give
+    /// before it sets aside `len` bytes for it. O(1).
+    pub fn check_prefix(prefix: &[u8], len: usize, expect: &Expect) -> Result<TrajKind, Reject> {
+        Self::parse_header(prefix, len, expect).map(|(kind, ..)| kind)
+    }
+
+    fn kind_of(prefix: &[u8]) -> TrajKind {
+        if prefix.len() >= MsgHeader::SIZE && bytemuck::pod_read_unaligned::<MsgHeader>(&prefix[..MsgHeader::SIZE]).kind == MsgKind::Episode as u16 {
             TrajKind::Episode
         } else {
             TrajKind::Chunk
-        };
-        MsgHeader::check(bytes, kind.msg_kind())?;
-        if bytes.as_ptr() as usize % 8 != 0 {
-            return Err(Reject::new(RejectReason::BadLength, "message start is not 8-byte aligned"));
         }
-        if bytes.len() < TrajShape::HEADER_END {
+    }
+
+    fn parse_header(prefix: &[u8], len: usize, expect: &Expect) -> Result<(TrajKind, TrajHeader, TrajShape, TrajLayout), Reject> {
+        let kind = Self::kind_of(prefix);
+        MsgHeader::check_prefix(prefix, len, kind.msg_kind())?;
+        if prefix.len() < TrajShape::HEADER_END || len < TrajShape::HEADER_END {
             return Err(Reject::new(RejectReason::Truncated, "shorter than the trajectory header"));
         }
-        let header: TrajHeader = *bytemuck::from_bytes(&bytes[MsgHeader::SIZE..TrajShape::HEADER_END]);
+        let header: TrajHeader = bytemuck::pod_read_unaligned(&prefix[MsgHeader::SIZE..TrajShape::HEADER_END]);
         let obs_dtype = ObsDtype::from_u8(header.obs_dtype)
             .ok_or_else(|| Reject::new(RejectReason::BadShape, format!("observation dtype {}", header.obs_dtype)))?;
         let shape = TrajShape {
@@ -395,6 +416,12 @@ impl<'a> TrajView<'a> {
         if kind == TrajKind::Episode && shape.agents != 1 {
             return Err(Reject::new(RejectReason::BadShape, format!("an episode has 1 agent, not {}", shape.agents)));
         }
+        // A message is at most u32::MAX bytes (its header's length): a forged observation section
+        // beyond that could overflow the layout's arithmetic.
+        let obs_bytes = (shape.steps as u128 + 1) * shape.agents as u128 * shape.obs_len as u128 * obs_dtype.size() as u128;
+        if obs_bytes > u32::MAX as u128 {
+            return Err(Reject::new(RejectReason::BadShape, format!("observations of {obs_bytes} bytes, more than a message holds")));
+        }
         if shape.state_len > MAX_STATE_LEN || (kind == TrajKind::Episode && shape.state_len > 0) {
             return Err(Reject::new(RejectReason::BadShape, format!("recurrent state of {} floats in {kind:?} (episodes carry none; at most {MAX_STATE_LEN})", shape.state_len)));
         }
@@ -408,14 +435,14 @@ impl<'a> TrajView<'a> {
             ));
         }
         let layout = shape.layout();
-        if layout.total != bytes.len() {
-            return Err(Reject::new(RejectReason::BadLength, format!("layout needs {} bytes, message has {}", layout.total, bytes.len())));
+        if layout.total != len {
+            return Err(Reject::new(RejectReason::BadLength, format!("layout needs {} bytes, message has {len}", layout.total)));
         }
         let num_targets = expect.num_targets.unwrap_or(MAX_TARGETS);
         if header.target_id as usize >= num_targets {
             return Err(Reject::new(RejectReason::TargetOutOfRange, format!("target {} of {}", header.target_id, num_targets)));
         }
-        Ok(Self { bytes, kind, header, shape, layout })
+        Ok((kind, header, shape, layout))
     }
 
     #[inline]
@@ -432,15 +459,16 @@ impl<'a> TrajView<'a> {
         let scan_obs = self.shape.obs_dtype == ObsDtype::F32 && !expect.skip_obs_scan;
         // μ in [0, 1] implies μ finite: its scan is the distribution check below.
         let mu_ok = all_unit_interval(self.mu()) && rows_sum_to_one(self.mu(), self.shape.num_actions);
-        let finite = all_finite(self.rewards())
-            && (mu_ok || all_finite(self.mu()))
-            && all_finite(self.q())
-            && self.header.episode_return.is_finite()
-            && self.header.path_length.is_finite()
-            && all_finite(self.initial_state())
-            && (!scan_obs || all_finite(self.obs_f32()));
+        let (v, e) = (crate::MAX_VALUE_MAGNITUDE, crate::MAX_EPISODE_MAGNITUDE);
+        let finite = all_within(self.rewards(), v)
+            && (mu_ok || all_within(self.mu(), f32::MAX))
+            && all_within(self.q(), v)
+            && self.header.episode_return.abs() <= e
+            && self.header.path_length.abs() <= e
+            && all_within(self.initial_state(), v)
+            && (!scan_obs || all_within(self.obs_f32(), v));
         if !finite {
-            return Err(Reject::new(RejectReason::NonFinite, "NaN or inf in rewards, mu, q or observations"));
+            return Err(Reject::new(RejectReason::NonFinite, format!("NaN, inf or a magnitude above {v:e} in rewards, mu, q, observations or the recurrent state (above {e:e} in the episode's return or length)")));
         }
         let n = self.shape.num_actions;
         let sum_is_one = |row: &[f32]| (row.iter().sum::<f32>() - 1.0).abs() <= 1e-3;
@@ -504,19 +532,23 @@ mod tests {
 
     #[test]
     fn the_bitwise_checks_agree_with_the_float_ones_on_every_edge_case() {
-        let edges = [0.0f32, -0.0, 1.0, 0.5, f32::MIN_POSITIVE, 1e-45, -1e-45, -1e-30, 1.000_000_1, 0.999_999_9, f32::MAX, f32::MIN, f32::INFINITY, f32::NEG_INFINITY, f32::NAN, -f32::NAN, 2.0, -1.0];
+        let bound = crate::MAX_VALUE_MAGNITUDE;
+        let (above, below) = (f32::from_bits(bound.to_bits() + 1), f32::from_bits(bound.to_bits() - 1));
+        let edges = [0.0f32, -0.0, 1.0, 0.5, f32::MIN_POSITIVE, 1e-45, -1e-45, -1e-30, 1.000_000_1, 0.999_999_9, f32::MAX, f32::MIN, f32::INFINITY, f32::NEG_INFINITY, f32::NAN, -f32::NAN, 2.0, -1.0, bound, -bound, above, -above, below, -below, 1e20, -1e20];
         for &x in &edges {
             // Alone, and in a long run of good values (the chunked folds' every position).
             for at in [0usize, 1, 1023, 1024, 2500] {
                 let mut xs = vec![0.25f32; 3000];
                 xs[at] = x;
-                assert_eq!(all_finite(&xs), x.is_finite(), "{x} at {at}");
+                assert_eq!(all_within(&xs, f32::MAX), x.is_finite(), "{x} at {at}");
+                assert_eq!(all_within(&xs, bound), x.abs() <= bound, "{x} at {at}");
                 // NaN and ±inf are outside [0, 1] too: μ's interval check stands for its finiteness.
                 assert_eq!(all_unit_interval(&xs), (0.0..=1.0).contains(&x), "{x} at {at}");
             }
-            assert_eq!(all_finite(&[x]), x.is_finite(), "{x}");
+            assert_eq!(all_within(&[x], f32::MAX), x.is_finite(), "{x}");
+            assert_eq!(all_within(&[x], bound), x.abs() <= bound, "{x}");
         }
-        assert!(all_finite(&[]) && all_unit_interval(&[]));
+        assert!(all_within(&[], bound) && all_unit_interval(&[]));
         for n in 1..=8 {
             let mut xs = vec![1.0 / n as f32; n * 700];
             assert!(rows_sum_to_one(&xs, n), "{n}");
@@ -617,6 +649,12 @@ mod tests {
         // A NaN in μ fails its interval check and is named for what it is.
         assert_eq!(reason_after(|b| b[l.mu + 4..l.mu + 8].copy_from_slice(&f32::NAN.to_ne_bytes())), RejectReason::NonFinite);
         assert_eq!(reason_after(|b| b[l.q..l.q + 4].copy_from_slice(&f32::NEG_INFINITY.to_ne_bytes())), RejectReason::NonFinite);
+        // Finite but huge: a reward of 1e20 would overflow the learner's squared errors.
+        assert_eq!(reason_after(|b| b[l.rewards..l.rewards + 4].copy_from_slice(&1e20f32.to_ne_bytes())), RejectReason::NonFinite);
+        assert_eq!(reason_after(|b| b[l.obs..l.obs + 4].copy_from_slice(&(-2e6f32).to_ne_bytes())), RejectReason::NonFinite);
+        assert_eq!(reason_after(|b| b[l.q..l.q + 4].copy_from_slice(&3e7f32.to_ne_bytes())), RejectReason::NonFinite);
+        // ±1e6 itself is accepted.
+        assert!(TrajView::parse({ let mut buf = filled(); buf.as_mut_bytes()[l.rewards..l.rewards + 4].copy_from_slice(&(-1e6f32).to_ne_bytes()); buf }.as_bytes(), &Expect::any()).is_ok());
         // target_id lives at MsgHeader::SIZE + 12
         assert_eq!(reason_after(|b| b[MsgHeader::SIZE + 12] = 5), RejectReason::TargetOutOfRange);
         assert_eq!(reason_after(|b| b[MsgHeader::SIZE] = 0), RejectReason::BadShape);

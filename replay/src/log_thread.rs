@@ -109,9 +109,12 @@ impl LogWriter {
 
 /// Rebuilds `store` from the log in `dir` and returns the tracker of its segments. Damage is
 /// warned about (by `recover`, with what was lost) and skipped: the server goes on with the rest.
-fn resume(dir: &Path, store: &mut EpisodeStore) -> Result<SegmentTracker, ReplayError> {
+fn resume(dir: &Path, store: &mut EpisodeStore, expect: &opr_proto::traj::Expect) -> Result<SegmentTracker, ReplayError> {
     let (records, reports) = crate::persist::recover(dir)?;
-    store.restore(&records).map_err(ReplayError::Resume)?;
+    let skipped = store.restore(&records, expect).map_err(ReplayError::Resume)?;
+    if let Some(first) = skipped.first() {
+        tracing::warn!("{} logged episode(s) are not of this run's world and were left out (the first, seq {}: {}); resuming with the rest", skipped.len(), first.seq, first.reason);
+    }
     for r in &reports {
         tracing::info!("{}: {} records, {} episodes", r.path.display(), r.records, r.episodes);
     }
@@ -131,7 +134,7 @@ pub(crate) fn open_log(plan: &ReplayPlan, store: &mut EpisodeStore) -> Result<Op
         return Ok(None);
     }
     let tracker = if plan.resume {
-        resume(&plan.episodes_dir, store)?
+        resume(&plan.episodes_dir, store, &plan.expect)?
     } else if !crate::persist::segments(&plan.episodes_dir).is_empty() {
         return Err(ReplayError::LogExists(format!(
             "{} already holds an episode log; resume it (`opr replay --resume`, `opr up --resume`) or start a new run",
@@ -179,7 +182,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         // 13 over 3 targets: quotas 5, 4, 4, so the order targets were added in matters.
         let config = ReplayConfig { capacity: 13, retention: Retention::Fifo, persist: true, segment_chunks: 3, ..Default::default() };
-        let plan = |resume| ReplayPlan { run_id: "t".into(), seed: 1, num_targets: 3, config: config.clone(), episodes_dir: dir.path().into(), resume, host: 0 };
+        let plan = |resume| ReplayPlan { run_id: "t".into(), seed: 1, expect: Expect { num_targets: Some(3), ..Expect::any() }, config: config.clone(), episodes_dir: dir.path().into(), resume, host: 0 };
         let mut live: Option<Contents> = None;
         for restart in 0..8 {
             let mut store = EpisodeStore::new(Retention::Fifo, 13, 1);

@@ -1274,7 +1274,7 @@ mod tests {
         }
         let (records, reports) = recover(dir.path()).unwrap();
         let mut rebuilt = crate::store::EpisodeStore::new(crate::store::Retention::Fifo, 2, 0);
-        rebuilt.restore(&records).unwrap();
+        rebuilt.restore(&records, &opr_proto::traj::Expect::any()).unwrap();
         let mut t = SegmentTracker::rebuild(&reports, &records, &rebuilt);
         assert_eq!((t.segments(), t.targets.clone()), (2, vec![0]));
         t.open_segment("new".into());

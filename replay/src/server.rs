@@ -72,8 +72,9 @@ impl ReplayConfig {
 pub struct ReplayPlan {
     pub run_id: String,
     pub seed: u64,
-    /// Targets of the run's world (episodes of others are rejected).
-    pub num_targets: usize,
+    /// What the run's world's episodes (and, for DQN, chunks) look like: others are rejected, and
+    /// left out of a resumed log.
+    pub expect: Expect,
     pub config: ReplayConfig,
     /// Where the episode log lives (`<run>/episodes`).
     pub episodes_dir: std::path::PathBuf,
@@ -352,7 +353,7 @@ pub fn run(plan: &ReplayPlan, stop: &AtomicBool) -> Result<(), ReplayError> {
     let mut transitions = (plan.config.transitions > 0).then(|| TransitionTable::new(plan.config.transitions));
     let chunks = if transitions.is_some() { Some(bus.traj_subscriber()?) } else { None };
     let mut rng = StdRng::seed_from_u64(plan.seed ^ 0x5eed);
-    let expect = Expect { num_targets: Some(plan.num_targets), ..Expect::any() };
+    let expect = plan.expect;
     let mut rejects = RejectCounts::default();
     let mut rates = Rates::new();
     let mut status = ProcessStatus { host: plan.host, ..ProcessStatus::new(Role::Replay, 0) };

@@ -31,6 +31,13 @@ fn ordered_bits(x: f32) -> u32 {
     }
 }
 
+/// A logged episode [`EpisodeStore::restore`] left out, and why.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SkippedEpisode {
+    pub seq: u64,
+    pub reason: String,
+}
+
 /// A stored episode: its validated message bytes and what retention and stats need.
 #[derive(Clone, Debug)]
 pub struct StoredEpisode {
@@ -304,15 +311,24 @@ impl EpisodeStore {
     }
 
     /// Rebuilds the store from its log, record by record, in order. Records that no longer apply
-    /// (an eviction of an episode a rebalance already evicted) are no-ops.
-    pub fn restore(&mut self, records: &[crate::persist::LogRecord]) -> Result<(), String> {
+    /// (an eviction of an episode a rebalance already evicted) are no-ops. A logged episode that
+    /// does not parse as `expect` (another world's shape, a record of an older rule) is left out
+    /// and counted, as a damaged chunk's episodes are: the rest is served. Returns those skipped.
+    pub fn restore(&mut self, records: &[crate::persist::LogRecord], expect: &opr_proto::traj::Expect) -> Result<Vec<SkippedEpisode>, String> {
         use crate::persist::LogRecord;
+        let mut skipped = Vec::new();
         for r in records {
             match r {
                 LogRecord::Target(t) => self.add_target(*t).map_err(|e| e.to_string())?,
                 LogRecord::Episode { seq, key, bytes } => {
                     let buf = AlignedBuf::from_bytes(bytes);
-                    let view = TrajView::parse(buf.as_bytes(), &opr_proto::traj::Expect::any()).map_err(|e| format!("logged episode {seq}: {e}"))?;
+                    let view = match TrajView::parse(buf.as_bytes(), expect) {
+                        Ok(view) => view,
+                        Err(reject) => {
+                            skipped.push(SkippedEpisode { seq: *seq, reason: reject.to_string() });
+                            continue;
+                        }
+                    };
                     let ep = StoredEpisode::from_view(&view, *seq);
                     self.add_target(ep.target).map_err(|e| e.to_string())?;
                     // A segment copied beside itself logs every episode twice: keep one.
@@ -334,7 +350,7 @@ impl EpisodeStore {
         // An eviction lost with a damaged chunk would leave its table over quota for good: shrink
         // now, and keep those evictions in the journal so the log records them.
         self.rebalance();
-        Ok(())
+        Ok(skipped)
     }
 
     fn key(&mut self, ep: &StoredEpisode) -> Option<RetentionKey> {
@@ -490,9 +506,32 @@ mod tests {
             }
         }
         let mut r = EpisodeStore::new(Retention::Fifo, 2, 0);
-        r.restore(&records).unwrap();
+        r.restore(&records, &Expect::any()).unwrap();
         assert_eq!(r.tables[0].len(), 2, "over quota after restore");
         assert_eq!(r.take_journal(), vec![StoreEvent::Evicted { seq: 1, target: 0 }]);
+    }
+
+    /// A log holding an episode of another world's shape (a run resumed with another `run.world`):
+    /// it is left out and named, and the others are served.
+    #[test]
+    fn a_restore_leaves_out_and_names_the_logged_episodes_not_of_the_expected_shape() {
+        use crate::persist::LogRecord;
+        let ours = |seq| LogRecord::Episode { seq, key: (seq, 0), bytes: episode(0, 1.0, 3, true).as_bytes().to_vec() };
+        let other = TrajShape { agents: 1, steps: 3, obs_len: 5, obs_dtype: ObsDtype::U8, num_actions: 2, state_len: 0 };
+        let mut buf = AlignedBuf::zeroed(other.total_len());
+        let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Episode, other).unwrap();
+        for t in 0..3 {
+            w.set_step(t, 0, 1, &[0u8; 5], 0, 0.5, 0, &[0.5, 0.5], &[0.0, 0.0]);
+        }
+        let records = vec![LogRecord::Target(0), ours(1), LogRecord::Episode { seq: 2, key: (2, 0), bytes: buf.as_bytes().to_vec() }, ours(3)];
+        let mut r = EpisodeStore::new(Retention::Fifo, 10, 0);
+        let expect = Expect { obs_len: Some(2), num_actions: Some(2), ..Expect::any() };
+        let skipped = r.restore(&records, &expect).unwrap();
+        assert_eq!(skipped.iter().map(|s| s.seq).collect::<Vec<_>>(), [2]);
+        assert!(skipped[0].reason.contains("obs_len 5"), "{}", skipped[0].reason);
+        assert_eq!(r.tables[0].iter_best_first().map(|e| e.seq).collect::<std::collections::BTreeSet<_>>(), [1, 3].into());
+        // Without a shape to hold them to, all three come back.
+        assert!(EpisodeStore::new(Retention::Fifo, 10, 0).restore(&records, &Expect::any()).unwrap().is_empty());
     }
 
     #[test]
@@ -519,7 +558,7 @@ mod tests {
         let (records, reports) = recover(dir.path()).unwrap();
         assert_eq!(reports[0].torn_tail, None);
         let mut r = EpisodeStore::new(Retention::Optimal, 5, 0);
-        r.restore(&records).unwrap();
+        r.restore(&records, &Expect::any()).unwrap();
         for t in 0..3 {
             let a: Vec<u64> = s.tables[t].iter_best_first().map(|e| e.seq).collect();
             let b: Vec<u64> = r.tables[t].iter_best_first().map(|e| e.seq).collect();

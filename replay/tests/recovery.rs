@@ -420,7 +420,7 @@ fn first_format_fixture() -> (std::path::PathBuf, serde_json::Value) {
 
 fn restored(records: &[LogRecord]) -> opr_replay::store::EpisodeStore {
     let mut store = opr_replay::store::EpisodeStore::new(opr_replay::store::Retention::Fifo, 40, 1);
-    store.restore(records).unwrap();
+    store.restore(records, &opr_proto::traj::Expect::any()).unwrap();
     store
 }
 
