@@ -1,8 +1,7 @@
 //! A learner whose loss turns non-finite stops with that reason instead of publishing or
-//! checkpointing the weights: in the core (no update counted, weights untouched) and in the process
-//! (summary.json names it, the last checkpoint stays). The Stop control it sends is not checked:
-//! iceoryx2 drops samples a subscriber has not read when their publisher goes, which a learner
-//! that exits right after sending races with.
+//! checkpointing the weights, in the core (no update counted, weights untouched); in the process
+//! the values that would overflow the loss never get that far: the chunk is refused and counted,
+//! and training goes on.
 
 use opr_learner::a2c::RolloutBatch;
 use opr_learner::acer::StoredEpisodeBatch;
@@ -41,7 +40,9 @@ fn chunk(reward: f32, version: u64) -> AlignedBuf {
 fn batch(reward: f32) -> RolloutBatch {
     let buf = chunk(reward, 0);
     let mut b = RolloutBatch::default();
-    b.push_chunk(&TrajView::parse(buf.as_bytes(), &opr_proto::traj::Expect::any()).unwrap()).unwrap();
+    // The layout alone: a receiver's value checks refuse a reward this large (the process test
+    // below), so the core meets one only from a caller that skipped them.
+    b.push_chunk(&TrajView::parse_layout(buf.as_bytes(), &opr_proto::traj::Expect::any()).unwrap()).unwrap();
     b
 }
 
@@ -119,8 +120,11 @@ fn checkpoint_updates(dir: &std::path::Path) -> Option<u64> {
     v["updates"].as_u64()
 }
 
+/// In the process, a chunk whose reward would overflow the loss never reaches it: the learner
+/// refuses the chunk as it refuses NaN (counted), and goes on training and checkpointing on the
+/// next good one (a finite 3e38 used to stop the run for good).
 #[test]
-fn the_process_stops_the_run_on_a_non_finite_loss_and_keeps_the_last_good_checkpoint() {
+fn the_process_refuses_a_chunk_whose_reward_would_overflow_the_loss_and_trains_on() {
     let run_id = format!("learner-nonfinite-{}", std::process::id());
     let dir = tempfile::tempdir().unwrap();
     let net = NetConfig::mlp(3, 2, 1, 8);
@@ -147,19 +151,14 @@ fn the_process_stops_the_run_on_a_non_finite_loss_and_keeps_the_last_good_checkp
     send(0.5);
     wait_until("the checkpoint of update 1", Duration::from_secs(20), || checkpoint_updates(dir.path()) == Some(1));
     send(HUGE);
-    let deadline = Instant::now() + Duration::from_secs(20);
-    while !learner.is_finished() && Instant::now() < deadline {
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    send(0.5);
+    wait_until("the checkpoint of update 2", Duration::from_secs(20), || checkpoint_updates(dir.path()) == Some(2));
     stop.store(true, Ordering::Relaxed);
     let result = learner.join().unwrap();
     opr_proto::bus::remove_run_files(&run_id);
 
-    let e = result.expect_err("the run stops with an error");
-    assert!(matches!(e, LearnerError::NonFinite(_)) && e.is_permanent(), "{e:?}");
+    result.expect("the run ends as told, not on the refused chunk");
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap()).unwrap();
-    let reason = summary["stop_reason"].as_str().unwrap();
-    assert!(reason.contains("non-finite on-policy loss") && reason.contains("at update 2") && reason.contains("learner.a2c.lr"), "{reason}");
-    assert_eq!(summary["updates"].as_u64(), Some(1));
-    assert_eq!(checkpoint_updates(dir.path()), Some(1), "the last good checkpoint stays");
+    assert_eq!(summary["rejected"].as_u64(), Some(1), "{summary}");
+    assert_eq!(summary["updates"].as_u64(), Some(2), "{summary}");
 }
