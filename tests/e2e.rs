@@ -227,7 +227,8 @@ fn malformed_messages_on_every_topic_are_rejected_counted_and_harmless() {
     let mut w = TrajWriter::new(ep.as_mut_bytes(), TrajKind::Episode, other_world).unwrap();
     w.set_episode_summary(5.0, 5.0, true);
     for t in 0..5 {
-        w.set_step(t, 0, 1, &[0.0f32; 3], 0, 1.0, 0, &[0.5, 0.5], &[0.0, 0.0]);
+        let flags = if t == 4 { opr_proto::traj::FLAG_DONE | opr_proto::traj::FLAG_SUCCESS } else { 0 };
+        w.set_step(t, 0, 1, &[0.0f32; 3], 0, 1.0, flags, &[0.5, 0.5], &[0.0, 0.0]);
     }
     publish(&episodes, ep.as_bytes());
     // params → actors (wrong architecture)

@@ -7,7 +7,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use opr_proto::bus::{remove_run_files, topic, Bus, BytesPublisher, BytesSubscriber};
 use opr_proto::sample::{parse_reply, SampleRequest};
-use opr_proto::traj::{Expect, ObsDtype, TrajKind, TrajShape, TrajView, TrajWriter};
+use opr_proto::traj::{Expect, ObsDtype, TrajKind, TrajShape, TrajView, TrajWriter, FLAG_DONE, FLAG_SUCCESS};
 use serde_json::{json, Value};
 use std::process::{Child, Command, ExitCode, Stdio};
 use std::sync::atomic::AtomicBool;
@@ -795,10 +795,13 @@ pub fn peer(args: PeerArgs) -> Result<ExitCode> {
                 send_bytes(&publisher, shape.total_len(), |b| {
                     let mut w = TrajWriter::new(b, TrajKind::Episode, shape).expect("shape fits");
                     w.set_meta(0, 0, i);
-                    w.set_episode_summary(5.0 - (i % 97) as f32 * 0.01, 10.0, true);
+                    // Returns in a sawtooth (falling over 97 episodes, then back up): optimal retention keeps re-ranking.
+                    let reward = 0.1 - (i % 97) as f32 * 2e-4;
+                    w.set_episode_summary((0..50).fold(0.0, |s, _| s + reward), 10.0, true);
                     w.set_agent_ids(&[0]);
                     for t in 0..50 {
-                        w.set_step(t, 0, i as u32, &obs, (t % OBJNAV_ACTIONS) as u8, -0.01, 0, &mu, &q);
+                        let flags = if t == 49 { FLAG_DONE | FLAG_SUCCESS } else { 0 };
+                        w.set_step(t, 0, i as u32, &obs, (t % OBJNAV_ACTIONS) as u8, reward, flags, &mu, &q);
                     }
                     w.set_bootstrap_obs(0, &obs);
                 })?;

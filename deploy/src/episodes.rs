@@ -32,7 +32,7 @@ pub fn run(a: EpisodesArgs) -> Result<ExitCode> {
     anyhow::ensure!(dir.is_dir(), "{} has no episode log (was replay.persist off?)", dir.display());
     let (records, reports) = persist::recover(&dir)?;
     let mut store = EpisodeStore::new(cfg.replay.retention, cfg.replay.capacity, cfg.run.seed);
-    // As the replay server resumes it: episodes not of the run's world are left out (and listed).
+    // As the replay server resumes it: episodes that do not validate for the run (another world's, or values this version refuses) are left out and listed.
     let skipped = store.restore(&records, &cfg.run.world.spec().expect()).map_err(anyhow::Error::msg).with_context(|| format!("rebuilding from {}", dir.display()))?;
     let segments: Vec<_> = reports
         .iter()
@@ -103,7 +103,7 @@ pub fn run(a: EpisodesArgs) -> Result<ExitCode> {
         );
     }
     if let Some(first) = skipped.first() {
-        println!("{} logged episode(s) left out, not of this run's world (the first, seq {}: {})", skipped.len(), first.seq, first.reason);
+        println!("{} logged episode(s) left out: they do not validate as this run's episodes (the first, seq {}: {})", skipped.len(), first.seq, first.reason);
     }
     println!("{:>6} {:>8} {:>8} {:>11} {:>11} {:>8}", "target", "stored", "quota", "mean ret", "mean len", "success");
     for (i, t) in store.tables.iter().enumerate().filter(|(_, t)| t.seen) {

@@ -82,6 +82,10 @@ fn traj_seed(kind: TrajKind) -> AlignedBuf {
     let mut buf = AlignedBuf::zeroed(shape.total_len());
     let mut w = TrajWriter::new(buf.as_mut_bytes(), kind, shape).expect("shape fits");
     w.set_meta(1, 0, 9);
+    if kind == TrajKind::Episode {
+        // An episode's summary is its rewards' sum (checked).
+        w.set_episode_summary(5.0, 5.0, false);
+    }
     for t in 0..5 {
         for a in 0..shape.agents {
             w.set_step(t, a, 1, &[0.1f32, 0.2, 0.3], 2, 1.0, 0, &[0.2, 0.3, 0.5], &[0.0, 1.0, 2.0]);

@@ -362,6 +362,9 @@ impl<'a> TrajView<'a> {
     pub fn parse(bytes: &'a [u8], expect: &Expect) -> Result<Self, Reject> {
         let view = Self::parse_layout(bytes, expect)?;
         view.check_values(expect)?;
+        if view.kind == TrajKind::Episode {
+            view.check_episode_summary()?;
+        }
         Ok(view)
     }
 
@@ -476,6 +479,24 @@ impl<'a> TrajView<'a> {
             let i = self.mu().chunks_exact(n).position(|row| row.iter().any(|&p| !(0.0..=1.0).contains(&p)) || !sum_is_one(row)).unwrap_or(0);
             let sum: f32 = self.mu().chunks_exact(n).nth(i).map_or(f32::NAN, |row| row.iter().sum());
             return Err(Reject::new(RejectReason::BadPolicy, format!("mu at row {i} is not a distribution (sum {sum})")));
+        }
+        Ok(())
+    }
+
+    /// Optimal retention ranks an episode by its header's return and admits it only on its header's
+    /// success: the return must be its rewards added in step order in f32 from zero (as an actor
+    /// adds them, so exactly) and the success its last step's flag, or a forged header would keep a
+    /// poor episode above the best ones. O(steps).
+    fn check_episode_summary(&self) -> Result<(), Reject> {
+        let rewards = self.rewards();
+        let sum = rewards.iter().fold(0f32, |s, &r| s + r);
+        let claimed = self.header.episode_return;
+        if claimed != sum {
+            return Err(Reject::new(RejectReason::BadField, format!("episode return {claimed} is not its {} rewards added in order ({sum})", rewards.len())));
+        }
+        let ended_in_success = self.flags().last().is_some_and(|f| f & FLAG_SUCCESS != 0);
+        if self.header.success > 1 || self.success() != ended_in_success {
+            return Err(Reject::new(RejectReason::BadField, format!("episode success {} but its last step's success flag is {}", self.header.success, ended_in_success)));
         }
         Ok(())
     }
@@ -658,6 +679,51 @@ mod tests {
         // target_id lives at MsgHeader::SIZE + 12
         assert_eq!(reason_after(|b| b[MsgHeader::SIZE + 12] = 5), RejectReason::TargetOutOfRange);
         assert_eq!(reason_after(|b| b[MsgHeader::SIZE] = 0), RejectReason::BadShape);
+    }
+
+    /// An episode of `rewards` whose header claims `claimed` and `success`; the last step ends it,
+    /// with the success flag where `flagged`.
+    fn episode(rewards: &[f32], claimed: f32, success: bool, flagged: bool) -> AlignedBuf {
+        let s = TrajShape { agents: 1, steps: rewards.len(), obs_len: 2, obs_dtype: ObsDtype::F32, num_actions: 2, state_len: 0 };
+        let mut buf = AlignedBuf::zeroed(s.total_len());
+        let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Episode, s).unwrap();
+        w.set_episode_summary(claimed, 1.0, success);
+        for (t, &r) in rewards.iter().enumerate() {
+            let end = t + 1 == rewards.len();
+            let flags = if end { FLAG_DONE | if flagged { FLAG_SUCCESS } else { 0 } } else { 0 };
+            w.set_step(t, 0, 1, &[0.0f32; 2], 0, r, flags, &[0.5, 0.5], &[0.0, 0.0]);
+        }
+        buf
+    }
+
+    #[test]
+    fn an_episode_whose_header_claims_another_return_or_success_than_its_steps_is_refused() {
+        let refused = |b: AlignedBuf| TrajView::parse(b.as_bytes(), &Expect::any()).map(|_| ()).unwrap_err();
+        // Rewards added in f32 one step at a time, as the actor adds them, are accepted whatever their magnitudes.
+        let rewards: Vec<f32> = (0..4000).map(|i| ((i * 7919 % 1000) as f32 - 480.0) * 1e-3 + if i % 97 == 0 { 900.0 } else { 0.0 }).collect();
+        let f32_sum = rewards.iter().fold(0f32, |s, &r| s + r);
+        assert!(TrajView::parse(episode(&rewards, f32_sum, true, true).as_bytes(), &Expect::any()).is_ok());
+        assert!(TrajView::parse(episode(&[-0.01; 3], -0.03, false, false).as_bytes(), &Expect::any()).is_ok());
+        assert!(TrajView::parse(episode(&[0.0; 7], 0.0, false, false).as_bytes(), &Expect::any()).is_ok());
+        // A return inflated by a hundredth of the true one, or by 1 on all-zero rewards, is not.
+        let err = refused(episode(&rewards, f32_sum * 1.01, true, true));
+        assert_eq!(err.reason, RejectReason::BadField);
+        assert!(err.detail.contains("not its 4000 rewards added in order"), "{err}");
+        assert_eq!(refused(episode(&[0.0; 7], 1.0, false, false)).reason, RejectReason::BadField);
+        // Rewards of ±1e6 that cancel leave no room for a larger claim.
+        let alternating: Vec<f32> = (0..1000).map(|i| if i % 2 == 0 { 1e6 } else { -1e6 }).collect();
+        assert!(TrajView::parse(episode(&alternating, 0.0, false, false).as_bytes(), &Expect::any()).is_ok());
+        assert_eq!(refused(episode(&alternating, 1.0, false, false)).reason, RejectReason::BadField);
+        // A success the last step does not carry (optimal retention admits only successes), and the other way round.
+        let err = refused(episode(&[1.0, 2.0], 3.0, true, false));
+        assert_eq!(err.reason, RejectReason::BadField);
+        assert!(err.detail.contains("success"), "{err}");
+        assert_eq!(refused(episode(&[1.0, 2.0], 3.0, false, true)).reason, RejectReason::BadField);
+        let mut two = episode(&[1.0, 2.0], 3.0, true, true);
+        two.as_mut_bytes()[MsgHeader::SIZE + 10] = 2; // TrajHeader::success
+        assert_eq!(refused(two).reason, RejectReason::BadField);
+        // A chunk carries no summary: its header's zero return is not checked.
+        assert!(TrajView::parse(filled().as_bytes(), &Expect::any()).is_ok());
     }
 
     #[test]

@@ -79,8 +79,10 @@ pub struct DecodedEpisode {
 }
 
 /// Decodes a record and rebuilds the trajectory message. Every length is checked against the shape
-/// the record declares, and the rebuilt message is validated as a received one is, so a damaged or
-/// hostile record is an error, never a panic or an episode no actor could have sent.
+/// the record declares and the rebuilt message's layout against its header, so a damaged record is
+/// an error, never a panic. Its values are not checked here: a resume validates each episode as a
+/// received one ([`crate::store::EpisodeStore::restore`]) and leaves out, by name, one that fails
+/// (another world's, or one logged by a version that checked less), rather than the whole chunk.
 pub fn decode(data: &[u8]) -> Result<DecodedEpisode, RecordError> {
     let r = pb::StoredEpisode::decode(data)?;
     let steps = r.length as usize;
@@ -118,13 +120,14 @@ pub fn decode(data: &[u8]) -> Result<DecodedEpisode, RecordError> {
     w.set_episode_summary(r.episode_return, r.path_length, r.success);
     w.set_agent_ids(&[r.agent_id]);
     w.set_sections(&r.episode_ids, obs, &actions, &r.rewards, &flags, &r.mu, &r.q);
-    TrajView::parse(message.as_bytes(), &opr_proto::traj::Expect::any())?;
+    TrajView::parse_layout(message.as_bytes(), &opr_proto::traj::Expect::any())?;
     Ok(DecodedEpisode { seq: r.seq, key: (r.retention_rank, r.retention_tiebreak), message })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use opr_proto::reject::RejectReason;
     use opr_proto::traj::{Expect, FLAG_DONE, FLAG_SUCCESS};
     use proptest::prelude::*;
 
@@ -134,13 +137,18 @@ mod tests {
         let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Episode, shape).unwrap();
         w.set_meta(2, 7, 123_456_789_012);
         w.set_agent_ids(&[19]);
-        w.set_episode_summary(-1.25, 3.5, true);
+        let reward = |t: usize| match dtype {
+            ObsDtype::U8 => -0.5 * t as f32,
+            ObsDtype::F32 => 0.25,
+        };
+        // Added from +0.0 as an actor does (a float sum() starts at −0.0, which protobuf writes as 0).
+        w.set_episode_summary((0..steps).map(reward).fold(0.0, |s, r| s + r), 3.5, true);
         for t in 0..steps {
             let flags = if t + 1 == steps { FLAG_DONE | FLAG_SUCCESS } else { 0 };
             let mu = [0.1, 0.2 + 0.01 * t as f32, 0.7 - 0.01 * t as f32];
             match dtype {
-                ObsDtype::U8 => w.set_step(t, 0, 40 + t as u32, &[t as u8, 1, 2, 3, 255], (t % 3) as u8, -0.5 * t as f32, flags, &mu, &[1.0, -2.0, t as f32]),
-                ObsDtype::F32 => w.set_step(t, 0, 40, &[t as f32, -1.5, 2.25, 1e-7, 3.0e8], (t % 3) as u8, 0.25, flags, &mu, &[0.0; 3]),
+                ObsDtype::U8 => w.set_step(t, 0, 40 + t as u32, &[t as u8, 1, 2, 3, 255], (t % 3) as u8, reward(t), flags, &mu, &[1.0, -2.0, t as f32]),
+                ObsDtype::F32 => w.set_step(t, 0, 40, &[t as f32, -1.5, 2.25, 1e-7, 3.0e5], (t % 3) as u8, reward(t), flags, &mu, &[0.0; 3]),
             }
         }
         match dtype {
@@ -174,7 +182,7 @@ mod tests {
         let buf = episode(ObsDtype::U8, 4);
         let r = pb::StoredEpisode::decode(encoded(&buf).as_slice()).unwrap();
         assert_eq!((r.target, r.actor_id, r.agent_id, r.policy_version, r.length, r.num_actions, r.obs_len), (2, 7, 19, 123_456_789_012, 4, 3, 5));
-        assert_eq!((r.episode_return, r.path_length, r.success, r.obs_dtype), (-1.25, 3.5, true, pb::ObsDtype::U8 as i32));
+        assert_eq!((r.episode_return, r.path_length, r.success, r.obs_dtype), (-3.0, 3.5, true, pb::ObsDtype::U8 as i32));
         assert_eq!(r.actions, [0, 1, 2, 0]);
         assert_eq!(r.rewards, [0.0, -0.5, -1.0, -1.5]);
         assert_eq!(r.flags, [0, 0, 0, (FLAG_DONE | FLAG_SUCCESS) as u32]);
@@ -223,14 +231,25 @@ mod tests {
             (Box::new(|r| r.obs_dtype = 9), "dtype 9"),
             (Box::new(|r| r.obs_len = u32::MAX), "holds 25 values"),
             (Box::new(|r| r.actions[1] = 300), "actions value 300"),
-            (Box::new(|r| r.actions[1] = 3), "refused: action_out_of_range"),
-            (Box::new(|r| r.mu[0] = 0.5), "refused: bad_policy"),
         ];
         for (damage, want) in cases {
             let mut r = good.clone();
             damage(&mut r);
             let err = decode(&r.encode_to_vec()).unwrap_err().to_string();
             assert!(err.contains(want), "{err:?} lacks {want:?}");
+        }
+        // Values that fit the shape but not a valid episode decode; the validation a resume runs
+        // on each episode then refuses them by name (so one such record costs only itself).
+        let invalid: Vec<(Box<dyn Fn(&mut pb::StoredEpisode)>, RejectReason)> = vec![
+            (Box::new(|r| r.actions[1] = 3), RejectReason::ActionOutOfRange),
+            (Box::new(|r| r.mu[0] = 0.5), RejectReason::BadPolicy),
+            (Box::new(|r| r.episode_return = 7.0), RejectReason::BadField),
+        ];
+        for (damage, reason) in invalid {
+            let mut r = good.clone();
+            damage(&mut r);
+            let back = decode(&r.encode_to_vec()).unwrap();
+            assert_eq!(TrajView::parse(back.message.as_bytes(), &Expect::any()).unwrap_err().reason, reason);
         }
         assert!(decode(&encoded(&buf)[..100]).is_err());
     }
@@ -245,8 +264,8 @@ mod tests {
             good[at] ^= 1 << bit;
             for bytes in [&good[..], &good[..cut]] {
                 if let Ok(e) = decode(bytes) {
-                    // Whatever decodes is a message of the layout it claims.
-                    prop_assert!(TrajView::parse(e.message.as_bytes(), &Expect::any()).is_ok());
+                    // Whatever decodes is a message of the layout it claims (its values are the resume's to check).
+                    prop_assert!(TrajView::parse_layout(e.message.as_bytes(), &Expect::any()).is_ok());
                 }
             }
         }

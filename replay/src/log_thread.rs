@@ -113,7 +113,7 @@ fn resume(dir: &Path, store: &mut EpisodeStore, expect: &opr_proto::traj::Expect
     let (records, reports) = crate::persist::recover(dir)?;
     let skipped = store.restore(&records, expect).map_err(ReplayError::Resume)?;
     if let Some(first) = skipped.first() {
-        tracing::warn!("{} logged episode(s) are not of this run's world and were left out (the first, seq {}: {}); resuming with the rest", skipped.len(), first.seq, first.reason);
+        tracing::warn!("{} logged episode(s) do not validate as this run's episodes (another world's, or values this version refuses) and were left out (the first, seq {}: {}); resuming with the rest", skipped.len(), first.seq, first.reason);
     }
     for r in &reports {
         tracing::info!("{}: {} records, {} episodes", r.path.display(), r.records, r.episodes);
@@ -153,7 +153,7 @@ mod tests {
     use crate::persist::{recover, segments, LogRecord};
     use crate::server::ReplayConfig;
     use crate::store::Retention;
-    use opr_proto::traj::{Expect, ObsDtype, TrajKind, TrajShape, TrajView, TrajWriter};
+    use opr_proto::traj::{Expect, ObsDtype, TrajKind, TrajShape, TrajView, TrajWriter, FLAG_DONE, FLAG_SUCCESS};
     use opr_proto::AlignedBuf;
 
     fn offer(store: &mut EpisodeStore, target: u32) {
@@ -161,9 +161,9 @@ mod tests {
         let mut buf = AlignedBuf::zeroed(shape.total_len());
         let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Episode, shape).unwrap();
         w.set_meta(target, 0, 0);
-        w.set_episode_summary(1.0, 3.0, true);
+        w.set_episode_summary(1.5, 3.0, true);
         for t in 0..3 {
-            w.set_step(t, 0, 1, &[0u8, 1], 0, 0.3, 0, &[0.5, 0.5], &[0.0, 0.0]);
+            w.set_step(t, 0, 1, &[0u8, 1], 0, 0.5, if t == 2 { FLAG_DONE | FLAG_SUCCESS } else { 0 }, &[0.5, 0.5], &[0.0, 0.0]);
         }
         w.set_bootstrap_obs(0, &[0u8, 0]);
         store.offer(&TrajView::parse(buf.as_bytes(), &Expect::any()).unwrap()).unwrap();

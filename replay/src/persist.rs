@@ -1246,14 +1246,14 @@ mod tests {
 
     #[test]
     fn the_tracker_rebuilt_from_a_log_homes_only_live_episodes_in_their_segments() {
-        use opr_proto::traj::{Expect, ObsDtype, TrajKind, TrajShape, TrajView, TrajWriter};
+        use opr_proto::traj::{Expect, ObsDtype, TrajKind, TrajShape, TrajView, TrajWriter, FLAG_DONE, FLAG_SUCCESS};
         let shape = TrajShape { agents: 1, steps: 2, obs_len: 1, obs_dtype: ObsDtype::U8, num_actions: 2, state_len: 0 };
         let mut buf = opr_proto::AlignedBuf::zeroed(shape.total_len());
         let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Episode, shape).unwrap();
         w.set_meta(0, 0, 0);
         w.set_episode_summary(1.0, 2.0, true);
         for t in 0..2 {
-            w.set_step(t, 0, 1, &[0u8], 0, 0.5, 0, &[0.5, 0.5], &[0.0, 0.0]);
+            w.set_step(t, 0, 1, &[0u8], 0, 0.5, if t == 1 { FLAG_DONE | FLAG_SUCCESS } else { 0 }, &[0.5, 0.5], &[0.0, 0.0]);
         }
         w.set_bootstrap_obs(0, &[0u8]);
         let bytes = buf.as_bytes().to_vec();

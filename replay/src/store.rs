@@ -410,7 +410,7 @@ impl EpisodeStore {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use opr_proto::traj::{Expect, ObsDtype, TrajKind, TrajShape, TrajWriter};
+    use opr_proto::traj::{Expect, ObsDtype, TrajKind, TrajShape, TrajWriter, FLAG_DONE, FLAG_SUCCESS};
 
     fn episode(target: u32, ret: f32, len: usize, success: bool) -> AlignedBuf {
         let shape = TrajShape { agents: 1, steps: len, obs_len: 2, obs_dtype: ObsDtype::U8, num_actions: 2, state_len: 0 };
@@ -419,7 +419,9 @@ mod tests {
         w.set_meta(target, 0, 0);
         w.set_episode_summary(ret, len as f32, success);
         for t in 0..len {
-            w.set_step(t, 0, 1, &[0u8, 1], 0, ret / len as f32, 0, &[0.5, 0.5], &[0.0, 0.0]);
+            // The whole return on the last step: the rewards add up to `ret` exactly.
+            let (reward, flags) = if t + 1 == len { (ret, if success { FLAG_DONE | FLAG_SUCCESS } else { FLAG_DONE }) } else { (0.0, 0) };
+            w.set_step(t, 0, 1, &[0u8, 1], 0, reward, flags, &[0.5, 0.5], &[0.0, 0.0]);
         }
         w.set_bootstrap_obs(0, &[0u8, 0]);
         buf
@@ -511,27 +513,41 @@ mod tests {
         assert_eq!(r.take_journal(), vec![StoreEvent::Evicted { seq: 1, target: 0 }]);
     }
 
-    /// A log holding an episode of another world's shape (a run resumed with another `run.world`):
-    /// it is left out and named, and the others are served.
+    /// A log holding an episode of another world's shape (a run resumed with another `run.world`)
+    /// and one whose summary its steps do not bear out (logged by a version that did not check it):
+    /// each is left out and named, and the others are served.
     #[test]
     fn a_restore_leaves_out_and_names_the_logged_episodes_not_of_the_expected_shape() {
         use crate::persist::LogRecord;
         let ours = |seq| LogRecord::Episode { seq, key: (seq, 0), bytes: episode(0, 1.0, 3, true).as_bytes().to_vec() };
+        let written = |shape: TrajShape, claimed: f32| {
+            let mut buf = AlignedBuf::zeroed(shape.total_len());
+            let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Episode, shape).unwrap();
+            w.set_episode_summary(claimed, 3.0, false);
+            for t in 0..3 {
+                w.set_step(t, 0, 1, &vec![0u8; shape.obs_len], 0, 0.5, 0, &[0.5, 0.5], &[0.0, 0.0]);
+            }
+            buf.as_bytes().to_vec()
+        };
         let other = TrajShape { agents: 1, steps: 3, obs_len: 5, obs_dtype: ObsDtype::U8, num_actions: 2, state_len: 0 };
-        let mut buf = AlignedBuf::zeroed(other.total_len());
-        let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Episode, other).unwrap();
-        for t in 0..3 {
-            w.set_step(t, 0, 1, &[0u8; 5], 0, 0.5, 0, &[0.5, 0.5], &[0.0, 0.0]);
-        }
-        let records = vec![LogRecord::Target(0), ours(1), LogRecord::Episode { seq: 2, key: (2, 0), bytes: buf.as_bytes().to_vec() }, ours(3)];
+        let forged = written(TrajShape { obs_len: 2, ..other }, 9.0);
+        let records = vec![
+            LogRecord::Target(0),
+            ours(1),
+            LogRecord::Episode { seq: 2, key: (2, 0), bytes: written(other, 1.5) },
+            ours(3),
+            LogRecord::Episode { seq: 4, key: (4, 0), bytes: forged },
+        ];
         let mut r = EpisodeStore::new(Retention::Fifo, 10, 0);
         let expect = Expect { obs_len: Some(2), num_actions: Some(2), ..Expect::any() };
         let skipped = r.restore(&records, &expect).unwrap();
-        assert_eq!(skipped.iter().map(|s| s.seq).collect::<Vec<_>>(), [2]);
+        assert_eq!(skipped.iter().map(|s| s.seq).collect::<Vec<_>>(), [2, 4]);
         assert!(skipped[0].reason.contains("obs_len 5"), "{}", skipped[0].reason);
+        assert!(skipped[1].reason.contains("episode return 9"), "{}", skipped[1].reason);
         assert_eq!(r.tables[0].iter_best_first().map(|e| e.seq).collect::<std::collections::BTreeSet<_>>(), [1, 3].into());
-        // Without a shape to hold them to, all three come back.
-        assert!(EpisodeStore::new(Retention::Fifo, 10, 0).restore(&records, &Expect::any()).unwrap().is_empty());
+        // Without a shape to hold them to, the other world's comes back too; the forged one does not.
+        let skipped = EpisodeStore::new(Retention::Fifo, 10, 0).restore(&records, &Expect::any()).unwrap();
+        assert_eq!(skipped.iter().map(|s| s.seq).collect::<Vec<_>>(), [4]);
     }
 
     #[test]

@@ -2,7 +2,7 @@
 //! random offsets cost only the chunk they hit, the report names it and counts what it held, and a
 //! cut-off file is a torn tail and nothing else.
 
-use opr_proto::traj::{ObsDtype, TrajKind, TrajShape, TrajWriter};
+use opr_proto::traj::{ObsDtype, TrajKind, TrajShape, TrajWriter, FLAG_DONE, FLAG_SUCCESS};
 use opr_proto::AlignedBuf;
 use opr_replay::persist::{read_segment, recover, EpisodeLog, LogRecord, SegmentReport};
 use opr_replay::store::StoreEvent;
@@ -37,7 +37,8 @@ fn episode(rng: &mut StdRng, target: u32) -> Vec<u8> {
     for t in 0..steps {
         // Random observations, so the chunks do not compress to nothing.
         rng.fill(&mut obs[..]);
-        w.set_step(t, 0, 1, &obs, (t % 3) as u8, 1.0, 0, &[0.2, 0.3, 0.5], &[0.0, 0.0, 0.0]);
+        let flags = if t + 1 == steps { FLAG_DONE | FLAG_SUCCESS } else { 0 };
+        w.set_step(t, 0, 1, &obs, (t % 3) as u8, 1.0, flags, &[0.2, 0.3, 0.5], &[0.0, 0.0, 0.0]);
     }
     w.set_bootstrap_obs(0, &obs);
     buf.as_bytes().to_vec()
