@@ -319,18 +319,43 @@ fn replay_stats(run_id: &str) -> Option<Value> {
     out.status.success().then(|| serde_json::from_slice(&out.stdout).unwrap())
 }
 
-fn start_replay(runs_dir: &Path, run_id: &str, resume: bool) -> Child {
+/// A child process killed when dropped, so a test that fails leaves no server holding its run id
+/// for the tests after it.
+struct KilledOnDrop(Child);
+
+impl std::ops::Deref for KilledOnDrop {
+    type Target = Child;
+    fn deref(&self) -> &Child {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for KilledOnDrop {
+    fn deref_mut(&mut self) -> &mut Child {
+        &mut self.0
+    }
+}
+
+impl Drop for KilledOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn start_replay(runs_dir: &Path, run_id: &str, resume: bool) -> KilledOnDrop {
     let mut c = opr();
     // Small segments, so the test also covers rotation.
     c.args(["replay", "deploy/cartpole.toml", "--run-id", run_id, "--set", "replay.capacity=300", "--set", "replay.segment_chunks=8", "--set"]).arg(format!("run.runs_dir={:?}", runs_dir.display().to_string()));
     if resume {
         c.arg("--resume");
     }
-    c.stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap()
+    KilledOnDrop(c.stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap())
 }
 
+/// Episodes of `start_replay`'s world (CartPole), as fast as they go, for `seconds`.
 fn insert_for(run_id: &str, seconds: &str) -> Child {
-    opr().args(["bench-peer", "--mode", "insert", "--run-id", run_id, "--seconds", seconds]).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap()
+    opr().args(["bench-peer", "--mode", "insert", "--world", "cartpole", "--run-id", run_id, "--seconds", seconds]).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap()
 }
 
 /// What a client can see of the tables, for before/after comparisons.

@@ -47,14 +47,15 @@ pub fn publish_junk(cluster: &ClusterConfig, run_id: &str, obs_len: usize, num_a
         nan[layout.rewards..layout.rewards + 4].copy_from_slice(&f32::NAN.to_ne_bytes());
         let truncated = good.as_bytes()[..good.as_bytes().len() / 2].to_vec();
         let noise: Vec<u8> = (0..256u32).map(|i| (i.wrapping_mul(2_654_435_761).wrapping_add(r as u32) >> 13) as u8).collect();
-        // Three in the bridges' framing (one batch each), the noise as it is (no batch header).
+        // Three in the bridges' framing (one batch each), the noise as it is (no batch header). The
+        // NaN chunk goes where chunks go: on the episodes topic the bridge refuses a chunk by its
+        // header's kind before it reads a value.
         let framed = |m: &[u8]| {
             let mut b = crate::batch::BatchWriter::default();
             b.push(m);
             b.take()
         };
-        for m in [framed(&bad_magic), framed(&nan), framed(&truncated), noise] {
-            let publisher = if sent % 2 == 0 { &traj } else { &episodes };
+        for (m, publisher) in [(framed(&bad_magic), &traj), (framed(&nan), &traj), (framed(&truncated), &episodes), (noise, &episodes)] {
             publisher.put(m).wait().map_err(crate::bridge::z)?;
             sent += 1;
         }

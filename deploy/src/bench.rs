@@ -108,6 +108,9 @@ pub struct PeerArgs {
     /// Chunk-source: message size in bytes.
     #[arg(long, default_value_t = 4096)]
     size: usize,
+    /// Insert: the world whose episodes to write (a replay server keeps only its run's world's).
+    #[arg(long, default_value = "objnav:0")]
+    world: String,
 }
 
 /// A CartPole chunk (4 f32 observations, 2 actions, 20 steps) with as many agents as fit in
@@ -139,8 +142,14 @@ fn cartpole_chunk(size: usize) -> opr_proto::AlignedBuf {
     chunk
 }
 
-const OBJNAV_OBS: usize = 32 * 12 * 2;
-const OBJNAV_ACTIONS: usize = 6;
+/// The world of the replay benchmark's episodes: objnav's camera rows, the largest episodes.
+const REPLAY_BENCH_WORLD: &str = "objnav:0";
+
+/// A 50-step episode of `world`, as the replay benchmark inserts.
+fn replay_bench_shape(world: &str) -> Result<TrajShape> {
+    let spec = world.parse::<opr_actor::world::WorldName>().map_err(anyhow::Error::msg)?.spec();
+    Ok(TrajShape { agents: 1, steps: 50, obs_len: spec.obs_len, obs_dtype: spec.obs_dtype, num_actions: spec.num_actions, state_len: 0 })
+}
 
 fn monotonic_ns() -> u64 {
     let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
@@ -416,7 +425,7 @@ fn bench_replay(seconds: f64, set: &[String]) -> Result<Value> {
     let run_id = format!("bench-replay-{}", std::process::id());
     let runs_dir = std::env::temp_dir().join(&run_id);
     let mut server = Command::new(std::env::current_exe()?)
-        .args(["replay", "--run-id", &run_id, "--set", "replay.capacity=20000", "--set", "run.world=\"cartpole\"", "--set"])
+        .args(["replay", "--run-id", &run_id, "--set", "replay.capacity=20000", "--set", &format!("run.world={REPLAY_BENCH_WORLD:?}"), "--set"])
         .arg(format!("run.runs_dir={:?}", runs_dir.display().to_string()))
         .args(set.iter().flat_map(|kv| ["--set".to_string(), kv.clone()]))
         .stdin(Stdio::null())
@@ -427,7 +436,8 @@ fn bench_replay(seconds: f64, set: &[String]) -> Result<Value> {
     let result = (|| -> Result<Value> {
         let before = wait_for_stats(&run_id)?;
         let secs = ["--seconds".to_string(), seconds.to_string()];
-        let mut peers = vec![spawn_peer(&run_id, "insert", &secs)?, spawn_peer(&run_id, "sample", &secs)?];
+        let insert = [&secs[..], &["--world".to_string(), REPLAY_BENCH_WORLD.to_string()][..]].concat();
+        let mut peers = vec![spawn_peer(&run_id, "insert", &insert)?, spawn_peer(&run_id, "sample", &secs)?];
         let t0 = Instant::now();
         for p in &mut peers {
             p.wait()?;
@@ -439,7 +449,7 @@ fn bench_replay(seconds: f64, set: &[String]) -> Result<Value> {
             "episodes_inserted_per_s": d("inserts_total") / dt,
             "steps_sampled_per_s": d("sampled_steps_total") / dt,
             "episodes_sampled_per_s": d("samples_total") / dt,
-            "episode_bytes": TrajShape { agents: 1, steps: 50, obs_len: OBJNAV_OBS, obs_dtype: ObsDtype::U8, num_actions: OBJNAV_ACTIONS, state_len: 0 }.total_len(),
+            "episode_bytes": replay_bench_shape(REPLAY_BENCH_WORLD)?.total_len(),
             "stored": after["stored_total"],
             "acknowledged": after["acknowledged_total"],
             "rejected_total": after["rejected_total"],
@@ -785,10 +795,11 @@ pub fn peer(args: PeerArgs) -> Result<ExitCode> {
         PeerMode::Insert => {
             let publisher = bus.episode_publisher(64 * 1024)?;
             let wake = bus.notifier(topic::WAKE_REPLAY)?;
-            let shape = TrajShape { agents: 1, steps: 50, obs_len: OBJNAV_OBS, obs_dtype: ObsDtype::U8, num_actions: OBJNAV_ACTIONS, state_len: 0 };
-            let mu = [1.0 / OBJNAV_ACTIONS as f32; OBJNAV_ACTIONS];
-            let q = [0.0f32; OBJNAV_ACTIONS];
-            let obs = vec![7u8; OBJNAV_OBS];
+            let shape = replay_bench_shape(&args.world)?;
+            let n = shape.num_actions;
+            let (mu, q) = (vec![1.0 / n as f32; n], vec![0.0f32; n]);
+            // Small finite values read as either dtype (0x07070707 is ≈ 1e-34 as f32).
+            let obs = vec![7u8; shape.obs_len * shape.obs_dtype.size()];
             let t0 = Instant::now();
             let mut i = 0u64;
             while t0.elapsed().as_secs_f64() < args.seconds {
@@ -801,7 +812,7 @@ pub fn peer(args: PeerArgs) -> Result<ExitCode> {
                     w.set_agent_ids(&[0]);
                     for t in 0..50 {
                         let flags = if t == 49 { FLAG_DONE | FLAG_SUCCESS } else { 0 };
-                        w.set_step(t, 0, i as u32, &obs, (t % OBJNAV_ACTIONS) as u8, reward, flags, &mu, &q);
+                        w.set_step(t, 0, i as u32, &obs, (t % n) as u8, reward, flags, &mu, &q);
                     }
                     w.set_bootstrap_obs(0, &obs);
                 })?;

@@ -1,7 +1,9 @@
 //! A whole run in one process and one thread: the actors' [`AgentPool`], the learner core
 //! ([`Learner`]) and the replay server's [`EpisodeStore`], with no transport between them — the
 //! same pieces the processes run, moved by a plain loop. Nothing is asynchronous, so a run is
-//! determined by its config and seed: what the learning tests of the core rely on.
+//! determined by its config and seed on one kind of CPU (across kinds the float kernels may round
+//! otherwise: the learning test's seed 2 kept AlarmClock on CI's machine and not on another
+//! without the action floor), so its learning tests need margins that hold over many seeds.
 
 use crate::config::RunConfig;
 use anyhow::{Context, Result};
@@ -186,7 +188,8 @@ mod tests {
 
     /// Learns: some target reaches 0.5 success (sampled) by the end of its stage. Keeps: every target
     /// that did is, at the end of the run, within 0.2 of it. Seeds 1 and 2 (the shipped config's
-    /// and the next), side by side on two threads.
+    /// and the next), side by side on two threads. Over seeds 1–20 of this run with the shipped
+    /// config, AlarmClock lost 0.060 ± 0.059, at most 0.16 (README, "Table I with memory").
     #[test]
     fn opr_through_the_core_in_one_process_learns_targets_and_keeps_them() {
         let t0 = std::time::Instant::now();
