@@ -436,7 +436,9 @@ fn bench_replay(seconds: f64, set: &[String]) -> Result<Value> {
     let result = (|| -> Result<Value> {
         let before = wait_for_stats(&run_id)?;
         let secs = ["--seconds".to_string(), seconds.to_string()];
-        let insert = [&secs[..], &["--world".to_string(), REPLAY_BENCH_WORLD.to_string()][..]].concat();
+        // The inserter writes the server's world (a `--set run.world=…` given replaces the bench's).
+        let world = set.iter().rev().find_map(|kv| kv.strip_prefix("run.world=")).map_or(REPLAY_BENCH_WORLD, |w| w.trim_matches('"'));
+        let insert = [&secs[..], &["--world".to_string(), world.to_string()][..]].concat();
         let mut peers = vec![spawn_peer(&run_id, "insert", &insert)?, spawn_peer(&run_id, "sample", &secs)?];
         let t0 = Instant::now();
         for p in &mut peers {
@@ -449,7 +451,7 @@ fn bench_replay(seconds: f64, set: &[String]) -> Result<Value> {
             "episodes_inserted_per_s": d("inserts_total") / dt,
             "steps_sampled_per_s": d("sampled_steps_total") / dt,
             "episodes_sampled_per_s": d("samples_total") / dt,
-            "episode_bytes": replay_bench_shape(REPLAY_BENCH_WORLD)?.total_len(),
+            "episode_bytes": replay_bench_shape(world)?.total_len(),
             "stored": after["stored_total"],
             "acknowledged": after["acknowledged_total"],
             "rejected_total": after["rejected_total"],
