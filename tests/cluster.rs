@@ -3,6 +3,8 @@
 //! nothing reaches another host except through the bridges' zenoh sessions. Needs root (CI runs as
 //! root); without it the tests fail saying so.
 
+mod common;
+use common::Running;
 use opr_bridge::netns::Hosts;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
@@ -63,26 +65,6 @@ fn stderr_file(name: &str) -> std::fs::File {
 
 /// A running simulated host's `opr up`, killed if the test fails before it ends (its children
 /// follow through their parent-death signal).
-struct Running(Option<Child>);
-
-impl Running {
-    fn id(&self) -> u32 {
-        self.0.as_ref().map(Child::id).unwrap_or(0)
-    }
-    fn take(mut self) -> Child {
-        self.0.take().expect("running")
-    }
-}
-
-impl Drop for Running {
-    fn drop(&mut self) {
-        if let Some(mut c) = self.0.take() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
-
 /// Stops a running `opr up` as Ctrl-C does and waits for it (at most 60 s), so its learner writes
 /// its last summary before the test removes the run folder: a SIGKILLed `opr up` leaves its
 /// learner to write one into a folder the test already removed.

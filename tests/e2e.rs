@@ -2,6 +2,8 @@
 //! They run one at a time (a lock), since each uses both cores; waits are generous because CI
 //! machines are shared.
 
+mod common;
+use common::Running;
 use opr_proto::bus::{topic, Bus};
 use opr_proto::control::Control;
 use opr_proto::params::{params_len, write_params};
@@ -319,38 +321,14 @@ fn replay_stats(run_id: &str) -> Option<Value> {
     out.status.success().then(|| serde_json::from_slice(&out.stdout).unwrap())
 }
 
-/// A child process killed when dropped, so a test that fails leaves no server holding its run id
-/// for the tests after it.
-struct KilledOnDrop(Child);
-
-impl std::ops::Deref for KilledOnDrop {
-    type Target = Child;
-    fn deref(&self) -> &Child {
-        &self.0
-    }
-}
-
-impl std::ops::DerefMut for KilledOnDrop {
-    fn deref_mut(&mut self) -> &mut Child {
-        &mut self.0
-    }
-}
-
-impl Drop for KilledOnDrop {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn start_replay(runs_dir: &Path, run_id: &str, resume: bool) -> KilledOnDrop {
+fn start_replay(runs_dir: &Path, run_id: &str, resume: bool) -> Running {
     let mut c = opr();
     // Small segments, so the test also covers rotation.
     c.args(["replay", "deploy/cartpole.toml", "--run-id", run_id, "--set", "replay.capacity=300", "--set", "replay.segment_chunks=8", "--set"]).arg(format!("run.runs_dir={:?}", runs_dir.display().to_string()));
     if resume {
         c.arg("--resume");
     }
-    KilledOnDrop(c.stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap())
+    Running(Some(c.stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap()))
 }
 
 /// Episodes of `start_replay`'s world (CartPole), as fast as they go, for `seconds`.
@@ -544,7 +522,7 @@ fn a_killed_replay_server_resumes_with_nothing_acknowledged_lost() {
     let run_dir = runs.join(id);
     std::fs::create_dir_all(&run_dir).unwrap();
     std::fs::copy(concat!(env!("CARGO_MANIFEST_DIR"), "/cartpole.toml"), run_dir.join("config.toml")).unwrap();
-    let mut server = start_replay(runs, id, false);
+    let server = start_replay(runs, id, false);
     wait_until("the replay server", Duration::from_secs(60), || replay_stats(id).is_some());
 
     // 1. Insert, let everything be acknowledged, kill, resume: the same tables and episodes.
@@ -556,8 +534,8 @@ fn a_killed_replay_server_resumes_with_nothing_acknowledged_lost() {
     });
     let eps_before = episodes_json(&run_dir);
     unsafe { libc::kill(server.id() as i32, libc::SIGKILL) };
-    server.wait().unwrap();
-    let mut server = start_replay(runs, id, true);
+    server.take().wait().unwrap();
+    let server = start_replay(runs, id, true);
     wait_until("the resumed replay server", Duration::from_secs(60), || replay_stats(id).is_some());
     let after = replay_stats(id).unwrap();
     assert_eq!(tables(&before), tables(&after), "tables differ after resume");
@@ -571,7 +549,7 @@ fn a_killed_replay_server_resumes_with_nothing_acknowledged_lost() {
     let live = replay_stats(id).unwrap();
     let acked = live["acknowledged_total"].as_u64().unwrap();
     unsafe { libc::kill(server.id() as i32, libc::SIGKILL) };
-    server.wait().unwrap();
+    server.take().wait().unwrap();
     let _ = inserter.kill();
     let _ = inserter.wait();
     let log = episodes_json(&run_dir);
@@ -583,11 +561,11 @@ fn a_killed_replay_server_resumes_with_nothing_acknowledged_lost() {
     let logged: u64 = log["segments"].as_array().unwrap().iter().map(|s| s["episodes"].as_u64().unwrap()).sum();
     assert!(logged >= 300, "{logged}");
     // The log reads, torn tail or not, and the server resumes from it.
-    let mut server = start_replay(runs, id, true);
+    let server = start_replay(runs, id, true);
     wait_until("the replay server after the second kill", Duration::from_secs(60), || replay_stats(id).is_some());
     assert_eq!(replay_stats(id).unwrap()["stored_total"].as_u64().unwrap(), log["stored_total"].as_u64().unwrap());
     unsafe { libc::kill(server.id() as i32, libc::SIGTERM) };
-    server.wait().unwrap();
+    server.take().wait().unwrap();
     // 16 bytes flipped in the middle of a segment: only the chunk hit is lost, `opr episodes` says
     // how much and exits 2.
     let damaged = runs.join("damaged");
