@@ -637,12 +637,14 @@ fn a_killed_learner_resumes_from_its_checkpoint() {
     assert!(s["restarts"].as_u64().unwrap() >= 1, "{s}");
     assert!(s["updates"].as_u64().unwrap() > meta["updates"].as_u64().unwrap());
     assert!(s["env_steps"].as_u64().unwrap() >= 1_500_000);
-    // metrics.csv continues: env_steps never goes back below the checkpoint's after the restart.
+    // metrics.csv is one timeline: the rows the kill cut short (past the checkpoint) were cut at
+    // the resume, so env steps and updates never go back.
     let csv = std::fs::read_to_string(run_dir.join("metrics.csv")).unwrap();
-    let steps: Vec<u64> = csv.lines().skip(1).map(|l| l.split(',').nth(1).unwrap().parse().unwrap()).collect();
-    let ck = meta["env_steps"].as_u64().unwrap();
-    let first_after = steps.iter().position(|&x| x >= ck).unwrap();
-    assert!(steps[first_after..].iter().all(|&x| x >= ck), "metrics went back below the checkpoint: {steps:?}");
+    let column = |i: usize| -> Vec<u64> { csv.lines().skip(1).map(|l| l.split(',').nth(i).unwrap().parse().unwrap()).collect() };
+    for (name, values) in [("env_steps", column(1)), ("updates", column(2))] {
+        assert!(values.windows(2).all(|w| w[0] <= w[1]), "metrics.csv's {name} went back: {values:?}");
+    }
+    assert!(column(1).iter().any(|&x| x > meta["env_steps"].as_u64().unwrap()), "no row after the resume");
 }
 
 /// Inodes of the IP sockets on this host (TCP and UDP, v4 and v6).

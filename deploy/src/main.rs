@@ -246,6 +246,7 @@ fn run() -> Result<ExitCode> {
                 let mut overrides = cfg.set.clone();
                 overrides.push(format!("run.dir={:?}", dir.display().to_string()));
                 let mut config = RunConfig::load(Some(&dir.join("config.toml")), &overrides)?;
+                config.check_resumes(&RunConfig::load(Some(&dir.join("config.toml")), &overrides[overrides.len() - 1..])?)?;
                 cluster_args(&mut config);
                 let stop = install_stop();
                 let summary = launcher::up(&config, role, &stop, !quiet, true)?;

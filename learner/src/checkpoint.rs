@@ -129,13 +129,17 @@ pub fn save_tensors_durably(tensors: &HashMap<String, Tensor>, path: &Path) -> R
     Ok(())
 }
 
-fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+/// Writes `bytes` to `path` whole or not at all (a synced temporary file renamed into place; the
+/// rename made durable): a kill or a full disk leaves the old file or none, never a torn one.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let tmp = path.with_extension("tmp");
-    let io = |err| CheckpointError::Io { path: path.to_path_buf(), err };
-    let mut f = std::fs::File::create(&tmp).map_err(io)?;
-    f.write_all(bytes).map_err(io)?;
-    f.sync_all().map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)?;
+    let mut f = std::fs::File::create(&tmp)?;
+    f.write_all(bytes)?;
+    f.sync_all()?;
+    std::fs::rename(&tmp, path)?;
+    if let Some(dir) = path.parent() {
+        sync_dir(dir);
+    }
     Ok(())
 }
 
@@ -159,8 +163,7 @@ pub fn save(run_dir: &Path, tensors: &HashMap<String, Tensor>, mut meta: Checkpo
     save_tensors_durably(tensors, &run_dir.join(&meta.tensors))?;
     let json_path = run_dir.join("checkpoint.json");
     let json = serde_json::to_vec_pretty(&meta).map_err(|err| CheckpointError::Json { path: json_path.clone(), err })?;
-    write_atomically(&json_path, &json)?;
-    sync_dir(run_dir);
+    write_atomically(&json_path, &json).map_err(|err| CheckpointError::Io { path: json_path.clone(), err })?;
     for e in std::fs::read_dir(run_dir).map_err(|err| CheckpointError::Io { path: run_dir.into(), err })?.flatten() {
         let name = e.file_name().to_string_lossy().to_string();
         if name.starts_with("ckpt-") && name != meta.tensors {

@@ -37,7 +37,8 @@ impl LearnerError {
             Self::NonFinite(_) | Self::Config(_) => true,
             Self::Io { err, .. } => storage_exhausted(err),
             Self::Candle(err) => candle_io(err).is_some_and(storage_exhausted),
-            Self::Checkpoint(err) => err.io_error().is_some_and(storage_exhausted),
+            // A checkpoint of another network fails the same way on every restart.
+            Self::Checkpoint(err) => matches!(err, crate::checkpoint::CheckpointError::Mismatch { .. }) || err.io_error().is_some_and(storage_exhausted),
             _ => false,
         }
     }
@@ -80,6 +81,7 @@ mod tests {
         assert!(LearnerError::Io { path: path.clone(), err: io::Error::from(io::ErrorKind::StorageFull) }.is_permanent());
         assert!(LearnerError::NonFinite("the on-policy loss is NaN at update 3".into()).is_permanent());
         assert!(!LearnerError::Io { path: path.clone(), err: os(libc::ENOENT) }.is_permanent());
+        assert!(LearnerError::Checkpoint(CheckpointError::Mismatch { path: path.clone(), what: "architecture 0x1".into() }).is_permanent());
         assert!(!LearnerError::Checkpoint(CheckpointError::Io { path, err: os(libc::EINTR) }).is_permanent());
         assert!(!LearnerError::Snapshot("x".into()).is_permanent());
     }

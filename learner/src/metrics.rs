@@ -140,24 +140,50 @@ impl MetricsRow {
     }
 }
 
-/// Appends rows to `metrics.csv`; writes the header when the file is new.
+/// Appends rows to `metrics.csv`; writes the header when the file is new or empty.
 pub struct MetricsCsv {
     file: std::io::BufWriter<std::fs::File>,
 }
 
 impl MetricsCsv {
-    pub fn open(path: &Path) -> std::io::Result<Self> {
-        let new = !path.exists();
+    /// Opens `path` for appending. A resume passes the update count its checkpoint holds
+    /// (`resumed_at`, 0 when it starts afresh): rows past it are of the timeline the kill ended,
+    /// which the resumed run does again, and are cut, so every row stands for the run as it went
+    /// on. A torn last row (a kill or a full disk mid-write) is cut too. A file of another
+    /// header (an older build's columns) is kept beside as `metrics.<n>.csv`, not appended to.
+    pub fn open(path: &Path, resumed_at: Option<u64>) -> std::io::Result<Self> {
+        let old = match std::fs::read_to_string(path) {
+            Ok(text) => Some(text),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+            Err(e) => return Err(e),
+        };
+        if let Some(text) = old {
+            match kept_rows(&text, resumed_at) {
+                Some(kept) if kept.len() != text.len() => crate::checkpoint::write_atomically(path, kept.as_bytes())?,
+                Some(_) => {}
+                None => {
+                    let aside = (1..).map(|n| path.with_extension(format!("{n}.csv"))).find(|p| !p.exists()).expect("a free name");
+                    tracing::warn!("{} has other columns than this build writes; kept as {}", path.display(), aside.display());
+                    std::fs::rename(path, aside)?;
+                }
+            }
+        }
         let file = std::fs::OpenOptions::new().create(true).append(true).open(path)?;
+        let empty = file.metadata()?.len() == 0;
         let mut file = std::io::BufWriter::new(file);
-        if new {
+        if empty {
             writeln!(file, "{}", MetricsRow::HEADER)?;
+            file.flush()?;
         }
         Ok(Self { file })
     }
-
     pub fn append(&mut self, row: &MetricsRow) -> std::io::Result<()> {
         writeln!(self.file, "{}", row.csv())
+    }
+
+    #[cfg(test)]
+    fn append_row_text(&mut self, row: &str) {
+        writeln!(self.file, "{row}").unwrap();
     }
 
     pub fn flush(&mut self) -> std::io::Result<()> {
@@ -165,10 +191,72 @@ impl MetricsCsv {
     }
 }
 
+/// What of an existing `metrics.csv` (`text`) stays: the header and whole rows, up to and
+/// including update `resumed_at` when given; `None` if its header is not this build's.
+fn kept_rows(text: &str, resumed_at: Option<u64>) -> Option<String> {
+    // A torn last row has no line end.
+    let whole = &text[..text.rfind('\n').map_or(0, |i| i + 1)];
+    let mut lines = whole.lines();
+    let Some(header) = lines.next() else { return Some(String::new()) };
+    if header != MetricsRow::HEADER {
+        return None;
+    }
+    let updates = MetricsRow::HEADER.split(',').position(|c| c == "updates").expect("an updates column");
+    let mut kept = format!("{header}\n");
+    for line in lines {
+        let at: Option<u64> = line.split(',').nth(updates).and_then(|u| u.parse().ok());
+        if resumed_at.is_none_or(|r| at.is_some_and(|u| u <= r)) {
+            kept.push_str(line);
+            kept.push('\n');
+        }
+    }
+    Some(kept)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use opr_proto::traj::{Expect, ObsDtype, TrajKind, TrajShape, TrajWriter};
+
+    /// A resume cuts the rows of the timeline its kill ended and a torn last row; an empty file
+    /// (killed before its first row) gets its header; another build's file is kept aside.
+    #[test]
+    fn metrics_csv_holds_one_timeline_of_whole_rows_after_kills_and_resumes() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("metrics.csv");
+        let row = |updates: u64| {
+            let mut cols: Vec<String> = MetricsRow::HEADER.split(',').map(|_| "0".to_string()).collect();
+            (cols[1], cols[2]) = ((updates * 640).to_string(), updates.to_string());
+            cols.join(",")
+        };
+        std::fs::write(&path, "").unwrap();
+        drop(MetricsCsv::open(&path, None).unwrap());
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), format!("{}\n", MetricsRow::HEADER), "an empty file gets its header");
+        let mut csv = MetricsCsv::open(&path, None).unwrap();
+        for u in [10, 20, 30, 40] {
+            csv.append_row_text(&row(u));
+        }
+        csv.flush().unwrap();
+        drop(csv);
+        // Killed mid-row, then resumed from the checkpoint at update 25.
+        let torn = &row(50)[..7];
+        std::fs::OpenOptions::new().append(true).open(&path).unwrap().write_all(torn.as_bytes()).unwrap();
+        let mut csv = MetricsCsv::open(&path, Some(25)).unwrap();
+        csv.append_row_text(&row(30));
+        csv.flush().unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        let updates: Vec<&str> = text.lines().skip(1).map(|l| l.split(',').nth(2).unwrap()).collect();
+        assert_eq!(updates, ["10", "20", "30"], "{text}");
+        assert!(text.starts_with(MetricsRow::HEADER) && text.ends_with('\n'));
+        // Without a resume nothing whole is cut.
+        drop(MetricsCsv::open(&path, None).unwrap());
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), text);
+        // An older build's columns: kept beside, a new file begun.
+        std::fs::write(&path, "wall_s,env_steps\n1,2\n").unwrap();
+        drop(MetricsCsv::open(&path, Some(0)).unwrap());
+        assert_eq!(std::fs::read_to_string(dir.path().join("metrics.1.csv")).unwrap(), "wall_s,env_steps\n1,2\n");
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), format!("{}\n", MetricsRow::HEADER));
+    }
 
     #[test]
     fn a_new_target_resets_the_window_but_not_the_episode_count() {

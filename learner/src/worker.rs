@@ -275,8 +275,8 @@ impl<'p> Shell<'p> {
         };
         ports.send_credits();
         let metrics_path = plan.run_dir.join("metrics.csv");
-        let csv = MetricsCsv::open(&metrics_path).map_err(io(&metrics_path))?;
         let wall_before = if plan.resume { resume(&mut learner, &plan.run_dir)? } else { 0.0 };
+        let csv = MetricsCsv::open(&metrics_path, plan.resume.then(|| learner.progress().updates)).map_err(io(&metrics_path))?;
         let now = Instant::now();
         Ok(Self {
             plan,
@@ -522,7 +522,7 @@ impl<'p> Shell<'p> {
         let summary = self.summary(reason);
         let path = self.plan.run_dir.join("summary.json");
         let json = serde_json::to_string_pretty(&summary).map_err(|e| LearnerError::Io { path: path.clone(), err: e.into() })?;
-        std::fs::write(&path, json).map_err(io(&path))?;
+        crate::checkpoint::write_atomically(&path, json.as_bytes()).map_err(io(&path))?;
         match non_finite {
             Some(what) => {
                 tracing::error!("stopping the run: {what}");

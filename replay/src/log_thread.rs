@@ -125,7 +125,7 @@ fn resume(dir: &Path, store: &mut EpisodeStore, expect: &opr_proto::traj::Expect
         tracing::warn!("the episode log is damaged: {} chunk(s) skipped, {episodes} episode(s) lost{unknown}; resuming with the rest", lost.len());
     }
     tracing::info!("resumed {} stored episodes over {} targets from {} segment(s)", store.len(), store.targets_seen(), reports.len());
-    Ok(SegmentTracker::rebuild(&reports, &records, store))
+    Ok(SegmentTracker::rebuild(&reports, &records, store, &skipped))
 }
 
 /// Opens the episode log: rebuilds `store` from it when resuming, refuses to mix runs otherwise.
@@ -211,5 +211,35 @@ mod tests {
             assert!(n <= 6, "restart {restart}: {n} segments");
         }
         assert_eq!(live.unwrap().1.iter().map(|t| t.0).collect::<Vec<_>>(), vec![5, 4, 4]);
+    }
+
+    #[test]
+    fn a_resume_that_refuses_the_logged_episodes_keeps_them_in_the_log() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = ReplayConfig { capacity: 50, retention: Retention::Fifo, persist: true, segment_chunks: 2, ..Default::default() };
+        let plan = |obs_len| ReplayPlan { run_id: "t".into(), seed: 1, expect: Expect { obs_len: Some(obs_len), ..Expect::any() }, config: config.clone(), episodes_dir: dir.path().into(), resume: true, host: 0 };
+        let mut store = EpisodeStore::new(Retention::Fifo, 50, 1);
+        let mut log = open_log(&ReplayPlan { resume: false, ..plan(2) }, &mut store).unwrap().unwrap();
+        for _ in 0..6 {
+            offer(&mut store, 0);
+            log.submit(&mut store).unwrap();
+        }
+        log.finish().unwrap();
+        let before = segments(dir.path());
+        assert!(before.len() >= 3, "{before:?}");
+        // A resume under another world's shape (`--set run.world=…` by mistake, or a stricter
+        // build) serves none of them, twice over, and deletes no segment that holds them.
+        for _ in 0..2 {
+            let mut wrong = EpisodeStore::new(Retention::Fifo, 50, 1);
+            let mut log = open_log(&plan(5), &mut wrong).unwrap().unwrap();
+            assert_eq!(wrong.len(), 0);
+            log.finish().unwrap();
+            let now = segments(dir.path());
+            assert!(before.iter().all(|p| now.contains(p)), "{before:?} → {now:?}");
+        }
+        // The run's own world gets every episode back.
+        let mut right = EpisodeStore::new(Retention::Fifo, 50, 1);
+        open_log(&plan(2), &mut right).unwrap().unwrap().finish().unwrap();
+        assert_eq!(contents(&right), contents(&store));
     }
 }

@@ -308,9 +308,24 @@ pub struct SegmentTracker {
 impl SegmentTracker {
     /// The tracker of a recovered log: each live episode of `store` (rebuilt from `records`) is
     /// homed in the segment its Stored record came from, so segments whose episodes are all gone
-    /// (evicted before a restart, or lost to damage) can be collected.
-    pub fn rebuild(reports: &[SegmentReport], records: &[LogRecord], store: &crate::store::EpisodeStore) -> Self {
-        let live: HashSet<u64> = store.tables.iter().flat_map(|t| t.iter_keyed().map(|(_, e)| e.seq)).collect();
+    /// (evicted before a restart, or lost to damage) can be collected. So is each episode the
+    /// restore left out (`skipped`) and never evicted after: the log holds it for good, since a
+    /// resume with the run's own world (after a wrong `--set`, or a build that refuses what an
+    /// older one stored) gets it back.
+    pub fn rebuild(reports: &[SegmentReport], records: &[LogRecord], store: &crate::store::EpisodeStore, skipped: &[crate::store::SkippedEpisode]) -> Self {
+        let mut live: HashSet<u64> = store.tables.iter().flat_map(|t| t.iter_keyed().map(|(_, e)| e.seq)).collect();
+        let skipped: HashSet<u64> = skipped.iter().map(|s| s.seq).collect();
+        for record in records {
+            match record {
+                LogRecord::Episode { seq, .. } if skipped.contains(seq) => {
+                    live.insert(*seq);
+                }
+                LogRecord::Eviction { seq, .. } if skipped.contains(seq) => {
+                    live.remove(seq);
+                }
+                _ => {}
+            }
+        }
         let mut tracker = Self { targets: store.target_order(), ..Self::default() };
         for report in reports {
             tracker.open_segment(report.path.clone());
@@ -1138,8 +1153,29 @@ impl<'a> Reader<'a> {
 }
 
 /// Writes the live contents of `store` as one compacted log file (targets in order, then every
-/// stored episode), readable by [`recover`] and any MCAP tool.
+/// stored episode), readable by [`recover`] and any MCAP tool. The file appears at `path` only
+/// once it is whole and synced (written as `<path>.exporting` until then): a failed or killed
+/// export leaves no partial file under the name asked for.
 pub fn export(store: &crate::store::EpisodeStore, path: &Path) -> Result<usize, PersistError> {
+    if path.exists() {
+        return Err(io_error(path, std::io::Error::new(std::io::ErrorKind::AlreadyExists, "the export's file exists; name another")));
+    }
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".exporting");
+    let tmp = PathBuf::from(tmp);
+    // An export killed before: its leftover, never a finished file.
+    let _ = std::fs::remove_file(&tmp);
+    let written = write_export(store, &tmp).and_then(|n| {
+        std::fs::hard_link(&tmp, path).map_err(|err| io_error(path, err))?;
+        Ok(n)
+    });
+    let _ = std::fs::remove_file(&tmp);
+    let n = written?;
+    sync_parent(path)?;
+    Ok(n)
+}
+
+fn write_export(store: &crate::store::EpisodeStore, path: &Path) -> Result<usize, PersistError> {
     let mut log = EpisodeLog::create_file(path)?;
     let mut n = 0;
     for target in store.target_order() {
@@ -1275,7 +1311,7 @@ mod tests {
         let (records, reports) = recover(dir.path()).unwrap();
         let mut rebuilt = crate::store::EpisodeStore::new(crate::store::Retention::Fifo, 2, 0);
         rebuilt.restore(&records, &opr_proto::traj::Expect::any()).unwrap();
-        let mut t = SegmentTracker::rebuild(&reports, &records, &rebuilt);
+        let mut t = SegmentTracker::rebuild(&reports, &records, &rebuilt, &[]);
         assert_eq!((t.segments(), t.targets.clone()), (2, vec![0]));
         t.open_segment("new".into());
         assert_eq!(t.collectable(), vec![reports[0].path.clone()], "segment 1 holds nothing live");

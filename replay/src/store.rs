@@ -239,6 +239,9 @@ pub struct EpisodeStore {
     pub capacity: usize,
     pub tables: Vec<Table>,
     seq: u64,
+    /// The run's seed: the reservoir's key stream is drawn from it and, after a restore, from the
+    /// last sequence number too (a restarted server must not draw the keys its first life drew).
+    seed: u64,
     rng: StdRng,
     journal: Vec<StoreEvent>,
     /// Targets in the order they were added (quotas follow from it).
@@ -253,7 +256,7 @@ pub enum StoreError {
 
 impl EpisodeStore {
     pub fn new(retention: Retention, capacity: usize, seed: u64) -> Self {
-        Self { retention, capacity, tables: (0..MAX_TARGETS).map(|_| Table::default()).collect(), seq: 0, rng: StdRng::seed_from_u64(seed), journal: Vec::new(), order: Vec::new() }
+        Self { retention, capacity, tables: (0..MAX_TARGETS).map(|_| Table::default()).collect(), seq: 0, seed, rng: StdRng::seed_from_u64(seed), journal: Vec::new(), order: Vec::new() }
     }
 
     pub fn targets_seen(&self) -> usize {
@@ -335,7 +338,12 @@ impl EpisodeStore {
                     if self.tables[ep.target as usize].get_seq(*seq).is_some() {
                         continue;
                     }
-                    self.tables[ep.target as usize].insert(*key, ep);
+                    // Ranked as this run's retention ranks it (the log may be of another).
+                    let Some(key) = self.restored_key(*key, &ep) else {
+                        skipped.push(SkippedEpisode { seq: *seq, reason: "not kept under optimal retention (unsuccessful)".into() });
+                        continue;
+                    };
+                    self.tables[ep.target as usize].insert(key, ep);
                     self.seq = self.seq.max(*seq);
                 }
                 LogRecord::Eviction { seq, target } => {
@@ -347,18 +355,41 @@ impl EpisodeStore {
             }
         }
         self.journal.clear();
+        self.rng = StdRng::seed_from_u64(self.seed ^ self.seq.wrapping_mul(0x9e37_79b9_7f4a_7c15));
         // An eviction lost with a damaged chunk would leave its table over quota for good: shrink
         // now, and keep those evictions in the journal so the log records them.
         self.rebalance();
         Ok(skipped)
     }
 
-    fn key(&mut self, ep: &StoredEpisode) -> Option<RetentionKey> {
+    /// The key of a logged episode under this store's retention. Optimal and FIFO keys follow
+    /// from the episode, so they are computed again: a log kept under another retention is then
+    /// ranked as this one ranks (a FIFO key would otherwise sit below every random rank, or a
+    /// random rank above every newer FIFO key, for good). A reservoir keeps its logged rank unless
+    /// the log was another retention's.
+    fn restored_key(&mut self, logged: RetentionKey, ep: &StoredEpisode) -> Option<RetentionKey> {
+        let deterministic = |r| Self::ranked(r, ep);
         match self.retention {
+            Retention::Reservoir if logged.1 == ep.seq && Some(logged) != deterministic(Retention::Optimal) => Some(logged),
+            Retention::Reservoir => self.key(ep),
+            r => deterministic(r),
+        }
+    }
+
+    /// The key of a retention that ranks by the episode alone (`None` for the reservoir).
+    fn ranked(retention: Retention, ep: &StoredEpisode) -> Option<RetentionKey> {
+        match retention {
             Retention::Optimal if !ep.success => None,
             Retention::Optimal => Some((((ordered_bits(ep.episode_return) as u64) << 32) | (u32::MAX - ep.len) as u64, ep.seq)),
-            Retention::Reservoir => Some((self.rng.random(), ep.seq)),
             Retention::Fifo => Some((ep.seq, 0)),
+            Retention::Reservoir => None,
+        }
+    }
+
+    fn key(&mut self, ep: &StoredEpisode) -> Option<RetentionKey> {
+        match self.retention {
+            Retention::Reservoir => Some((self.rng.random(), ep.seq)),
+            r => Self::ranked(r, ep),
         }
     }
 
@@ -511,6 +542,67 @@ mod tests {
         r.restore(&records, &Expect::any()).unwrap();
         assert_eq!(r.tables[0].len(), 2, "over quota after restore");
         assert_eq!(r.take_journal(), vec![StoreEvent::Evicted { seq: 1, target: 0 }]);
+    }
+
+    /// The store's log as records (every event, in order).
+    fn log_records(s: &mut EpisodeStore, records: &mut Vec<crate::persist::LogRecord>) {
+        use crate::persist::LogRecord;
+        for e in s.take_journal() {
+            records.push(match e {
+                StoreEvent::TargetAdded(t) => LogRecord::Target(t),
+                StoreEvent::Stored { seq, key, target } => LogRecord::Episode { seq, key, bytes: s.episode_bytes(target, seq).unwrap().to_vec() },
+                StoreEvent::Evicted { seq, target } => LogRecord::Eviction { seq, target },
+            });
+        }
+    }
+
+    /// A restarted reservoir draws new ranks, not its first life's again (the n-th episode after
+    /// a restart got the n-th rank of the first, so the store was no uniform sample).
+    #[test]
+    fn a_restored_reservoir_does_not_repeat_its_ranks() {
+        let mut s = EpisodeStore::new(Retention::Reservoir, 50, 7);
+        let mut records = Vec::new();
+        for i in 0..200 {
+            offer(&mut s, 0, i as f32, 3, false);
+            log_records(&mut s, &mut records);
+        }
+        let first_life: std::collections::HashSet<u64> = records.iter().filter_map(|r| if let crate::persist::LogRecord::Episode { key, .. } = r { Some(key.0) } else { None }).collect();
+        let mut r = EpisodeStore::new(Retention::Reservoir, 50, 7);
+        r.restore(&records, &Expect::any()).unwrap();
+        assert_eq!(r.tables[0].iter_keyed().map(|(k, _)| k).collect::<Vec<_>>(), s.tables[0].iter_keyed().map(|(k, _)| k).collect::<Vec<_>>(), "the logged ranks are kept");
+        let mut second_life = Vec::new();
+        for i in 0..200 {
+            offer(&mut r, 0, i as f32, 3, false);
+            second_life.extend(r.take_journal().into_iter().filter_map(|e| if let StoreEvent::Stored { key, .. } = e { Some(key.0) } else { None }));
+        }
+        assert!(!second_life.is_empty());
+        assert!(second_life.iter().all(|k| !first_life.contains(k)), "ranks drawn again after the restart");
+    }
+
+    /// A log kept under one retention, resumed under another, is ranked as the new one ranks.
+    #[test]
+    fn a_log_resumed_under_another_retention_is_ranked_by_the_new_one() {
+        let mut records = Vec::new();
+        let mut fifo = EpisodeStore::new(Retention::Fifo, 20, 3);
+        for i in 0..20 {
+            offer(&mut fifo, 0, i as f32, 3, i % 4 != 0);
+            log_records(&mut fifo, &mut records);
+        }
+        // FIFO → reservoir: newer episodes compete with the restored ones (FIFO keys sat below
+        // every random rank, so every new episode was refused).
+        let mut r = EpisodeStore::new(Retention::Reservoir, 20, 3);
+        r.restore(&records, &Expect::any()).unwrap();
+        for i in 0..200 {
+            offer(&mut r, 0, 100.0 + i as f32, 3, false);
+        }
+        assert!(r.tables[0].iter_best_first().any(|e| e.episode_return >= 100.0), "no new episode was ever kept");
+        // FIFO → optimal: the best successful ones, by return; the unsuccessful left out, named.
+        let mut o = EpisodeStore::new(Retention::Optimal, 5, 3);
+        let skipped = o.restore(&records, &Expect::any()).unwrap();
+        assert_eq!(skipped.len(), 5, "{skipped:?}");
+        let mut kept = returns(&o.tables[0]);
+        kept.sort_by(f32::total_cmp);
+        assert_eq!(kept, vec![14.0, 15.0, 17.0, 18.0, 19.0]);
     }
 
     /// A log holding an episode of another world's shape (a run resumed with another `run.world`)

@@ -466,7 +466,13 @@ fn a_log_of_old_and_new_segments_resumes_whole_and_the_new_format_keeps_every_by
     assert_eq!(summary(&store)[0]["seq"], 1000);
     // Every old episode written again in the new format comes back byte for byte.
     let export = tempfile::tempdir().unwrap();
-    opr_replay::persist::export(&old_store, &export.path().join("segment-0001.mcap")).unwrap();
+    let file = export.path().join("segment-0001.mcap");
+    // A killed export's leftover does not stand in the way, and none is left.
+    std::fs::write(export.path().join("segment-0001.mcap.exporting"), b"half").unwrap();
+    opr_replay::persist::export(&old_store, &file).unwrap();
+    assert_eq!(std::fs::read_dir(export.path()).unwrap().count(), 1, "only the finished file");
+    let e = opr_replay::persist::export(&old_store, &file).unwrap_err().to_string();
+    assert!(e.contains("exists"), "{e}");
     let (again, _) = recover(export.path()).unwrap();
     let episodes = |rs: &[LogRecord]| rs.iter().filter_map(|r| if let LogRecord::Episode { seq, key, bytes } = r { Some((*seq, *key, bytes.clone())) } else { None }).collect::<std::collections::BTreeSet<_>>();
     let live: std::collections::BTreeSet<_> = episodes(&old_records).into_iter().filter(|(seq, ..)| old_store.tables[0].get_seq(*seq).is_some()).collect();
