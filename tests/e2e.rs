@@ -645,6 +645,8 @@ fn a_killed_learner_resumes_from_its_checkpoint() {
         assert!(values.windows(2).all(|w| w[0] <= w[1]), "metrics.csv's {name} went back: {values:?}");
     }
     assert!(column(1).iter().any(|&x| x > meta["env_steps"].as_u64().unwrap()), "no row after the resume");
+    let wall: Vec<f64> = csv.lines().skip(1).map(|l| l.split(',').next().unwrap().parse().unwrap()).collect();
+    assert!(wall.windows(2).all(|w| w[0] <= w[1]), "metrics.csv's wall_s went back: {wall:?}");
 }
 
 /// Inodes of the IP sockets on this host (TCP and UDP, v4 and v6).

@@ -9,7 +9,7 @@
 //! `<run>/eval.csv`, so an interrupted ablation continues.
 
 use crate::compare::{finished, mean_std, plot_seed_curves, read_curve, train_and_collect};
-use crate::experiment::{read_eval_cache, train_run, write_eval_cache, ExperimentArgs};
+use crate::experiment::{check_overrides, read_eval_cache, train_run, write_eval_cache, ExperimentArgs};
 use anyhow::{bail, Context, Result};
 use opr_actor::evaluate::{evaluate_policy, evaluate_random, EvalPolicy, EvalResult, LONG_EPISODE_STEPS};
 use opr_actor::world::WorldName;
@@ -157,10 +157,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let random = evaluate_random(&a.eval_world, 0, a.eval_episodes, a.eval_max_steps, EVAL_SEED)?;
     let name = |run: &Run| run.dir_name(&a);
     // Every folder is checked against its variant's overrides, trained or not.
-    let train = |run: &Run, run_dir: &Path| {
-        check_overrides(run_dir, &run.overrides(&a))?;
-        train_run(&dir.join(&a.base), &run.overrides(&a), run_dir, finished)
-    };
+    let train = |run: &Run, run_dir: &Path| train_run(&dir.join(&a.base), &run.overrides(&a), run_dir, finished);
     let (outcomes, failed) = train_and_collect(args, &out, &runs, name, train, |run, run_dir| {
         check_overrides(run_dir, &run.overrides(&a))?;
         outcome(run, run_dir, &a)
@@ -179,23 +176,6 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
         bail!("{} of {} runs failed (listed in table.md):{}", failed.len(), runs.len(), failed.iter().map(|f| format!("\n  {f}")).collect::<String>());
     }
     Ok(())
-}
-
-/// A run folder is named by its variant and seed only: it remembers the overrides it was trained
-/// with (`ablation-set.json`), so a variant whose `set` changed is not answered from the old run.
-fn check_overrides(run_dir: &Path, overrides: &[String]) -> Result<()> {
-    let path = run_dir.join("ablation-set.json");
-    match std::fs::read_to_string(&path) {
-        Ok(text) => {
-            let old: Vec<String> = serde_json::from_str(&text).with_context(|| format!("{} is damaged", path.display()))?;
-            anyhow::ensure!(old == overrides, "{} was trained with {old:?}, but its variant now sets {overrides:?}: remove the folder to train it again, or give the variant another name", run_dir.display());
-            Ok(())
-        }
-        Err(_) => {
-            std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-            std::fs::write(&path, serde_json::to_string(overrides)?).with_context(|| format!("writing {}", path.display()))
-        }
-    }
 }
 
 /// A finished run, evaluated (None: not trained to its end).

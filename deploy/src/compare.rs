@@ -208,6 +208,7 @@ fn outcome(run: &Run, run_dir: &Path, c: &Comparison) -> Result<Option<Outcome>>
     if !finished(&summary) {
         return Ok(None);
     }
+    crate::experiment::check_overrides(run_dir, &run.overrides(c))?;
     eprintln!("  evaluating {} on {} episodes", run.dir_name(), c.eval_episodes);
     let eval = evaluate_final(run_dir, c)?;
     let curve = read_curve(&run_dir.join("metrics.csv"))?;

@@ -261,18 +261,22 @@ impl RunConfig {
     }
 
     /// Whether a resume of the run stored as `stored` may run as `self`: the world's observation
-    /// and actions, the network and the replay's retention stay as they were. Another world's
+    /// and actions, the network, the algorithm and the replay's retention stay as they were (the
+    /// episode limit, rates and budgets may change). Another world's
     /// episodes would not validate against the log (left out of the store) and the checkpoint
     /// would not load; another retention would rank the log anew.
     pub fn check_resumes(&self, stored: &RunConfig) -> Result<()> {
         let changed = |key: &str, was: String, now: String| {
             anyhow::anyhow!("a resume keeps the run's {key}: its config.toml has {was}, this resume gives {now}; drop that --set, or start a new run folder for the other setting")
         };
-        if self.run.world.spec() != stored.run.world.spec() {
+        if self.run.world.spec().obs != stored.run.world.spec().obs {
             return Err(changed("world (its observation and actions)", format!("run.world = {:?}", stored.run.world.to_string()), format!("{:?}", self.run.world.to_string())));
         }
         if self.net().arch_hash() != stored.net().arch_hash() {
             return Err(changed("network", format!("{:?}", stored.net()), format!("{:?}", self.net())));
+        }
+        if self.learner.algorithm != stored.learner.algorithm {
+            return Err(changed("learner.algorithm", format!("{:?}", stored.learner.algorithm), format!("{:?}", self.learner.algorithm)));
         }
         if self.replay.retention != stored.replay.retention {
             return Err(changed("replay.retention", format!("{:?}", stored.replay.retention.name()), format!("{:?}", self.replay.retention.name())));
@@ -326,7 +330,8 @@ mod tests {
         let load = |sets: &[&str]| RunConfig::load(None, &sets.iter().map(|s| s.to_string()).collect::<Vec<_>>()).unwrap();
         let stored = load(&[]);
         load(&["learner.a2c.lr=0.01", "learner.max_env_steps=5000"]).check_resumes(&stored).unwrap();
-        for (set, key) in [("run.world=\"pointgoal\"", "world"), ("learner.hidden=32", "network"), ("replay.retention=\"fifo\"", "replay.retention")] {
+        load(&["run.world=\"recall:6\""]).check_resumes(&load(&["run.world=\"recall:5\""])).unwrap();
+        for (set, key) in [("run.world=\"pointgoal\"", "world"), ("learner.hidden=32", "network"), ("learner.algorithm=\"ppo\"", "learner.algorithm"), ("replay.retention=\"fifo\"", "replay.retention")] {
             let e = load(&[set]).check_resumes(&stored).unwrap_err().to_string();
             assert!(e.contains(key) && e.contains("start a new run folder"), "{set}: {e}");
         }

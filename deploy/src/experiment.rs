@@ -184,7 +184,8 @@ fn evaluate_run(run_dir: &Path, cfg: &crate::config::RunConfig, sweep: &Sweep, b
         let episodes = if last { sweep.eval_episodes } else { sweep.curve_episodes };
         let mut loaded = false;
         for &target in &order[..=snap.stage.min(order.len() - 1)] {
-            let key = (snap.file.clone(), target);
+            // The step limit is part of what was evaluated (as in a comparison's cache).
+            let key = (format!("{}@{}", snap.file, sweep.eval_max_steps), target);
             let result = match cache.get(&key).filter(|r| r.episodes == episodes && r.policy == sweep.eval_policy) {
                 Some(r) => *r,
                 None => {
@@ -278,17 +279,21 @@ fn average_success(m: &[Vec<Option<EvalResult>>]) -> Vec<Option<f64>> {
         .collect()
 }
 
+fn spec_overrides(spec: &RunSpec, sweep: &Sweep) -> Vec<String> {
+    sweep.set.iter().cloned().chain(spec.overrides()).collect()
+}
+
 fn run_training(spec: &RunSpec, sweep_dir: &Path, sweep: &Sweep, run_dir: &Path) -> Result<()> {
-    let overrides: Vec<String> = sweep.set.iter().cloned().chain(spec.overrides()).collect();
-    train_run(&sweep_dir.join(&sweep.base), &overrides, run_dir, |s| s.stop_reason.starts_with("curriculum"))
+    train_run(&sweep_dir.join(&sweep.base), &spec_overrides(spec, sweep), run_dir, |s| s.stop_reason.starts_with("curriculum"))
 }
 
 /// Trains one run of a sweep as an `opr up` child process (its output in `<run_dir>.log`), unless
-/// its `summary.json` says `finished`; an unfinished run's folder is started again from scratch.
+/// its `summary.json` says `finished` and it was trained with these `overrides`
+/// ([`check_overrides`]); an unfinished run's folder is started again from scratch.
 pub(crate) fn train_run(base: &Path, overrides: &[String], run_dir: &Path, finished: impl Fn(&Summary) -> bool) -> Result<()> {
     if let Ok(text) = std::fs::read_to_string(run_dir.join("summary.json")) {
         if serde_json::from_str::<Summary>(&text).is_ok_and(|s| finished(&s)) {
-            return Ok(());
+            return check_overrides(run_dir, overrides);
         }
     }
     if run_dir.exists() {
@@ -309,7 +314,31 @@ pub(crate) fn train_run(base: &Path, overrides: &[String], run_dir: &Path, finis
         let name = run_dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
         bail!("run {name} failed ({status}); its log is {}", log_path.display());
     }
-    Ok(())
+    check_overrides(run_dir, overrides)
+}
+
+/// A sweep's run folder is named by its method (algorithm, variant) and seed only, so it records
+/// the overrides it was trained with (`sweep-set.json`; an ablation's older folders,
+/// `ablation-set.json`): a sweep whose settings changed since is refused rather than answered
+/// from the old runs. A finished folder without a record (an older build's) takes these.
+pub(crate) fn check_overrides(run_dir: &Path, overrides: &[String]) -> Result<()> {
+    let path = run_dir.join("sweep-set.json");
+    let recorded = [&path, &run_dir.join("ablation-set.json")].into_iter().find_map(|p| std::fs::read_to_string(p).ok().map(|t| (p.clone(), t)));
+    match recorded {
+        Some((from, text)) => {
+            let old: Vec<String> = serde_json::from_str(&text).with_context(|| format!("{} is damaged", from.display()))?;
+            anyhow::ensure!(
+                old == overrides,
+                "{} was trained with {old:?}, but the sweep now sets {overrides:?}: remove the folder to train it again, or give the sweep another output folder (--out)",
+                run_dir.display()
+            );
+            Ok(())
+        }
+        None => {
+            std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+            opr_learner::checkpoint::write_atomically(&path, serde_json::to_string(overrides)?.as_bytes()).with_context(|| format!("writing {}", path.display()))
+        }
+    }
 }
 
 /// The sweep's output folder (`--out`, else `<runs_dir of the base config>/<sweep file name>`),
@@ -370,6 +399,11 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
             continue;
         };
         let summary: Summary = serde_json::from_str(&summary_text)?;
+        if !summary.stop_reason.starts_with("curriculum") {
+            eprintln!("skipping {}: not finished ({})", spec.dir_name(), summary.stop_reason);
+            continue;
+        }
+        check_overrides(&run_dir, &spec_overrides(spec, &sweep))?;
         let cfg = crate::config::RunConfig::load(Some(&run_dir.join("config.toml")), &[])?;
         let snaps = read_snapshots(&run_dir)?.len() as u64;
         let bar = ProgressBar::new(snaps).with_style(ProgressStyle::with_template("  evaluating {msg} {bar:30} {pos}/{len} snapshots").expect("template"));

@@ -225,7 +225,7 @@ pub fn prepare_run_dir(cfg: &RunConfig) -> Result<PathBuf> {
             std::fs::set_permissions(&d, std::fs::Permissions::from_mode(0o700)).with_context(|| format!("cannot make {} owner-only", d.display()))?;
         }
     }
-    std::fs::write(dir.join("config.toml"), cfg.to_toml()).with_context(|| format!("cannot write {}/config.toml", dir.display()))?;
+    opr_learner::checkpoint::write_atomically(&dir.join("config.toml"), cfg.to_toml().as_bytes()).with_context(|| format!("cannot write {}/config.toml", dir.display()))?;
     Ok(dir)
 }
 
@@ -517,7 +517,7 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
             summary["replay_stored_episodes"] = serde_json::json!(r.episodes);
             summary["replay_inserts"] = serde_json::json!(r.updates);
         }
-        std::fs::write(run_dir.join("summary.json"), serde_json::to_string_pretty(&summary)?)?;
+        opr_learner::checkpoint::write_atomically(&run_dir.join("summary.json"), serde_json::to_string_pretty(&summary)?.as_bytes())?;
         return Ok(summary);
     }
 
@@ -537,7 +537,7 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
         Ok(path) => summary["curves"] = serde_json::json!(path.display().to_string()),
         Err(e) => tracing::warn!("no curves.png: {e:#}"),
     }
-    std::fs::write(&summary_path, serde_json::to_string_pretty(&summary)?)?;
+    opr_learner::checkpoint::write_atomically(&summary_path, serde_json::to_string_pretty(&summary)?.as_bytes())?;
     if stop.load(Ordering::Relaxed) {
         bail!("stopped by Ctrl-C; partial summary in {}", summary_path.display());
     }

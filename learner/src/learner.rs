@@ -258,6 +258,12 @@ impl Learner {
     pub fn tracker(&self) -> &EpisodeTracker {
         &self.tracker
     }
+
+    /// A process resumed from its checkpoint lost the chunks trained on after it: the episodes
+    /// then in progress are not counted (their returns would lack those chunks).
+    pub fn lost_chunks_since_checkpoint(&mut self) {
+        self.tracker = std::mem::replace(&mut self.tracker, EpisodeTracker::new(1)).resumed();
+    }
     /// Target ids in training order (`[0]` without a curriculum).
     pub fn order(&self) -> &[u32] {
         &self.order

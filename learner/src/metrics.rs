@@ -6,15 +6,23 @@ use std::io::Write;
 use std::path::Path;
 
 /// Follows every agent's episode across its chunks and keeps the last `window` finished episodes.
-/// An episode whose chunks were lost (a killed actor) is dropped, not counted with a wrong return.
-/// Checkpointed whole: a resumed run keeps its solve window and the episodes in progress (chunks
-/// trained on after the checkpoint are lost either way when the learner dies).
+/// Only an episode seen from its start is counted: one whose start is not known (the first seen
+/// of an agent past its episode 0, the next after chunks were lost with an episode's end, those
+/// in progress when a learner resumed, whose chunks since the checkpoint are gone) is followed to
+/// its end but not counted with a return it only partly holds. Checkpointed whole: a resumed run
+/// keeps its solve window.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EpisodeTracker {
     window: usize,
     /// Per agent: (episode id, return so far, steps so far). Returns in f64: a sum of finite f32
     /// rewards stays finite, so the checkpoint's JSON always holds a number.
     running: HashMap<u32, (u32, f64, u32)>,
+    /// Agents whose running episode's start was not seen (not counted when it ends).
+    #[serde(default)]
+    unknown_start: std::collections::HashSet<u32>,
+    /// A resumed learner: an agent first seen now may be in any episode, even its first.
+    #[serde(default)]
+    resumed: bool,
     /// (return, length, success) of the last `window` finished episodes.
     recent: VecDeque<(f64, u32, bool)>,
     /// Episodes finished over the whole run (not reset with the window).
@@ -23,11 +31,21 @@ pub struct EpisodeTracker {
 
 impl EpisodeTracker {
     pub fn new(window: usize) -> Self {
-        Self { window, running: HashMap::new(), recent: VecDeque::new(), episodes: 0 }
+        Self { window, running: HashMap::new(), unknown_start: Default::default(), resumed: false, recent: VecDeque::new(), episodes: 0 }
+    }
+
+    /// The tracker as a resumed learner continues it: the chunks trained on after its checkpoint
+    /// are lost, so no episode in progress is known from its start.
+    pub fn resumed(mut self) -> Self {
+        self.unknown_start.extend(self.running.keys().copied());
+        self.resumed = true;
+        self
     }
 
     /// Forgets the window and the episodes in progress (a new curriculum target), keeping the count.
     pub fn reset_window(&mut self) {
+        // Episodes in progress go on under the new target: their starts are known no more.
+        self.unknown_start.extend(self.running.keys().copied());
         self.running.clear();
         self.recent.clear();
     }
@@ -48,20 +66,36 @@ impl EpisodeTracker {
             for t in 0..v.shape.steps {
                 let i = t * a_n + a;
                 let ep = v.episode_ids()[i];
-                let entry = self.running.entry(agent).or_insert((ep, 0.0, 0));
+                let entry = self.running.entry(agent).or_insert_with(|| {
+                    // An agent's first chunk of a fresh run starts its episode 0.
+                    if ep != 0 || self.resumed {
+                        self.unknown_start.insert(agent);
+                    }
+                    (ep, 0.0, 0)
+                });
                 if entry.0 != ep {
+                    // Another episode than the one expected: the chunk with the end of the one
+                    // before (and this one's start) was lost; an actor restarted from episode 0
+                    // starts it here.
+                    if ep != 0 {
+                        self.unknown_start.insert(agent);
+                    } else {
+                        self.unknown_start.remove(&agent);
+                    }
                     *entry = (ep, 0.0, 0);
                 }
                 entry.1 += v.rewards()[i] as f64;
                 entry.2 += 1;
                 let f = v.flags()[i];
                 if f & (FLAG_DONE | FLAG_TRUNCATED) != 0 {
-                    self.recent.push_back((entry.1, entry.2, f & FLAG_SUCCESS != 0));
-                    if self.recent.len() > self.window {
-                        self.recent.pop_front();
+                    if !self.unknown_start.remove(&agent) {
+                        self.recent.push_back((entry.1, entry.2, f & FLAG_SUCCESS != 0));
+                        if self.recent.len() > self.window {
+                            self.recent.pop_front();
+                        }
+                        self.episodes += 1;
                     }
-                    self.episodes += 1;
-                    // The next episode has another id; mark this one finished.
+                    // The next episode has another id and starts with the next step.
                     *entry = (ep.wrapping_add(1), 0.0, 0);
                 }
             }
@@ -147,23 +181,24 @@ pub struct MetricsCsv {
 
 impl MetricsCsv {
     /// Opens `path` for appending. A resume passes the update count its checkpoint holds
-    /// (`resumed_at`, 0 when it starts afresh): rows past it are of the timeline the kill ended,
-    /// which the resumed run does again, and are cut, so every row stands for the run as it went
-    /// on. A torn last row (a kill or a full disk mid-write) is cut too. A file of another
-    /// header (an older build's columns) is kept beside as `metrics.<n>.csv`, not appended to.
+    /// (`resumed_at`, 0 when it starts afresh): rows from it on are of the timeline the kill
+    /// ended, which the resumed run does again (its first row is at that update), and are cut, so
+    /// every row stands for the run as it went on and wall time never goes back. A torn last row
+    /// (a kill or a full disk mid-write) is cut too. A file of another header (an older build's
+    /// columns) or not text is kept beside as `metrics.<n>.csv`, not appended to.
     pub fn open(path: &Path, resumed_at: Option<u64>) -> std::io::Result<Self> {
-        let old = match std::fs::read_to_string(path) {
-            Ok(text) => Some(text),
+        let old = match std::fs::read(path) {
+            Ok(bytes) => Some(bytes),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
             Err(e) => return Err(e),
         };
-        if let Some(text) = old {
-            match kept_rows(&text, resumed_at) {
-                Some(kept) if kept.len() != text.len() => crate::checkpoint::write_atomically(path, kept.as_bytes())?,
+        if let Some(bytes) = old {
+            match kept_rows(&bytes, resumed_at) {
+                Some(kept) if kept.len() != bytes.len() => crate::checkpoint::write_atomically(path, kept.as_bytes())?,
                 Some(_) => {}
                 None => {
                     let aside = (1..).map(|n| path.with_extension(format!("{n}.csv"))).find(|p| !p.exists()).expect("a free name");
-                    tracing::warn!("{} has other columns than this build writes; kept as {}", path.display(), aside.display());
+                    tracing::warn!("{} has other columns than this build writes (or is not text); kept as {}", path.display(), aside.display());
                     std::fs::rename(path, aside)?;
                 }
             }
@@ -191,11 +226,11 @@ impl MetricsCsv {
     }
 }
 
-/// What of an existing `metrics.csv` (`text`) stays: the header and whole rows, up to and
-/// including update `resumed_at` when given; `None` if its header is not this build's.
-fn kept_rows(text: &str, resumed_at: Option<u64>) -> Option<String> {
+/// What of an existing `metrics.csv` (`bytes`) stays: the header and whole rows, before update
+/// `resumed_at` when given; `None` if its header is not this build's.
+fn kept_rows(bytes: &[u8], resumed_at: Option<u64>) -> Option<String> {
     // A torn last row has no line end.
-    let whole = &text[..text.rfind('\n').map_or(0, |i| i + 1)];
+    let whole = std::str::from_utf8(&bytes[..bytes.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1)]).ok()?;
     let mut lines = whole.lines();
     let Some(header) = lines.next() else { return Some(String::new()) };
     if header != MetricsRow::HEADER {
@@ -205,7 +240,7 @@ fn kept_rows(text: &str, resumed_at: Option<u64>) -> Option<String> {
     let mut kept = format!("{header}\n");
     for line in lines {
         let at: Option<u64> = line.split(',').nth(updates).and_then(|u| u.parse().ok());
-        if resumed_at.is_none_or(|r| at.is_some_and(|u| u <= r)) {
+        if resumed_at.is_none_or(|r| at.is_some_and(|u| u < r)) {
             kept.push_str(line);
             kept.push('\n');
         }
@@ -251,11 +286,71 @@ mod tests {
         // Without a resume nothing whole is cut.
         drop(MetricsCsv::open(&path, None).unwrap());
         assert_eq!(std::fs::read_to_string(&path).unwrap(), text);
+        // Resumed at update 20: its row comes again from the resumed run.
+        drop(MetricsCsv::open(&path, Some(20)).unwrap());
+        assert_eq!(std::fs::read_to_string(&path).unwrap().lines().skip(1).map(|l| l.split(',').nth(2).unwrap().to_string()).collect::<Vec<_>>(), ["10"]);
+        // Bytes that are not text: kept beside as well.
+        std::fs::OpenOptions::new().append(true).open(&path).unwrap().write_all(b"\xff\xfe\n").unwrap();
+        drop(MetricsCsv::open(&path, None).unwrap());
+        assert!(std::fs::read(dir.path().join("metrics.1.csv")).unwrap().ends_with(b"\xff\xfe\n"));
+        std::fs::remove_file(dir.path().join("metrics.1.csv")).unwrap();
         // An older build's columns: kept beside, a new file begun.
         std::fs::write(&path, "wall_s,env_steps\n1,2\n").unwrap();
         drop(MetricsCsv::open(&path, Some(0)).unwrap());
         assert_eq!(std::fs::read_to_string(dir.path().join("metrics.1.csv")).unwrap(), "wall_s,env_steps\n1,2\n");
         assert_eq!(std::fs::read_to_string(&path).unwrap(), format!("{}\n", MetricsRow::HEADER));
+    }
+
+    /// Chunks of agent 7, five steps each: (episode id, reward, flags) per step.
+    fn chunk_of(steps: &[(u32, f32, u8)]) -> opr_proto::AlignedBuf {
+        let shape = TrajShape { agents: 1, steps: steps.len(), obs_len: 1, obs_dtype: ObsDtype::F32, num_actions: 2, state_len: 0 };
+        let mut buf = opr_proto::AlignedBuf::zeroed(shape.total_len());
+        let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Chunk, shape).unwrap();
+        w.set_agent_ids(&[7]);
+        for (t, &(ep, r, flags)) in steps.iter().enumerate() {
+            w.set_step(t, 0, ep, &[0.0f32], 0, r, flags, &[0.5, 0.5], &[0.0, 0.0]);
+        }
+        w.set_bootstrap_obs(0, &[0.0f32]);
+        buf
+    }
+
+    fn five(ep: u32, done_at: Option<usize>) -> Vec<(u32, f32, u8)> {
+        (0..5).map(|t| if Some(t) == done_at { (ep, 1.0, FLAG_DONE) } else if done_at.is_some_and(|d| t > d) { (ep + 1, 1.0, 0) } else { (ep, 1.0, 0) }).collect()
+    }
+
+    /// An episode is counted only when the tracker saw it from its start: lost chunks (a learner
+    /// restarted past them, a link that dropped them) leave it uncounted, not counted short.
+    #[test]
+    fn episodes_whose_chunks_were_lost_are_not_counted_short() {
+        let feed = |t: &mut EpisodeTracker, steps: Vec<(u32, f32, u8)>| t.observe(&TrajView::parse(chunk_of(&steps).as_bytes(), &Expect::any()).unwrap());
+        // Episode 0 whole: counted, 10 steps.
+        let mut t = EpisodeTracker::new(10);
+        feed(&mut t, five(0, None));
+        feed(&mut t, five(0, Some(4)));
+        assert_eq!((t.episodes, t.means()), (1, (10.0, 10.0, 0.0)));
+        // Losing the chunk that held episode 1's end and 2's start: 2 is not counted from its
+        // middle (a chunk lost within one episode the ids cannot show).
+        feed(&mut t, five(1, None));
+        feed(&mut t, five(2, None));
+        feed(&mut t, five(2, Some(2)));
+        assert_eq!(t.episodes, 1, "episode 2 was seen from its middle");
+        // Episode 3 started within that chunk, seen from its start: counted, 2 + 2 steps.
+        feed(&mut t, five(3, Some(1)));
+        assert_eq!(t.episodes, 2);
+        assert_eq!(t.recent.back(), Some(&(4.0, 4, false)));
+        // A resumed tracker counts none of the episodes then in progress.
+        let mut r = t.clone().resumed();
+        feed(&mut r, five(4, Some(4)));
+        assert_eq!(r.episodes, 2, "episode 4 was in progress at the checkpoint");
+        feed(&mut r, five(5, Some(4)));
+        assert_eq!(r.episodes, 3);
+        // A first chunk past an agent's episode 0 starts no known episode either.
+        let mut late = EpisodeTracker::new(10);
+        feed(&mut late, five(9, Some(4)));
+        assert_eq!(late.episodes, 0);
+        // An old checkpoint's tracker (without the new fields) still loads.
+        let json = serde_json::json!({"window": 10, "running": {}, "recent": [], "episodes": 3});
+        assert_eq!(serde_json::from_value::<EpisodeTracker>(json).unwrap().episodes, 3);
     }
 
     #[test]

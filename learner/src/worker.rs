@@ -564,6 +564,7 @@ fn resume(learner: &mut Learner, run_dir: &Path) -> Result<f64, LearnerError> {
         tracing::warn!("--resume: no checkpoint in {}; starting fresh", run_dir.display());
         return Ok(0.0);
     };
+    learner.lost_chunks_since_checkpoint();
     let weights_l1: f64 = learner.model().flat_params()?.iter().map(|w| w.abs() as f64).sum();
     let p = &m.progress;
     tracing::info!(

@@ -19,32 +19,48 @@ pub(crate) struct LogWriter {
 }
 
 /// Makes `log` the current segment: it starts with the targets in the order they were added (so
-/// quotas survive the deletion of older segments), committed before any older segment is deleted.
-fn begin_segment(log: &mut EpisodeLog, tracker: &mut SegmentTracker) -> Result<(), PersistError> {
+/// quotas survive the deletion of older segments) and the carried episodes (the log's copies of
+/// those this run cannot serve), committed before any older segment is deleted. Returns how many
+/// episodes it carried (logged, but no new episode acknowledged).
+fn begin_segment(log: &mut EpisodeLog, tracker: &mut SegmentTracker) -> Result<u64, PersistError> {
     tracker.open_segment(log.path().to_path_buf());
     for t in tracker.targets.clone() {
         log.append(&StoreEvent::TargetAdded(t), None)?;
     }
+    let mut carried = 0;
+    tracker.carried.retain(|c| match log.append(&StoreEvent::Stored { seq: c.seq, key: c.key, target: 0 }, Some(&c.bytes)) {
+        Ok(()) => {
+            carried += 1;
+            true
+        }
+        Err(e) => {
+            tracing::warn!("logged episode {} cannot be written again ({e}); it goes with its segment", c.seq);
+            false
+        }
+    });
     log.commit()?;
     for path in tracker.collectable() {
         if let Err(e) = std::fs::remove_file(&path) {
             tracing::warn!("{}: cannot remove a collected segment: {e}", path.display());
         }
     }
-    Ok(())
+    Ok(carried)
 }
 
 impl LogWriter {
     /// Starts logging into the new segment `log` of `dir`; `tracker` knows the older segments
     /// (empty on a fresh run, rebuilt from the log on resume). Those without live episodes go now.
     pub(crate) fn start(mut log: EpisodeLog, dir: PathBuf, segment_chunks: u64, mut tracker: SegmentTracker) -> Result<Self, ReplayError> {
-        if let Err(e) = begin_segment(&mut log, &mut tracker) {
-            // Nothing is logged in it yet and nothing was deleted: leave no extra segment behind.
-            let path = log.path().to_path_buf();
-            drop(log);
-            let _ = std::fs::remove_file(&path);
-            return Err(e.into());
-        }
+        let mut carried = match begin_segment(&mut log, &mut tracker) {
+            Ok(n) => n,
+            Err(e) => {
+                // Nothing new is logged in it yet and nothing was deleted: leave no extra segment behind.
+                let path = log.path().to_path_buf();
+                drop(log);
+                let _ = std::fs::remove_file(&path);
+                return Err(e.into());
+            }
+        };
         let (tx, rx) = std::sync::mpsc::sync_channel::<Batch>(4);
         let acknowledged = Arc::new(AtomicU64::new(0));
         let ack = acknowledged.clone();
@@ -58,12 +74,12 @@ impl LogWriter {
                         tracker.note(event);
                     }
                     log.commit()?;
-                    ack.store(earlier_segments + log.committed_episodes, Ordering::Release);
+                    ack.store(earlier_segments + log.committed_episodes - carried, Ordering::Release);
                     if log.chunks >= segment_chunks.max(1) {
-                        earlier_segments += log.committed_episodes;
+                        earlier_segments += log.committed_episodes - carried;
                         log.finish()?;
                         log = EpisodeLog::create(&dir)?;
-                        begin_segment(&mut log, &mut tracker)?;
+                        carried = begin_segment(&mut log, &mut tracker)?;
                     }
                 }
                 log.finish()
@@ -225,21 +241,27 @@ mod tests {
             log.submit(&mut store).unwrap();
         }
         log.finish().unwrap();
-        let before = segments(dir.path());
-        assert!(before.len() >= 3, "{before:?}");
-        // A resume under another world's shape (`--set run.world=…` by mistake, or a stricter
-        // build) serves none of them, twice over, and deletes no segment that holds them.
-        for _ in 0..2 {
+        assert!(segments(dir.path()).len() >= 3);
+        // Resumes under another world's shape (`--set run.world=…` by mistake, or a stricter
+        // build) serve none of them and log them again in each new segment: the old segments go,
+        // the episodes stay, and the log stays bounded.
+        for round in 0..4 {
             let mut wrong = EpisodeStore::new(Retention::Fifo, 50, 1);
             let mut log = open_log(&plan(5), &mut wrong).unwrap().unwrap();
-            assert_eq!(wrong.len(), 0);
+            assert_eq!((wrong.len(), log.acknowledged()), (0, 0), "round {round}: carried copies are no new episodes");
             log.finish().unwrap();
-            let now = segments(dir.path());
-            assert!(before.iter().all(|p| now.contains(p)), "{before:?} → {now:?}");
+            assert_eq!(segments(dir.path()).len(), 1, "round {round}");
         }
-        // The run's own world gets every episode back.
+        // The run's own world gets every episode back, as it was.
         let mut right = EpisodeStore::new(Retention::Fifo, 50, 1);
         open_log(&plan(2), &mut right).unwrap().unwrap().finish().unwrap();
         assert_eq!(contents(&right), contents(&store));
+        // The left-out episodes keep their numbers: a store that served none of them numbers
+        // its next episode after them (a reused number would shadow one of them at a resume).
+        let mut wrong = EpisodeStore::new(Retention::Fifo, 50, 1);
+        open_log(&plan(5), &mut wrong).unwrap().unwrap().finish().unwrap();
+        let last = store.tables[0].iter_keyed().map(|(_, e)| e.seq).max().unwrap();
+        offer(&mut wrong, 0);
+        assert_eq!(wrong.tables[0].iter_keyed().map(|(_, e)| e.seq).collect::<Vec<_>>(), [last + 1]);
     }
 }

@@ -303,30 +303,37 @@ pub struct SegmentTracker {
     paths: std::collections::VecDeque<PathBuf>,
     /// Targets in the order they were added.
     pub targets: Vec<u32>,
+    /// Logged episodes this run cannot serve, written again into each new segment.
+    pub carried: Vec<CarriedEpisode>,
+}
+
+/// A logged episode the store left out, kept in the log as it was logged.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CarriedEpisode {
+    pub seq: u64,
+    pub key: crate::store::RetentionKey,
+    pub bytes: Vec<u8>,
 }
 
 impl SegmentTracker {
     /// The tracker of a recovered log: each live episode of `store` (rebuilt from `records`) is
     /// homed in the segment its Stored record came from, so segments whose episodes are all gone
-    /// (evicted before a restart, or lost to damage) can be collected. So is each episode the
-    /// restore left out (`skipped`) and never evicted after: the log holds it for good, since a
-    /// resume with the run's own world (after a wrong `--set`, or a build that refuses what an
-    /// older one stored) gets it back.
+    /// (evicted before a restart, or lost to damage) can be collected. Each episode the restore
+    /// left out (`skipped`: another world's, or values this build refuses) is carried: every new
+    /// segment logs it again after the targets, so the log keeps it (a resume with the run's own
+    /// world, or a build that accepts it, gets it back) while the old segments still go.
     pub fn rebuild(reports: &[SegmentReport], records: &[LogRecord], store: &crate::store::EpisodeStore, skipped: &[crate::store::SkippedEpisode]) -> Self {
-        let mut live: HashSet<u64> = store.tables.iter().flat_map(|t| t.iter_keyed().map(|(_, e)| e.seq)).collect();
+        let live: HashSet<u64> = store.tables.iter().flat_map(|t| t.iter_keyed().map(|(_, e)| e.seq)).collect();
         let skipped: HashSet<u64> = skipped.iter().map(|s| s.seq).collect();
+        let mut carried: Vec<CarriedEpisode> = Vec::new();
         for record in records {
             match record {
-                LogRecord::Episode { seq, .. } if skipped.contains(seq) => {
-                    live.insert(*seq);
-                }
-                LogRecord::Eviction { seq, .. } if skipped.contains(seq) => {
-                    live.remove(seq);
-                }
+                LogRecord::Episode { seq, key, bytes } if skipped.contains(seq) && !carried.iter().any(|c| c.seq == *seq) => carried.push(CarriedEpisode { seq: *seq, key: *key, bytes: bytes.clone() }),
+                LogRecord::Eviction { seq, .. } => carried.retain(|c| c.seq != *seq),
                 _ => {}
             }
         }
-        let mut tracker = Self { targets: store.target_order(), ..Self::default() };
+        let mut tracker = Self { targets: store.target_order(), carried, ..Self::default() };
         for report in reports {
             tracker.open_segment(report.path.clone());
             let current = tracker.first + tracker.live.len() - 1;

@@ -320,15 +320,21 @@ impl EpisodeStore {
     pub fn restore(&mut self, records: &[crate::persist::LogRecord], expect: &opr_proto::traj::Expect) -> Result<Vec<SkippedEpisode>, String> {
         use crate::persist::LogRecord;
         let mut skipped = Vec::new();
+        let mut refused_by_retention = 0;
         for r in records {
             match r {
                 LogRecord::Target(t) => self.add_target(*t).map_err(|e| e.to_string())?,
                 LogRecord::Episode { seq, key, bytes } => {
+                    // Its number is taken whether it is served or not: a new episode must not reuse it.
+                    self.seq = self.seq.max(*seq);
                     let buf = AlignedBuf::from_bytes(bytes);
                     let view = match TrajView::parse(buf.as_bytes(), expect) {
                         Ok(view) => view,
                         Err(reject) => {
-                            skipped.push(SkippedEpisode { seq: *seq, reason: reject.to_string() });
+                            // The log carries it forward (a copy per segment), so it is listed once.
+                            if !skipped.iter().any(|s: &SkippedEpisode| s.seq == *seq) {
+                                skipped.push(SkippedEpisode { seq: *seq, reason: reject.to_string() });
+                            }
                             continue;
                         }
                     };
@@ -340,11 +346,10 @@ impl EpisodeStore {
                     }
                     // Ranked as this run's retention ranks it (the log may be of another).
                     let Some(key) = self.restored_key(*key, &ep) else {
-                        skipped.push(SkippedEpisode { seq: *seq, reason: "not kept under optimal retention (unsuccessful)".into() });
+                        refused_by_retention += 1;
                         continue;
                     };
                     self.tables[ep.target as usize].insert(key, ep);
-                    self.seq = self.seq.max(*seq);
                 }
                 LogRecord::Eviction { seq, target } => {
                     if let Some(t) = self.tables.get_mut(*target as usize) {
@@ -353,6 +358,9 @@ impl EpisodeStore {
                     self.seq = self.seq.max(*seq);
                 }
             }
+        }
+        if refused_by_retention > 0 {
+            tracing::info!("{refused_by_retention} logged unsuccessful episode(s) not kept: optimal retention keeps successes only (the log was kept under another retention)");
         }
         self.journal.clear();
         self.rng = StdRng::seed_from_u64(self.seed ^ self.seq.wrapping_mul(0x9e37_79b9_7f4a_7c15));
@@ -582,24 +590,27 @@ mod tests {
     /// A log kept under one retention, resumed under another, is ranked as the new one ranks.
     #[test]
     fn a_log_resumed_under_another_retention_is_ranked_by_the_new_one() {
-        let mut records = Vec::new();
-        let mut fifo = EpisodeStore::new(Retention::Fifo, 20, 3);
+        let log_of = |retention, seed| {
+            let mut records = Vec::new();
+            let mut s = EpisodeStore::new(retention, 20, seed);
+            for i in 0..20 {
+                offer(&mut s, 0, i as f32, 3, i % 4 != 0);
+                log_records(&mut s, &mut records);
+            }
+            records
+        };
+        // Reservoir → FIFO: the newest episodes push the restored ones out (their random ranks
+        // sat above every FIFO key, so every new episode was refused for good).
+        let mut f = EpisodeStore::new(Retention::Fifo, 20, 3);
+        f.restore(&log_of(Retention::Reservoir, 3), &Expect::any()).unwrap();
         for i in 0..20 {
-            offer(&mut fifo, 0, i as f32, 3, i % 4 != 0);
-            log_records(&mut fifo, &mut records);
+            offer(&mut f, 0, 100.0 + i as f32, 3, false);
         }
-        // FIFO → reservoir: newer episodes compete with the restored ones (FIFO keys sat below
-        // every random rank, so every new episode was refused).
-        let mut r = EpisodeStore::new(Retention::Reservoir, 20, 3);
-        r.restore(&records, &Expect::any()).unwrap();
-        for i in 0..200 {
-            offer(&mut r, 0, 100.0 + i as f32, 3, false);
-        }
-        assert!(r.tables[0].iter_best_first().any(|e| e.episode_return >= 100.0), "no new episode was ever kept");
-        // FIFO → optimal: the best successful ones, by return; the unsuccessful left out, named.
+        assert!(returns(&f.tables[0]).iter().all(|&r| r >= 100.0), "{:?}", returns(&f.tables[0]));
+        // FIFO → optimal: the best successful ones, by return; the unsuccessful are not kept
+        // (optimal retention would not have kept them) and not named as refused.
         let mut o = EpisodeStore::new(Retention::Optimal, 5, 3);
-        let skipped = o.restore(&records, &Expect::any()).unwrap();
-        assert_eq!(skipped.len(), 5, "{skipped:?}");
+        assert_eq!(o.restore(&log_of(Retention::Fifo, 3), &Expect::any()).unwrap(), vec![]);
         let mut kept = returns(&o.tables[0]);
         kept.sort_by(f32::total_cmp);
         assert_eq!(kept, vec![14.0, 15.0, 17.0, 18.0, 19.0]);
