@@ -197,7 +197,8 @@ impl AgentPool {
         let mut pool = Self {
             worlds,
             spec,
-            episode_ids: vec![0; n],
+            // The first reset numbers each agent's first episode FIRST_EPISODE_ID.
+            episode_ids: vec![opr_proto::traj::FIRST_EPISODE_ID - 1; n],
             target,
             seed,
             rng: StdRng::seed_from_u64(mix_seed(seed, 0xac7 ^ agent_ids[0] as u64)),

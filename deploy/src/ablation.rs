@@ -158,10 +158,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let name = |run: &Run| run.dir_name(&a);
     // Every folder is checked against its variant's overrides, trained or not.
     let train = |run: &Run, run_dir: &Path| train_run(&dir.join(&a.base), &run.overrides(&a), run_dir, finished);
-    let (outcomes, failed) = train_and_collect(args, &out, &runs, name, train, |run, run_dir| {
-        check_overrides(run_dir, &run.overrides(&a))?;
-        outcome(run, run_dir, &a)
-    })?;
+    let (outcomes, failed) = train_and_collect(args, &out, &runs, name, train, |run, run_dir| outcome(run, run_dir, &a))?;
     let wall_s = started.elapsed().as_secs_f64();
     write_results(&out.join("results.csv"), &outcomes, &a)?;
     write_table(&out.join("table.md"), &outcomes, &failed, &a, &base, &random, wall_s)?;
@@ -185,6 +182,7 @@ fn outcome(run: &Run, run_dir: &Path, a: &Ablation) -> Result<Option<Outcome>> {
     if !finished(&summary) {
         return Ok(None);
     }
+    check_overrides(run_dir, &run.overrides(a))?;
     let cfg = crate::config::RunConfig::load(Some(&run_dir.join("config.toml")), &[])?;
     eprintln!("  evaluating {} on {} episodes of {}", run.dir_name(a), a.eval_episodes, a.eval_world);
     let held_out = evaluate_final(run_dir, &cfg, &a.eval_world, a)?;
@@ -303,11 +301,16 @@ mod tests {
         assert!(e.contains("learner.hase.tau"), "{e}");
         let (a, _, _, runs) = load(&write(&format!("{held_out}variants = [{{ name = \"GRU\" }}, {{ name = \"HaSE + HbSR\", set = [\"learner.memory=\\\"hase\\\"\"] }}]"))).unwrap();
         assert_eq!(runs.iter().map(|r| r.dir_name(&a)).collect::<Vec<_>>(), ["gru-s1", "hase-hbsr-s1", "gru-s2", "hase-hbsr-s2"]);
-        // A run folder answers only for the overrides it was trained with.
+        // A run folder answers only for the overrides it was trained with (recorded beside it,
+        // or inside it by an older build).
+        std::fs::create_dir_all(dir.path().join("runs/hase-hbsr-s1")).unwrap();
         let run_dir = dir.path().join("runs").join(runs[0].dir_name(&a));
         check_overrides(&run_dir, &runs[0].overrides(&a)).unwrap();
         check_overrides(&run_dir, &runs[0].overrides(&a)).unwrap();
         let e = format!("{:#}", check_overrides(&run_dir, &runs[1].overrides(&a)).unwrap_err());
         assert!(e.contains("remove the folder") && e.contains("hase"), "{e}");
+        let legacy = dir.path().join("runs").join(runs[1].dir_name(&a));
+        std::fs::write(legacy.join("ablation-set.json"), serde_json::to_string(&runs[0].overrides(&a)).unwrap()).unwrap();
+        assert!(check_overrides(&legacy, &runs[1].overrides(&a)).is_err());
     }
 }

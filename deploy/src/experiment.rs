@@ -300,6 +300,10 @@ pub(crate) fn train_run(base: &Path, overrides: &[String], run_dir: &Path, finis
         // An interrupted run: start it again from the beginning.
         std::fs::remove_dir_all(run_dir).with_context(|| format!("removing the unfinished run {}", run_dir.display()))?;
     }
+    std::fs::create_dir_all(run_dir.parent().expect("runs folder"))?;
+    // Recorded before it trains: a run that finishes was trained with these.
+    let record = overrides_record(run_dir);
+    opr_learner::checkpoint::write_atomically(&record, serde_json::to_string(overrides)?.as_bytes()).with_context(|| format!("writing {}", record.display()))?;
     let exe = std::env::current_exe().context("finding the opr binary")?;
     let mut cmd = std::process::Command::new(exe);
     cmd.arg("up").arg(base).arg("--run-dir").arg(run_dir).arg("--quiet");
@@ -307,38 +311,39 @@ pub(crate) fn train_run(base: &Path, overrides: &[String], run_dir: &Path, finis
         cmd.arg("--set").arg(s);
     }
     let log_path = run_dir.with_extension("log");
-    std::fs::create_dir_all(run_dir.parent().expect("runs folder"))?;
     let log = std::fs::File::create(&log_path).with_context(|| format!("creating {}", log_path.display()))?;
     let status = cmd.stdout(log.try_clone()?).stderr(log).status().context("starting opr up")?;
     if !status.success() {
         let name = run_dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
         bail!("run {name} failed ({status}); its log is {}", log_path.display());
     }
-    check_overrides(run_dir, overrides)
+    Ok(())
 }
 
-/// A sweep's run folder is named by its method (algorithm, variant) and seed only, so it records
-/// the overrides it was trained with (`sweep-set.json`; an ablation's older folders,
-/// `ablation-set.json`): a sweep whose settings changed since is refused rather than answered
-/// from the old runs. A finished folder without a record (an older build's) takes these.
+/// Beside the run folder (`<run>.set.json`, as `<run>.log`): a new run needs an empty folder.
+fn overrides_record(run_dir: &Path) -> PathBuf {
+    PathBuf::from(format!("{}.set.json", run_dir.display()))
+}
+
+/// A sweep's run folder is named by its method (algorithm, variant) and seed only, so the
+/// overrides it was trained with are recorded (`<run>.set.json`; an ablation's older folders
+/// hold `ablation-set.json`): a finished run whose sweep's settings changed since is refused
+/// rather than answered from. A finished run of an older build without a record is taken as
+/// trained with these, and says so.
 pub(crate) fn check_overrides(run_dir: &Path, overrides: &[String]) -> Result<()> {
-    let path = run_dir.join("sweep-set.json");
-    let recorded = [&path, &run_dir.join("ablation-set.json")].into_iter().find_map(|p| std::fs::read_to_string(p).ok().map(|t| (p.clone(), t)));
-    match recorded {
-        Some((from, text)) => {
-            let old: Vec<String> = serde_json::from_str(&text).with_context(|| format!("{} is damaged", from.display()))?;
-            anyhow::ensure!(
-                old == overrides,
-                "{} was trained with {old:?}, but the sweep now sets {overrides:?}: remove the folder to train it again, or give the sweep another output folder (--out)",
-                run_dir.display()
-            );
-            Ok(())
-        }
-        None => {
-            std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-            opr_learner::checkpoint::write_atomically(&path, serde_json::to_string(overrides)?.as_bytes()).with_context(|| format!("writing {}", path.display()))
-        }
-    }
+    let path = overrides_record(run_dir);
+    let recorded = [path.clone(), run_dir.join("ablation-set.json")].into_iter().find_map(|p| std::fs::read_to_string(&p).ok().map(|t| (p, t)));
+    let Some((from, text)) = recorded else {
+        eprintln!("  {}: no record of the settings it was trained with (an older build's run): taken as this sweep's", run_dir.display());
+        return opr_learner::checkpoint::write_atomically(&path, serde_json::to_string(overrides)?.as_bytes()).with_context(|| format!("writing {}", path.display()));
+    };
+    let old: Vec<String> = serde_json::from_str(&text).with_context(|| format!("{} is damaged", from.display()))?;
+    anyhow::ensure!(
+        old == overrides,
+        "{} was trained with {old:?}, but the sweep now sets {overrides:?}: remove the folder to train it again, or give the sweep another output folder (--out)",
+        run_dir.display()
+    );
+    Ok(())
 }
 
 /// The sweep's output folder (`--out`, else `<runs_dir of the base config>/<sweep file name>`),

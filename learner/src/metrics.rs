@@ -1,13 +1,13 @@
 //! Training metrics: episode statistics recovered from chunks, and the run folder's `metrics.csv`.
 
-use opr_proto::traj::{TrajView, FLAG_DONE, FLAG_SUCCESS, FLAG_TRUNCATED};
+use opr_proto::traj::{TrajView, FIRST_EPISODE_ID, FLAG_DONE, FLAG_SUCCESS, FLAG_TRUNCATED};
 use std::collections::{HashMap, VecDeque};
 use std::io::Write;
 use std::path::Path;
 
 /// Follows every agent's episode across its chunks and keeps the last `window` finished episodes.
 /// Only an episode seen from its start is counted: one whose start is not known (the first seen
-/// of an agent past its episode 0, the next after chunks were lost with an episode's end, those
+/// of an agent past its first episode, the next after chunks were lost with an episode's end, those
 /// in progress when a learner resumed, whose chunks since the checkpoint are gone) is followed to
 /// its end but not counted with a return it only partly holds. Checkpointed whole: a resumed run
 /// keeps its solve window.
@@ -67,17 +67,17 @@ impl EpisodeTracker {
                 let i = t * a_n + a;
                 let ep = v.episode_ids()[i];
                 let entry = self.running.entry(agent).or_insert_with(|| {
-                    // An agent's first chunk of a fresh run starts its episode 0.
-                    if ep != 0 || self.resumed {
+                    // An agent's first chunk of a fresh run starts its first episode.
+                    if ep != FIRST_EPISODE_ID || self.resumed {
                         self.unknown_start.insert(agent);
                     }
                     (ep, 0.0, 0)
                 });
                 if entry.0 != ep {
                     // Another episode than the one expected: the chunk with the end of the one
-                    // before (and this one's start) was lost; an actor restarted from episode 0
-                    // starts it here.
-                    if ep != 0 {
+                    // before (and this one's start) was lost; a restarted actor starts its first
+                    // episode here.
+                    if ep != FIRST_EPISODE_ID {
                         self.unknown_start.insert(agent);
                     } else {
                         self.unknown_start.remove(&agent);
@@ -323,31 +323,34 @@ mod tests {
     #[test]
     fn episodes_whose_chunks_were_lost_are_not_counted_short() {
         let feed = |t: &mut EpisodeTracker, steps: Vec<(u32, f32, u8)>| t.observe(&TrajView::parse(chunk_of(&steps).as_bytes(), &Expect::any()).unwrap());
-        // Episode 0 whole: counted, 10 steps.
+        // The first episode whole: counted, 10 steps.
         let mut t = EpisodeTracker::new(10);
-        feed(&mut t, five(0, None));
-        feed(&mut t, five(0, Some(4)));
-        assert_eq!((t.episodes, t.means()), (1, (10.0, 10.0, 0.0)));
-        // Losing the chunk that held episode 1's end and 2's start: 2 is not counted from its
-        // middle (a chunk lost within one episode the ids cannot show).
         feed(&mut t, five(1, None));
+        feed(&mut t, five(1, Some(4)));
+        assert_eq!((t.episodes, t.means()), (1, (10.0, 10.0, 0.0)));
+        // Losing the chunk that held episode 2's end and 3's start: 3 is not counted from its
+        // middle (a chunk lost within one episode the ids cannot show).
         feed(&mut t, five(2, None));
-        feed(&mut t, five(2, Some(2)));
-        assert_eq!(t.episodes, 1, "episode 2 was seen from its middle");
-        // Episode 3 started within that chunk, seen from its start: counted, 2 + 2 steps.
-        feed(&mut t, five(3, Some(1)));
+        feed(&mut t, five(3, None));
+        feed(&mut t, five(3, Some(2)));
+        assert_eq!(t.episodes, 1, "episode 3 was seen from its middle");
+        // Episode 4 started within that chunk, seen from its start: counted, 2 + 2 steps.
+        feed(&mut t, five(4, Some(1)));
         assert_eq!(t.episodes, 2);
         assert_eq!(t.recent.back(), Some(&(4.0, 4, false)));
         // A resumed tracker counts none of the episodes then in progress.
         let mut r = t.clone().resumed();
-        feed(&mut r, five(4, Some(4)));
-        assert_eq!(r.episodes, 2, "episode 4 was in progress at the checkpoint");
         feed(&mut r, five(5, Some(4)));
+        assert_eq!(r.episodes, 2, "episode 5 was in progress at the checkpoint");
+        feed(&mut r, five(6, Some(4)));
         assert_eq!(r.episodes, 3);
-        // A first chunk past an agent's episode 0 starts no known episode either.
+        // A first chunk past an agent's first episode starts no known episode either; a
+        // restarted actor's first episode is known again.
         let mut late = EpisodeTracker::new(10);
         feed(&mut late, five(9, Some(4)));
         assert_eq!(late.episodes, 0);
+        feed(&mut late, five(FIRST_EPISODE_ID, Some(4)));
+        assert_eq!(late.episodes, 1);
         // An old checkpoint's tracker (without the new fields) still loads.
         let json = serde_json::json!({"window": 10, "running": {}, "recent": [], "episodes": 3});
         assert_eq!(serde_json::from_value::<EpisodeTracker>(json).unwrap().episodes, 3);
@@ -358,7 +361,7 @@ mod tests {
         let shape = TrajShape { agents: 1, steps: 3, obs_len: 1, obs_dtype: ObsDtype::F32, num_actions: 2, state_len: 0 };
         let mut buf = opr_proto::AlignedBuf::zeroed(shape.total_len());
         let mut w = TrajWriter::new(buf.as_mut_bytes(), TrajKind::Chunk, shape).unwrap();
-        for (t, (ep, flags)) in [(0, 0), (0, FLAG_DONE | FLAG_SUCCESS), (1, 0)].into_iter().enumerate() {
+        for (t, (ep, flags)) in [(1, 0), (1, FLAG_DONE | FLAG_SUCCESS), (2, 0)].into_iter().enumerate() {
             w.set_step(t, 0, ep, &[0.0f32], 0, 2.0, flags, &[0.5, 0.5], &[0.0, 0.0]);
         }
         w.set_bootstrap_obs(0, &[0.0f32]);

@@ -58,7 +58,8 @@ fn chunk(i: usize, target: u32, version: u64) -> AlignedBuf {
             let flags = if g % 5 == 4 { FLAG_DONE | if g % 10 == 4 { FLAG_SUCCESS } else { 0 } } else { 0 };
             let mu = if g.is_multiple_of(2) { [0.6, 0.4] } else { [0.3, 0.7] };
             let reward = if g % 5 == 4 { 1.0 } else { -0.1 * (g % 3) as f32 };
-            w.set_step(t, a, (g / 5) as u32, &obs(g, a), (g % 2) as u8, reward, flags, &mu, &[0.1, -0.2]);
+            // Numbered from the first episode id, as an actor numbers them.
+            w.set_step(t, a, (g / 5) as u32 + opr_proto::traj::FIRST_EPISODE_ID, &obs(g, a), (g % 2) as u8, reward, flags, &mu, &[0.1, -0.2]);
         }
     }
     for a in 0..2 {

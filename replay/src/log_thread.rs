@@ -27,17 +27,11 @@ fn begin_segment(log: &mut EpisodeLog, tracker: &mut SegmentTracker) -> Result<u
     for t in tracker.targets.clone() {
         log.append(&StoreEvent::TargetAdded(t), None)?;
     }
-    let mut carried = 0;
-    tracker.carried.retain(|c| match log.append(&StoreEvent::Stored { seq: c.seq, key: c.key, target: 0 }, Some(&c.bytes)) {
-        Ok(()) => {
-            carried += 1;
-            true
-        }
-        Err(e) => {
-            tracing::warn!("logged episode {} cannot be written again ({e}); it goes with its segment", c.seq);
-            false
-        }
-    });
+    // Checked writable when carried: an error here is the disk's, and nothing is deleted.
+    for c in &tracker.carried {
+        log.append(&StoreEvent::Stored { seq: c.seq, key: c.key, target: 0 }, Some(&c.bytes))?;
+    }
+    let carried = tracker.carried.len() as u64;
     log.commit()?;
     for path in tracker.collectable() {
         if let Err(e) = std::fs::remove_file(&path) {

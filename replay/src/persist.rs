@@ -321,16 +321,23 @@ impl SegmentTracker {
     /// (evicted before a restart, or lost to damage) can be collected. Each episode the restore
     /// left out (`skipped`: another world's, or values this build refuses) is carried: every new
     /// segment logs it again after the targets, so the log keeps it (a resume with the run's own
-    /// world, or a build that accepts it, gets it back) while the old segments still go.
+    /// world, or a build that accepts it, gets it back) while the old segments still go. One this
+    /// build cannot write again (a layout it does not read) keeps its segment instead.
     pub fn rebuild(reports: &[SegmentReport], records: &[LogRecord], store: &crate::store::EpisodeStore, skipped: &[crate::store::SkippedEpisode]) -> Self {
-        let live: HashSet<u64> = store.tables.iter().flat_map(|t| t.iter_keyed().map(|(_, e)| e.seq)).collect();
-        let skipped: HashSet<u64> = skipped.iter().map(|s| s.seq).collect();
-        let mut carried: Vec<CarriedEpisode> = Vec::new();
-        for record in records {
-            match record {
-                LogRecord::Episode { seq, key, bytes } if skipped.contains(seq) && !carried.iter().any(|c| c.seq == *seq) => carried.push(CarriedEpisode { seq: *seq, key: *key, bytes: bytes.clone() }),
-                LogRecord::Eviction { seq, .. } => carried.retain(|c| c.seq != *seq),
-                _ => {}
+        let mut live: HashSet<u64> = store.tables.iter().flat_map(|t| t.iter_keyed().map(|(_, e)| e.seq)).collect();
+        let evicted_after: HashMap<u64, usize> = records.iter().enumerate().filter_map(|(i, r)| if let LogRecord::Eviction { seq, .. } = r { Some((*seq, i)) } else { None }).collect();
+        let mut carried = Vec::new();
+        for s in skipped {
+            // A number also live is another episode's (a log that reused numbers); one evicted
+            // after it was logged is gone.
+            let LogRecord::Episode { seq, key, bytes } = &records[s.record] else { continue };
+            if live.contains(seq) || evicted_after.get(seq).is_some_and(|&e| e > s.record) {
+                continue;
+            }
+            if episode_view(bytes, |_| ()).is_ok() {
+                carried.push(CarriedEpisode { seq: *seq, key: *key, bytes: bytes.clone() });
+            } else {
+                live.insert(*seq);
             }
         }
         let mut tracker = Self { targets: store.target_order(), carried, ..Self::default() };

@@ -36,6 +36,8 @@ fn ordered_bits(x: f32) -> u32 {
 pub struct SkippedEpisode {
     pub seq: u64,
     pub reason: String,
+    /// Where its first record is in the records restored.
+    pub record: usize,
 }
 
 /// A stored episode: its validated message bytes and what retention and stats need.
@@ -320,8 +322,9 @@ impl EpisodeStore {
     pub fn restore(&mut self, records: &[crate::persist::LogRecord], expect: &opr_proto::traj::Expect) -> Result<Vec<SkippedEpisode>, String> {
         use crate::persist::LogRecord;
         let mut skipped = Vec::new();
+        let mut skipped_seqs = std::collections::HashSet::new();
         let mut refused_by_retention = 0;
-        for r in records {
+        for (record, r) in records.iter().enumerate() {
             match r {
                 LogRecord::Target(t) => self.add_target(*t).map_err(|e| e.to_string())?,
                 LogRecord::Episode { seq, key, bytes } => {
@@ -332,8 +335,8 @@ impl EpisodeStore {
                         Ok(view) => view,
                         Err(reject) => {
                             // The log carries it forward (a copy per segment), so it is listed once.
-                            if !skipped.iter().any(|s: &SkippedEpisode| s.seq == *seq) {
-                                skipped.push(SkippedEpisode { seq: *seq, reason: reject.to_string() });
+                            if skipped_seqs.insert(*seq) {
+                                skipped.push(SkippedEpisode { seq: *seq, reason: reject.to_string(), record });
                             }
                             continue;
                         }
