@@ -156,7 +156,7 @@ pub fn run(args: &ExperimentArgs) -> Result<()> {
     let started = std::time::Instant::now();
     let random = evaluate_random(&a.eval_world, 0, a.eval_episodes, a.eval_max_steps, EVAL_SEED)?;
     let name = |run: &Run| run.dir_name(&a);
-    // Every folder is checked against its variant's overrides, trained or not.
+    // A finished folder is checked against its variant's overrides (`check_overrides`).
     let train = |run: &Run, run_dir: &Path| train_run(&dir.join(&a.base), &run.overrides(&a), run_dir, finished);
     let (outcomes, failed) = train_and_collect(args, &out, &runs, name, train, |run, run_dir| outcome(run, run_dir, &a))?;
     let wall_s = started.elapsed().as_secs_f64();

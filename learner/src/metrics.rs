@@ -23,6 +23,10 @@ pub struct EpisodeTracker {
     /// A resumed learner: an agent first seen now may be in any episode, even its first.
     #[serde(default)]
     resumed: bool,
+    /// Since a target switch, at which every actor starts each agent's next episode: an agent
+    /// first seen now starts a known one whatever its id.
+    #[serde(default)]
+    switched: bool,
     /// (return, length, success) of the last `window` finished episodes.
     recent: VecDeque<(f64, u32, bool)>,
     /// Episodes finished over the whole run (not reset with the window).
@@ -31,23 +35,25 @@ pub struct EpisodeTracker {
 
 impl EpisodeTracker {
     pub fn new(window: usize) -> Self {
-        Self { window, running: HashMap::new(), unknown_start: Default::default(), resumed: false, recent: VecDeque::new(), episodes: 0 }
+        Self { window, running: HashMap::new(), unknown_start: Default::default(), resumed: false, switched: false, recent: VecDeque::new(), episodes: 0 }
     }
 
     /// The tracker as a resumed learner continues it: the chunks trained on after its checkpoint
     /// are lost, so no episode in progress is known from its start.
     pub fn resumed(mut self) -> Self {
         self.unknown_start.extend(self.running.keys().copied());
-        self.resumed = true;
+        (self.resumed, self.switched) = (true, false);
         self
     }
 
     /// Forgets the window and the episodes in progress (a new curriculum target), keeping the count.
     pub fn reset_window(&mut self) {
-        // Episodes in progress go on under the new target: their starts are known no more.
-        self.unknown_start.extend(self.running.keys().copied());
+        // The actors drop the episodes in progress and start new ones on the new target (only
+        // its chunks are observed from now on).
         self.running.clear();
+        self.unknown_start.clear();
         self.recent.clear();
+        (self.resumed, self.switched) = (false, true);
     }
 
     /// The same episodes with another window length (a resumed run's config may change it).
@@ -68,7 +74,7 @@ impl EpisodeTracker {
                 let ep = v.episode_ids()[i];
                 let entry = self.running.entry(agent).or_insert_with(|| {
                     // An agent's first chunk of a fresh run starts its first episode.
-                    if ep != FIRST_EPISODE_ID || self.resumed {
+                    if !self.switched && (ep != FIRST_EPISODE_ID || self.resumed) {
                         self.unknown_start.insert(agent);
                     }
                     (ep, 0.0, 0)
@@ -351,6 +357,10 @@ mod tests {
         assert_eq!(late.episodes, 0);
         feed(&mut late, five(FIRST_EPISODE_ID, Some(4)));
         assert_eq!(late.episodes, 1);
+        // After a target switch the actors start new episodes: an agent first seen then starts one.
+        late.reset_window();
+        feed(&mut late, five(12, Some(4)));
+        assert_eq!(late.episodes, 2);
         // An old checkpoint's tracker (without the new fields) still loads.
         let json = serde_json::json!({"window": 10, "running": {}, "recent": [], "episodes": 3});
         assert_eq!(serde_json::from_value::<EpisodeTracker>(json).unwrap().episodes, 3);

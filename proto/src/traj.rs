@@ -23,8 +23,8 @@ use crate::reject::{Reject, RejectReason};
 use crate::{align8, MAX_ACTIONS, MAX_STATE_LEN, MAX_TARGETS};
 use bytemuck::{Pod, Zeroable};
 
-/// The id of an agent's first episode in an actor process's life: each reset numbers the next
-/// episode one on, from 0 (a restarted actor numbers from here again).
+/// The id of an agent's first episode in an actor process's life (a restarted actor's agents
+/// start here again); each reset numbers the next episode one on.
 pub const FIRST_EPISODE_ID: u32 = 1;
 
 /// Step flag bits.

@@ -330,7 +330,7 @@ impl SegmentTracker {
         for s in skipped {
             // A number also live is another episode's (a log that reused numbers); one evicted
             // after it was logged is gone.
-            let LogRecord::Episode { seq, key, bytes } = &records[s.record] else { continue };
+            let Some(LogRecord::Episode { seq, key, bytes }) = records.get(s.record) else { continue };
             if live.contains(seq) || evicted_after.get(seq).is_some_and(|&e| e > s.record) {
                 continue;
             }
