@@ -284,7 +284,7 @@ fn spec_overrides(spec: &RunSpec, sweep: &Sweep) -> Vec<String> {
 }
 
 fn run_training(spec: &RunSpec, sweep_dir: &Path, sweep: &Sweep, run_dir: &Path) -> Result<()> {
-    train_run(&sweep_dir.join(&sweep.base), &spec_overrides(spec, sweep), run_dir, |s| s.stop_reason.starts_with("curriculum"))
+    train_run(&sweep_dir.join(&sweep.base), &spec_overrides(spec, sweep), run_dir, curriculum_finished)
 }
 
 /// Trains one run of a sweep as an `opr up` child process (its output in `<run_dir>.log`), unless
@@ -302,8 +302,7 @@ pub(crate) fn train_run(base: &Path, overrides: &[String], run_dir: &Path, finis
     }
     std::fs::create_dir_all(run_dir.parent().expect("runs folder"))?;
     // Recorded before it trains: a run that finishes was trained with these.
-    let record = overrides_record(run_dir);
-    opr_learner::checkpoint::write_atomically(&record, serde_json::to_string(overrides)?.as_bytes()).with_context(|| format!("writing {}", record.display()))?;
+    write_overrides(&overrides_record(run_dir), overrides)?;
     let exe = std::env::current_exe().context("finding the opr binary")?;
     let mut cmd = std::process::Command::new(exe);
     cmd.arg("up").arg(base).arg("--run-dir").arg(run_dir).arg("--quiet");
@@ -318,6 +317,15 @@ pub(crate) fn train_run(base: &Path, overrides: &[String], run_dir: &Path, finis
         bail!("run {name} failed ({status}); its log is {}", log_path.display());
     }
     Ok(())
+}
+
+/// A curriculum run that went through its last stage.
+fn curriculum_finished(s: &Summary) -> bool {
+    s.stop_reason.starts_with("curriculum")
+}
+
+fn write_overrides(path: &Path, overrides: &[String]) -> Result<()> {
+    opr_learner::checkpoint::write_atomically(path, serde_json::to_string(overrides)?.as_bytes()).with_context(|| format!("writing {}", path.display()))
 }
 
 /// Beside the run folder (`<run>.set.json`, as `<run>.log`): a new run needs an empty folder.
@@ -335,7 +343,7 @@ pub(crate) fn check_overrides(run_dir: &Path, overrides: &[String]) -> Result<()
     let recorded = [path.clone(), run_dir.join("ablation-set.json")].into_iter().find_map(|p| std::fs::read_to_string(&p).ok().map(|t| (p, t)));
     let Some((from, text)) = recorded else {
         eprintln!("  {}: no record of the settings it was trained with (an older build's run): taken as this sweep's", run_dir.display());
-        return opr_learner::checkpoint::write_atomically(&path, serde_json::to_string(overrides)?.as_bytes()).with_context(|| format!("writing {}", path.display()));
+        return write_overrides(&path, overrides);
     };
     let old: Vec<String> = serde_json::from_str(&text).with_context(|| format!("{} is damaged", from.display()))?;
     anyhow::ensure!(
@@ -404,7 +412,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
             continue;
         };
         let summary: Summary = serde_json::from_str(&summary_text)?;
-        if !summary.stop_reason.starts_with("curriculum") {
+        if !curriculum_finished(&summary) {
             eprintln!("skipping {}: not finished ({})", spec.dir_name(), summary.stop_reason);
             continue;
         }
