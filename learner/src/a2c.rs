@@ -172,6 +172,35 @@ impl RolloutBatch {
         self.episode_ids.clear();
     }
 
+    /// The batch of these rollouts (an index may repeat), in this order. O(their size).
+    pub fn select(&self, picked: &[usize]) -> RolloutBatch {
+        let (t, o, st) = (self.steps, self.obs_len, self.state_len);
+        // Each field's per-rollout piece is `len / rollouts` long (empty fields stay empty).
+        fn gather<T: Copy>(v: &[T], rollouts: usize, picked: &[usize]) -> Vec<T> {
+            let per = if rollouts == 0 { 0 } else { v.len() / rollouts };
+            picked.iter().flat_map(|&i| v[i * per..(i + 1) * per].iter().copied()).collect()
+        }
+        let r = self.rollouts;
+        debug_assert_eq!((self.obs.len(), self.actions.len(), self.state.len()), (r * (t + 1) * o, r * t, r * st));
+        RolloutBatch {
+            steps: t,
+            obs_len: o,
+            rollouts: picked.len(),
+            obs: gather(&self.obs, r, picked),
+            targets: gather(&self.targets, r, picked),
+            actions: gather(&self.actions, r, picked),
+            rewards: gather(&self.rewards, r, picked),
+            flags: gather(&self.flags, r, picked),
+            mu_taken: gather(&self.mu_taken, r, picked),
+            policy_versions: gather(&self.policy_versions, r, picked),
+            hosts: gather(&self.hosts, r, picked),
+            state_len: st,
+            state: gather(&self.state, r, picked),
+            agent_ids: gather(&self.agent_ids, r, picked),
+            episode_ids: gather(&self.episode_ids, r, picked),
+        }
+    }
+
     /// Appends every agent of a validated chunk. Chunks of another length than the first start a
     /// mismatch error (the actors of one run share t_max). O(chunk).
     pub fn push_chunk(&mut self, v: &TrajView) -> std::result::Result<(), ChunkMismatch> {

@@ -136,7 +136,7 @@ pub fn make(kind: AlgorithmKind, model: &Model, config: &crate::config::LearnerC
             }
             Box::new(crate::ppo::Ppo::new(a2c, config.ppo, seed))
         }
-        AlgorithmKind::Dqn => Box::new(crate::dqn::Dqn::new(a2c, config.dqn, model, config.env_step_budget())?),
+        AlgorithmKind::Dqn => Box::new(crate::dqn::Dqn::new(a2c, config.dqn, model, config.env_step_budget(), seed)?),
         AlgorithmKind::Acktr => Box::new(crate::acktr::Acktr::new(a2c, config.acktr, model)?),
     })
 }

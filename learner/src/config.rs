@@ -217,10 +217,11 @@ fn validate_dqn(c: &DqnConfig) -> Result<(), ConfigError> {
     let d = DqnConfig::default();
     count("learner.dqn.batch_size", c.batch_size, 1, opr_proto::sample::SampleRequest::MAX_COUNT)?;
     count("learner.dqn.n_step", c.n_step, 1, opr_proto::sample::SampleRequest::MAX_WINDOW)?;
+    count("learner.dqn.large_batch", c.large_batch, 1, 64)?;
     // A gradient step's windows are one sample request: at most MAX_COUNT transitions in all.
-    let per_step = c.batch_size.div_ceil(c.n_step) * c.n_step;
+    let per_step = c.batch_size.div_ceil(c.n_step) * c.n_step * c.large_batch;
     if per_step > opr_proto::sample::SampleRequest::MAX_COUNT {
-        return Err(ConfigError::new("learner.dqn.batch_size", format!("{} rounds up to {per_step} transitions in windows of learner.dqn.n_step = {}, more than the {} of one sample request", c.batch_size, c.n_step, opr_proto::sample::SampleRequest::MAX_COUNT)));
+        return Err(ConfigError::new("learner.dqn.batch_size", format!("{} rounds up to {per_step} transitions in windows of learner.dqn.n_step = {} (times learner.dqn.large_batch = {}), more than the {} of one sample request", c.batch_size, c.n_step, c.large_batch, opr_proto::sample::SampleRequest::MAX_COUNT)));
     }
     positive("learner.dqn.replay_ratio", c.replay_ratio, d.replay_ratio)?;
     in_range("learner.dqn.epsilon_start", c.epsilon_start, Closed(0.0), Closed(1.0), d.epsilon_start)?;
@@ -408,6 +409,11 @@ mod tests {
         let e = err(|c| c.dqn.dueling = true);
         assert!(e.contains("learner.dqn.dueling") && e.contains("acer"), "{e}");
         LearnerConfig { algorithm: AlgorithmKind::Dqn, dqn: crate::dqn::DqnConfig { dueling: true, ..Default::default() }, ..Default::default() }.validate().unwrap();
+        // LaBER's large batch is one sample request too: 64 × 64 = 4096 transitions pass, 65 × 64 not.
+        assert!(err(|c| c.dqn.large_batch = 0).contains("learner.dqn.large_batch"));
+        LearnerConfig { dqn: crate::dqn::DqnConfig { large_batch: 64, ..Default::default() }, ..Default::default() }.validate().unwrap();
+        let e = err(|c| (c.dqn.large_batch, c.dqn.batch_size) = (64, 65));
+        assert!(e.contains("learner.dqn.large_batch = 64") && e.contains("4096"), "{e}");
     }
 
     #[test]

@@ -14,6 +14,8 @@ use crate::error::LearnerError;
 use crate::net::Model;
 use candle_core::Tensor;
 use opr_proto::params::Behaviour;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
 use opr_proto::traj::FLAG_DONE;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -58,11 +60,19 @@ pub struct DqnConfig {
     pub n_step: u32,
     /// A dueling Q head (V(s) + A(s,·) − mean A, Wang et al. 2016; Stable Baselines' DQN default).
     pub dueling: bool,
+    /// m of Large Batch Experience Replay (LaBER-mean, Lahire et al. 2022), a prioritised replay
+    /// that keeps no priorities: each gradient step asks the replay server for m times its batch
+    /// (uniformly, as always), computes every window's TD error with the current networks, draws
+    /// the batch from them in proportion to |δ| (a window's mean), and weighs each drawn window by
+    /// mean |δ| / its |δ| so the step stays unbiased. What PER (Schaul et al. 2016) gets from a
+    /// sum tree of stale priorities, from fresh ones, and with no priority updates sent back to
+    /// the replay server. 1: off (the batch as sampled).
+    pub large_batch: u32,
 }
 
 impl Default for DqnConfig {
     fn default() -> Self {
-        Self { batch_size: 64, replay_ratio: 4.0, target_update_every: 250, double: true, loss: TdLoss::Huber, epsilon_start: 1.0, epsilon_end: 0.05, epsilon_fraction: 0.5, learning_starts: 1000, n_step: 1, dueling: false }
+        Self { batch_size: 64, replay_ratio: 4.0, target_update_every: 250, double: true, loss: TdLoss::Huber, epsilon_start: 1.0, epsilon_end: 0.05, epsilon_fraction: 0.5, learning_starts: 1000, n_step: 1, dueling: false, large_batch: 1 }
     }
 }
 
@@ -100,12 +110,14 @@ pub struct Dqn {
     target: Option<Model>,
     /// The run's env-step budget (ε's schedule spans a share of it).
     budget: u64,
+    /// The run's seed (LaBER's draws, with the step count: the same after a resume).
+    seed: u64,
 }
 
 impl Dqn {
-    pub fn new(a2c: A2c, config: DqnConfig, model: &Model, budget: u64) -> candle_core::Result<Self> {
+    pub fn new(a2c: A2c, config: DqnConfig, model: &Model, budget: u64, seed: u64) -> candle_core::Result<Self> {
         let target = if config.target_update_every > 0 { Some(copy_of(model)?) } else { None };
-        Ok(Self { a2c, config, target, budget })
+        Ok(Self { a2c, config, target, budget, seed })
     }
 
     /// Gradient steps for an update that received `fresh` env steps.
@@ -118,6 +130,11 @@ impl Dqn {
     /// the bootstrap Q̂(s_T) there, cut at a terminal step; a time-out bootstraps from its own row
     /// (its next observation is the next episode's), as A2C's n-step returns do.
     pub fn loss(&self, model: &Model, batch: &RolloutBatch) -> candle_core::Result<(Tensor, UpdateStats)> {
+        self.weighted_loss(model, batch, None)
+    }
+
+    /// Each step's TD error Q(s, a) − y (the graph kept for the gradient), rollout-major.
+    fn td_errors(&self, model: &Model, batch: &RolloutBatch) -> candle_core::Result<Tensor> {
         let (t_n, dev) = (batch.steps, &model.device);
         let rows: Vec<u32> = batch.targets.iter().flat_map(|&t| std::iter::repeat_n(t, t_n + 1)).collect();
         let q_all = model.net.forward(&model.input(&batch.obs, &rows)?)?.q;
@@ -134,19 +151,69 @@ impl Dqn {
         let q_s = q_all.index_select(&Tensor::from_vec(step_rows, n, dev)?, 0)?;
         let actions = Tensor::from_slice(&batch.actions, (n, 1), dev)?;
         let q_a = q_s.gather(&actions, 1)?.squeeze(1)?;
-        let td = (q_a - Tensor::from_vec(y, n, dev)?)?;
-        let loss = match self.config.loss {
-            TdLoss::Mse => (td.sqr()? * 0.5)?.mean_all()?,
+        q_a - Tensor::from_vec(y, n, dev)?
+    }
+
+    /// The TD loss with each window (rollout) weighted (`None`: all 1), averaged over the steps.
+    fn weighted_loss(&self, model: &Model, batch: &RolloutBatch, window_weights: Option<&[f32]>) -> candle_core::Result<(Tensor, UpdateStats)> {
+        let td = self.td_errors(model, batch)?;
+        let per_step = match self.config.loss {
+            TdLoss::Mse => (td.sqr()? * 0.5)?,
             TdLoss::Huber => {
                 let a = td.abs()?;
                 let quad = a.clamp(0.0f32, 1.0f32)?;
-                ((quad.sqr()? * 0.5)? + (a - &quad)?)?.mean_all()?
+                ((quad.sqr()? * 0.5)? + (a - &quad)?)?
+            }
+        };
+        let n = td.dims1()?;
+        let loss = match window_weights {
+            None => per_step.mean_all()?,
+            Some(w) => {
+                let steps: Vec<f32> = w.iter().flat_map(|&w| std::iter::repeat_n(w, batch.steps)).collect();
+                (per_step * Tensor::from_vec(steps, n, td.device())?)?.mean_all()?
             }
         };
         let value = loss.to_scalar::<f32>()?;
         // No policy loss or entropy: the Q head is all DQN trains.
         Ok((loss, UpdateStats { loss: value, policy_loss: 0.0, value_loss: value, entropy: 0.0, entropy_weight: 0.0, mean_rho: 1.0, grad_norm: 0.0, samples: n, hbsr: 0.0, least_action_prob: 0.0, action_floor_weight: 0.0 }))
     }
+
+    /// LaBER's step: the batch drawn from the large one `batch` by |δ|, and its weights.
+    fn prioritised(&self, model: &Model, batch: &RolloutBatch) -> candle_core::Result<(RolloutBatch, Vec<f32>)> {
+        let td: Vec<f32> = self.td_errors(model, batch)?.detach().to_vec1()?;
+        let priorities: Vec<f32> = td.chunks(batch.steps).map(|w| w.iter().map(|d| d.abs()).sum::<f32>() / batch.steps as f32).collect();
+        let windows = self.config.batch_size.div_ceil(self.config.n_step) as usize;
+        let mut rng = StdRng::seed_from_u64(self.seed.rotate_left(17) ^ self.a2c.opt.t.wrapping_mul(0x9e37_79b9_7f4a_7c15));
+        let (picked, weights) = draw_by_priority(&priorities, windows, &mut rng);
+        Ok((batch.select(&picked), weights))
+    }
+}
+
+/// LaBER-mean's draw: `k` indices with replacement, each i with probability pᵢ / Σp, and each
+/// drawn one's weight p̄ / pᵢ (p̄ the mean priority), so that a weighted mean over the draws has
+/// the expectation of the plain mean over all. Uniform draws of weight 1 when every priority is
+/// 0 (or not finite). O(n + k log n).
+pub fn draw_by_priority(priorities: &[f32], k: usize, rng: &mut impl Rng) -> (Vec<usize>, Vec<f32>) {
+    let n = priorities.len();
+    let total: f64 = priorities.iter().map(|&p| p as f64).sum();
+    if n == 0 || !(total > 0.0 && total.is_finite()) {
+        return ((0..k).map(|_| rng.random_range(0..n.max(1))).collect(), vec![1.0; k]);
+    }
+    let mut cumulative = Vec::with_capacity(n);
+    let mut sum = 0.0f64;
+    for &p in priorities {
+        sum += p as f64;
+        cumulative.push(sum);
+    }
+    let mean = total / n as f64;
+    let picked: Vec<usize> = (0..k)
+        .map(|_| {
+            let u = rng.random::<f64>() * total;
+            cumulative.partition_point(|&c| c <= u).min(n - 1)
+        })
+        .collect();
+    let weights = picked.iter().map(|&i| (mean / priorities[i] as f64) as f32).collect();
+    (picked, weights)
 }
 
 /// A separate network holding `model`'s current weights.
@@ -169,12 +236,17 @@ impl Algorithm for Dqn {
     fn transition_plan(&self, fresh_steps: usize, stored: &mut dyn FnMut() -> u64) -> Option<TransitionPlan> {
         let steps = if stored() >= self.config.learning_starts { self.steps_for(fresh_steps) } else { 0 };
         let window = self.config.n_step;
-        Some(TransitionPlan { windows: self.config.batch_size.div_ceil(window), window, steps })
+        Some(TransitionPlan { windows: self.config.batch_size.div_ceil(window) * self.config.large_batch.max(1), window, steps })
     }
 
     fn transition_update(&mut self, model: &Model, batch: &RolloutBatch, penalty: &Penalty, guard: &LossGuard) -> Result<UpdateStats, LearnerError> {
         let penalty = penalty()?;
-        let (loss, mut stats) = self.loss(model, batch)?;
+        let (loss, mut stats) = if self.config.large_batch > 1 {
+            let (drawn, weights) = self.prioritised(model, batch)?;
+            self.weighted_loss(model, &drawn, Some(&weights))?
+        } else {
+            self.loss(model, batch)?
+        };
         guard("TD loss", stats.loss)?;
         stats.grad_norm = self.a2c.step(&loss, penalty)?;
         if let Some(t) = &self.target {
@@ -232,6 +304,49 @@ mod tests {
     }
 
     #[test]
+    fn laber_draws_by_priority_and_its_weights_undo_the_bias() {
+        // By hand: priorities 1 and 3 are drawn 1/4 and 3/4 of the time, weighted p̄/p = 2 and 2/3.
+        let mut rng = StdRng::seed_from_u64(7);
+        let (picked, weights) = draw_by_priority(&[1.0, 3.0], 40_000, &mut rng);
+        let share_of_1 = picked.iter().filter(|&&i| i == 1).count() as f64 / 40_000.0;
+        assert!((share_of_1 - 0.75).abs() < 0.01, "{share_of_1}");
+        for (&i, &w) in picked.iter().zip(&weights) {
+            assert!((w - [2.0, 2.0 / 3.0][i]).abs() < 1e-6);
+        }
+        // A weighted mean over the draws estimates the plain mean over all (here of f(i) = i²):
+        // the step LaBER takes is, in expectation, the uniform batch's.
+        let priorities: Vec<f32> = (0..50).map(|i| 0.1 + (i % 7) as f32).collect();
+        let (picked, weights) = draw_by_priority(&priorities, 200_000, &mut rng);
+        let estimate = picked.iter().zip(&weights).map(|(&i, &w)| w as f64 * (i * i) as f64).sum::<f64>() / picked.len() as f64;
+        let mean = (0..50).map(|i| (i * i) as f64).sum::<f64>() / 50.0;
+        assert!((estimate / mean - 1.0).abs() < 0.02, "{estimate} vs {mean}");
+        // Priorities that are all 0 (a converged batch) fall back to uniform draws of weight 1.
+        let (picked, weights) = draw_by_priority(&[0.0; 4], 1000, &mut rng);
+        assert!(weights.iter().all(|&w| w == 1.0) && (0..4).all(|i| picked.contains(&i)));
+    }
+
+    #[test]
+    fn a_laber_step_trains_on_the_windows_it_draws_from_the_large_batch() {
+        // Two windows, one with a large TD error and one with none: m = 2 asks for both, and the
+        // batch of one that is trained on is (almost always) the first.
+        let net = crate::net::NetConfig::mlp(2, 2, 1, 4);
+        let model = Model::new(net, 3).unwrap();
+        let a2c = A2c::new(&model, crate::a2c::A2cConfig { gamma: 0.5, ..Default::default() }).unwrap();
+        let config = DqnConfig { batch_size: 1, large_batch: 2, target_update_every: 0, double: false, learning_starts: 0, ..Default::default() };
+        let dqn = Dqn::new(a2c, config, &model, 100, 1).unwrap();
+        assert_eq!(dqn.transition_plan(64, &mut || 10).unwrap().windows, 2, "m × the batch is asked for");
+        let obs = vec![0.3, -0.2, 0.7, 0.1, -0.5, 0.4, 0.9, -0.8];
+        let q: Vec<Vec<f32>> = model.net.forward(&model.input(&obs, &[0; 4]).unwrap()).unwrap().q.to_vec2().unwrap();
+        // Window 1's reward makes its TD error exactly 0 (terminal: y = r = Q(s, a)).
+        let batch = RolloutBatch { steps: 1, obs_len: 2, rollouts: 2, obs, targets: vec![0, 0], actions: vec![0, 1], rewards: vec![100.0, q[2][1]], flags: vec![FLAG_DONE, FLAG_DONE], mu_taken: vec![0.5; 2], policy_versions: vec![0; 2], hosts: vec![0; 2], ..Default::default() };
+        let (drawn, weights) = dqn.prioritised(&model, &batch).unwrap();
+        assert_eq!((drawn.rollouts, drawn.rewards.clone(), drawn.obs.len()), (1, vec![100.0], 4));
+        // p̄ / p of the window with all the error: (|δ| / 2) / |δ|.
+        assert!((weights[0] - 0.5).abs() < 1e-6, "{weights:?}");
+        assert_eq!(batch.select(&[1, 1, 0]).actions, vec![1, 1, 0]);
+    }
+
+    #[test]
     fn epsilon_falls_linearly_over_its_share_of_the_budget_then_stays() {
         let c = DqnConfig { epsilon_start: 1.0, epsilon_end: 0.1, epsilon_fraction: 0.5, ..Default::default() };
         assert_eq!(epsilon(&c, 0, 1000), 1.0);
@@ -245,7 +360,7 @@ mod tests {
         let net = crate::net::NetConfig::mlp(2, 2, 1, 4);
         let model = Model::new(net, 3).unwrap();
         let a2c = A2c::new(&model, crate::a2c::A2cConfig::default()).unwrap();
-        let dqn = Dqn::new(a2c, DqnConfig { batch_size: 64, replay_ratio: 4.0, learning_starts: 1000, ..Default::default() }, &model, 100).unwrap();
+        let dqn = Dqn::new(a2c, DqnConfig { batch_size: 64, replay_ratio: 4.0, learning_starts: 1000, ..Default::default() }, &model, 100, 1).unwrap();
         // 640 fresh steps at ratio 4 and batch 64: 40 gradient steps, once the replay is full enough.
         let plan = |windows, window, steps| Some(TransitionPlan { windows, window, steps });
         assert_eq!(dqn.transition_plan(640, &mut || 999), plan(64, 1, 0));
@@ -254,7 +369,7 @@ mod tests {
         assert_eq!(dqn.transition_plan(640, &mut || 12), plan(64, 1, 0));
         // 3-step windows: 22 of them (66 transitions) per gradient step.
         let a2c = A2c::new(&model, crate::a2c::A2cConfig::default()).unwrap();
-        let dqn = Dqn::new(a2c, DqnConfig { batch_size: 64, replay_ratio: 4.0, learning_starts: 1000, n_step: 3, ..Default::default() }, &model, 100).unwrap();
+        let dqn = Dqn::new(a2c, DqnConfig { batch_size: 64, replay_ratio: 4.0, learning_starts: 1000, n_step: 3, ..Default::default() }, &model, 100, 1).unwrap();
         assert_eq!(dqn.transition_plan(640, &mut || 1000), plan(22, 3, 40));
     }
 
@@ -264,7 +379,7 @@ mod tests {
         let net = crate::net::NetConfig::mlp(2, 2, 1, 4);
         let model = Model::new(net, 3).unwrap();
         let a2c = A2c::new(&model, crate::a2c::A2cConfig { gamma: 0.5, ..Default::default() }).unwrap();
-        let dqn = Dqn::new(a2c, DqnConfig { target_update_every: 0, double: false, ..Default::default() }, &model, 100).unwrap();
+        let dqn = Dqn::new(a2c, DqnConfig { target_update_every: 0, double: false, ..Default::default() }, &model, 100, 1).unwrap();
         let obs = vec![0.3, -0.2, 0.7, 0.1];
         let batch = RolloutBatch { steps: 1, obs_len: 2, rollouts: 1, obs: obs.clone(), targets: vec![0], actions: vec![1], rewards: vec![2.0], flags: vec![0], mu_taken: vec![0.5], policy_versions: vec![0], hosts: vec![0], ..Default::default() };
         let (_, stats) = dqn.loss(&model, &batch).unwrap();
@@ -282,7 +397,7 @@ mod tests {
         let net = crate::net::NetConfig::mlp(2, 2, 1, 4);
         let model = Model::new(net, 5).unwrap();
         let a2c = A2c::new(&model, crate::a2c::A2cConfig { gamma: 0.5, ..Default::default() }).unwrap();
-        let dqn = Dqn::new(a2c, DqnConfig { target_update_every: 0, double: false, loss: TdLoss::Mse, n_step: 3, ..Default::default() }, &model, 100).unwrap();
+        let dqn = Dqn::new(a2c, DqnConfig { target_update_every: 0, double: false, loss: TdLoss::Mse, n_step: 3, ..Default::default() }, &model, 100, 1).unwrap();
         let obs = vec![0.3, -0.2, 0.7, 0.1, -0.5, 0.4, 0.9, -0.8];
         let q: Vec<Vec<f32>> = model.net.forward(&model.input(&obs, &[0; 4]).unwrap()).unwrap().q.to_vec2().unwrap();
         let max = |r: usize| q[r][0].max(q[r][1]);
