@@ -353,16 +353,17 @@ fn bench_learner(seconds: f64, set: &[String], algo: Option<AlgoArg>) -> Result<
         None => None,
     };
     let t0 = Instant::now();
-    let mut updates = 0u64;
+    let (mut updates, mut trained) = (0u64, 0usize);
     while t0.elapsed().as_secs_f64() < seconds {
-        match &transitions {
+        let stats = match &transitions {
             Some(t) => algorithm.transition_update(&model, t, &no_penalty, &unguarded)?,
             None => algorithm.on_policy(&model, &batch, &no_penalty, &unguarded)?,
         };
+        // What a step trained on (DQN's LaBER draws its batch from a larger sample).
+        trained = stats.samples;
         updates += 1;
     }
     let dt = t0.elapsed().as_secs_f64();
-    let trained = transitions.as_ref().unwrap_or(&batch).samples();
     // Off-policy: ACER + CLEAR on 16 replayed episodes of the rollout's agents.
     let episodes: Vec<opr_learner::acer::StoredEpisodeBatch> = finished
         .iter()

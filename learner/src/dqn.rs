@@ -178,14 +178,18 @@ impl Dqn {
         Ok((loss, UpdateStats { loss: value, policy_loss: 0.0, value_loss: value, entropy: 0.0, entropy_weight: 0.0, mean_rho: 1.0, grad_norm: 0.0, samples: n, hbsr: 0.0, least_action_prob: 0.0, action_floor_weight: 0.0 }))
     }
 
-    /// LaBER's step: the batch drawn from the large one `batch` by |δ|, and its weights.
-    fn prioritised(&self, model: &Model, batch: &RolloutBatch) -> candle_core::Result<(RolloutBatch, Vec<f32>)> {
+    /// LaBER's step: the batch drawn from the large one `batch` by |δ|, and its weights; `None`
+    /// if a TD error is not finite (the caller's guard stops the run, as it would on the loss).
+    fn prioritised(&self, model: &Model, batch: &RolloutBatch) -> candle_core::Result<Option<(RolloutBatch, Vec<f32>)>> {
         let td: Vec<f32> = self.td_errors(model, batch)?.detach().to_vec1()?;
+        if td.iter().any(|d| !d.is_finite()) {
+            return Ok(None);
+        }
         let priorities: Vec<f32> = td.chunks(batch.steps).map(|w| w.iter().map(|d| d.abs()).sum::<f32>() / batch.steps as f32).collect();
         let windows = self.config.batch_size.div_ceil(self.config.n_step) as usize;
         let mut rng = StdRng::seed_from_u64(self.seed.rotate_left(17) ^ self.a2c.opt.t.wrapping_mul(0x9e37_79b9_7f4a_7c15));
         let (picked, weights) = draw_by_priority(&priorities, windows, &mut rng);
-        Ok((batch.select(&picked), weights))
+        Ok(Some((batch.select(&picked), weights)))
     }
 }
 
@@ -242,7 +246,10 @@ impl Algorithm for Dqn {
     fn transition_update(&mut self, model: &Model, batch: &RolloutBatch, penalty: &Penalty, guard: &LossGuard) -> Result<UpdateStats, LearnerError> {
         let penalty = penalty()?;
         let (loss, mut stats) = if self.config.large_batch > 1 {
-            let (drawn, weights) = self.prioritised(model, batch)?;
+            let Some((drawn, weights)) = self.prioritised(model, batch)? else {
+                guard("TD error", f32::NAN)?;
+                return Err(LearnerError::NonFinite("a non-finite TD error in the large batch (learner.dqn.large_batch)".into()));
+            };
             self.weighted_loss(model, &drawn, Some(&weights))?
         } else {
             self.loss(model, batch)?
@@ -339,7 +346,7 @@ mod tests {
         let q: Vec<Vec<f32>> = model.net.forward(&model.input(&obs, &[0; 4]).unwrap()).unwrap().q.to_vec2().unwrap();
         // Window 1's reward makes its TD error exactly 0 (terminal: y = r = Q(s, a)).
         let batch = RolloutBatch { steps: 1, obs_len: 2, rollouts: 2, obs, targets: vec![0, 0], actions: vec![0, 1], rewards: vec![100.0, q[2][1]], flags: vec![FLAG_DONE, FLAG_DONE], mu_taken: vec![0.5; 2], policy_versions: vec![0; 2], hosts: vec![0; 2], ..Default::default() };
-        let (drawn, weights) = dqn.prioritised(&model, &batch).unwrap();
+        let (drawn, weights) = dqn.prioritised(&model, &batch).unwrap().expect("finite TD errors");
         assert_eq!((drawn.rollouts, drawn.rewards.clone(), drawn.obs.len()), (1, vec![100.0], 4));
         // p̄ / p of the window with all the error: (|δ| / 2) / |δ|.
         assert!((weights[0] - 0.5).abs() < 1e-6, "{weights:?}");
