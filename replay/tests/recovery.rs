@@ -414,7 +414,10 @@ fn garbage_and_tiny_files_do_not_panic() {
 /// A segment the first format's server wrote (`opr-traj-v1` records on channel 2), with what that
 /// server's `opr episodes --json --all` printed about it.
 fn first_format_fixture() -> (std::path::PathBuf, serde_json::Value) {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/opr-traj-v1");
+    // The package folder as cargo gives it when the test runs (a binary built in another checkout
+    // sharing this target folder still finds this checkout's files), else as it was at build time.
+    let package = std::env::var_os("CARGO_MANIFEST_DIR").map_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).to_path_buf(), std::path::PathBuf::from);
+    let dir = package.join("tests/fixtures/opr-traj-v1");
     let expected = serde_json::from_slice(&std::fs::read(dir.join("expected.json")).unwrap()).unwrap();
     (dir.join("episodes"), expected)
 }
