@@ -720,7 +720,10 @@ fn up_resume_continues_a_stopped_run() {
     let tmp = tempfile::tempdir().unwrap();
     let run_dir = tmp.path().join("resumed");
     let first = summary_of(&opr().args(up_args(&run_dir, &["--set", "learner.solve_return=0", "--set", "learner.max_env_steps=300000", "--set", "replay.capacity=100"])).output().unwrap());
-    let stored_before = episodes_json(&run_dir)["stored_total"].as_u64().unwrap();
+    let before = episodes_json(&run_dir);
+    let stored_before = before["stored_total"].as_u64().unwrap();
+    let later_lives = |v: &Value| v["episodes"].as_array().unwrap().iter().filter(|e| e["episode_id"].as_u64().unwrap() >= 1 << 31).count();
+    assert_eq!(later_lives(&before), 0, "a run's first start numbers its episodes from 1: {before}");
     let out = opr().env("OPR_LOG", "info").args(["up", "--quiet", "--resume"]).arg(&run_dir).args(["--set", "learner.max_env_steps=600000"]).output().unwrap();
     let second = summary_of(&out);
     assert_eq!(second["run_id"], first["run_id"]);
@@ -730,6 +733,9 @@ fn up_resume_continues_a_stopped_run() {
     assert!(log.contains(&format!("{} env steps, {} updates", first["env_steps"], first["updates"])), "{log}");
     let replay_log = std::fs::read_to_string(run_dir.join("logs/replay.log")).unwrap();
     assert!(replay_log.contains(&format!("resumed {stored_before} stored episodes")), "{replay_log}");
+    // The resumed actors began a later life: other episodes than the first start's, numbered apart.
+    let after = episodes_json(&run_dir);
+    assert!(later_lives(&after) > 0, "no episode of the resumed actors is stored: {after}");
 }
 
 #[test]

@@ -64,6 +64,8 @@ pub struct ActorPlan {
     pub agent_ids: Vec<u32>,
     pub net: NetConfig,
     pub config: ActorConfig,
+    /// Times the launcher restarted this process before (its `OPR_RESTARTS`).
+    pub restarts: u64,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -108,6 +110,20 @@ fn newest_params(sub: &BytesSubscriber, arch: u32, loaded: &mut bool, policy: &m
                 rejects.count(r.reason);
                 tracing::warn!("parameters rejected: {r}");
             }
+        }
+    }
+    Ok(updated)
+}
+
+/// [`newest_params`], and with the first parameters loaded the life this start is of: a start into
+/// a run already trained on, or a restart, takes other episodes and ids than the run's first.
+#[allow(clippy::too_many_arguments)]
+fn newest_params_of_life(pool: &mut AgentPool, restarts: u64, sub: &BytesSubscriber, arch: u32, loaded: &mut bool, policy: &mut Policy, rejects: &mut RejectCounts) -> Result<bool, ActorError> {
+    let first = !*loaded;
+    let updated = newest_params(sub, arch, loaded, policy, rejects)?;
+    if first && *loaded {
+        if let Some(life) = crate::pool::later_life(policy.version, restarts) {
+            pool.begin_life(life)?;
         }
     }
     Ok(updated)
@@ -224,7 +240,7 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
         if phase != Phase::Train {
             // Collect (and Evaluate, which the experiment runs from snapshots): run the trained
             // policy with no chunks for the learner, so no flow control either.
-            newest_params(&params, arch, &mut loaded, &mut policy, &mut rejects)?;
+            newest_params_of_life(&mut pool, plan.restarts, &params, arch, &mut loaded, &mut policy, &mut rejects)?;
             if !loaded || phase != Phase::Collect {
                 wait_for(&wake, Duration::from_millis(20));
                 continue;
@@ -239,7 +255,7 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
         // Bound the policy lag: wait while the learner has not consumed our earlier chunks.
         let waited = Instant::now();
         loop {
-            newest_params(&params, arch, &mut loaded, &mut policy, &mut rejects)?;
+            newest_params_of_life(&mut pool, plan.restarts, &params, arch, &mut loaded, &mut policy, &mut rejects)?;
             while let Ok(Some(c)) = credits.receive() {
                 match c.validate() {
                     Ok(()) => inflight.update(&c, plan.index as usize),

@@ -18,7 +18,8 @@ pub struct EpisodesArgs {
     /// Print one JSON object.
     #[arg(long)]
     json: bool,
-    /// Also list every stored episode (seq, target, return, length, success).
+    /// Also list every stored episode (seq, target, return, length, success, and the actor process,
+    /// agent and episode id that made it).
     #[arg(long)]
     all: bool,
     /// Write the stored episodes to this MCAP file.
@@ -73,7 +74,12 @@ pub fn run(a: EpisodesArgs) -> Result<ExitCode> {
             .tables
             .iter()
             .flat_map(|t| t.iter_best_first())
-            .map(|e| json!({"seq": e.seq, "target": e.target, "return": e.episode_return, "length": e.len, "success": e.success}))
+            .map(|e| {
+                // Who made it: validated when it was stored.
+                let v = opr_proto::traj::TrajView::parse(e.bytes.as_bytes(), &opr_proto::traj::Expect::any()).ok();
+                let (actor, agent, episode_id) = v.map_or((None, None, None), |v| (Some(v.header.actor_id), v.agent_ids().first().copied(), v.episode_ids().first().copied()));
+                json!({"seq": e.seq, "target": e.target, "return": e.episode_return, "length": e.len, "success": e.success, "actor": actor, "agent": agent, "episode_id": episode_id})
+            })
             .collect();
         out["episodes"] = json!(eps);
     }

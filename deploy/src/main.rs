@@ -337,13 +337,13 @@ fn run() -> Result<ExitCode> {
             }
             let _claim = claim_role(&config, &format!("actor-{index}"))?;
             let stop = install_stop();
-            // A restarted actor draws other episodes than its earlier lives (the run seed alone
-            // would replay their start states and action draws); a run without restarts stays
-            // as seeded.
+            // A restarted actor draws other episodes than its earlier lives (the worker mixes
+            // the restart count and the first parameter version into the seed).
             let restarts = std::env::var(opr_proto::status::RESTARTS_ENV).ok().and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
             let plan = opr_actor::worker::ActorPlan {
                 run_id: config.run.id.clone(),
-                seed: if restarts == 0 { config.run.seed } else { opr_actor::world::mix_seed(config.run.seed, restarts) },
+                seed: config.run.seed,
+                restarts,
                 world: config.run.world,
                 index: index as u32,
                 agent_ids: config.agents_of(index),

@@ -81,8 +81,9 @@ impl EpisodeTracker {
                 });
                 if entry.0 != ep {
                     // Another episode than the one expected: the chunk with the end of the one
-                    // before (and this one's start) was lost; a restarted actor starts its first
-                    // episode here.
+                    // before (and this one's start) was lost, or a restarted or resumed actor
+                    // started (it numbers its episodes apart from its earlier lives', so its
+                    // first is not joined to the one its earlier life left unfinished).
                     if ep != FIRST_EPISODE_ID {
                         self.unknown_start.insert(agent);
                     } else {
@@ -361,6 +362,16 @@ mod tests {
         late.reset_window();
         feed(&mut late, five(12, Some(4)));
         assert_eq!(late.episodes, 2);
+        // An actor that died within its first episode starts a later life numbered apart from
+        // its first (`opr_actor::pool::LATER_LIFE_IDS`): the 5 steps its first life left are not
+        // joined to the new one's 3, which is not counted (its start is a new life's), and the
+        // next episode is, whole.
+        let mut restarted = EpisodeTracker::new(10);
+        feed(&mut restarted, five(FIRST_EPISODE_ID, None));
+        feed(&mut restarted, five(1 << 31 | FIRST_EPISODE_ID, Some(2)));
+        assert_eq!(restarted.episodes, 0);
+        feed(&mut restarted, five((1 << 31 | FIRST_EPISODE_ID) + 1, Some(4)));
+        assert_eq!((restarted.episodes, restarted.recent.back()), (1, Some(&(7.0, 7, false))));
         // An old checkpoint's tracker (without the new fields) still loads.
         let json = serde_json::json!({"window": 10, "running": {}, "recent": [], "episodes": 3});
         assert_eq!(serde_json::from_value::<EpisodeTracker>(json).unwrap().episodes, 3);
