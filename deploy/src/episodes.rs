@@ -37,7 +37,7 @@ pub fn run(a: EpisodesArgs) -> Result<ExitCode> {
     let skipped = store.restore(&records, &cfg.run.world.spec().expect()).map_err(anyhow::Error::msg).with_context(|| format!("rebuilding from {}", dir.display()))?;
     let segments: Vec<_> = reports
         .iter()
-        .map(|r| json!({"file": r.path.display().to_string(), "records": r.records, "episodes": r.episodes, "torn_tail": r.torn_tail, "damaged": r.damaged, "indexed": r.indexed}))
+        .map(|r| json!({"file": r.path.display().to_string(), "records": r.records, "episodes": r.episodes, "carried": r.carried, "torn_tail": r.torn_tail, "damaged": r.damaged, "indexed": r.indexed}))
         .collect();
     let damaged: Vec<&persist::DamagedRegion> = reports.iter().flat_map(|r| &r.damaged).collect();
     let losing: Vec<_> = damaged.iter().filter(|d| d.loses_records()).collect();
@@ -94,7 +94,8 @@ pub fn run(a: EpisodesArgs) -> Result<ExitCode> {
     println!("{}: {} episodes stored ({} retention, capacity {})", a.run_dir.display(), store.len(), cfg.replay.retention.name(), cfg.replay.capacity);
     for s in &reports {
         let torn = s.torn_tail.as_deref().map(|t| format!(", torn tail skipped: {t}")).unwrap_or_default();
-        println!("  {}: {} records, {} episodes{torn}", s.path.display(), s.records, s.episodes);
+        let carried = if s.carried > 0 { format!(" ({} of them carried from older segments)", s.carried) } else { String::new() };
+        println!("  {}: {} records, {} episodes{carried}{torn}", s.path.display(), s.records, s.episodes);
         for d in &s.damaged {
             println!("    {d}");
         }

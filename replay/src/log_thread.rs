@@ -223,6 +223,33 @@ mod tests {
         assert_eq!(live.unwrap().1.iter().map(|t| t.0).collect::<Vec<_>>(), vec![5, 4, 4]);
     }
 
+    /// Copies a resume carries of refused episodes are counted as carried where their first
+    /// logging is still on disk, so the segments' counts less the carried add up to the episodes.
+    #[test]
+    fn the_carried_copies_of_refused_episodes_are_counted_apart() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = ReplayConfig { capacity: 50, retention: Retention::Fifo, persist: true, segment_chunks: 2, ..Default::default() };
+        let plan = |expect, resume| ReplayPlan { run_id: "t".into(), seed: 1, expect, config: config.clone(), episodes_dir: dir.path().into(), resume, host: 0 };
+        let mut store = EpisodeStore::new(Retention::Fifo, 50, 1);
+        let mut log = open_log(&plan(Expect::any(), false), &mut store).unwrap().unwrap();
+        for target in [0, 2, 0, 2, 0, 2] {
+            offer(&mut store, target);
+            log.submit(&mut store).unwrap();
+        }
+        log.finish().unwrap();
+        let (_, before) = recover(dir.path()).unwrap();
+        assert!(before.iter().all(|r| r.carried == 0), "{before:?}");
+        // A resume of one target refuses target 2's three: its segments stay (they hold target 0's
+        // live episodes), and the new segment logs the three again.
+        let mut one = EpisodeStore::new(Retention::Fifo, 50, 1);
+        open_log(&plan(Expect { num_targets: Some(1), ..Expect::any() }, true), &mut one).unwrap().unwrap().finish().unwrap();
+        assert_eq!(one.len(), 3);
+        let (_, after) = recover(dir.path()).unwrap();
+        assert_eq!(after.len(), before.len() + 1);
+        assert_eq!((after.last().unwrap().episodes, after.last().unwrap().carried), (3, 3), "{after:?}");
+        assert_eq!(after.iter().map(|r| r.episodes - r.carried).sum::<usize>(), 6);
+    }
+
     #[test]
     fn a_resume_that_refuses_the_logged_episodes_keeps_them_in_the_log() {
         let dir = tempfile::tempdir().unwrap();

@@ -447,6 +447,10 @@ pub struct SegmentReport {
     pub first_record: usize,
     pub records: usize,
     pub episodes: usize,
+    /// Of `episodes`, those an older segment logged first (the copies each new segment carries of
+    /// logged episodes this run cannot serve, [`SegmentTracker::carried`]): `episodes − carried`
+    /// were logged here first.
+    pub carried: usize,
     /// The last record was cut short (a write the server did not finish), if so: why.
     pub torn_tail: Option<String>,
     /// Damage anywhere else: each skipped stretch and what it held.
@@ -473,10 +477,15 @@ impl SegmentReport {
 pub fn recover(dir: &Path) -> Result<(Vec<LogRecord>, Vec<SegmentReport>), PersistError> {
     let mut records = Vec::new();
     let mut reports = Vec::new();
+    // Episode numbers logged by the segments read so far.
+    let mut logged = HashSet::new();
     for path in segments(dir) {
         let buf = std::fs::read(&path).map_err(|err| PersistError::Io { path: path.clone(), err })?;
         let mut report = SegmentReport { path: path.clone(), ..Default::default() };
         read_segment(&buf, &mut records, &mut report);
+        let seqs: Vec<u64> = records[report.record_range()].iter().filter_map(|r| if let LogRecord::Episode { seq, .. } = r { Some(*seq) } else { None }).collect();
+        report.carried = seqs.iter().filter(|s| logged.contains(*s)).count();
+        logged.extend(seqs);
         if let Some(t) = &report.torn_tail {
             tracing::warn!("{}: torn tail skipped after {} records: {t}", path.display(), report.records);
         }
