@@ -181,6 +181,10 @@ fn a_killed_actor_is_restarted_and_the_run_goes_on() {
     assert!(stderr.contains("actor-1 exited (signal 9)"), "{stderr}");
     assert!(s["restarts"].as_u64().unwrap() >= 1, "{s}");
     assert!(s["env_steps"].as_u64().unwrap() >= 6_000_000, "{s}");
+    // The restarted actor began a later life, numbered apart; actor 0 kept the run's first.
+    let stored = episodes_json(&run_dir);
+    let later = |actor: u64| stored["episodes"].as_array().unwrap().iter().filter(|e| e["actor"] == actor && e["episode_id"].as_u64().unwrap() >= 1 << 31).count();
+    assert!(later(1) > 0 && later(0) == 0, "actor 1: {}, actor 0: {} episodes numbered as a later life's", later(1), later(0));
 }
 
 fn chunk(edit: impl FnOnce(&mut [u8], &TrajShape)) -> AlignedBuf {

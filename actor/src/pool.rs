@@ -9,19 +9,16 @@ use candle_core::{Result, Tensor};
 use opr_policy::infer::Inference;
 use opr_policy::net::{argmax, Model};
 use opr_proto::params::Behaviour;
-use opr_proto::traj::{TrajKind, TrajShape, TrajWriter, FLAG_DONE, FLAG_NEW_PLACE, FLAG_SUCCESS, FLAG_TRUNCATED};
+use opr_proto::traj::{TrajKind, TrajShape, TrajWriter, FLAG_DONE, FLAG_NEW_PLACE, FLAG_SUCCESS, FLAG_TRUNCATED, LATER_LIFE_IDS};
 use rand::{rngs::StdRng, Rng, SeedableRng};
 use std::collections::HashSet;
 
-/// The episode ids of an actor's later life (a restart, a resume, a host that rejoins) start at or
-/// above this; its first life's start at `FIRST_EPISODE_ID`.
-pub const LATER_LIFE_IDS: u32 = 1 << 31;
-
-/// The life an actor process starts into, from the parameter version it first receives (0 at a
-/// run's start; a resumed run's learner starts at its checkpoint's) and its restart count: `None`
-/// for a run's first start, whose episodes stay as the run seed gives them.
-pub fn later_life(first_version: u64, restarts: u64) -> Option<u64> {
-    (first_version > 0 || restarts > 0).then(|| mix_seed(first_version, restarts))
+/// The life an actor process starts into, from its supervisor's start value
+/// ([`opr_proto::status::ACTOR_LIFE_ENV`]: set unless this is a run's first start) and its restart
+/// count: `None` for the first process of a run's first start, whose episodes stay as the run seed
+/// gives them.
+pub fn later_life(start: Option<u64>, restarts: u64) -> Option<u64> {
+    (start.is_some() || restarts > 0).then(|| mix_seed(start.unwrap_or(0), restarts))
 }
 
 /// A finished episode, structure-of-arrays like its wire layout (1 agent × len steps).
@@ -259,13 +256,14 @@ impl AgentPool {
     /// Starts this process's agents on a later life of the run (`life`: anything that tells this
     /// start from the run's earlier ones, see [`later_life`]): episodes and action draws from the
     /// run seed mixed with it, so a restarted or resumed actor does not replay its first life's
-    /// start states; episode ids from a base of the life's own at or above 2³¹, so no episode of
-    /// this life takes the id of one an earlier life left unfinished (the learner would join the
-    /// two). Every agent starts a new episode (the unfinished ones are dropped).
+    /// start states; episode ids from a base of the life's own ([`LATER_LIFE_IDS`]: one of 2¹⁴,
+    /// with at least 2³⁰ ids before they wrap), so no episode of this life is likely to take the
+    /// id of one an earlier life left unfinished (the learner would join the two). Every agent
+    /// starts a new episode (the unfinished ones are dropped).
     pub fn begin_life(&mut self, life: u64) -> std::result::Result<(), WorldError> {
         self.seed = mix_seed(self.seed, life);
         self.rng = StdRng::seed_from_u64(mix_seed(self.seed, 0xac7 ^ self.agent_ids[0] as u64));
-        let base = (mix_seed(life, 0x11fe) as u32 | LATER_LIFE_IDS) & !0xffff;
+        let base = LATER_LIFE_IDS | (mix_seed(life, 0x11fe) as u32 & 0x3fff_0000);
         for a in 0..self.agents() {
             self.episode_ids[a] = base + opr_proto::traj::FIRST_EPISODE_ID - 1;
             self.current[a].clear();
@@ -421,8 +419,8 @@ mod tests {
     /// ids no first-life episode has; the same life gives the same episodes again.
     #[test]
     fn a_later_life_draws_other_episodes_under_ids_of_its_own() {
-        assert_eq!(later_life(0, 0), None, "a run's first start keeps the run seed's episodes");
-        let lives = [later_life(7, 0), later_life(0, 1), later_life(7, 1), later_life(8, 0)].map(Option::unwrap);
+        assert_eq!(later_life(None, 0), None, "a run's first start keeps the run seed's episodes");
+        let lives = [later_life(Some(7), 0), later_life(None, 1), later_life(Some(7), 1), later_life(Some(8), 0)].map(Option::unwrap);
         assert!(lives.iter().enumerate().all(|(i, a)| lives[i + 1..].iter().all(|b| a != b)), "{lives:?}");
         let first = pool(3);
         assert_eq!(first.obs_wire, pool(3).obs_wire);
@@ -432,7 +430,7 @@ mod tests {
             later.begin_life(life).unwrap();
             assert_ne!(later.obs_wire, first.obs_wire, "life {life}: the first life's start states again");
             let ids: Vec<u32> = later.current.iter().map(|e| e.episode_id).collect();
-            assert!(ids.iter().all(|&id| id >= LATER_LIFE_IDS && id == ids[0]), "{ids:?}");
+            assert!(ids.iter().all(|&id| id >= LATER_LIFE_IDS && id == ids[0] && opr_proto::traj::starts_a_life(id)), "{ids:?}");
             let mut again = pool(3);
             again.begin_life(life).unwrap();
             assert_eq!(again.obs_wire, later.obs_wire);

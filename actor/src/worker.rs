@@ -64,8 +64,8 @@ pub struct ActorPlan {
     pub agent_ids: Vec<u32>,
     pub net: NetConfig,
     pub config: ActorConfig,
-    /// Times the launcher restarted this process before (its `OPR_RESTARTS`).
-    pub restarts: u64,
+    /// The later life this process begins ([`crate::pool::later_life`]); `None`: the run's first.
+    pub life: Option<u64>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -115,20 +115,6 @@ fn newest_params(sub: &BytesSubscriber, arch: u32, loaded: &mut bool, policy: &m
     Ok(updated)
 }
 
-/// [`newest_params`], and with the first parameters loaded the life this start is of: a start into
-/// a run already trained on, or a restart, takes other episodes and ids than the run's first.
-#[allow(clippy::too_many_arguments)]
-fn newest_params_of_life(pool: &mut AgentPool, restarts: u64, sub: &BytesSubscriber, arch: u32, loaded: &mut bool, policy: &mut Policy, rejects: &mut RejectCounts) -> Result<bool, ActorError> {
-    let first = !*loaded;
-    let updated = newest_params(sub, arch, loaded, policy, rejects)?;
-    if first && *loaded {
-        if let Some(life) = crate::pool::later_life(policy.version, restarts) {
-            pool.begin_life(life)?;
-        }
-    }
-    Ok(updated)
-}
-
 /// This actor's view of the learner's flow-control credits.
 #[derive(Debug, Default)]
 struct Inflight {
@@ -170,6 +156,9 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
     let cfg = &plan.config;
     let worlds = plan.world.open(plan.agent_ids.len())?;
     let mut pool = AgentPool::new(worlds, plan.agent_ids.clone(), plan.seed, 0)?;
+    if let Some(life) = plan.life {
+        pool.begin_life(life)?;
+    }
     pool.record_episodes = cfg.send_episodes;
     let spec = pool.spec();
     let shape = pool.chunk_shape(cfg.t_max, plan.net.state_len());
@@ -240,7 +229,7 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
         if phase != Phase::Train {
             // Collect (and Evaluate, which the experiment runs from snapshots): run the trained
             // policy with no chunks for the learner, so no flow control either.
-            newest_params_of_life(&mut pool, plan.restarts, &params, arch, &mut loaded, &mut policy, &mut rejects)?;
+            newest_params(&params, arch, &mut loaded, &mut policy, &mut rejects)?;
             if !loaded || phase != Phase::Collect {
                 wait_for(&wake, Duration::from_millis(20));
                 continue;
@@ -255,7 +244,7 @@ pub fn run(plan: &ActorPlan, stop: &AtomicBool) -> Result<(), ActorError> {
         // Bound the policy lag: wait while the learner has not consumed our earlier chunks.
         let waited = Instant::now();
         loop {
-            newest_params_of_life(&mut pool, plan.restarts, &params, arch, &mut loaded, &mut policy, &mut rejects)?;
+            newest_params(&params, arch, &mut loaded, &mut policy, &mut rejects)?;
             while let Ok(Some(c)) = credits.receive() {
                 match c.validate() {
                     Ok(()) => inflight.update(&c, plan.index as usize),

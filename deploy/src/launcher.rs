@@ -68,8 +68,9 @@ impl StderrTee {
 }
 
 /// Starts one process of the run. `resume`: the replay server rebuilds from its log and the learner
-/// continues from its checkpoint (after a crash, or for `opr up --resume`).
-fn spawn(run_dir: &Path, role: Role, index: usize, resume: bool, restarts: u32, threads: usize) -> Result<(Child, StderrTee)> {
+/// continues from its checkpoint (after a crash, or for `opr up --resume`). `actor_life`: the value
+/// an actor of this start begins its later life from (`None`: the run's first start).
+fn spawn(run_dir: &Path, role: Role, index: usize, resume: bool, restarts: u32, threads: usize, actor_life: Option<u64>) -> Result<(Child, StderrTee)> {
     let config = run_dir.join("config.toml");
     let name = proc_name(role, index);
     let log_path = run_dir.join("logs").join(format!("{name}.log"));
@@ -93,6 +94,9 @@ fn spawn(run_dir: &Path, role: Role, index: usize, resume: bool, restarts: u32, 
     }
     if role == Role::Actor {
         cmd.arg("--index").arg(index.to_string());
+        if let Some(life) = actor_life {
+            cmd.env(opr_proto::status::ACTOR_LIFE_ENV, life.to_string());
+        }
     } else if resume && matches!(role, Role::Replay | Role::Learner) {
         cmd.arg("--resume");
     }
@@ -337,6 +341,14 @@ fn check_role(cfg: &RunConfig, role: HostRole) -> Result<()> {
 
 /// Runs this host's part of the run until the learner finishes (main) or the actors stop (actor
 /// host), or `stop` is set. Returns the summary JSON.
+/// A value of this start's own (the OS-seeded keys of a std hasher, and the time).
+fn start_value() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u128(std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos()));
+    h.finish()
+}
+
 pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, resume: bool) -> Result<serde_json::Value> {
     check_role(cfg, role)?;
     let _locks = claim_run(cfg, resume)?;
@@ -357,9 +369,12 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
     };
     eprintln!("opr: run {run_id}: {here} of {} in {actor_procs} actor process(es), run folder {}", cfg.run.world, run_dir.display());
 
+    // Actors of a resumed run, or of a host of actors (which may be joining again), begin a later
+    // life: other episodes than the run's first start, numbered apart.
+    let actor_life = (resume || role != HostRole::Main).then(start_value);
     let mut procs = Supervised(Vec::new());
     let start = |procs: &mut Supervised, role, index| -> Result<()> {
-        let (child, stderr) = spawn(&run_dir, role, index, resume, 0, threads_of(cfg, role))?;
+        let (child, stderr) = spawn(&run_dir, role, index, resume, 0, threads_of(cfg, role), actor_life)?;
         procs.push(Proc { name: proc_name(role, index), role, index, child, stderr, restarts: 0, peak_rss_kb: 0, started: Instant::now(), silent_reported: false, killed_because: None });
         Ok(())
     };
@@ -480,7 +495,7 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
             bar.suspend(|| eprintln!("opr: {} exited ({why}); restarting in {delay:?} (restart #{})", p.name, p.restarts + 1));
             std::thread::sleep(delay);
             // The replay server and the learner come back from their log and checkpoint.
-            match spawn(&run_dir, p.role, p.index, p.role != Role::Actor, p.restarts + 1, threads_of(cfg, p.role)) {
+            match spawn(&run_dir, p.role, p.index, p.role != Role::Actor, p.restarts + 1, threads_of(cfg, p.role), actor_life) {
                 Ok((child, stderr)) => (p.child, p.stderr) = (child, stderr),
                 Err(e) => {
                     // Stop the others too: never leave a half-run behind.

@@ -337,13 +337,14 @@ fn run() -> Result<ExitCode> {
             }
             let _claim = claim_role(&config, &format!("actor-{index}"))?;
             let stop = install_stop();
-            // A restarted actor draws other episodes than its earlier lives (the worker mixes
-            // the restart count and the first parameter version into the seed).
-            let restarts = std::env::var(opr_proto::status::RESTARTS_ENV).ok().and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
+            // A restarted actor, or one of a resumed run or a host started again, draws other
+            // episodes than the earlier lives and numbers them apart (`AgentPool::begin_life`).
+            let env_u64 = |name: &str| std::env::var(name).ok().and_then(|v| v.parse::<u64>().ok());
+            let restarts = env_u64(opr_proto::status::RESTARTS_ENV).unwrap_or(0);
             let plan = opr_actor::worker::ActorPlan {
                 run_id: config.run.id.clone(),
                 seed: config.run.seed,
-                restarts,
+                life: opr_actor::pool::later_life(env_u64(opr_proto::status::ACTOR_LIFE_ENV), restarts),
                 world: config.run.world,
                 index: index as u32,
                 agent_ids: config.agents_of(index),

@@ -1,6 +1,6 @@
 //! Training metrics: episode statistics recovered from chunks, and the run folder's `metrics.csv`.
 
-use opr_proto::traj::{TrajView, FIRST_EPISODE_ID, FLAG_DONE, FLAG_SUCCESS, FLAG_TRUNCATED};
+use opr_proto::traj::{starts_a_life, TrajView, FLAG_DONE, FLAG_SUCCESS, FLAG_TRUNCATED};
 use std::collections::{HashMap, VecDeque};
 use std::io::Write;
 use std::path::Path;
@@ -74,17 +74,17 @@ impl EpisodeTracker {
                 let ep = v.episode_ids()[i];
                 let entry = self.running.entry(agent).or_insert_with(|| {
                     // An agent's first chunk of a fresh run starts its first episode.
-                    if !self.switched && (ep != FIRST_EPISODE_ID || self.resumed) {
+                    if !self.switched && (!starts_a_life(ep) || self.resumed) {
                         self.unknown_start.insert(agent);
                     }
                     (ep, 0.0, 0)
                 });
                 if entry.0 != ep {
                     // Another episode than the one expected: the chunk with the end of the one
-                    // before (and this one's start) was lost, or a restarted or resumed actor
-                    // started (it numbers its episodes apart from its earlier lives', so its
-                    // first is not joined to the one its earlier life left unfinished).
-                    if ep != FIRST_EPISODE_ID {
+                    // before (and this one's start) was lost, or an actor began a later life (it
+                    // numbers its episodes apart from its earlier lives', so its first is not
+                    // joined to the one an earlier life left unfinished).
+                    if !starts_a_life(ep) {
                         self.unknown_start.insert(agent);
                     } else {
                         self.unknown_start.remove(&agent);
@@ -258,7 +258,7 @@ fn kept_rows(bytes: &[u8], resumed_at: Option<u64>) -> Option<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use opr_proto::traj::{Expect, ObsDtype, TrajKind, TrajShape, TrajWriter};
+    use opr_proto::traj::{Expect, ObsDtype, TrajKind, TrajShape, TrajWriter, FIRST_EPISODE_ID};
 
     /// A resume cuts the rows of the timeline its kill ended and a torn last row; an empty file
     /// (killed before its first row) gets its header; another build's file is kept aside.
@@ -351,8 +351,8 @@ mod tests {
         assert_eq!(r.episodes, 2, "episode 5 was in progress at the checkpoint");
         feed(&mut r, five(6, Some(4)));
         assert_eq!(r.episodes, 3);
-        // A first chunk past an agent's first episode starts no known episode either; a
-        // restarted actor's first episode is known again.
+        // A first chunk past an agent's first episode starts no known episode either; the first
+        // episode of an actor's life is known again.
         let mut late = EpisodeTracker::new(10);
         feed(&mut late, five(9, Some(4)));
         assert_eq!(late.episodes, 0);
@@ -362,16 +362,16 @@ mod tests {
         late.reset_window();
         feed(&mut late, five(12, Some(4)));
         assert_eq!(late.episodes, 2);
-        // An actor that died within its first episode starts a later life numbered apart from
-        // its first (`opr_actor::pool::LATER_LIFE_IDS`): the 5 steps its first life left are not
-        // joined to the new one's 3, which is not counted (its start is a new life's), and the
-        // next episode is, whole.
+        // An actor that died within its first episode begins a later life numbered apart from
+        // its first (`LATER_LIFE_IDS`): the 5 steps its first life left are not joined to the
+        // new life's first episode, which is counted whole (3 steps), as is the next (7).
         let mut restarted = EpisodeTracker::new(10);
+        let base = opr_proto::traj::LATER_LIFE_IDS | 0x1234_0000;
         feed(&mut restarted, five(FIRST_EPISODE_ID, None));
-        feed(&mut restarted, five(1 << 31 | FIRST_EPISODE_ID, Some(2)));
-        assert_eq!(restarted.episodes, 0);
-        feed(&mut restarted, five((1 << 31 | FIRST_EPISODE_ID) + 1, Some(4)));
-        assert_eq!((restarted.episodes, restarted.recent.back()), (1, Some(&(7.0, 7, false))));
+        feed(&mut restarted, five(base + FIRST_EPISODE_ID, Some(2)));
+        assert_eq!((restarted.episodes, restarted.recent.back()), (1, Some(&(3.0, 3, false))));
+        feed(&mut restarted, five(base + FIRST_EPISODE_ID + 1, Some(4)));
+        assert_eq!((restarted.episodes, restarted.recent.back()), (2, Some(&(7.0, 7, false))));
         // An old checkpoint's tracker (without the new fields) still loads.
         let json = serde_json::json!({"window": 10, "running": {}, "recent": [], "episodes": 3});
         assert_eq!(serde_json::from_value::<EpisodeTracker>(json).unwrap().episodes, 3);

@@ -49,6 +49,11 @@ impl Role {
 /// The environment variable a supervisor sets to a process's restart count ([`ProcessStatus::restarts`]).
 pub const RESTARTS_ENV: &str = "OPR_RESTARTS";
 
+/// The environment variable a supervisor sets, for the actors of a start that is not a run's
+/// first (`opr up --resume`, or a host of actors, which may be joining again), to a value of that
+/// start's own: the actors begin a later life from it.
+pub const ACTOR_LIFE_ENV: &str = "OPR_ACTOR_LIFE";
+
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
 #[type_name("opr::ProcessStatus")]

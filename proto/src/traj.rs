@@ -23,9 +23,20 @@ use crate::reject::{Reject, RejectReason};
 use crate::{align8, MAX_ACTIONS, MAX_STATE_LEN, MAX_TARGETS};
 use bytemuck::{Pod, Zeroable};
 
-/// The id of an agent's first episode in an actor process's life (a restarted actor's agents
-/// start here again); each reset numbers the next episode one on.
+/// The id of an agent's first episode in a run's first actor process; each reset numbers the next
+/// episode one on.
 pub const FIRST_EPISODE_ID: u32 = 1;
+
+/// An actor process's later life (a restart, `opr up --resume`, a host's actors started again)
+/// numbers its agents' episodes from `base + FIRST_EPISODE_ID`, with a base of its own at or above
+/// this whose low 16 bits are 0, so no episode of it takes the id of one an earlier life left
+/// unfinished.
+pub const LATER_LIFE_IDS: u32 = 1 << 31;
+
+/// Whether `episode_id` is the first episode of an actor's life (its first or a later one).
+pub fn starts_a_life(episode_id: u32) -> bool {
+    episode_id == FIRST_EPISODE_ID || (episode_id >= LATER_LIFE_IDS && episode_id & 0xffff == FIRST_EPISODE_ID)
+}
 
 /// Step flag bits.
 pub const FLAG_DONE: u8 = 1;
@@ -552,6 +563,15 @@ impl<'a> TrajView<'a> {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn the_first_episode_of_a_first_or_later_life_is_told_apart() {
+        let base = LATER_LIFE_IDS | 0x1234_0000;
+        for (id, first) in [(FIRST_EPISODE_ID, true), (2, false), (0x0001_0001, false), (base + FIRST_EPISODE_ID, true), (base + 2, false), (u32::MAX, false)] {
+            assert_eq!(starts_a_life(id), first, "{id:#x}");
+        }
+    }
+
     use super::*;
     use crate::AlignedBuf;
 

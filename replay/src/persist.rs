@@ -447,9 +447,9 @@ pub struct SegmentReport {
     pub first_record: usize,
     pub records: usize,
     pub episodes: usize,
-    /// Of `episodes`, those an older segment logged first (the copies each new segment carries of
-    /// logged episodes this run cannot serve, [`SegmentTracker::carried`]): `episodes − carried`
-    /// were logged here first.
+    /// Of `episodes`, those an older segment still on disk logged too (the copies each new segment
+    /// carries of logged episodes this run cannot serve, [`SegmentTracker::carried`]), so that the
+    /// segments' `episodes − carried` add up to the distinct episodes on disk.
     pub carried: usize,
     /// The last record was cut short (a write the server did not finish), if so: why.
     pub torn_tail: Option<String>,
