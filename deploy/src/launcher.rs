@@ -339,8 +339,6 @@ fn check_role(cfg: &RunConfig, role: HostRole) -> Result<()> {
     Ok(())
 }
 
-/// Runs this host's part of the run until the learner finishes (main) or the actors stop (actor
-/// host), or `stop` is set. Returns the summary JSON.
 /// A value of this start's own (the OS-seeded keys of a std hasher, and the time).
 fn start_value() -> u64 {
     use std::hash::{BuildHasher, Hasher};
@@ -349,6 +347,8 @@ fn start_value() -> u64 {
     h.finish()
 }
 
+/// Runs this host's part of the run until the learner finishes (main) or the actors stop (actor
+/// host), or `stop` is set. Returns the summary JSON.
 pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, resume: bool) -> Result<serde_json::Value> {
     check_role(cfg, role)?;
     let _locks = claim_run(cfg, resume)?;
@@ -369,8 +369,8 @@ pub fn up(cfg: &RunConfig, role: HostRole, stop: &AtomicBool, progress: bool, re
     };
     eprintln!("opr: run {run_id}: {here} of {} in {actor_procs} actor process(es), run folder {}", cfg.run.world, run_dir.display());
 
-    // Actors of a resumed run, or of a host of actors (which may be joining again), begin a later
-    // life: other episodes than the run's first start, numbered apart.
+    // Actors of a resumed run, or of any host but the main one (which may be joining again), begin
+    // a later life: other episodes than the run's first start, numbered apart.
     let actor_life = (resume || role != HostRole::Main).then(start_value);
     let mut procs = Supervised(Vec::new());
     let start = |procs: &mut Supervised, role, index| -> Result<()> {

@@ -49,9 +49,9 @@ impl Role {
 /// The environment variable a supervisor sets to a process's restart count ([`ProcessStatus::restarts`]).
 pub const RESTARTS_ENV: &str = "OPR_RESTARTS";
 
-/// The environment variable a supervisor sets, for the actors of a start that is not a run's
-/// first (`opr up --resume`, or a host of actors, which may be joining again), to a value of that
-/// start's own: the actors begin a later life from it.
+/// The environment variable a supervisor sets, for the actors of a start that is not a fresh one of
+/// the main host (`opr up --resume`, or any other host's, which may be joining again), to a value
+/// of that start's own: the actors begin a later life from it.
 pub const ACTOR_LIFE_ENV: &str = "OPR_ACTOR_LIFE";
 
 #[repr(C)]

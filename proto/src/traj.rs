@@ -27,7 +27,8 @@ use bytemuck::{Pod, Zeroable};
 /// episode one on.
 pub const FIRST_EPISODE_ID: u32 = 1;
 
-/// An actor process's later life (a restart, `opr up --resume`, a host's actors started again)
+/// An actor process's later life (a restart, `opr up --resume`, the actors of a host other than the
+/// main one)
 /// numbers its agents' episodes from `base + FIRST_EPISODE_ID`, with a base of its own at or above
 /// this whose low 16 bits are 0, so no episode of it takes the id of one an earlier life left
 /// unfinished.
