@@ -857,6 +857,9 @@ fn a2c_and_dqn_on_pointgoal_beat_a_random_policy_clearly() {
     let completed = |algorithm: &str| -> Vec<f64> { rows.iter().filter(|f| f[0] == algorithm).map(|f| f[5].parse().unwrap()).collect() };
     let random = completed("random");
     assert_eq!(random.len(), 1, "{results}");
+    // Where the random policy failed: it crashes, at some speed (pointgoal says where its episodes end).
+    let random_row = rows.iter().find(|f| f[0] == "random").unwrap();
+    assert!(random_row[12].parse::<f64>().is_ok_and(|v| v > 0.0), "ended_unsuccessful_speed of random: {results}");
     for algorithm in ["a2c", "dqn", "acer"] {
         let c = completed(algorithm);
         assert_eq!(c.len(), 2, "{algorithm}: two seeds\n{results}");

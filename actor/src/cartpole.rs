@@ -79,7 +79,7 @@ impl World for CartPole {
     }
 
     fn episode_info(&self) -> EpisodeInfo {
-        EpisodeInfo { success: !self.terminal && self.steps >= MAX_STEPS, path_length: self.steps as f32, shortest_path: None, shortest_steps: None }
+        EpisodeInfo { success: !self.terminal && self.steps >= MAX_STEPS, path_length: self.steps as f32, shortest_path: None, shortest_steps: None, end_distance: None, end_speed: None }
     }
 }
 

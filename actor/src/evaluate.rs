@@ -58,6 +58,12 @@ pub struct EvalResult {
     pub ended_unsuccessful: f64,
     /// Share of episodes stopped at the step limit (the world's or the evaluation's).
     pub timed_out: f64,
+    /// Where the failures ended, where the world knows (`EpisodeInfo::end_distance` and
+    /// `end_speed`): the mean speed of the episodes the world ended unsuccessfully (pointgoal: at
+    /// the crash), and the mean distance to the goal of those stopped at the limit (near it: a
+    /// policy hovering short of it; far: one held off by an obstacle). None where none failed so.
+    pub ended_unsuccessful_speed: Option<f64>,
+    pub timed_out_distance: Option<f64>,
     /// The episodes whose shortest successful episode takes at least [`LONG_EPISODE_STEPS`]
     /// steps (HiNL's "L > 5"; 0 where the world does not know), and success and SPL over them.
     pub long_episodes: usize,
@@ -69,6 +75,21 @@ pub struct EvalResult {
 
 /// HiNL's "L > 5": episodes that need at least this many steps (Done included).
 pub const LONG_EPISODE_STEPS: u32 = 5;
+
+/// A mean of the values given (None: none given).
+#[derive(Default)]
+struct Mean(f64, usize);
+
+impl Mean {
+    fn add(&mut self, x: Option<f32>) {
+        if let Some(x) = x {
+            (self.0, self.1) = (self.0 + x as f64, self.1 + 1);
+        }
+    }
+    fn get(&self) -> Option<f64> {
+        (self.1 > 0).then(|| self.0 / self.1 as f64)
+    }
+}
 
 /// Runs `episodes` episodes of `policy` on `target`, its actions picked as `how` says
 /// ([`Policy::greedy`], or drawn from [`Policy::behaviour_probs`] with a generator seeded from
@@ -133,6 +154,8 @@ fn evaluate(world: &WorldName, target: u32, episodes: usize, max_steps: usize, s
     let mut next = 0usize;
     let (mut done, mut successes, mut spl_sum, mut len_sum, mut reward_sum) = (0usize, 0usize, 0.0f64, 0usize, 0.0f64);
     let (mut ended_unsuccessful, mut timed_out) = (0usize, 0usize);
+    // Sums and counts of the failures' end speeds and distances, where the world gives them.
+    let (mut speed_at_end, mut distance_at_timeout) = (Mean::default(), Mean::default());
     let (mut long, mut long_successes, mut long_spl_sum) = (0usize, 0usize, 0.0f64);
     for (lane, run) in running.iter_mut().enumerate() {
         worlds.reset(lane, episode_seed(next), target).map_err(world_err)?;
@@ -161,7 +184,13 @@ fn evaluate(world: &WorldName, target: u32, episodes: usize, max_steps: usize, s
                 done += 1;
                 len_sum += steps;
                 if !info.success {
-                    if out.terminal { ended_unsuccessful += 1 } else { timed_out += 1 }
+                    if out.terminal {
+                        ended_unsuccessful += 1;
+                        speed_at_end.add(info.end_speed);
+                    } else {
+                        timed_out += 1;
+                        distance_at_timeout.add(info.end_distance);
+                    }
                 }
                 let is_long = info.shortest_steps.is_some_and(|s| s >= LONG_EPISODE_STEPS);
                 long += is_long as usize;
@@ -198,6 +227,8 @@ fn evaluate(world: &WorldName, target: u32, episodes: usize, max_steps: usize, s
         mean_reward: reward_sum / len_sum.max(1) as f64,
         ended_unsuccessful: ended_unsuccessful as f64 / e,
         timed_out: timed_out as f64 / e,
+        ended_unsuccessful_speed: speed_at_end.get(),
+        timed_out_distance: distance_at_timeout.get(),
         long_episodes: long,
         long_success: long_successes as f64 / l,
         long_spl: long_spl_sum / l,
@@ -254,6 +285,7 @@ mod tests {
         let policy = biased_policy(&world, [3.0, 0.0, 0.0, 0.0, 0.0, 0.6]);
         let greedy = evaluate_policy(&world, &policy, EvalPolicy::Greedy, 0, 32, 200, 7).unwrap();
         assert_eq!((greedy.mean_length, greedy.success, greedy.timed_out, greedy.ended_unsuccessful), (200.0, 0.0, 1.0, 0.0), "{greedy:?}");
+        assert_eq!(greedy.timed_out_distance, None, "objnav does not say where its episodes end");
         let sampled = evaluate_policy(&world, &policy, EvalPolicy::Sampled, 0, 32, 200, 7).unwrap();
         assert!(sampled.mean_length < 40.0, "{sampled:?}");
         assert_eq!(sampled, evaluate_policy(&world, &policy, EvalPolicy::Sampled, 0, 32, 200, 7).unwrap(), "one seed, one result");
@@ -273,6 +305,10 @@ mod tests {
         assert!(r.ended_unsuccessful > 0.8 && (r.ended_unsuccessful + r.timed_out + r.success - 1.0).abs() < 1e-9, "{r:?}");
         let cut = evaluate_random(&world, 0, 64, 3, 3).unwrap();
         assert_eq!((cut.success, cut.ended_unsuccessful, cut.timed_out), (0.0, 0.0, 1.0), "{cut:?}");
+        // Where they failed: crashes at a speed below v_max; cut at 3 steps (≤ 0.12 m moved),
+        // each stands about as far from its goal as it started (starts are ≥ 3 m from it).
+        assert!(r.ended_unsuccessful_speed.is_some_and(|v| v > 0.0 && v <= 2.0), "{r:?}");
+        assert!(cut.ended_unsuccessful_speed.is_none() && cut.timed_out_distance.is_some_and(|d| d > 2.85), "{cut:?}");
         assert_eq!(r, evaluate_random(&world, 0, 64, 500, 3).unwrap());
         assert_ne!(r, evaluate_random(&world, 0, 64, 500, 4).unwrap(), "another seed, other episodes");
     }

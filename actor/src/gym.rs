@@ -364,7 +364,7 @@ impl Worlds for GymWorlds {
     }
 
     fn episode_info(&self, a: usize) -> EpisodeInfo {
-        EpisodeInfo { success: self.success[a], path_length: self.steps[a] as f32, shortest_path: None, shortest_steps: None }
+        EpisodeInfo { success: self.success[a], path_length: self.steps[a] as f32, shortest_path: None, shortest_steps: None, end_distance: None, end_speed: None }
     }
 
     fn set_episode_limit(&mut self, steps: usize) {

@@ -773,6 +773,6 @@ impl World for ObjNav {
     }
 
     fn episode_info(&self) -> EpisodeInfo {
-        EpisodeInfo { success: self.success, path_length: self.path_length, shortest_path: Some(self.shortest), shortest_steps: self.shortest_steps }
+        EpisodeInfo { success: self.success, path_length: self.path_length, shortest_path: Some(self.shortest), shortest_steps: self.shortest_steps, end_distance: None, end_speed: None }
     }
 }

@@ -306,6 +306,6 @@ impl World for PointGoal {
     }
 
     fn episode_info(&self) -> EpisodeInfo {
-        EpisodeInfo { success: self.success, path_length: self.path_length, shortest_path: Some(self.start_distance), shortest_steps: None }
+        EpisodeInfo { success: self.success, path_length: self.path_length, shortest_path: Some(self.start_distance), shortest_steps: None, end_distance: Some((self.goal - self.pos).norm()), end_speed: Some(self.vel.norm()) }
     }
 }

@@ -65,7 +65,7 @@ impl World for Recall {
     }
 
     fn episode_info(&self) -> EpisodeInfo {
-        EpisodeInfo { success: self.correct, path_length: self.step as f32 + 1.0, shortest_path: None, shortest_steps: None }
+        EpisodeInfo { success: self.correct, path_length: self.step as f32 + 1.0, shortest_path: None, shortest_steps: None, end_distance: None, end_speed: None }
     }
 }
 

@@ -260,13 +260,14 @@ fn by_algorithm<'a>(outcomes: &'a [Outcome], c: &Comparison) -> Vec<(AlgorithmKi
 
 /// A row per run, then the uniformly random policy's on the same episodes (algorithm `random`).
 fn write_results(path: &Path, outcomes: &[Outcome], random: &EvalResult) -> Result<()> {
-    let mut s = String::from("algorithm,seed,env_steps,train_wall_s,s_per_1m_steps,completed,avg_score,spl,mean_length,eval_episodes,ended_unsuccessful,timed_out\n");
+    let mut s = String::from("algorithm,seed,env_steps,train_wall_s,s_per_1m_steps,completed,avg_score,spl,mean_length,eval_episodes,ended_unsuccessful,timed_out,ended_unsuccessful_speed,timed_out_distance\n");
+    let opt = |x| crate::experiment::optional(x, Some(3));
     let r = random;
-    let _ = writeln!(s, "random,,0,0,0,{:.4},{:.4},{:.4},{:.1},{},{:.4},{:.4}", r.success, r.mean_reward, r.spl, r.mean_length, r.episodes, r.ended_unsuccessful, r.timed_out);
+    let _ = writeln!(s, "random,,0,0,0,{:.4},{:.4},{:.4},{:.1},{},{:.4},{:.4},{},{}", r.success, r.mean_reward, r.spl, r.mean_length, r.episodes, r.ended_unsuccessful, r.timed_out, opt(r.ended_unsuccessful_speed), opt(r.timed_out_distance));
     for o in outcomes {
         let e = &o.eval;
         let per_m = s_per_1m(&o.summary);
-        let _ = writeln!(s, "{},{},{},{:.1},{:.1},{:.4},{:.4},{:.4},{:.1},{},{:.4},{:.4}", o.run.algorithm.name(), o.run.seed, o.summary.env_steps, o.summary.wall_s, per_m, e.success, e.mean_reward, e.spl, e.mean_length, e.episodes, e.ended_unsuccessful, e.timed_out);
+        let _ = writeln!(s, "{},{},{},{:.1},{:.1},{:.4},{:.4},{:.4},{:.1},{},{:.4},{:.4},{},{}", o.run.algorithm.name(), o.run.seed, o.summary.env_steps, o.summary.wall_s, per_m, e.success, e.mean_reward, e.spl, e.mean_length, e.episodes, e.ended_unsuccessful, e.timed_out, opt(e.ended_unsuccessful_speed), opt(e.timed_out_distance));
     }
     std::fs::write(path, s).with_context(|| format!("writing {}", path.display()))
 }
@@ -314,11 +315,13 @@ fn write_table(path: &Path, outcomes: &[Outcome], failed: &[String], c: &Compari
         }
         let _ = writeln!(s);
     }
-    let _ = writeln!(s, "Failed: share of evaluation episodes the world ended without success (on pointgoal a crash) / stopped at the step limit.\n");
-    let _ = writeln!(s, "## Every run\n\n| algorithm | seed | env steps | train s | completed | avg. score | SPL | mean length | ended unsuccessful | timed out |\n|---|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "Failed: share of evaluation episodes the world ended without success (on pointgoal a crash) / stopped at the step limit. In the table below, where the world says: the mean speed at those ends, and the mean distance to the goal where the limit stopped them.\n");
+    let _ = writeln!(s, "## Every run\n\n| algorithm | seed | env steps | train s | completed | avg. score | SPL | mean length | ended unsuccessful (speed) | timed out (distance to goal) |\n|---|---|---|---|---|---|---|---|---|---|");
+    let or_dash = |x: Option<f64>, unit: &str| x.map_or("–".to_string(), |x| format!("{x:.2} {unit}"));
     for o in outcomes {
         let e = &o.eval;
-        let _ = writeln!(s, "| {} | {} | {} | {:.1} | {:.0} % | {:.3} | {:.3} | {:.1} | {:.0} % | {:.0} % |", o.run.algorithm.name(), o.run.seed, o.summary.env_steps, o.summary.wall_s, e.success * 100.0, e.mean_reward, e.spl, e.mean_length, e.ended_unsuccessful * 100.0, e.timed_out * 100.0);
+        let (speed, distance) = (or_dash(e.ended_unsuccessful_speed, "m/s"), or_dash(e.timed_out_distance, "m"));
+        let _ = writeln!(s, "| {} | {} | {} | {:.1} | {:.0} % | {:.3} | {:.3} | {:.1} | {:.0} % ({speed}) | {:.0} % ({distance}) |", o.run.algorithm.name(), o.run.seed, o.summary.env_steps, o.summary.wall_s, e.success * 100.0, e.mean_reward, e.spl, e.mean_length, e.ended_unsuccessful * 100.0, e.timed_out * 100.0);
     }
     std::fs::write(path, s).with_context(|| format!("writing {}", path.display()))
 }

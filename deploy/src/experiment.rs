@@ -226,7 +226,7 @@ pub(crate) fn read_eval_cache(path: &Path) -> Result<EvalCache> {
     let Ok(text) = std::fs::read_to_string(path) else { return Ok(cache) };
     for line in text.lines().skip(1) {
         let f: Vec<&str> = line.split(',').collect();
-        if (6..=13).contains(&f.len()) {
+        if (6..=15).contains(&f.len()) {
             let bad = || format!("{}: bad line {line:?}", path.display());
             let r = EvalResult {
                 target: f[1].parse().with_context(bad)?,
@@ -242,6 +242,9 @@ pub(crate) fn read_eval_cache(path: &Path) -> Result<EvalCache> {
                 // NaN: an evaluation from before these columns (a comparison evaluates it again).
                 ended_unsuccessful: f.get(11).map_or(Ok(f64::NAN), |v| v.parse()).with_context(bad)?,
                 timed_out: f.get(12).map_or(Ok(f64::NAN), |v| v.parse()).with_context(bad)?,
+                // Empty: the world does not say (or an evaluation from before these columns).
+                ended_unsuccessful_speed: f.get(13).filter(|v| !v.is_empty()).map(|v| v.parse()).transpose().with_context(bad)?,
+                timed_out_distance: f.get(14).filter(|v| !v.is_empty()).map(|v| v.parse()).transpose().with_context(bad)?,
             };
             cache.insert((f[0].to_string(), r.target), r);
         }
@@ -249,10 +252,19 @@ pub(crate) fn read_eval_cache(path: &Path) -> Result<EvalCache> {
     Ok(cache)
 }
 
+/// An optional figure as a CSV field, `digits` after the point (all: None): empty for None.
+pub(crate) fn optional(x: Option<f64>, digits: Option<usize>) -> String {
+    match (x, digits) {
+        (None, _) => String::new(),
+        (Some(x), None) => x.to_string(),
+        (Some(x), Some(d)) => format!("{x:.d$}"),
+    }
+}
+
 pub(crate) fn write_eval_cache(path: &Path, cache: &EvalCache) -> Result<()> {
-    let mut out = String::from("file,target,episodes,success,spl,mean_length,mean_reward,policy,long_episodes,long_success,long_spl,ended_unsuccessful,timed_out\n");
+    let mut out = String::from("file,target,episodes,success,spl,mean_length,mean_reward,policy,long_episodes,long_success,long_spl,ended_unsuccessful,timed_out,ended_unsuccessful_speed,timed_out_distance\n");
     for ((file, _), r) in cache {
-        let _ = writeln!(out, "{file},{},{},{},{},{},{},{},{},{},{},{},{}", r.target, r.episodes, r.success, r.spl, r.mean_length, r.mean_reward, r.policy.name(), r.long_episodes, r.long_success, r.long_spl, r.ended_unsuccessful, r.timed_out);
+        let _ = writeln!(out, "{file},{},{},{},{},{},{},{},{},{},{},{},{},{},{}", r.target, r.episodes, r.success, r.spl, r.mean_length, r.mean_reward, r.policy.name(), r.long_episodes, r.long_success, r.long_spl, r.ended_unsuccessful, r.timed_out, optional(r.ended_unsuccessful_speed, None), optional(r.timed_out_distance, None));
     }
     std::fs::write(path, out).with_context(|| format!("writing {}", path.display()))
 }
@@ -665,7 +677,7 @@ pub fn replot(dir: &Path) -> Result<Vec<PathBuf>> {
         }
         order[stage] = stage_target;
         let snap = SnapshotEntry { stage, target: stage_target, point: f[5].parse().with_context(bad)?, env_steps: f[6].parse().with_context(bad)?, stage_steps: 0, file: String::new() };
-        let result = EvalResult { target: target_id(f[7])?, episodes: f[8].parse().with_context(bad)?, success: f[9].parse().with_context(bad)?, spl: f[10].parse().with_context(bad)?, mean_length: f[11].parse().with_context(bad)?, mean_reward: 0.0, ended_unsuccessful: f64::NAN, timed_out: f64::NAN, long_episodes: 0, long_success: 0.0, long_spl: 0.0, policy: f.get(13).map_or(Ok(EvalPolicy::Greedy), |v| v.parse()).map_err(anyhow::Error::msg).with_context(bad)? };
+        let result = EvalResult { target: target_id(f[7])?, episodes: f[8].parse().with_context(bad)?, success: f[9].parse().with_context(bad)?, spl: f[10].parse().with_context(bad)?, mean_length: f[11].parse().with_context(bad)?, mean_reward: 0.0, ended_unsuccessful: f64::NAN, timed_out: f64::NAN, ended_unsuccessful_speed: None, timed_out_distance: None, long_episodes: 0, long_success: 0.0, long_spl: 0.0, policy: f.get(13).map_or(Ok(EvalPolicy::Greedy), |v| v.parse()).map_err(anyhow::Error::msg).with_context(bad)? };
         let point = Point { snap, result, last: f[12] == "1" };
         match runs.iter_mut().find(|(s, _)| s.dir_name() == spec.dir_name()) {
             Some((_, points)) => points.push(point),
@@ -719,7 +731,7 @@ mod tests {
         let r = |target, policy| EvalResult { target, episodes: 50, success: 0.96, spl: 0.5, mean_length: 21.5, mean_reward: 0.2, policy, ..Default::default() };
         let mut cache = EvalCache::new();
         cache.insert(("stage-00-04.safetensors".into(), 0), r(0, EvalPolicy::Sampled));
-        cache.insert(("stage-01-04.safetensors".into(), 9), r(9, EvalPolicy::Greedy));
+        cache.insert(("stage-01-04.safetensors".into(), 9), EvalResult { ended_unsuccessful_speed: Some(1.0 / 3.0), timed_out_distance: Some(0.7), ..r(9, EvalPolicy::Greedy) });
         write_eval_cache(&path, &cache).unwrap();
         assert_eq!(read_eval_cache(&path).unwrap(), cache);
         // A row of a build before `policy` (and one before `mean_reward`): greedy, as it was.
