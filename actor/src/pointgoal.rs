@@ -144,6 +144,8 @@ pub struct PointGoal {
     success: bool,
     path_length: f32,
     start_distance: f32,
+    /// The speed the last step moved at (a crash's impact speed).
+    last_speed: f32,
 }
 
 impl PointGoal {
@@ -157,6 +159,7 @@ impl PointGoal {
             vel: Vector2::zeros(),
             goal: Vector2::zeros(),
             lattice,
+            last_speed: 0.0,
             steps: 0,
             crashed: false,
             success: false,
@@ -271,6 +274,7 @@ impl World for PointGoal {
         self.crashed = false;
         self.success = false;
         self.path_length = 0.0;
+        self.last_speed = 0.0;
         self.start_distance = (self.goal - self.pos).norm();
     }
 
@@ -280,6 +284,7 @@ impl World for PointGoal {
         let k = p.force / p.v_max;
         let old = self.pos;
         self.pos += self.vel * p.dt;
+        self.last_speed = self.vel.norm();
         self.vel += (a * p.force - self.vel * k) * p.dt;
         self.path_length += (self.pos - old).norm();
         self.steps += 1;
@@ -306,6 +311,6 @@ impl World for PointGoal {
     }
 
     fn episode_info(&self) -> EpisodeInfo {
-        EpisodeInfo { success: self.success, path_length: self.path_length, shortest_path: Some(self.start_distance), shortest_steps: None, end_distance: Some((self.goal - self.pos).norm()), end_speed: Some(self.vel.norm()) }
+        EpisodeInfo { success: self.success, path_length: self.path_length, shortest_path: Some(self.start_distance), shortest_steps: None, end_distance: Some((self.goal - self.pos).norm()), end_speed: Some(self.last_speed) }
     }
 }

@@ -45,8 +45,8 @@ pub struct EpisodeInfo {
     /// Steps of the shortest successful episode from the start (Done included), where the world
     /// knows it (HiNL reports the episodes of at least 5).
     pub shortest_steps: Option<u32>,
-    /// Where the episode ended, where the world knows: the distance to its goal, and the agent's
-    /// speed (pointgoal: metres, m/s).
+    /// Where the episode ended, where the world knows: the distance to its goal, and the speed
+    /// its last step moved at (pointgoal: metres, m/s; at a crash, the impact speed).
     pub end_distance: Option<f32>,
     pub end_speed: Option<f32>,
 }

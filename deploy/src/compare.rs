@@ -222,8 +222,9 @@ fn evaluate_final(run_dir: &Path, c: &Comparison) -> Result<EvalResult> {
     let meta = opr_learner::checkpoint::load_weights(run_dir, &model)?.with_context(|| format!("{}: no checkpoint (did the run finish?)", run_dir.display()))?;
     let cache_path = run_dir.join("eval.csv");
     let mut cache = read_eval_cache(&cache_path)?;
-    // The step limit is part of what was evaluated (the episodes' seed is EVAL_SEED, fixed).
-    let key = (format!("{}@{}", meta.tensors, c.eval_max_steps), 0);
+    // The step limit is part of what was evaluated (the episodes' seed is EVAL_SEED, fixed); `+ends`:
+    // with where the failures ended (a row of an older build is evaluated again).
+    let key = (format!("{}@{}+ends", meta.tensors, c.eval_max_steps), 0);
     if let Some(r) = cache.get(&key).filter(|r| r.episodes == c.eval_episodes && r.policy == c.eval_policy && !r.timed_out.is_nan()) {
         return Ok(*r);
     }
