@@ -337,8 +337,8 @@ fn run() -> Result<ExitCode> {
             }
             let _claim = claim_role(&config, &format!("actor-{index}"))?;
             let stop = install_stop();
-            // A restarted actor, or one of a resumed run or a host started again, draws other
-            // episodes than the earlier lives and numbers them apart (`AgentPool::begin_life`).
+            // A restarted actor, or one of a resumed run or of any host but the main one, draws
+            // other episodes than the earlier lives and numbers them apart (`AgentPool::begin_life`).
             let env_u64 = |name: &str| std::env::var(name).ok().and_then(|v| v.parse::<u64>().ok());
             let restarts = env_u64(opr_proto::status::RESTARTS_ENV).unwrap_or(0);
             let plan = opr_actor::worker::ActorPlan {
